@@ -92,6 +92,10 @@ def _params(exp: Experiment) -> dict:
             "q_factors": [float(v) for v in qf], "r_factors": [float(v) for v in rf]}
 
 
+def _json_scalar(v: Any) -> bool:
+    return isinstance(v, (int, float, str, bool)) or v is None
+
+
 def _inputs(exp: Experiment) -> list[Path]:
     out = []
     if exp.ground_truth is not None and exp.ground_truth.file.exists():
@@ -273,7 +277,10 @@ def _run(ctx: StageContext) -> dict:
                                                   applied_criterion=p["tune"])
         for alg in p["algorithms"]:
             fn = api.get_algorithm(alg)
-            prm = dict(fparams) if alg in FILTERS else {}
+            if alg in FILTERS:
+                prm = dict(fparams)
+            else:  # estimators that take some of the common parameters say which (e.g. batch)
+                prm = {kk: fparams[kk] for kk in getattr(fn, "common_params", ()) if kk in fparams}
             prm.update(p["per_algorithm"].get(alg, {}))
             try:
                 res = joint[(alg, inp.tag)] if (alg, inp.tag) in joint else fn(inp, prm)
@@ -283,7 +290,8 @@ def _run(ctx: StageContext) -> dict:
             results.append((alg, inp, res))
             m = len(res.t)
             summary["estimates"][f"{alg}/{inp.tag}"] = {"n": m, **{kk: v for kk, v in res.extras.items()
-                                                                 if isinstance(v, (int, float, str, bool)) or v is None}}
+                                                                 if _json_scalar(v) or (isinstance(v, dict) and all(
+                                                                     _json_scalar(vv) for vv in v.values()))}}
             if m == 0:
                 ctx.warn(f"{alg}/{inp.tag}: no estimate (the filter could not be initialised: fewer than "
                          f"{inp.dimension + 1} valid ranges in every set?)")

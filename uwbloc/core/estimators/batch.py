@@ -1,0 +1,508 @@
+"""Robust batch MAP smoother over the whole trajectory ("batch"), optionally self-calibrating
+a range bias and scale per anchor ("batch-selfcal").
+
+Model
+-----
+The trajectory is a white-noise-acceleration (WNA) Gaussian process, represented by its
+states ``x_k = [p_k, v_k]`` at knots ``t_k = t_0 + k h`` (``knot_s`` = h, 0.1 s by default).
+Between two knots the WNA prior's conditional mean is the cubic Hermite spline of the two
+knot states (Barfoot, Tong & Sarkka, "Batch continuous-time trajectory estimation as
+exactly sparse Gaussian process regression", RSS 2014), so a range measured at any time
+``t`` in ``[t_k, t_k+1)`` is predicted from ``x_k`` and ``x_k+1`` only:
+
+    p(t) = h00(tau) p_k + h10(tau) h v_k + h01(tau) p_k+1 + h11(tau) h v_k+1,  tau = (t - t_k)/h
+    h00 = 2tau^3 - 3tau^2 + 1, h10 = tau^3 - 2tau^2 + tau, h01 = -2tau^3 + 3tau^2, h11 = tau^3 - tau^2
+
+No range is moved to a set time or a filter epoch: each keeps its own ``t_node``.
+
+The estimate minimises, over all knot states and the nuisance parameters theta,
+
+    sum_i rho( (d_i - (1 + s_j) ||p(t_i) - a_j|| - b_j) / sigma_i )          ranges, j = anchor of i
+  + 1/2 sum_k || L^-1 [p_k+1 - p_k - h v_k ; v_k+1 - v_k] ||^2                   WNA prior per axis,
+                                    Q(h) = q [[h^3/3, h^2/2], [h^2/2, h]] = L L^T, q = accel_sigma^2 q_factor
+  + 1/2 theta^T Lambda theta                                                   nuisance prior
+
+with ``rho`` the Huber loss (``loss_c`` = 1.345 sigmas; "gm" for Geman-McClure) and
+``sigma_i = max(sigma_m * sqrt(r_factor), sigma_floor_m)``. The floor (0.1 m, the DW1000's
+stated ranging accuracy) is there because the per-range sigma of a static calibration
+(Hanyang: 0.017 m from ~90 samples at rest) measures only the noise at rest; in motion the
+multipath error changes slowly and is correlated over seconds, which a smoother that
+trusts 0.017 m follows into lateral wiggles (measured on the Hanyang runs: a floor of
+0.07-0.2 m is a plateau, 0.02 m is worse by 0.1-0.3 m RMSE).
+
+Per-anchor self-calibration (``batch-selfcal``)
+-----------------------------------------------
+``anchor_bias_sigma`` > 0 adds a constant range offset ``b_j`` per anchor,
+``anchor_scale_sigma`` > 0 a relative scale error ``s_j`` (first-order distance-dependent
+error). The prior splits each into a *differential* part (between anchors, std
+``anchor_*_sigma``) and a *common* part (all anchors together, std ``anchor_*_common_sigma``):
+
+    Lambda = (I - 11^T/N) / sigma_diff^2 + (11^T/N) / sigma_common^2
+
+because the two are observable very differently: with anchors clustered (Hanyang: 4
+anchors in a 2 m cluster, tag up to 50 m away) a 1 cm *differential* error turns a bearing
+by 1/174 rad, 0.26 m at 45 m, yet is observable from the whole trajectory (the tag passes
+the anchors at 2-7 m and moves laterally far away), while a *common* offset only moves the
+tag radially and is mostly fixed by the upstream calibration. These are estimator states,
+not a calibration fitted against ground truth: nothing here sees the truth.
+
+Solver
+------
+Iteratively reweighted Gauss-Newton with Levenberg damping on the sparse normal equations.
+With a WNA prior and Hermite interpolation the trajectory block ``A`` of the information
+matrix is block-tridiagonal (4 x 4 blocks in 2D); the nuisance parameters couple to all
+knots, so they are eliminated with a Schur complement (``A`` factorised once per step with
+SuperLU). Why not ``scipy.optimize.least_squares``: its sparse path solves each step with
+LSMR, an iterative solver that converges poorly on this ill-conditioned problem (the
+lateral direction far from a clustered anchor set is ~1000x weaker than the radial one),
+and its robust loss would also apply to the motion prior. The marginal covariances (per
+knot, then per set by the interpolation) come from the block-tridiagonal selected
+inversion of ``A`` (an RTS-like forward/backward recursion, :func:`block_tridiag_inverse`)
+plus the nuisance correction ``M Sc^-1 M^T`` (``M = A^-1 B``); scipy has no selected
+inversion.
+
+Initialisation: the ``rts`` smoother (robust separated-form EKF + RTS), interpolated to the
+knots; without one (no initialisation possible) the result is empty like the filters'.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.linalg import splu
+
+from uwbloc.core.estimators import api
+from uwbloc.core.estimators.api import EstimatorInput, EstimatorResult, register_algorithm
+from uwbloc.core.estimators.ranging import vertical_offsets
+
+BATCH_DEFAULTS: dict[str, Any] = {
+    "accel_sigma": 0.5, "q_factor": 1.0, "r_factor": 1.0,
+    "knot_s": 0.1, "sigma_floor_m": 0.1, "loss": "huber", "loss_c": None,
+    "max_iters": 50, "tol_m": 1e-4,
+    "anchor_bias_sigma": 0.0, "anchor_bias_common_sigma": 0.05,
+    "anchor_scale_sigma": 0.0, "anchor_scale_common_sigma": None,
+    "init_vel_sigma": 10.0,
+}
+SELFCAL_DEFAULTS = {"anchor_bias_sigma": 0.1, "anchor_bias_common_sigma": 0.05, "anchor_scale_sigma": 0.001}
+LOSS_C = {"huber": 1.345, "gm": 3.0, "none": 0.0}
+# the common filter parameters of [localize] this estimator takes (the localize stage
+# passes exactly these; filter-only keys such as gate_prob do not apply to a batch solve)
+COMMON_PARAMS = ("accel_sigma", "q_factor", "r_factor")
+
+
+def resolve_params(params: dict[str, Any], defaults: dict[str, Any] | None = None) -> dict[str, Any]:
+    p = dict(BATCH_DEFAULTS)
+    p.update(defaults or {})
+    unknown = set(params) - set(p)
+    if unknown:
+        raise ValueError(f"unknown batch parameter(s): {sorted(unknown)}; known: {sorted(p)}")
+    p.update({k: v for k, v in params.items() if v is not None})
+    if p["loss"] not in LOSS_C:
+        raise ValueError(f"loss: expected one of {sorted(LOSS_C)}, got {p['loss']!r}")
+    if p["loss_c"] is None:
+        p["loss_c"] = LOSS_C[p["loss"]]
+    if p["anchor_scale_common_sigma"] is None:
+        p["anchor_scale_common_sigma"] = p["anchor_scale_sigma"]
+    for k in ("knot_s", "accel_sigma", "q_factor", "r_factor"):
+        if not float(p[k]) > 0:
+            raise ValueError(f"{k}: expected > 0, got {p[k]}")
+    for k in ("sigma_floor_m", "anchor_bias_sigma", "anchor_scale_sigma", "tol_m"):
+        if float(p[k]) < 0:
+            raise ValueError(f"{k}: expected >= 0, got {p[k]}")
+    for k, on in (("anchor_bias_common_sigma", "anchor_bias_sigma"), ("anchor_scale_common_sigma", "anchor_scale_sigma")):
+        if float(p[on]) > 0 and not float(p[k]) > 0:
+            raise ValueError(f"{k}: expected > 0 when {on} > 0, got {p[k]}")
+    if int(p["max_iters"]) < 1:
+        raise ValueError(f"max_iters: expected >= 1, got {p['max_iters']}")
+    return p
+
+
+# ------------------------------------------------------------------------ robust loss
+def _rho_w(e: np.ndarray, loss: str, c: float) -> tuple[np.ndarray, np.ndarray]:
+    """(rho(e), IRLS weight psi(e)/e) for standardised residuals e."""
+    a = np.abs(e)
+    if loss == "huber":
+        rho = np.where(a <= c, 0.5 * e * e, c * a - 0.5 * c * c)
+        w = np.where(a <= c, 1.0, c / np.maximum(a, 1e-300))
+    elif loss == "gm":  # Geman-McClure, scaled so rho ~ e^2/2 near 0
+        u = (e / c) ** 2
+        rho = 0.5 * c * c * u / (1.0 + u)
+        w = 1.0 / (1.0 + u) ** 2
+    else:
+        rho, w = 0.5 * e * e, np.ones_like(e)
+    return rho, w
+
+
+def hermite(tau: np.ndarray):
+    """Cubic Hermite basis (h00, h10, h01, h11) and its tau-derivatives."""
+    t2, t3 = tau * tau, tau * tau * tau
+    b = (2 * t3 - 3 * t2 + 1, t3 - 2 * t2 + tau, -2 * t3 + 3 * t2, t3 - t2)
+    db = (6 * t2 - 6 * tau, 3 * t2 - 4 * tau + 1, -6 * t2 + 6 * tau, 3 * t2 - 2 * tau)
+    return b, db
+
+
+def nuisance_prior(n: int, sigma_diff: float, sigma_common: float) -> np.ndarray:
+    """Information matrix of n per-anchor parameters: differential std sigma_diff, common std
+    sigma_common (see the module docstring)."""
+    J = np.ones((n, n)) / n
+    return (np.eye(n) - J) / sigma_diff ** 2 + J / sigma_common ** 2
+
+
+def block_tridiag_inverse(Dg: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Diagonal blocks G_kk (K, S, S) and super-diagonal blocks G_k,k+1 (K-1, S, S) of the
+    inverse of the SPD block-tridiagonal matrix with diagonal blocks ``Dg`` and upper blocks
+    ``U`` (U[k] = A[k, k+1]). Forward Schur complements, then the backward recursion
+
+        G_K-1 = S_K-1^-1,   G_k,k+1 = -S_k^-1 U_k G_k+1,   G_k = S_k^-1 - G_k,k+1 U_k^T S_k^-1
+
+    (the RTS smoother's recursion in information form). O(K S^3)."""
+    K, S, _ = Dg.shape
+    Si = np.empty_like(Dg)
+    Si[0] = np.linalg.inv(Dg[0])
+    for k in range(1, K):
+        Si[k] = np.linalg.inv(Dg[k] - U[k - 1].T @ Si[k - 1] @ U[k - 1])
+    G = np.empty_like(Dg)
+    Gu = np.empty((max(K - 1, 0), S, S))
+    G[K - 1] = Si[K - 1]
+    for k in range(K - 2, -1, -1):
+        Gu[k] = -Si[k] @ U[k] @ G[k + 1]
+        G[k] = Si[k] - Gu[k] @ U[k].T @ Si[k]
+    return G, Gu
+
+
+# --------------------------------------------------------------------------- problem
+class _Problem:
+    """The least-squares problem of one tag: ranges, knots, nuisance layout, prior."""
+
+    def __init__(self, inp: EstimatorInput, p: dict):
+        D = inp.dimension
+        self.D, self.S = D, 2 * D
+        valid = inp.valid()
+        ks, js = np.nonzero(valid)
+        t = inp.t_node[ks, js]
+        t = np.where(np.isfinite(t), t, inp.t_set[ks])
+        o = np.argsort(t, kind="stable")
+        self.ks, self.js, self.t = ks[o], js[o], t[o].astype(float)
+        self.d = inp.d[self.ks, self.js].astype(float)
+        sig = inp.sigma[self.ks, self.js] * np.sqrt(float(p["r_factor"]))
+        self.sig = np.maximum(sig, float(p["sigma_floor_m"]))
+        self.anchors = np.nan_to_num(inp.anchors, nan=0.0)
+        self.dz = vertical_offsets(inp.anchors, D, inp.tag_height)
+        self.h = float(p["knot_s"])
+        t_lo = min(float(self.t[0]), float(np.nanmin(inp.t_set)))
+        t_hi = max(float(self.t[-1]), float(np.nanmax(inp.t_set)))
+        self.t0 = t_lo
+        self.K = max(int(np.ceil((t_hi - t_lo) / self.h)) + 1, 2)
+        self.tk = self.t0 + self.h * np.arange(self.K)
+        self.kr, self.tau = self._locate(self.t)
+        N = inp.n_anchors
+        self.N = N
+        nb = N if float(p["anchor_bias_sigma"]) > 0 else 0
+        ns = N if float(p["anchor_scale_sigma"]) > 0 else 0
+        self.nb, self.ns, self.nth = nb, ns, nb + ns
+        self.nt = self.K * self.S
+        Lam = np.zeros((self.nth, self.nth))
+        if nb:
+            Lam[:nb, :nb] = nuisance_prior(N, float(p["anchor_bias_sigma"]), float(p["anchor_bias_common_sigma"]))
+        if ns:
+            Lam[nb:, nb:] = nuisance_prior(N, float(p["anchor_scale_sigma"]), float(p["anchor_scale_common_sigma"]))
+        self.Lam = Lam
+        self.loss, self.c = p["loss"], float(p["loss_c"])
+        q = float(p["accel_sigma"]) ** 2 * float(p["q_factor"])
+        h = self.h
+        Q = q * np.array([[h ** 3 / 3, h ** 2 / 2], [h ** 2 / 2, h]])
+        self.Li = np.linalg.inv(np.linalg.cholesky(Q))
+        self.v0_info = 1.0 / float(p["init_vel_sigma"]) ** 2
+        self.Jm = self._motion_jacobian()
+
+    def _locate(self, t):
+        k = np.clip(np.floor((t - self.t0) / self.h).astype(np.int64), 0, self.K - 2)
+        return k, (t - self.tk[k]) / self.h
+
+    def _motion_jacobian(self) -> sp.csr_matrix:
+        """Whitened WNA residual rows (constant): per interval and axis, 2 rows."""
+        D, S, K, h = self.D, self.S, self.K, self.h
+        E = np.array([[-1.0, -h, 1.0, 0.0], [0.0, -1.0, 0.0, 1.0]])  # over [p_k, v_k, p_k+1, v_k+1]
+        W = self.Li @ E
+        kk = np.arange(K - 1)
+        rows, cols, vals = [], [], []
+        for a in range(D):
+            cidx = (kk * S + a, kk * S + D + a, (kk + 1) * S + a, (kk + 1) * S + D + a)
+            for r in range(2):
+                ri = 2 * D * kk + 2 * a + r
+                for ci in range(4):
+                    rows.append(ri)
+                    cols.append(cidx[ci])
+                    vals.append(np.full(K - 1, W[r, ci]))
+        return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                             shape=(2 * D * (K - 1), self.nt))
+
+    def motion_residual(self, X: np.ndarray) -> np.ndarray:
+        D, h = self.D, self.h
+        dp = X[1:, :D] - X[:-1, :D] - h * X[:-1, D:]
+        dv = X[1:, D:] - X[:-1, D:]
+        e = np.stack([dp, dv], axis=-1)            # (K-1, D, 2)
+        return np.einsum("ij,kaj->kai", self.Li, e).reshape(-1)
+
+    def positions(self, X: np.ndarray, k: np.ndarray, tau: np.ndarray, deriv: bool = False) -> np.ndarray:
+        D, h = self.D, self.h
+        (b00, b10, b01, b11), (d00, d10, d01, d11) = hermite(tau)
+        if deriv:
+            return (d00[:, None] * X[k, :D] + d10[:, None] * h * X[k, D:] + d01[:, None] * X[k + 1, :D]
+                    + d11[:, None] * h * X[k + 1, D:]) / h
+        return (b00[:, None] * X[k, :D] + b10[:, None] * h * X[k, D:] + b01[:, None] * X[k + 1, :D]
+                + b11[:, None] * h * X[k + 1, D:])
+
+    def range_model(self, x: np.ndarray):
+        """-> (predicted ranges, geometric ranges, unit vectors (M, D), scale factors)."""
+        D = self.D
+        X = x[:self.nt].reshape(self.K, self.S)
+        P = self.positions(X, self.kr, self.tau)
+        diff = P - self.anchors[self.js, :D]
+        r2 = np.sum(diff * diff, axis=1)
+        if D == 2:
+            r2 = r2 + self.dz[self.js] ** 2
+        rr = np.maximum(np.sqrt(r2), 1e-9)
+        th = x[self.nt:]
+        bias = th[:self.nb][self.js] if self.nb else 0.0
+        scale = 1.0 + (th[self.nb:][self.js] if self.ns else 0.0)
+        return scale * rr + bias, rr, diff / rr[:, None], scale
+
+    def cost(self, x: np.ndarray) -> float:
+        pred = self.range_model(x)[0]
+        rho, _ = _rho_w((self.d - pred) / self.sig, self.loss, self.c)
+        X = x[:self.nt].reshape(self.K, self.S)
+        em = self.motion_residual(X)
+        th = x[self.nt:]
+        v0 = X[0, self.D:]
+        return float(rho.sum() + 0.5 * em @ em + 0.5 * th @ self.Lam @ th + 0.5 * self.v0_info * v0 @ v0)
+
+    def normal_equations(self, x: np.ndarray):
+        """-> (A (sparse, trajectory block), B (nt, nth) dense, C (nth, nth), g (n,), weights)."""
+        D, S = self.D, self.S
+        pred, rr, u, scale = self.range_model(x)
+        e = (self.d - pred) / self.sig
+        _, w = _rho_w(e, self.loss, self.c)
+        sw = np.sqrt(w) / self.sig
+        M = len(self.d)
+        (b00, b10, b01, b11), _ = hermite(self.tau)
+        ridx = np.arange(M)
+        rows, cols, vals = [], [], []
+        k = self.kr
+        for a in range(D):
+            ua = u[:, a] * scale * sw
+            for base, col, coef in ((k, a, b00), (k, D + a, b10 * self.h), (k + 1, a, b01), (k + 1, D + a, b11 * self.h)):
+                rows.append(ridx)
+                cols.append(base * S + col)
+                vals.append(ua * coef)
+        if self.nb:
+            rows.append(ridx)
+            cols.append(self.nt + self.js)
+            vals.append(sw)
+        if self.ns:
+            rows.append(ridx)
+            cols.append(self.nt + self.nb + self.js)
+            vals.append(sw * rr)
+        n = self.nt + self.nth
+        Jr = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(M, n))
+        rres = (self.d - pred) * sw
+        X = x[:self.nt].reshape(self.K, S)
+        mres = self.motion_residual(X)
+        Jm = self.Jm
+        H = (Jr.T @ Jr).tocsc()
+        g = Jr.T @ rres
+        At = H[:self.nt, :self.nt] + (Jm.T @ Jm)
+        g[:self.nt] -= Jm.T @ mres
+        # weak prior on the first knot's velocity (defined start for a log that begins in a gap)
+        iv = np.arange(D, S)
+        At = At + sp.csr_matrix((np.full(D, self.v0_info), (iv, iv)), shape=At.shape)
+        g[iv] -= self.v0_info * X[0, D:]
+        B = H[:self.nt, self.nt:].toarray()
+        C = H[self.nt:, self.nt:].toarray() + self.Lam
+        g[self.nt:] -= self.Lam @ x[self.nt:]
+        return At.tocsc(), B, C, g, w
+
+    def solve_step(self, A, B, C, g, lam: float):
+        """Damped step (A + lam diag A) dx = g with the nuisance block eliminated."""
+        Ad = A + sp.diags(lam * A.diagonal() + 1e-12) if lam > 0 else A + sp.diags(np.full(A.shape[0], 1e-12))
+        lu = splu(Ad.tocsc())
+        ga = g[:self.nt]
+        if not self.nth:
+            return lu.solve(ga)
+        Cd = C + np.diag(lam * np.diag(C)) if lam > 0 else C
+        AiB = lu.solve(B)
+        Aig = lu.solve(ga)
+        db = np.linalg.solve(Cd - B.T @ AiB, g[self.nt:] - B.T @ Aig)
+        return np.concatenate([Aig - AiB @ db, db])
+
+
+def _initial_trajectory(inp: EstimatorInput, p: dict, prob: _Problem):
+    from uwbloc.core.estimators.filtering import run_ekf
+    from uwbloc.core.estimators.robust import ROBUST_DEFAULTS
+
+    fp = {**ROBUST_DEFAULTS, "accel_sigma": p["accel_sigma"], "q_factor": p["q_factor"], "r_factor": p["r_factor"]}
+    r0 = run_ekf(inp, fp, form="separated", algorithm="rts", smooth=True)
+    if len(r0.t) < 2:
+        return None
+    D = prob.D
+    o = np.argsort(r0.t, kind="stable")
+    t, P, V = r0.t[o], r0.pos[o, :D], r0.vel[o, :D]
+    X = np.zeros((prob.K, prob.S))
+    for a in range(D):
+        X[:, a] = np.interp(prob.tk, t, P[:, a])
+        X[:, D + a] = np.interp(prob.tk, t, np.nan_to_num(V[:, a]))
+    return X
+
+
+def run_batch(inp: EstimatorInput, params: dict, algorithm: str, defaults: dict | None = None) -> EstimatorResult:
+    inp.validate()
+    p = resolve_params(params, defaults)
+    res = api.empty_result(algorithm, inp, 0)
+    res.params = p
+    if not inp.valid().any():
+        res.extras = {"initialised": False}
+        return res
+    prob = _Problem(inp, p)
+    X0 = _initial_trajectory(inp, p, prob)
+    if X0 is None:
+        res.extras = {"initialised": False}
+        return res
+    x = np.concatenate([X0.reshape(-1), np.zeros(prob.nth)])
+    cost = prob.cost(x)
+    hist = [cost]
+    lam, converged, it = 0.0, False, 0
+    for it in range(1, int(p["max_iters"]) + 1):
+        A, B, C, g, w = prob.normal_equations(x)
+        while True:
+            dx = prob.solve_step(A, B, C, g, lam)
+            xn = x + dx
+            cn = prob.cost(xn)
+            if np.isfinite(cn) and cn <= cost:
+                lam = lam / 10.0 if lam > 1e-6 else 0.0
+                break
+            lam = 1e-4 if lam == 0 else lam * 10.0
+            if lam > 1e8:
+                dx = np.zeros_like(x)
+                xn, cn = x, cost
+                break
+        x, step, cost = xn, float(np.max(np.abs(dx))) if len(dx) else 0.0, cn
+        hist.append(cost)
+        if step < float(p["tol_m"]) or (len(hist) > 2 and hist[-2] - cost <= 1e-10 * max(cost, 1.0)):
+            converged = True
+            break
+    return _result(inp, p, prob, x, hist, converged, it, algorithm, res)
+
+
+def _result(inp, p, prob: _Problem, x, hist, converged, iters, algorithm, res) -> EstimatorResult:
+    D, S, K = prob.D, prob.S, prob.K
+    A, B, C, _, w = prob.normal_equations(x)
+    # marginal covariances: block-tridiagonal selected inversion of A + nuisance correction
+    Ac = A.tocoo()
+    bi, bj = Ac.row // S, Ac.col // S
+    Dg = np.zeros((K, S, S))
+    U = np.zeros((max(K - 1, 1), S, S))
+    m_d = bi == bj
+    np.add.at(Dg, (bi[m_d], Ac.row[m_d] % S, Ac.col[m_d] % S), Ac.data[m_d])
+    m_u = bj == bi + 1
+    np.add.at(U, (bi[m_u], Ac.row[m_u] % S, Ac.col[m_u] % S), Ac.data[m_u])
+    G, Gu = block_tridiag_inverse(Dg, U[:K - 1])
+    cov_th = None
+    if prob.nth:
+        lu = splu((A + sp.diags(np.full(A.shape[0], 1e-12))).tocsc())
+        Mx = lu.solve(B)                                 # A^-1 B  (nt, nth)
+        Sc_inv = np.linalg.inv(C - B.T @ Mx)
+        cov_th = Sc_inv
+        Mk = Mx.reshape(K, S, prob.nth)
+        G = G + np.einsum("kan,nm,kbm->kab", Mk, Sc_inv, Mk)
+        Gu = Gu + np.einsum("kan,nm,kbm->kab", Mk[:-1], Sc_inv, Mk[1:])
+    X = x[:prob.nt].reshape(K, S)
+    # per set: state at t_set by the Hermite interpolation, covariance through it
+    ts = inp.t_set.astype(float)
+    k, tau = prob._locate(ts)
+    pos = np.zeros((len(ts), 3))
+    vel = np.zeros((len(ts), 3))
+    pos[:, :D] = prob.positions(X, k, tau)
+    vel[:, :D] = prob.positions(X, k, tau, deriv=True)
+    (b00, b10, b01, b11), (d00, d10, d01, d11) = hermite(tau)
+    h = prob.h
+    n = len(ts)
+    def lin(c0, c1, c2, c3):  # (n, D, 2S): the set's p (or v) from [x_k, x_k+1]
+        L = np.zeros((n, D, 2 * S))
+        for a in range(D):
+            L[:, a, a], L[:, a, D + a], L[:, a, S + a], L[:, a, S + D + a] = c0, c1 * h, c2, c3 * h
+        return L
+
+    Lp = lin(b00, b10, b01, b11)
+    Lv = lin(d00 / h, d10 / h, d01 / h, d11 / h)
+    Gk = np.zeros((n, 2 * S, 2 * S))
+    Gk[:, :S, :S] = G[k]
+    Gk[:, S:, S:] = G[k + 1]
+    Gk[:, :S, S:] = Gu[k]
+    Gk[:, S:, :S] = np.transpose(Gu[k], (0, 2, 1))
+    cov_pos = np.full((n, 3, 3), np.nan)
+    cov_vel = np.full((n, 3, 3), np.nan)
+    cov_pos[:, :D, :D] = np.einsum("nai,nij,nbj->nab", Lp, Gk, Lp)
+    cov_vel[:, :D, :D] = np.einsum("nai,nij,nbj->nab", Lv, Gk, Lv)
+    if D == 2:
+        pos[:, 2] = inp.tag_height if inp.tag_height is not None else 0.0
+        cov_pos[:, 2, :] = cov_pos[:, :, 2] = 0.0
+        cov_vel[:, 2, :] = cov_vel[:, :, 2] = 0.0
+    # per-range status, residual, weight; per-set NIS of the used ranges
+    pred = prob.range_model(x)[0]
+    resid = prob.d - pred
+    e = resid / prob.sig
+    used = w >= 0.5
+    st = res.status
+    st[prob.ks, prob.js] = np.where(used, api.USED, api.DOWNWEIGHTED)
+    innov = np.full(inp.d.shape, np.nan)
+    innov[prob.ks, prob.js] = resid
+    wt = np.full(inp.d.shape, np.nan)
+    wt[prob.ks, prob.js] = w
+    nis = np.zeros(n)
+    dof = np.zeros(n, np.int64)
+    np.add.at(nis, prob.ks[used], e[used] ** 2)
+    np.add.at(dof, prob.ks[used], 1)
+    n_used = (st == api.USED).sum(axis=1)
+    n_rej = (st == api.DOWNWEIGHTED).sum(axis=1)
+    res.t = ts
+    res.set_row = np.arange(n, dtype=np.int64)
+    res.pos, res.vel, res.cov_pos, res.cov_vel = pos, vel, cov_pos, cov_vel
+    res.nis = np.where(dof > 0, nis, np.nan)
+    res.nis_dof = dof
+    res.n_used, res.n_rejected = n_used.astype(np.int64), n_rej.astype(np.int64)
+    res.status, res.innovation, res.weight = st, innov, wt
+    res.cost_history = [float(c) for c in hist]
+    res.smoothed = True
+    ids = list(inp.anchor_ids)
+    extras: dict[str, Any] = {
+        "initialised": True, "init": "rts", "converged": bool(converged), "iterations": int(iters),
+        "n_knots": int(K), "knot_s": h, "final_cost": float(hist[-1]),
+        "n_ranges_used": int(used.sum()), "n_downweighted": int((~used).sum()),
+        "residual_rms_m": float(np.sqrt(np.mean(resid[used] ** 2))) if used.any() else None,
+    }
+    th = x[prob.nt:]
+    if prob.nb:
+        extras["anchor_bias_m"] = {ids[i]: float(th[i]) for i in range(prob.N)}
+        extras["anchor_bias_std_m"] = {ids[i]: float(np.sqrt(cov_th[i, i])) for i in range(prob.N)}
+    if prob.ns:
+        o = prob.nb
+        extras["anchor_scale"] = {ids[i]: float(th[o + i]) for i in range(prob.N)}
+        extras["anchor_scale_std"] = {ids[i]: float(np.sqrt(cov_th[o + i, o + i])) for i in range(prob.N)}
+    res.extras = extras
+    return res
+
+
+@register_algorithm("batch", "robust batch MAP smoother: WNA Gaussian-process trajectory, Huber IRLS, sparse Gauss-Newton")
+def batch(inp: EstimatorInput, params: dict) -> EstimatorResult:
+    return run_batch(inp, params, "batch")
+
+
+@register_algorithm("batch-selfcal", "batch smoother that also estimates a range bias and scale per anchor")
+def batch_selfcal(inp: EstimatorInput, params: dict) -> EstimatorResult:
+    return run_batch(inp, params, "batch-selfcal", SELFCAL_DEFAULTS)
+
+
+batch.common_params = COMMON_PARAMS  # type: ignore[attr-defined]
+batch_selfcal.common_params = COMMON_PARAMS  # type: ignore[attr-defined]
