@@ -111,21 +111,29 @@ def test_import_calibrate_and_apply_real_hanyang(datasets, tmp_path, cli):
     s = json.loads((tmp_path / "real-hanyang-los" / "artifacts" / "trim" / "summary.json").read_text())
     assert 0 < s["rejected"].get("trim_median_jump", 0) < 100  # a few multipath spikes, not the motion
     # the whole chain on both dynamic runs. Regression bounds = what was measured (README
-    # results, docs/localization.md) plus a small margin; each is below the authors' own
-    # figure on their window (LOS LS 1.04 m, NLOS ESKF 0.94 m). The issue's goals (<= 0.45 m
-    # on the window, <= 0.55 m over the run) are not reached yet except LOS over the run.
+    # results, docs/localization.md) plus a small margin, all inside the issue's goals
+    # (<= 0.45 m on the authors' window, <= 0.55 m over the run) and far below the authors'
+    # own figures on their window (LOS LS 1.04 m, NLOS ESKF 0.94 m). Measured with
+    # batch-selfcal: LOS 0.317 (window) / 0.334 (run), NLOS 0.366 / 0.361.
     cli("import", "hanyang", h / "Dynamic_measurements" / "NLOS" / "Trajectory_A" / "Case_1", tmp_path / "real-hanyang-nlos")
     cli("run", tmp_path / "real-hanyang-los", tmp_path / "real-hanyang-nlos")
     published = {"los": 1.04, "nlos": 0.94}
-    bounds = {"los": (0.65, 0.55), "nlos": (0.71, 0.66)}  # (authors' window, whole run)
+    bounds = {"los": (0.35, 0.37), "nlos": (0.40, 0.40)}  # (authors' window, whole run)
     for c in ("los", "nlos"):
-        sd = tmp_path / f"real-hanyang-{c}" / "artifacts" / "score"
-        scores = json.loads((sd / "scores.json").read_text())
-        windows = json.loads((sd / "windows.json").read_text())
-        best_whole = min(v["rmse_m"] for v in scores.values())
-        best_window = min(w[0]["rmse_m"] for w in windows.values())
-        assert best_window <= bounds[c][0] < published[c], (c, best_window)
-        assert best_whole <= bounds[c][1], (c, best_whole)
+        sd = tmp_path / f"real-hanyang-{c}" / "artifacts"
+        scores = json.loads((sd / "score" / "scores.json").read_text())
+        windows = json.loads((sd / "score" / "windows.json").read_text())
+        best = "batch-selfcal/T1"
+        assert windows[best][0]["rmse_m"] == min(w[0]["rmse_m"] for w in windows.values())
+        assert windows[best][0]["rmse_m"] <= bounds[c][0] <= 0.45 < published[c], (c, windows[best])
+        assert scores[best]["rmse_m"] <= bounds[c][1] <= 0.55, (c, scores[best])
+        # the self-calibration stays physical: centimetre offsets, scale errors below 0.3 %
+        est = json.loads((sd / "localize" / "summary.json").read_text())["estimates"][best]
+        assert est["converged"]
+        assert all(abs(b) < 0.10 for b in est["anchor_bias_m"].values()), est["anchor_bias_m"]
+        assert all(abs(s_) < 0.003 for s_ in est["anchor_scale"].values()), est["anchor_scale"]
+        # and the plain batch smoother (no self-calibration) is no worse than the RTS smoother
+        assert scores["batch/T1"]["rmse_m"] <= scores["rts/T1"]["rmse_m"] + 0.02
 
 
 def test_ros_reader_bad_lines(tmp_path):

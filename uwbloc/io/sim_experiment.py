@@ -71,7 +71,7 @@ def _num(v: float) -> str:
     return repr(float(v))
 
 
-LOCALIZE_ALGORITHMS = ["ekf-normal", "ekf-separated", "ekf-robust", "rts", "selfloc"]
+LOCALIZE_ALGORITHMS = ["ekf-normal", "ekf-separated", "ekf-robust", "rts", "batch", "batch-selfcal", "selfloc"]
 
 
 def _preamble(name: str, opts: SimOptions) -> str:
