@@ -292,6 +292,9 @@ def _run(ctx: StageContext) -> dict:
             summary["estimates"][f"{alg}/{inp.tag}"] = {"n": m, **{kk: v for kk, v in res.extras.items()
                                                                  if _json_scalar(v) or (isinstance(v, dict) and all(
                                                                      _json_scalar(vv) for vv in v.values()))}}
+            if res.extras.get("converged") is False:
+                ctx.warn(f"{alg}/{inp.tag}: the solver stopped after {res.extras.get('iterations')} iterations "
+                         "without converging (raise max_iters; the estimate is the last iterate)")
             if m == 0:
                 ctx.warn(f"{alg}/{inp.tag}: no estimate (the filter could not be initialised: fewer than "
                          f"{inp.dimension + 1} valid ranges in every set?)")

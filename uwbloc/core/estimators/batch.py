@@ -324,6 +324,42 @@ class _Problem:
         g[self.nt:] -= self.Lam @ x[self.nt:]
         return At.tocsc(), B, C, g, w
 
+    def stacked(self, x: np.ndarray) -> tuple[np.ndarray, sp.csr_matrix]:
+        """The whole objective as one residual vector f and its sparse Jacobian, for the
+        linear loss (``cost = f @ f / 2``): the form ``scipy.optimize.least_squares`` takes.
+        The benchmark solves the same problem with it (bench/bench_batch.py)."""
+        D, S = self.D, self.S
+        pred, rr, u, scale = self.range_model(x)
+        M = len(self.d)
+        (b00, b10, b01, b11), _ = hermite(self.tau)
+        ridx = np.arange(M)
+        rows, cols, vals = [], [], []
+        k = self.kr
+        isg = 1.0 / self.sig
+        for a in range(D):
+            ua = u[:, a] * scale * isg
+            for base, col, coef in ((k, a, b00), (k, D + a, b10 * self.h), (k + 1, a, b01), (k + 1, D + a, b11 * self.h)):
+                rows += [ridx]
+                cols += [base * S + col]
+                vals += [ua * coef]
+        if self.nb:
+            rows, cols, vals = rows + [ridx], cols + [self.nt + self.js], vals + [isg]
+        if self.ns:
+            rows, cols, vals = rows + [ridx], cols + [self.nt + self.nb + self.js], vals + [isg * rr]
+        n = self.nt + self.nth
+        Jr = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(M, n))
+        X = x[:self.nt].reshape(self.K, S)
+        Jm = sp.hstack([self.Jm, sp.csr_matrix((self.Jm.shape[0], self.nth))])
+        iv = np.arange(D, S)
+        Jv = sp.csr_matrix((np.full(D, np.sqrt(self.v0_info)), (np.arange(D), iv)), shape=(D, n))
+        parts_f = [(pred - self.d) * isg, self.motion_residual(X), np.sqrt(self.v0_info) * X[0, D:]]
+        parts_J = [Jr, Jm, Jv]
+        if self.nth:
+            R = np.linalg.cholesky(self.Lam).T  # Lam = R^T R
+            parts_f.append(R @ x[self.nt:])
+            parts_J.append(sp.hstack([sp.csr_matrix((self.nth, self.nt)), sp.csr_matrix(R)]))
+        return np.concatenate(parts_f), sp.vstack(parts_J).tocsr()
+
     def solve_step(self, A, B, C, g, lam: float):
         """Damped step (A + lam diag A) dx = g with the nuisance block eliminated."""
         Ad = A + sp.diags(lam * A.diagonal() + 1e-12) if lam > 0 else A + sp.diags(np.full(A.shape[0], 1e-12))
@@ -372,24 +408,25 @@ def run_batch(inp: EstimatorInput, params: dict, algorithm: str, defaults: dict 
     x = np.concatenate([X0.reshape(-1), np.zeros(prob.nth)])
     cost = prob.cost(x)
     hist = [cost]
-    lam, converged, it = 0.0, False, 0
+    converged, it = False, 0
     for it in range(1, int(p["max_iters"]) + 1):
         A, B, C, g, w = prob.normal_equations(x)
-        while True:
-            dx = prob.solve_step(A, B, C, g, lam)
-            xn = x + dx
-            cn = prob.cost(xn)
-            if np.isfinite(cn) and cn <= cost:
-                lam = lam / 10.0 if lam > 1e-6 else 0.0
+        # the Gauss-Newton step first; when it does not lower the cost, Levenberg damping
+        # lam * diag(A), lam = 1e-6, 1e-4, ... (a damping kept on across iterations throttles
+        # the weak lateral direction of a clustered-anchor geometry for dozens of iterations)
+        dx, cn = None, cost
+        for lam in (0.0,) + tuple(1e-6 * 100.0 ** i for i in range(8)):
+            step = prob.solve_step(A, B, C, g, lam)
+            c_try = prob.cost(x + step)
+            if np.isfinite(c_try) and c_try <= cost:
+                dx, cn = step, c_try
                 break
-            lam = 1e-4 if lam == 0 else lam * 10.0
-            if lam > 1e8:
-                dx = np.zeros_like(x)
-                xn, cn = x, cost
-                break
-        x, step, cost = xn, float(np.max(np.abs(dx))) if len(dx) else 0.0, cn
+        if dx is None:  # no damping lowers the cost: at a minimum to working precision
+            converged = True
+            break
+        x, decrease, cost = x + dx, cost - cn, cn
         hist.append(cost)
-        if step < float(p["tol_m"]) or (len(hist) > 2 and hist[-2] - cost <= 1e-10 * max(cost, 1.0)):
+        if float(np.max(np.abs(dx))) < float(p["tol_m"]) or decrease <= 1e-10 * max(cost, 1.0):
             converged = True
             break
     return _result(inp, p, prob, x, hist, converged, it, algorithm, res)
