@@ -182,7 +182,7 @@ def _run(ctx: StageContext) -> dict:
     from uwbloc.core import association as asc
     from uwbloc.core import metrics
     from uwbloc.io.formats.tum import write_tum
-    from uwbloc.schemas.score import ANCHOR_ERRORS, ERRORS, TRUTH_TRACK
+    from uwbloc.schemas.score import ANCHOR_ERRORS, ERRORS, RANGE_RESIDUALS, TRUTH_TRACK
 
     exp, p = ctx.exp, ctx.params
     dims = p["dimension"]
@@ -339,6 +339,8 @@ def _run(ctx: StageContext) -> dict:
 
     # self-localization: each anchor's position error (Table 7.1)
     anchor_summary = _anchor_errors(ctx, exp, dims, ANCHOR_ERRORS)
+    # per-anchor range residuals against the true distance
+    residual_summary = _range_residuals(ctx, exp, series, levers, gap, offset, RANGE_RESIDUALS)
 
     mcap_msgs.sort(key=lambda m: (m[0], m[1], m[2]))
     with ctx.recording("score") as rec:
@@ -359,6 +361,7 @@ def _run(ctx: StageContext) -> dict:
                   "has_orientation": series.quat is not None, "has_velocity": series.vel is not None},
         "rmse_m": {k: v["rmse_m"] for k, v in scores.items()},
         "anchors": anchor_summary,
+        "range_residuals": residual_summary,
         "windows": len(p["windows"]),
         "window_rmse_m": {k: [w["rmse_m"] for w in v] for k, v in windows_out.items()},
         "tum": tum_files,
@@ -407,6 +410,60 @@ def _offset_from_ranges(ctx: StageContext, exp: Experiment, series, levers: dict
             raise StageInputError(f"{exp.root}: clock offset from ranges: {e}") from None
         ctx.warn(f"clock offset from ranges not computed: {e}")
         return None
+
+
+def _range_residuals(ctx: StageContext, exp: Experiment, series, levers: dict, gap: float, offset: float,
+                     schema) -> dict:
+    """``range_residuals.parquet``: every range of apply/ranges.parquet to a surveyed anchor
+    against the true distance at its own time; returns per link (``tag:node``) the figures
+    of the valid ranges (n, median, robust sigma = 1.4826 MAD, RMS, p95 of |residual|).
+    The true distance is 3D when the anchor's height is known (truth z, lever arm included),
+    planar otherwise."""
+    from uwbloc.core import association as asc
+
+    if not (exp.stage_dir("apply") / "ranges.parquet").exists():
+        return {}
+    tab = ctx.read_table("apply", "ranges")
+    n = tab.num_rows
+    anchors = {a.id: a for a in exp.anchors if a.known and a.x is not None and a.y is not None}
+    node = _str_col(tab, "node")
+    tag = _str_col(tab, "tag")
+    tcol = "t_node" if "t_node" in tab.column_names else "t_package"
+    t = _col(tab, tcol, n)
+    d = _col(tab, "distance_m", n)
+    raw = _col(tab, "distance_raw_m", n) if "distance_raw_m" in tab.column_names else np.full(n, np.nan)
+    valid = np.asarray(tab.column("valid").to_numpy(zero_copy_only=False), bool)
+    keep = np.nonzero(np.isin(node, list(anchors)) & np.isfinite(t) & np.isfinite(d))[0]
+    keep = keep[np.lexsort((node[keep], tag[keep], t[keep]))]
+    true_d = np.full(len(keep), np.nan)
+    status = np.empty(len(keep), dtype=object)
+    for g in dict.fromkeys(tag[keep].tolist()):
+        rows = np.nonzero(tag[keep] == g)[0]
+        a = asc.associate(series, t[keep[rows]], offset_s=offset, max_gap_s=gap, lever=levers.get(g, np.zeros(3)))
+        status[rows] = a.status
+        A = np.array([anchors[k].position for k in node[keep[rows]]], float)
+        diff = a.pos - np.nan_to_num(A)
+        has_z = np.isfinite(A[:, 2]) & np.isfinite(a.pos[:, 2])
+        diff[:, 2] = np.where(has_z, diff[:, 2], 0.0)
+        true_d[rows] = np.where(a.ok, np.sqrt(np.sum(diff * diff, axis=1)), np.nan)
+    res = d[keep] - true_d
+    cols = {"tag": tag[keep].tolist(), "node": node[keep].tolist(), "t": t[keep], "valid": valid[keep],
+            "distance_m": d[keep], "distance_raw_m": pa.array(raw[keep], mask=~np.isfinite(raw[keep])),
+            "status": status.tolist(), "true_distance_m": pa.array(true_d, mask=~np.isfinite(true_d)),
+            "residual_m": pa.array(res, mask=~np.isfinite(res))}
+    ctx.write_table("range_residuals", pa.table(cols), schema)
+    out: dict[str, dict] = {}
+    ok = np.isfinite(res) & valid[keep]
+    for g, k in dict.fromkeys(zip(tag[keep].tolist(), node[keep].tolist())):
+        m = ok & (tag[keep] == g) & (node[keep] == k)
+        r = res[m]
+        if not len(r):
+            out[f"{g}:{k}"] = {"n": 0}
+            continue
+        med = float(np.median(r))
+        out[f"{g}:{k}"] = {"n": int(len(r)), "median_m": med, "robust_sigma_m": float(1.4826 * np.median(np.abs(r - med))),
+                           "rms_m": float(np.sqrt(np.mean(r * r))), "p95_abs_m": float(np.percentile(np.abs(r), 95))}
+    return out
 
 
 def _anchor_errors(ctx: StageContext, exp: Experiment, dims: int, schema) -> dict:

@@ -7,6 +7,10 @@
                   ``t_truth = t + clock offset``.
 ``truth_track``   the ground truth of each tag antenna (lever arm applied) at the truth's
                   own rate, with times mapped to the UWB clock: what figures draw.
+``range_residuals`` every range to a surveyed anchor (``apply/ranges.parquet``) against the
+                  true tag-antenna track: measured (calibrated) range minus the true
+                  distance at the range's own time (clock offset and lever arm applied);
+                  the per-anchor error the estimators face (bias, NLOS, multipath).
 ``anchor_errors`` for estimators that estimate anchor positions (self-localization):
                   each anchor's estimate, its surveyed position and the error (Table 7.1).
 
@@ -53,6 +57,18 @@ TRUTH_TRACK = pa.schema([
     pa.field("vy", pa.float64(), nullable=True),
     pa.field("vz", pa.float64(), nullable=True),
 ])
+
+RANGE_RESIDUALS = pa.schema([
+    pa.field("tag", _D, nullable=False),
+    pa.field("node", _D, nullable=False),
+    pa.field("t", pa.float64(), nullable=False),           # range time (t_node), UWB clock (s)
+    pa.field("valid", pa.bool_(), nullable=False),         # the range's flag after trim/apply
+    pa.field("distance_m", pa.float64(), nullable=False),  # measured, calibrated
+    pa.field("distance_raw_m", pa.float64(), nullable=True),
+    pa.field("status", _D, nullable=False),                # ok | outside_truth | truth_gap
+    pa.field("true_distance_m", pa.float64(), nullable=True),  # ||tag antenna - anchor|| (3D when heights known)
+    pa.field("residual_m", pa.float64(), nullable=True),   # distance_m - true_distance_m
+], metadata={b"description": b"per-range error against the true distance"})
 
 ANCHOR_ERRORS = pa.schema([
     pa.field("algorithm", pa.string(), nullable=False),

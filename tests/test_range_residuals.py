@@ -1,0 +1,60 @@
+"""The score stage's per-anchor range residuals (score/range_residuals.parquet) and their
+report section, on a simulated experiment whose noise is known: no bias (``--no-bias``),
+no calibration, Table 5.4 noise per node, so the residual of every range against the true
+distance is the simulator's own N(0, sigma_node) draw."""
+
+from __future__ import annotations
+
+import json
+import tomllib
+
+import numpy as np
+import pyarrow.parquet as pq
+
+
+def test_residuals_are_the_simulated_noise(cli, tmp_path):
+    exp = tmp_path / "sim"
+    cli("simulate", exp, "--seed", "11", "--points", "300", "--no-bias")
+    cli("run", exp, "-q")
+    cfg = tomllib.loads((exp / "experiment.toml").read_text())
+    sigma = cfg["simulation"]["sigma_m"]
+    tab = pq.read_table(exp / "artifacts" / "score" / "range_residuals.parquet").to_pydict()
+    applied = pq.read_table(exp / "artifacts" / "apply" / "ranges.parquet")
+    # every range to a surveyed anchor is accounted for, scored or with the reason it is not
+    assert len(tab["t"]) == int(np.isfinite(applied.column("distance_m").to_numpy(zero_copy_only=False)).sum())
+    assert set(tab["status"]) <= {"ok", "outside_truth", "truth_gap"}
+    summary = json.loads((exp / "artifacts" / "score" / "summary.json").read_text())["range_residuals"]
+    assert set(summary) == {f"T1:{k}" for k in sigma}
+    r = np.array([np.nan if v is None else v for v in tab["residual_m"]])
+    node = np.array(tab["node"], dtype=object)
+    valid = np.array(tab["valid"])
+    for k, s in sigma.items():
+        m = (node == k) & valid & np.isfinite(r)
+        n = int(m.sum())
+        st = summary[f"T1:{k}"]
+        assert st["n"] == n > 200
+        # unbiased and with the simulated spread (sample sd of n normals: +-3 sd/sqrt(2n))
+        assert abs(st["median_m"]) < 4 * s / np.sqrt(n), (k, st)
+        assert abs(np.std(r[m]) / s - 1) < 3 / np.sqrt(2 * n) + 0.02, (k, np.std(r[m]), s)
+        assert abs(st["robust_sigma_m"] / s - 1) < 0.12, (k, st)
+    page = (exp / "artifacts" / "report" / "index.md").read_text()
+    assert "## Range residuals per anchor" in page
+    for f in ("range_residuals_time", "range_residuals_distance"):
+        assert (exp / "artifacts" / "report" / "figures" / f"{f}.png").stat().st_size > 10_000
+
+
+def test_residuals_see_an_injected_bias(cli, tmp_path):
+    """With the Table 5.3 bias and no calibration the residuals carry it: d_meas = (d - a2)/a1,
+    so the residual median per node is (d - a2)/a1 - d at the node's typical distance."""
+    exp = tmp_path / "sim"
+    cli("simulate", exp, "--seed", "12", "--points", "200")
+    cli("run", exp, "-q")
+    cfg = tomllib.loads((exp / "experiment.toml").read_text())["simulation"]
+    tab = pq.read_table(exp / "artifacts" / "score" / "range_residuals.parquet").to_pydict()
+    r = np.array([np.nan if v is None else v for v in tab["residual_m"]])
+    td = np.array([np.nan if v is None else v for v in tab["true_distance_m"]])
+    node = np.array(tab["node"], dtype=object)
+    for k in cfg["a1"]:
+        m = (node == k) & np.isfinite(r)
+        expect = (td[m] - cfg["a2_m"][k]) / cfg["a1"][k] - td[m]
+        assert abs(np.median(r[m] - expect)) < 3 * cfg["sigma_m"][k] / np.sqrt(m.sum()) + 0.005, k
