@@ -134,6 +134,33 @@ def test_runner_skips_fresh_and_reruns_on_change(tmp_path):
         base.REGISTRY.pop("toy-test")
 
 
+def test_runner_removes_outputs_a_rerun_no_longer_writes(tmp_path):
+    """A file the previous run listed and this run does not write (here: one per value, and
+    the values shrink) is deleted, with its emptied folder; a file the stage never listed
+    (a user's note in the folder) is left alone."""
+    def run(ctx):
+        for i in range(ctx.params["n"]):
+            ctx.write_text(f"per/{i}.txt", str(i))
+        return {}
+
+    base.register(base.Stage(name="toy-stale", run=run, params=lambda exp: {"n": exp.section("toy-stale").int("n", 3)}))
+    try:
+        exp = write_exp(tmp_path, GOOD)
+        base.run_stage(exp, "toy-stale")
+        d = exp / "artifacts/toy-stale"
+        (d / "note.txt").write_text("mine")
+        assert sorted(p.name for p in (d / "per").iterdir()) == ["0.txt", "1.txt", "2.txt"]
+        r = base.run_stage(exp, "toy-stale", overrides={"n": 1})
+        assert sorted(p.name for p in (d / "per").iterdir()) == ["0.txt"]
+        assert r.summary["stale_outputs_removed"] == ["per/1.txt", "per/2.txt"]
+        assert (d / "note.txt").read_text() == "mine"
+        base.run_stage(exp, "toy-stale", overrides={"n": 0})
+        assert not (d / "per").exists() and (d / "note.txt").exists()
+        assert base.run_stage(exp, "toy-stale", overrides={"n": 0}).skipped
+    finally:
+        base.REGISTRY.pop("toy-stale")
+
+
 def test_atomic_write_leaves_old_file_when_writer_dies(tmp_path):
     p = tmp_path / "f.bin"
     atomic.write_bytes(p, b"old")

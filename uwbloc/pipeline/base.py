@@ -302,6 +302,7 @@ def run_stage(folder: str | Path | Experiment, name: str, force: bool = False, q
         doc = json.loads(summary_path.read_text())
         return StageResult(name, exp.root, skipped=True, summary=doc)
     atomic.clean_temporaries(out_dir)
+    previous = _listed_outputs(summary_path)
     prov = {"uwbloc_version": __version__, "schema_version": SCHEMA_VERSION, "stage": name,
             "experiment": exp.name, "params": params, "inputs": inputs, "fingerprint": fp}
     ctx = StageContext(exp, stage, params, prov, quiet=quiet)
@@ -313,9 +314,43 @@ def run_stage(folder: str | Path | Experiment, name: str, force: bool = False, q
     if ctx.warnings:
         doc["warnings"] = ctx.warnings
     doc["provenance"] = dict(prov, outputs=outputs)
+    stale = _remove_stale(out_dir, previous, set(outputs))
+    if stale:
+        doc["stale_outputs_removed"] = stale
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic.write_text(summary_path, json.dumps(doc, indent=2, sort_keys=True, default=_json_default) + "\n")
     return StageResult(name, exp.root, skipped=False, summary=doc, warnings=ctx.warnings, elapsed_s=elapsed)
+
+
+def _listed_outputs(summary_path: Path) -> list[str]:
+    """The outputs the previous run of a stage listed in its summary (none if unreadable)."""
+    try:
+        return sorted(json.loads(summary_path.read_text())["provenance"]["outputs"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return []
+
+
+def _remove_stale(out_dir: Path, previous: list[str], current: set[str]) -> list[str]:
+    """Delete the files an earlier run of this stage wrote (listed in its summary) that this
+    run no longer writes (e.g. an estimator dropped from the config: its TUM files), so an
+    artifact folder holds exactly what its summary lists. Only files the stage itself listed
+    are touched; emptied sub-folders go too. Done before the new summary is written: a kill
+    in between leaves a summary whose outputs are missing, which is simply not fresh."""
+    removed = []
+    root = out_dir.resolve()
+    for name in previous:
+        if name in current or name == SUMMARY:
+            continue
+        p = (out_dir / name).resolve()
+        if root not in p.parents or not p.is_file():
+            continue
+        p.unlink()
+        removed.append(name)
+        d = p.parent
+        while d != root and d.is_dir() and not any(d.iterdir()):
+            d.rmdir()
+            d = d.parent
+    return removed
 
 
 def load_stages() -> None:
