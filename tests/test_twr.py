@@ -241,6 +241,8 @@ def test_timestamp_noise_spread():
 
 # --- the simulator through the real CLI and the real ingest ------------------------------
 
+import json  # noqa: E402
+import shutil  # noqa: E402
 import tomllib  # noqa: E402
 
 import pyarrow.parquet as pq  # noqa: E402
@@ -250,6 +252,8 @@ from uwbloc.core.twr_sim import circle_path  # noqa: E402
 from uwbloc.io.twr_experiment import write_twr_experiment  # noqa: E402
 from uwbloc.pipeline.base import load_stages, run_stage  # noqa: E402
 from uwbloc.report.sections.twr import method_rows, true_distances  # noqa: E402
+
+from conftest import ROOT  # noqa: E402
 
 
 def _stage(exp_dir, name):
@@ -391,6 +395,56 @@ def test_calibrate_fits_antenna_delays_and_ingest_applies_them(tmp_path, cli):
     tw = _read(loc, "twr")
     after = tw.column("distance_m").to_numpy(zero_copy_only=False) - d_true
     assert abs(np.mean(after)) < 0.005 and np.std(after) < 0.05
+
+
+def test_ingest_takes_the_delays_a_calibration_experiment_fitted(tmp_path, cli):
+    """[twr] antenna_delays_from = "../cal": ingest reads cal's antenna_delays.parquet (no
+    pasting), the distances equal those with the same delays pasted by hand, an explicit
+    antenna_delay_ticks entry overrides one node, the file is a real make dependency, and a
+    missing calibration is a clear error."""
+    cal = tmp_path / "cal"
+    write_twr_experiment(cal, kind="calibration", seed=6, n_sets=40, antenna_delay_ticks=16400.0)
+    loc = tmp_path / "loc"
+    cli("simulate-twr", loc, "--seed", "6", "--sets", "40", "--antenna-delay-ticks", "16400", "--no-delays-in-config")
+    cfg = (loc / "experiment.toml").read_text()
+    (loc / "experiment.toml").write_text(cfg.replace("[twr]\n", '[twr]\nantenna_delays_from = "../cal"\n', 1))
+    p = cli("ingest", loc, check=False)
+    assert p.returncode != 0 and "antenna_delays_from" in p.stderr + p.stdout and "does not exist" in p.stderr + p.stdout
+    assert "Traceback" not in p.stderr
+    rules = cli("makerules", loc, cal).stdout
+    dep_line = next(ln for ln in rules.splitlines() if ln.startswith(str(_rel_mk(loc / "artifacts" / "ingest" / "summary.json"))))
+    assert _rel_mk(cal / "artifacts" / "calibrate" / "summary.json") in dep_line
+    for stage in ("ingest", "trim", "calibrate"):
+        _stage(cal, stage)
+    cli("ingest", loc)
+    via_ref = _read(loc, "twr").column("distance_m").to_numpy(zero_copy_only=False)
+    line = json.loads((cal / "artifacts" / "calibrate" / "summary.json").read_text())["antenna_delay"]["twr_config"]
+    pasted = tmp_path / "pasted"
+    shutil.copytree(loc, pasted, ignore=shutil.ignore_patterns("artifacts"))
+    (pasted / "experiment.toml").write_text(cfg.replace("[twr]\n", "[twr]\n" + line + "\n", 1))
+    cli("ingest", pasted)
+    by_hand = _read(pasted, "twr").column("distance_m").to_numpy(zero_copy_only=False)
+    # the pasted line rounds to 0.1 tick (1.6 ps, 0.5 mm); the reference keeps full precision
+    assert np.nanmax(np.abs(via_ref - by_hand)) < 1e-3
+    e = load_experiment(loc)
+    tw = _read(loc, "twr")
+    d_true, _ = true_distances(e, tw, _read(loc, "ranges"))
+    assert abs(np.nanmean(via_ref - d_true)) < 0.005
+    # an explicit entry overrides that node only
+    (loc / "experiment.toml").write_text(cfg.replace(
+        "[twr]\n", '[twr]\nantenna_delays_from = "../cal"\nantenna_delay_ticks = { "0x1" = 0.0 }\n', 1))
+    cli("ingest", loc)
+    tw2 = _read(loc, "twr")
+    node = np.array(tw2.column("node").to_pylist(), dtype=object)
+    d2 = tw2.column("distance_m").to_numpy(zero_copy_only=False)
+    assert np.nanmedian(d2[node == "0x1"] - via_ref[node == "0x1"]) > 70.0
+    assert np.allclose(d2[node != "0x1"], via_ref[node != "0x1"], equal_nan=True)
+
+
+def _rel_mk(p):
+    import os
+
+    return os.path.relpath(p, ROOT)
 
 
 def test_twr_config_errors_name_the_key(tmp_path):

@@ -72,7 +72,10 @@ def _params(exp: Experiment) -> dict:
 
 
 def _inputs(exp: Experiment) -> list:
-    return [r.file for r in exp.raw]
+    from uwbloc.pipeline.twr_options import delays_file
+
+    extra = delays_file(exp)  # [twr] antenna_delays_from: another experiment's fitted delays
+    return [r.file for r in exp.raw] + ([extra] if extra is not None else [])
 
 
 def _source(raw: RawLog, exp: Experiment) -> str:

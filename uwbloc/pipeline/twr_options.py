@@ -9,6 +9,9 @@ max_distance_m = 300.0          # longer distances are rejected (twr_implausible
 reply_tolerance_ppm = 100.0     # a reply may exceed its round by this much (clock offsets)
 antenna_delay_ticks = { "0x1" = 16450.0, "0x2" = 16431.5 }   # per node (anchor) id; a tag id
                                 # may be given too (its delay applies to the tag's timestamps)
+antenna_delays_from = "../cal"  # or: the delays a calibration experiment's calibrate stage
+                                # fitted (its artifacts/calibrate/antenna_delays.parquet);
+                                # entries of antenna_delay_ticks override single nodes
 ```
 
 Every key is optional. This module registers no stage: ingest calls :func:`twr_options`
@@ -23,7 +26,7 @@ import numpy as np
 
 from uwbloc.config import Experiment
 from uwbloc.core import twr as core
-from uwbloc.errors import ConfigError
+from uwbloc.errors import ConfigError, StageInputError
 
 SECTION = "twr"
 
@@ -36,12 +39,35 @@ class TwrOptions:
     max_distance_m: float = core.DEFAULT_MAX_DISTANCE_M
     reply_tolerance_ppm: float = core.DEFAULT_REPLY_TOLERANCE_PPM
     antenna_delay_ticks: dict[str, float] = field(default_factory=dict)
+    delays_from: str | None = None  # the calibration experiment the delays came from (as configured)
 
     def params(self) -> dict:
         """JSON-able, for a stage's fingerprinted params."""
         return {"method": self.method, "tick_s": self.tick_s, "wrap_bits": self.wrap_bits,
                 "max_distance_m": self.max_distance_m, "reply_tolerance_ppm": self.reply_tolerance_ppm,
-                "antenna_delay_ticks": dict(sorted(self.antenna_delay_ticks.items()))}
+                "antenna_delay_ticks": dict(sorted(self.antenna_delay_ticks.items())),
+                "antenna_delays_from": self.delays_from}
+
+
+def delays_file(exp: Experiment):
+    """The antenna_delays.parquet ``[twr] antenna_delays_from`` points to, or None."""
+    ref = exp.data.get(SECTION, {}).get("antenna_delays_from") if isinstance(exp.data.get(SECTION), dict) else None
+    if not isinstance(ref, str):
+        return None
+    return (exp.root / ref).resolve() / "artifacts" / "calibrate" / "antenna_delays.parquet"
+
+
+def _fitted_delays(exp: Experiment, ref: str) -> dict[str, float]:
+    import pyarrow.parquet as pq
+
+    path = delays_file(exp)
+    if path.parent.parent.parent == exp.root.resolve():
+        raise ConfigError(exp.config_path, "twr.antenna_delays_from", "another (calibration) experiment", ref)
+    if not path.exists():
+        raise StageInputError(f"{exp.config_path}: [twr] antenna_delays_from = {ref!r}: {path} does not exist; "
+                              f"run the calibration experiment first (uwbloc run {path.parent.parent.parent})")
+    rows = pq.read_table(path, columns=["node", "delay_ticks"]).to_pylist()
+    return {str(r["node"]): float(r["delay_ticks"]) for r in rows if r["delay_ticks"] is not None}
 
 
 def twr_options(exp: Experiment) -> TwrOptions:
@@ -55,16 +81,21 @@ def twr_options(exp: Experiment) -> TwrOptions:
     max_d = s.float("max_distance_m", core.DEFAULT_MAX_DISTANCE_M, min=0.0, min_exclusive=True)
     tol = s.float("reply_tolerance_ppm", core.DEFAULT_REPLY_TOLERANCE_PPM, min=0.0)
     delays_sec = s.sub("antenna_delay_ticks")
-    delays: dict[str, float] = {}
+    explicit: dict[str, float] = {}
     for k in list(delays_sec.data):
-        delays[str(k)] = delays_sec.float(k)
+        explicit[str(k)] = delays_sec.float(k)
+    ref = s.str("antenna_delays_from", None) if s.has("antenna_delays_from") else None
     known = set(exp.anchor_ids()) | {t.id for t in exp.tags}
-    unknown = sorted(set(delays) - known)
+    delays: dict[str, float] = {}
+    if ref is not None:
+        delays = {k: v for k, v in _fitted_delays(exp, ref).items() if k in known}
+    delays.update(explicit)
+    unknown = sorted(set(explicit) - known)
     if unknown:
         raise ConfigError(exp.config_path, f"twr.antenna_delay_ticks.{unknown[0]}",
                           "an anchor or tag id of this experiment (" + ", ".join(sorted(known)) + ")")
     s.check_unknown()
-    return TwrOptions(method, tick_s, wrap_bits, max_d, tol, delays)
+    return TwrOptions(method, tick_s, wrap_bits, max_d, tol, delays, ref)
 
 
 def resolve_methods(opts: TwrOptions, method) -> np.ndarray:
