@@ -279,20 +279,18 @@ class _Problem:
         v0 = X[0, self.D:]
         return float(rho.sum() + 0.5 * em @ em + 0.5 * th @ self.Lam @ th + 0.5 * self.v0_info * v0 @ v0)
 
-    def normal_equations(self, x: np.ndarray):
-        """-> (A (sparse, trajectory block), B (nt, nth) dense, C (nth, nth), g (n,), weights)."""
+    def _range_jacobian(self, u, scale, rr, row_scale) -> sp.csr_matrix:
+        """d(prediction)/d(state, theta) of every range, each row times ``row_scale``: the
+        Hermite weights of the two bracketing knots times the unit vector (times the scale
+        factor), then the anchor's bias (1) and scale (the geometric range) columns."""
         D, S = self.D, self.S
-        pred, rr, u, scale = self.range_model(x)
-        e = (self.d - pred) / self.sig
-        _, w = _rho_w(e, self.loss, self.c)
-        sw = np.sqrt(w) / self.sig
         M = len(self.d)
         (b00, b10, b01, b11), _ = hermite(self.tau)
         ridx = np.arange(M)
         rows, cols, vals = [], [], []
         k = self.kr
         for a in range(D):
-            ua = u[:, a] * scale * sw
+            ua = u[:, a] * scale * row_scale
             for base, col, coef in ((k, a, b00), (k, D + a, b10 * self.h), (k + 1, a, b01), (k + 1, D + a, b11 * self.h)):
                 rows.append(ridx)
                 cols.append(base * S + col)
@@ -300,13 +298,22 @@ class _Problem:
         if self.nb:
             rows.append(ridx)
             cols.append(self.nt + self.js)
-            vals.append(sw)
+            vals.append(row_scale)
         if self.ns:
             rows.append(ridx)
             cols.append(self.nt + self.nb + self.js)
-            vals.append(sw * rr)
-        n = self.nt + self.nth
-        Jr = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(M, n))
+            vals.append(row_scale * rr)
+        return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                             shape=(M, self.nt + self.nth))
+
+    def normal_equations(self, x: np.ndarray):
+        """-> (A (sparse, trajectory block), B (nt, nth) dense, C (nth, nth), g (n,), weights)."""
+        D, S = self.D, self.S
+        pred, rr, u, scale = self.range_model(x)
+        e = (self.d - pred) / self.sig
+        _, w = _rho_w(e, self.loss, self.c)
+        sw = np.sqrt(w) / self.sig
+        Jr = self._range_jacobian(u, scale, rr, sw)
         rres = (self.d - pred) * sw
         X = x[:self.nt].reshape(self.K, S)
         mres = self.motion_residual(X)
@@ -330,24 +337,9 @@ class _Problem:
         The benchmark solves the same problem with it (bench/bench_batch.py)."""
         D, S = self.D, self.S
         pred, rr, u, scale = self.range_model(x)
-        M = len(self.d)
-        (b00, b10, b01, b11), _ = hermite(self.tau)
-        ridx = np.arange(M)
-        rows, cols, vals = [], [], []
-        k = self.kr
         isg = 1.0 / self.sig
-        for a in range(D):
-            ua = u[:, a] * scale * isg
-            for base, col, coef in ((k, a, b00), (k, D + a, b10 * self.h), (k + 1, a, b01), (k + 1, D + a, b11 * self.h)):
-                rows += [ridx]
-                cols += [base * S + col]
-                vals += [ua * coef]
-        if self.nb:
-            rows, cols, vals = rows + [ridx], cols + [self.nt + self.js], vals + [isg]
-        if self.ns:
-            rows, cols, vals = rows + [ridx], cols + [self.nt + self.nb + self.js], vals + [isg * rr]
         n = self.nt + self.nth
-        Jr = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(M, n))
+        Jr = self._range_jacobian(u, scale, rr, isg)
         X = x[:self.nt].reshape(self.K, S)
         Jm = sp.hstack([self.Jm, sp.csr_matrix((self.Jm.shape[0], self.nth))])
         iv = np.arange(D, S)
