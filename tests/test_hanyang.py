@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import tomllib
 from collections import Counter
 
@@ -134,6 +135,29 @@ def test_import_calibrate_and_apply_real_hanyang(datasets, tmp_path, cli):
         assert all(abs(s_) < 0.003 for s_ in est["anchor_scale"].values()), est["anchor_scale"]
         # and the plain batch smoother (no self-calibration) is no worse than the RTS smoother
         assert scores["batch/T1"]["rmse_m"] <= scores["rts/T1"]["rmse_m"] + 0.02
+        # the authors' own LS/ESKF estimates ride along ([[localize.external]]) and are scored
+        # by the same scorer; the clock offset is fitted on our estimators only
+        off = json.loads((sd / "score" / "summary.json").read_text())["clock_offset"]
+        assert not any(a.startswith("authors-") for a in off["from_algorithms"])
+        assert windows["authors-ls/T1"][0]["rmse_m"] > 2 * windows[best][0]["rmse_m"]
+    # with the clock offset fixed at 0 our scorer reproduces the authors' RMSD_results.txt
+    # (2D RMSE on their window) from their estimate files: the window, the truth reading and
+    # the association are theirs
+    rmsd = {"los": {"authors-ls": 1.0383547322536963, "authors-eskf": 1.1158143587482254},
+            "nlos": {"authors-ls": 0.9775441358666646, "authors-eskf": 0.9375490229746856}}
+    for c in ("los", "nlos"):
+        src = tmp_path / f"real-hanyang-{c}"
+        z = tmp_path / f"real-hanyang-{c}-offset0"
+        shutil.copytree(src, z)
+        cfg = (z / "experiment.toml").read_text()
+        assert 'clock_offset_s = "estimate"' in cfg
+        (z / "experiment.toml").write_text(cfg.replace('clock_offset_s = "estimate"', "clock_offset_s = 0.0"))
+        cli("score", z)
+        windows = json.loads((z / "artifacts" / "score" / "windows.json").read_text())
+        for name, published_rmse in rmsd[c].items():
+            assert windows[f"{name}/T1"][0]["rmse_m"] == pytest.approx(published_rmse, abs=0.003), (c, name)
+        # ours under the authors' convention (offset 0) still meets the goal
+        assert windows["batch-selfcal/T1"][0]["rmse_m"] <= 0.45
 
 
 def test_ros_reader_bad_lines(tmp_path):

@@ -103,6 +103,14 @@ def _import_dynamic(src: Path, out: Path, opts: dict[str, Any]) -> list[Path]:
         apply = {"calibration": str(calib), "fallback_node": fallback, **apply}
     doc.table("apply", apply, {"fallback_node": "static runs calibrate anchor 12 only"} if calib else None)
     doc.table("trim", {"max_distance_m": 80.0}, {"max_distance_m": "the trajectory stays within ~55 m of the anchors"})
+    # the authors' own estimates, scored by our scorer beside ours (their RMSD_results.txt
+    # figures come out of it with the clock offset fixed at 0: tests/test_hanyang.py)
+    for fname, name in (("LS.csv", "authors-ls"), ("ESKF.csv", "authors-eskf")):
+        if (src / fname).exists():
+            doc.array_item("localize.external", {"name": name, "file": ref(src / fname, out), "format": "csv",
+                                                 "columns": {"t": "timestamp", "x": "x", "y": "y", "z": "z"},
+                                                 "time_unit": "ns"},
+                           {"name": f"the authors' {fname[:-4]} estimate ({fname}), on the UWB clock"})
     return [finish(out, doc)]
 
 

@@ -87,9 +87,51 @@ def _params(exp: Experiment) -> dict:
         if s.has(a):
             sub = s.sub(a)
             per[a] = dict(sub.data)
-    s.check_unknown(allowed_extra=tuple(per))
+    external = _external(exp, algs)
+    s.check_unknown(allowed_extra=tuple(per) + ("external",))
     return {"algorithms": algs, "filter": common, "per_algorithm": per, "tune": tune, "tune_criterion": crit,
-            "q_factors": [float(v) for v in qf], "r_factors": [float(v) for v in rf]}
+            "q_factors": [float(v) for v in qf], "r_factors": [float(v) for v in rf],
+            "external": [{k: (str(v) if isinstance(v, Path) else v) for k, v in e.items()} for e in external]}
+
+
+def _external(exp: Experiment, algs: list[str]) -> list[dict]:
+    """``[[localize.external]]``: trajectories estimated elsewhere (e.g. a dataset's published
+    estimates), carried into trajectory.parquet under their ``name`` so the score stage scores
+    them exactly like ours. Each entry: ``name``, ``file`` (relative to the experiment),
+    ``format`` (any ground-truth format: ``csv`` with ``columns``/``time_unit``, ``tum``, ...;
+    the same options), optional ``tag`` (default: the experiment's only tag). Times must be on
+    the UWB clock."""
+    raw = exp.data.get("localize", {}).get("external", []) if isinstance(exp.data.get("localize"), dict) else []
+    if not isinstance(raw, list) or not all(isinstance(e, dict) for e in raw):
+        raise ConfigError(exp.config_path, "localize.external", "an array of tables ([[localize.external]])", raw)
+    out = []
+    tags = [t.id for t in exp.tags]
+    for i, e in enumerate(raw):
+        key = f"localize.external[{i}]"
+        for k in ("name", "file", "format"):
+            if not isinstance(e.get(k), str) or not e[k]:
+                raise ConfigError(exp.config_path, f"{key}.{k}", "a non-empty string", e.get(k))
+        if e["name"] in algs or e["name"] in {o["name"] for o in out}:
+            raise ConfigError(exp.config_path, f"{key}.name", "a name no algorithm or other entry uses", e["name"])
+        tag = e.get("tag", tags[0] if len(tags) == 1 else None)
+        if tag not in tags:
+            raise ConfigError(exp.config_path, f"{key}.tag", "one of the experiment's tags: " + ", ".join(tags), tag)
+        opts = {k: v for k, v in e.items() if k not in ("name", "file", "format", "tag")}
+        out.append({"name": e["name"], "file": exp.resolve(e["file"]), "format": e["format"], "tag": tag,
+                    "options": opts})
+    return out
+
+
+def _read_external(exp: Experiment, e: dict):
+    """-> (t (UWB clock), pos (n, 3)) of one external trajectory, via the truth readers."""
+    from uwbloc.config import GroundTruth
+    from uwbloc.io.formats import get_truth_reader
+
+    gt = GroundTruth(file=Path(e["file"]), format=e["format"], clock_offset=0.0, options=dict(e["options"]))
+    if not gt.file.exists():
+        raise StageInputError(f"{exp.config_path}: [[localize.external]] {e['name']}: {gt.file} does not exist")
+    tr = get_truth_reader(e["format"], f"{exp.config_path}: [[localize.external]] {e['name']}: ")(gt, exp)
+    return np.asarray(tr.t, float), np.asarray(tr.pos, float), len(tr.extras.get("rejected", []) if tr.extras else [])
 
 
 def _json_scalar(v: Any) -> bool:
@@ -100,6 +142,10 @@ def _inputs(exp: Experiment) -> list[Path]:
     out = []
     if exp.ground_truth is not None and exp.ground_truth.file.exists():
         out.append(exp.ground_truth.file)
+    raw = exp.data.get("localize", {}).get("external", []) if isinstance(exp.data.get("localize"), dict) else []
+    for e in raw if isinstance(raw, list) else []:
+        if isinstance(e, dict) and isinstance(e.get("file"), str):
+            out.append(exp.resolve(e["file"]))
     return out
 
 
@@ -340,6 +386,27 @@ def _run(ctx: StageContext) -> dict:
             used["weight"] += [float(v) if np.isfinite(v) else None for v in w]
             if res.anchors_est is not None:
                 anchor_est[alg] = np.asarray(res.anchors_est, float)
+    # external trajectories (published estimates): scored like ours, not tied to a set
+    summary["external"] = []
+    for e in p["external"]:
+        t_e, pos_e, n_rej = _read_external(exp, e)
+        m = len(t_e)
+        summary["external"].append(e["name"])
+        summary["estimates"][f"{e['name']}/{e['tag']}"] = {"n": m, "external": True, "file": e["file"],
+                                                           "rejected_lines": n_rej}
+        traj["algorithm"] += [e["name"]] * m
+        traj["tag"] += [e["tag"]] * m
+        traj["set_index"] += [-1] * m
+        traj["t"] += t_e.tolist()
+        for jj, c in enumerate("xyz"):
+            traj[c] += pos_e[:, jj].tolist()
+        for c in ("vx", "vy", "vz", "cov_xx", "cov_xy", "cov_xz", "cov_yy", "cov_yz", "cov_zz", "cov_vxvx",
+                  "cov_vyvy", "cov_vzvz", "nis"):
+            traj[c] += [None] * m
+        traj["nis_dof"] += [0] * m
+        traj["n_used"] += [0] * m
+        traj["n_rejected"] += [0] * m
+        traj["smoothed"] += [False] * m
     ctx.write_table("trajectory", parquet.to_table(traj, TRAJECTORY), TRAJECTORY, "trajectory")
     ctx.write_table("ranges_used", parquet.to_table(used, RANGES_USED), RANGES_USED, "ranges_used")
     ctx.write_table("tuning", parquet.to_table(tune_rows, TUNING), TUNING, "tuning")

@@ -13,7 +13,8 @@ Options (``[score]``)::
     windows = [[t0, t1], ...]  # UWB-clock windows scored separately (windows.json)
     algorithms = ["ekf-normal", ...]  # default: every algorithm in trajectory.parquet
     offset_search_s = 1.0    # clock offset search range +- (when clock_offset_s = "estimate")
-    offset_from = [...]      # algorithms whose estimates the offset is fitted on (default: all)
+    offset_from = [...]      # algorithms whose estimates the offset is fitted on (default: all
+                             # but [[localize.external]] trajectories)
     offset_bootstrap = 200   # bootstrap replicates for the offset's uncertainty
     offset_block_s = 5.0     # bootstrap block length (s)
     offset_method = "trajectory"  # or "ranges": from range residuals against the true path
@@ -204,7 +205,11 @@ def _run(ctx: StageContext) -> dict:
     off_cfg = exp.ground_truth.clock_offset
     offset_info: dict = {"mode": "given" if off_cfg != "estimate" else "estimated"}
     if off_cfg == "estimate":
-        src = [tr for tr in tracks if p["offset_from"] is None or tr["algorithm"] in p["offset_from"]]
+        external = set(ctx.read_summary("localize").get("external", []))
+        if p["offset_from"] is not None:
+            src = [tr for tr in tracks if tr["algorithm"] in p["offset_from"]]
+        else:
+            src = [tr for tr in tracks if tr["algorithm"] not in external]
         if not src:
             raise ConfigError(exp.config_path, "score.offset_from", "algorithms present in trajectory.parquet",
                               p["offset_from"])
