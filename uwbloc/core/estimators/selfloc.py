@@ -44,7 +44,7 @@ points are solved by the trust-region reflective method with the LSMR subproblem
 Levenberg-Marquardt (``method="lm"``, the thesis' algorithm) needs a dense Jacobian and
 only the linear loss: ``method="auto"`` uses it for small plain problems and trf
 otherwise; a robust loss (huber, soft_l1, cauchy, arctan; scale ``f_scale`` in units of
-sigma) always uses trf.
+sigma) always uses trf, with each iteration's model the IRLS one (:func:`_rho_irls`).
 
 Initialisation (avoiding local minima)
 --------------------------------------
@@ -333,6 +333,43 @@ class _Model:
         return self.jac_sparse(x).toarray()
 
 
+def _rho_irls(loss: str):
+    """scipy ``least_squares`` loss callable for a robust ``loss``: scipy's rho(z) and rho'(z)
+    with rho''(z) set to 0, i.e. the Gauss-Newton model of each iteration is the IRLS one
+    (Jacobian rows and residuals scaled by sqrt(rho')). The cost, hence the minimiser, is
+    unchanged. scipy's string losses use the Triggs curvature correction rho' + 2 z rho'',
+    which is 0 (huber) or negative (cauchy, arctan) for z > 1 and is then clamped to eps:
+    the outliers' Jacobian rows vanish while their scaled residuals explode, the LSMR
+    subproblem stops early and the trust region shrinks. On LIAS (9000 points, huber) the
+    joint solve then stalled after 23 evaluations at first-order optimality 4.6e5 (fast) or
+    crawled for 778 (mid). Ceres (internal/ceres/corrector.cc) does the same: plain
+    sqrt(rho') scaling whenever rho'' <= 0, which holds for all of these losses."""
+
+    def fn(z):
+        rho = np.empty((3, z.size))
+        if loss == "huber":
+            inl = z <= 1.0
+            sz = np.sqrt(np.maximum(z, 1e-300))
+            rho[0] = np.where(inl, z, 2.0 * sz - 1.0)
+            rho[1] = np.where(inl, 1.0, 1.0 / sz)
+        elif loss == "soft_l1":
+            t = np.sqrt(1.0 + z)
+            rho[0] = 2.0 * (t - 1.0)
+            rho[1] = 1.0 / t
+        elif loss == "cauchy":
+            rho[0] = np.log1p(z)
+            rho[1] = 1.0 / (1.0 + z)
+        elif loss == "arctan":
+            rho[0] = np.arctan(z)
+            rho[1] = 1.0 / (1.0 + z * z)
+        else:
+            raise SelfLocError(f"self-localization: no robust form for loss {loss!r}")
+        rho[2] = 0.0
+        return rho
+
+    return fn
+
+
 def _solve(model: _Model, x0: np.ndarray, opt: Options, dense: bool | None = None) -> tuple[np.ndarray, Any, list[float], str]:
     method = opt.method
     entries = model.k * model.n_params
@@ -357,12 +394,13 @@ def _solve(model: _Model, x0: np.ndarray, opt: Options, dense: bool | None = Non
     else:
         use_dense = bool(dense)
         cb = lambda intermediate_result: hist.append(float(intermediate_result.cost))
+        loss = opt.loss if opt.loss == "linear" else _rho_irls(opt.loss)
         if use_dense:
             res = least_squares(model.fun, x0, jac=model.jac_dense, method="trf", tr_solver="exact",
-                                loss=opt.loss, f_scale=opt.f_scale, x_scale="jac", callback=cb, **kw)
+                                loss=loss, f_scale=opt.f_scale, x_scale="jac", callback=cb, **kw)
         else:
             res = least_squares(model.fun, x0, jac=model.jac_sparse, method="trf", tr_solver="lsmr",
-                                loss=opt.loss, f_scale=opt.f_scale, x_scale="jac", callback=cb, **kw)
+                                loss=loss, f_scale=opt.f_scale, x_scale="jac", callback=cb, **kw)
         if not hist or hist[-1] != float(res.cost):
             hist.append(float(res.cost))
     return res.x, res, hist, method
