@@ -19,7 +19,9 @@ uncalibrated ``lias-fast-uncal``, ``lias-mid-uncal``); ``calibration`` (the stat
 experiment's folder as seen from a dynamic one); ``lever_arms`` = auto | readme |
 estimate; ``min_improvement`` (relative reduction of the residual scale on the moving runs needed to
 adopt an estimate; 0.10); ``name_prefix``; ``static_every`` (read every N-th line of the
-static files: quicker calibration, e.g. in tests).
+static files: quicker calibration, e.g. in tests); ``selfloc_known_anchors`` (the anchors whose
+positions self-localization may use on the calibrated fast and mid runs, the others are
+estimated, issue 6; default ``["a0", "a2", "a4"]``; ``[]`` leaves ``selfloc`` out).
 """
 
 from __future__ import annotations
@@ -39,6 +41,12 @@ from uwbloc.importers._common import TomlDoc, finish, ref
 from uwbloc.io.formats.lias import DEFAULT_ANCHORS, DEFAULT_TAGS, LiasMatrix, read_mocap
 
 RUNS = ("fast", "mid")
+# self-localization on the calibrated runs (issue 6, docs/selfloc.md "LIAS planar"): 3 anchors
+# given, the other 5 estimated with the ranges. max_nfev bounds the solver's work: on LIAS the
+# joint solve reaches the same anchors (to 0.1 mm) within 100 evaluations (fast ~210, mid ~320
+# to its ftol), and the initialisation's subset starts are capped by it too (default 200).
+SELFLOC_KNOWN_ANCHORS = ("a0", "a2", "a4")
+SELFLOC_OPTIONS = {"robust": "huber", "max_points": 3000, "max_nfev": 100}
 
 
 # ------------------------------------------------------------------ README tables
@@ -291,6 +299,25 @@ def _trolley_z(src: Path) -> float:
     return float(np.median([np.median(read_mocap(dynamic_files(src, r)[1]).pos[:, 2]) for r in RUNS]))
 
 
+def selfloc_known_anchors(opts: dict[str, Any]) -> list[str]:
+    """The importer option ``selfloc_known_anchors`` checked: [] or >= 3 distinct LIAS anchor ids
+    (a list, or a comma-separated string)."""
+    v = opts.get("selfloc_known_anchors", list(SELFLOC_KNOWN_ANCHORS))
+    if isinstance(v, str):
+        v = [x.strip() for x in v.split(",") if x.strip()]
+    if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
+        raise UwblocError(f"lias importer: selfloc_known_anchors = {v!r}; expected a list of anchor ids, "
+                          f"e.g. [\"a0\", \"a2\", \"a4\"] ([] leaves selfloc out)")
+    bad = [x for x in v if x not in DEFAULT_ANCHORS]
+    if bad:
+        raise UwblocError(f"lias importer: selfloc_known_anchors names {bad[0]!r}, not a LIAS anchor "
+                          f"({', '.join(DEFAULT_ANCHORS)})")
+    if len(set(v)) != len(v) or (v and len(v) < 3):
+        raise UwblocError(f"lias importer: selfloc_known_anchors = {v!r}; expected >= 3 distinct anchors "
+                          "(the 2D frame needs 3) or [] to leave selfloc out")
+    return list(v)
+
+
 def write_dynamic(src: Path, out: Path, run: str, opts: dict[str, Any]) -> Path:
     g = geometry(src)
     mode = opts.get("lever_arms", "auto")
@@ -322,9 +349,19 @@ def write_dynamic(src: Path, out: Path, run: str, opts: dict[str, Any]) -> Path:
                 "docs/datasets.md): the static poses' range sigma (~0.01-0.03 m) is 3-5x too small for the\n"
                 "moving trolley, hence r_factor = 25 (NIS per dof ~0.8). rigid-ekf / rigid-rts track the body\n"
                 "(x, y, yaw) from all 24 ranges; the per-tag filters are reported beside them.")
-    doc.table("localize", {"algorithms": ["ekf-normal", "ekf-separated", "ekf-robust", "rts", "rigid-ekf", "rigid-rts"],
-                           "r_factor": 25.0, "q_factors": [1.0], "r_factors": [1.0]},
+    algorithms = ["ekf-normal", "ekf-separated", "ekf-robust", "rts", "rigid-ekf", "rigid-rts"]
+    known = selfloc_known_anchors(opts) if cal else []
+    if known:
+        algorithms.append("selfloc")
+    doc.table("localize", {"algorithms": algorithms, "r_factor": 25.0, "q_factors": [1.0], "r_factors": [1.0]},
               comments={"q_factors": "no tuning grid (not used)"})
+    if known:
+        doc.comment("\nSelf-localization (issue 6, docs/selfloc.md): only these anchors' positions are used; the\n"
+                    "others are estimated from the ranges (their configured positions only score them:\n"
+                    "anchor_err_<id>_m in artifacts/localize/summary.json). Importer option selfloc_known_anchors.")
+        doc.table("localize.selfloc", {"known_anchors": known, **SELFLOC_OPTIONS},
+                  comments={"max_points": "per tag, evenly spaced sets (3 tags solved jointly)",
+                            "max_nfev": "bounds the solver's work (the anchors settle to 0.1 mm within it)"})
     doc.table("score", {"offset_from": ["rigid-rts"]},
               comments={"offset_from": "clock offset fitted on the body track (all 24 ranges)"})
     _write_analysis(out, src, mode)
@@ -340,6 +377,7 @@ def run(src: Path, out: Path, opts: dict[str, Any]) -> list[Path]:
     mode = opts.get("lever_arms", "auto")
     if mode not in ("auto", "readme", "estimate"):
         raise UwblocError(f"lias importer: lever_arms = {mode!r}; expected auto, readme or estimate")
+    selfloc_known_anchors(opts)   # a bad option fails before anything is written
     part = opts.get("part", "all")
     if part == "static":
         return [write_static(src, out, opts)]
