@@ -348,8 +348,10 @@ def write_dynamic(src: Path, out: Path, run: str, opts: dict[str, Any]) -> Path:
     doc.comment("\nEstimator options (the same for every LIAS run; chosen on the fast run, checked on mid,\n"
                 "docs/datasets.md): the static poses' range sigma (~0.01-0.03 m) is 3-5x too small for the\n"
                 "moving trolley, hence r_factor = 25 (NIS per dof ~0.8). rigid-ekf / rigid-rts track the body\n"
-                "(x, y, yaw) from all 24 ranges; the per-tag filters are reported beside them.")
-    algorithms = ["ekf-normal", "ekf-separated", "ekf-robust", "rts", "rigid-ekf", "rigid-rts"]
+                "(x, y, yaw) from all 24 ranges; the per-tag filters are reported beside them, and the batch\n"
+                "smoothers per tag (batch-selfcal also fits a range offset and scale per anchor and tag:\n"
+                "docs/batch.md).")
+    algorithms = ["ekf-normal", "ekf-separated", "ekf-robust", "rts", "batch", "batch-selfcal", "rigid-ekf", "rigid-rts"]
     known = selfloc_known_anchors(opts) if cal else []
     if known:
         algorithms.append("selfloc")

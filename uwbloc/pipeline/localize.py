@@ -88,7 +88,9 @@ def _params(exp: Experiment) -> dict:
             sub = s.sub(a)
             per[a] = dict(sub.data)
     external = _external(exp, algs)
-    s.check_unknown(allowed_extra=tuple(per) + ("external",))
+    # a table of a registered algorithm that this run does not use (e.g. --set algorithms=[...]
+    # narrowed the list) is kept for later runs, not an error; a misspelt name still is
+    s.check_unknown(allowed_extra=tuple(per) + tuple(a for a in api.ALGORITHMS if s.has(a)) + ("external",))
     return {"algorithms": algs, "filter": common, "per_algorithm": per, "tune": tune, "tune_criterion": crit,
             "q_factors": [float(v) for v in qf], "r_factors": [float(v) for v in rf],
             "external": [{k: (str(v) if isinstance(v, Path) else v) for k, v in e.items()} for e in external]}
