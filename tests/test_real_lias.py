@@ -33,7 +33,9 @@ def lias(datasets, tmp_path_factory):
     run_cli("run", out / "lias-static", "--until", "calibrate", "-q")
     for name in ("lias-fast", "lias-mid", "lias-fast-uncal"):
         run_cli("run", out / name, "--until", "apply", "-q")
-        if name != "lias-fast":
+        if name == "lias-fast-uncal":
+            run_cli("localize", out / name, "--set", 'algorithms=["rigid-rts", "batch-selfcal"]', "-q")
+        elif name != "lias-fast":
             run_cli("localize", out / name, "--set", 'algorithms=["rigid-rts"]', "-q")
         else:
             run_cli("localize", out / name, "-q")
@@ -112,6 +114,8 @@ def test_fast_every_estimator_and_goal(lias):
     best = _mean_rmse(sc, "rigid-rts")
     assert best <= BOUND_RIGID_RTS["fast"] <= GOAL_M
     assert best < _mean_rmse(sc, "ekf-normal")
+    # the per-tag batch smoother with self-calibration is on par (make all: 0.039 m, 3 tags)
+    assert _mean_rmse(sc, "batch-selfcal") <= 0.043 and _mean_rmse(sc, "batch-selfcal") < _mean_rmse(sc, "rts")
     off = json.loads((lias / "lias-fast" / "artifacts" / "score" / "summary.json").read_text())
     assert abs(off["clock_offset"]["offset_s"]) < 0.1
 
@@ -122,3 +126,7 @@ def test_mid_goal_and_uncalibrated_figure(lias):
     uncal = _mean_rmse(_scores(lias / "lias-fast-uncal"), "rigid-rts")
     cal = _mean_rmse(_scores(lias / "lias-fast"), "rigid-rts")
     assert uncal > 1.5 * cal
+    # without any calibration, batch-selfcal's per-anchor offset and scale recover most of it
+    # (make all: 0.048 m uncalibrated against 0.039 m calibrated, 0.152 m for rigid-rts uncalibrated)
+    selfcal_uncal = _mean_rmse(_scores(lias / "lias-fast-uncal"), "batch-selfcal")
+    assert selfcal_uncal <= 0.055 and selfcal_uncal < uncal / 2
