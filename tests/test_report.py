@@ -141,7 +141,7 @@ def test_experiment_pages_show_every_estimator_with_figures(runs):
         for key, v in scores.items():
             row = next(line for line in t72.splitlines() if line.startswith(f"| {key} |"))
             assert f"{v['rmse_m']:.4f}" in row  # the table shows the scored numbers
-            if key.startswith("selfloc/"):  # a batch solution: no filter bound applies
+            if key.startswith(("selfloc/", "batch/", "batch-selfcal/")):  # batch solutions: no filter bound applies
                 assert "pcrlb_rmse_m" not in v
             else:
                 assert "pcrlb_rmse_m" in v and v["ratio"] == pytest.approx(v["rmse_m"] / v["pcrlb_rmse_m"])
