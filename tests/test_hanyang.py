@@ -140,6 +140,16 @@ def test_import_calibrate_and_apply_real_hanyang(datasets, tmp_path, cli):
         off = json.loads((sd / "score" / "summary.json").read_text())["clock_offset"]
         assert not any(a.startswith("authors-") for a in off["from_algorithms"])
         assert windows["authors-ls/T1"][0]["rmse_m"] > 2 * windows[best][0]["rmse_m"]
+        # ... and are in the recording next to ours (Foxglove shows them together)
+        from mcap.reader import make_reader
+
+        traj = pq.read_table(sd / "localize" / "trajectory.parquet").to_pydict()
+        with open(sd / "localize" / "localize.mcap", "rb") as f:
+            summ = make_reader(f).get_summary()
+        counts = {ch.topic: summ.statistics.channel_message_counts[ch.id] for ch in summ.channels.values()}
+        for name in ("authors-ls", "authors-eskf"):
+            assert counts[f"/localize/{name}/T1/pose"] == traj["algorithm"].count(name) > 1000
+            assert counts[f"/localize/{name}/T1/path"] == 1
     # with the clock offset fixed at 0 our scorer reproduces the authors' RMSD_results.txt
     # (2D RMSE on their window) from their estimate files: the window, the truth reading and
     # the association are theirs

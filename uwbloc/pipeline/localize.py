@@ -390,9 +390,11 @@ def _run(ctx: StageContext) -> dict:
                 anchor_est[alg] = np.asarray(res.anchors_est, float)
     # external trajectories (published estimates): scored like ours, not tied to a set
     summary["external"] = []
+    ext_tracks = []
     for e in p["external"]:
         t_e, pos_e, n_rej = _read_external(exp, e)
         m = len(t_e)
+        ext_tracks.append((e["name"], e["tag"], t_e, pos_e))
         summary["external"].append(e["name"])
         summary["estimates"][f"{e['name']}/{e['tag']}"] = {"n": m, "external": True, "file": e["file"],
                                                            "rejected_lines": n_rej}
@@ -433,7 +435,7 @@ def _run(ctx: StageContext) -> dict:
     bound = _pcrlb_table(ctx, exp, per_tag, p, results)
     if bound:
         summary["pcrlb_rmse_m"] = bound
-    _write_mcap(ctx, exp, results, ids, A, anchor_est)
+    _write_mcap(ctx, exp, results, ids, A, anchor_est, ext_tracks)
     counts = {}
     for s_, u in zip(used["status"], used["algorithm"]):
         counts.setdefault(u, {}).setdefault(s_, 0)
@@ -483,12 +485,13 @@ def _pcrlb_table(ctx: StageContext, exp: Experiment, per_tag, p, results) -> dic
     return out
 
 
-def _write_mcap(ctx: StageContext, exp: Experiment, results, ids, A, anchor_est) -> None:
+def _write_mcap(ctx: StageContext, exp: Experiment, results, ids, A, anchor_est, ext_tracks=()) -> None:
     from uwbloc.schemas.foxglove import anchor_scene, pose, time_msg
 
     t_all = [r.t for _, _, r in results if len(r.t)]
     t0 = min(float(np.min(t)) for t in t_all) if t_all else 0.0
-    with ctx.recording("localize", {"algorithms": ",".join(sorted({a for a, _, _ in results}))}) as rec:
+    names = sorted({a for a, _, _ in results} | {x[0] for x in ext_tracks})
+    with ctx.recording("localize", {"algorithms": ",".join(names)}) as rec:
         tn0 = to_ns(t0)
         conf = [(aid, *map(float, np.nan_to_num(A[j]))) for j, aid in enumerate(ids) if np.all(np.isfinite(A[j, :2]))]
         rec.write("/localize/anchors", "foxglove.SceneUpdate", tn0, anchor_scene(tn0, conf))
@@ -516,6 +519,17 @@ def _write_mcap(ctx: StageContext, exp: Experiment, results, ids, A, anchor_est)
                     "sigma_pos_m": float(np.sqrt(tr)) if np.isfinite(tr) else None})
             if poses:
                 tn = to_ns(float(r.t[-1]))
+                rec.write(f"{base}/path", "foxglove.PosesInFrame", tn, {"timestamp": time_msg(tn), "frame_id": "world",
+                                                                        "poses": poses})
+        for name, tag, t_e, pos_e in ext_tracks:  # [[localize.external]]: poses and path, no innovations
+            base = f"/localize/{name}/{tag}"
+            poses = [pose(*map(float, q)) for q in pos_e]
+            for tt, ps in zip(t_e, poses):
+                tn = to_ns(float(tt))
+                rec.write(f"{base}/pose", "foxglove.PoseInFrame", tn, {"timestamp": time_msg(tn), "frame_id": "world",
+                                                                       "pose": ps})
+            if poses:
+                tn = to_ns(float(t_e[-1]))
                 rec.write(f"{base}/path", "foxglove.PosesInFrame", tn, {"timestamp": time_msg(tn), "frame_id": "world",
                                                                         "poses": poses})
 
