@@ -26,6 +26,14 @@ $(UWBLOC_STAMP): pyproject.toml constraints.txt
 	$(VENV)/bin/python -m pip install -q -c constraints.txt -e '.[dev]'
 	@touch $@
 
+# the package's own source: every stage's fingerprint includes its hash (code_hash in
+# uwbloc/pipeline/base.py), so a code change makes every stage stale for make as for the CLI
+CODE_FILES := $(shell find uwbloc -name '*.py' -o -name '*.json' 2>/dev/null | sort)
+CODE_STAMP ?= $(DATA)/.code.stamp
+$(CODE_STAMP): $(CODE_FILES) $(UWBLOC_STAMP)
+	@mkdir -p $(dir $@)
+	@touch $@
+
 # import the public recordings (when present) into data/ as experiment folders
 IMPORT_STAMP ?= $(DATA)/.imported.stamp
 $(IMPORT_STAMP): $(UWBLOC_STAMP) $(wildcard uwbloc/importers/*.py)
@@ -55,4 +63,4 @@ bench: $(UWBLOC_STAMP)
 	$(VENV)/bin/python -m bench
 
 clean:
-	rm -rf build $(RULES) $(IMPORT_STAMP) $(DATA)/*/artifacts bench/results.json
+	rm -rf build $(RULES) $(IMPORT_STAMP) $(CODE_STAMP) $(DATA)/*/artifacts bench/results.json

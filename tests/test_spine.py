@@ -184,5 +184,11 @@ def test_makerules_lists_real_dependencies(tmp_path):
         target = [ln for ln in text.splitlines() if ln.split(":")[0].endswith("toy-test/summary.json")]
         assert target, text
         assert "input.txt" in target[0] and "experiment.toml" in target[0]
+        # the package source is a prerequisite too (the fingerprint includes its hash), and
+        # the Makefile defines the stamp from every file code_hash() reads
+        assert target[0].rstrip().endswith("$(UWBLOC_STAMP) $(CODE_STAMP)")
+        mk = (Path(__file__).resolve().parent.parent / "Makefile").read_text()
+        assert "CODE_FILES := $(shell find uwbloc -name '*.py' -o -name '*.json'" in mk
+        assert "$(CODE_STAMP): $(CODE_FILES)" in mk
     finally:
         base.REGISTRY.pop("toy-test")

@@ -64,7 +64,8 @@ def make_rules(folders: list[Path]) -> str:
             target = _mk(exp.stage_dir(s.name) / SUMMARY)
             deps = [_mk(_artifact_target(p)) for p in input_files(s, exp)]
             deps += [_mk(exp.stage_dir(u) / SUMMARY) for u in upstream_of(s, exp)]
-            lines.append(f"{target}: {' '.join(dict.fromkeys(deps))} $(UWBLOC_STAMP)")
+            # $(CODE_STAMP): the Makefile's stamp of the package source (the fingerprint has its hash)
+            lines.append(f"{target}: {' '.join(dict.fromkeys(deps))} $(UWBLOC_STAMP) $(CODE_STAMP)")
             lines.append(f"\t$(UWBLOC) {s.name} -q {_mk(exp.root)}")
             lines.append("")
             per_stage[s.name].append(target)
