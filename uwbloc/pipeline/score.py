@@ -201,6 +201,8 @@ def _run(ctx: StageContext) -> dict:
     if has_lever and series.quat is None:
         ctx.warn("lever arms configured but the ground truth has no orientation: applied as world-frame offsets")
 
+    applied = _applied_ranges(ctx, exp)  # apply/ranges.parquet, read once
+
     # clock offset
     off_cfg = exp.ground_truth.clock_offset
     offset_info: dict = {"mode": "given" if off_cfg != "estimate" else "estimated"}
@@ -225,7 +227,8 @@ def _run(ctx: StageContext) -> dict:
                 f"[ground_truth] clock_offset_s)") from None
         est_r = None
         if p["offset_method"] == "ranges" or p["offset_crosscheck"]:
-            est_r = _offset_from_ranges(ctx, exp, series, levers, gap, p, required=p["offset_method"] == "ranges")
+            est_r = _offset_from_ranges(ctx, exp, applied, series, levers, gap, p,
+                                        required=p["offset_method"] == "ranges")
         est = est_r if p["offset_method"] == "ranges" else est_t
         offset = est.offset_s
         offset_info.update(offset_s=offset, std_s=est.std_s, std_curvature_s=est.std_curvature_s,
@@ -345,7 +348,7 @@ def _run(ctx: StageContext) -> dict:
     # self-localization: each anchor's position error (Table 7.1)
     anchor_summary = _anchor_errors(ctx, exp, dims, ANCHOR_ERRORS)
     # per-anchor range residuals against the true distance
-    residual_summary = _range_residuals(ctx, exp, series, levers, gap, offset, RANGE_RESIDUALS)
+    residual_summary = _range_residuals(ctx, applied, series, levers, gap, offset, RANGE_RESIDUALS)
 
     mcap_msgs.sort(key=lambda m: (m[0], m[1], m[2]))
     with ctx.recording("score") as rec:
@@ -373,26 +376,33 @@ def _run(ctx: StageContext) -> dict:
     }
 
 
-def _offset_from_ranges(ctx: StageContext, exp: Experiment, series, levers: dict, gap: float, p: dict,
-                        required: bool):
+def _applied_ranges(ctx: StageContext, exp: Experiment) -> dict | None:
+    """The columns of apply/ranges.parquet the score stage uses (read once, for the clock
+    offset from ranges and for the range residuals), with the surveyed anchors; None when
+    the experiment has no apply stage output."""
+    if not (exp.stage_dir("apply") / "ranges.parquet").exists():
+        return None
+    tab = ctx.read_table("apply", "ranges")
+    n = tab.num_rows
+    return {"t": _col(tab, "t_node" if "t_node" in tab.column_names else "t_package", n),
+            "d": _col(tab, "distance_m", n),
+            "raw": _col(tab, "distance_raw_m", n) if "distance_raw_m" in tab.column_names else np.full(n, np.nan),
+            "valid": np.asarray(tab.column("valid").to_numpy(zero_copy_only=False), bool),
+            "tag": _str_col(tab, "tag"), "node": _str_col(tab, "node"),
+            "anchors": {a.id: a for a in exp.anchors if a.known and a.x is not None and a.y is not None}}
+
+
+def _offset_from_ranges(ctx: StageContext, exp: Experiment, applied: dict | None, series, levers: dict, gap: float,
+                        p: dict, required: bool):
     """Clock offset from the valid ranges of apply/ranges.parquet against the true path
     (anchors with known positions only; at most ``offset_max_ranges`` ranges, evenly spaced)."""
     from uwbloc.core import association as asc
 
-    path = exp.stage_dir("apply") / "ranges.parquet"
-    if not path.exists():
+    if applied is None:
         if required:
             raise StageInputError(f"{exp.root}: [score] offset_method = \"ranges\" needs apply/ranges.parquet")
         return None
-    tab = ctx.read_table("apply", "ranges")
-    n = tab.num_rows
-    valid = np.asarray(tab.column("valid").to_numpy(zero_copy_only=False), bool)
-    tcol = "t_node" if "t_node" in tab.column_names else "t_package"
-    t = _col(tab, tcol, n)
-    d = _col(tab, "distance_m", n)
-    tag = _str_col(tab, "tag")
-    node = _str_col(tab, "node")
-    anchors = {a.id: a for a in exp.anchors if a.known and a.x is not None and a.y is not None}
+    t, d, valid, tag, node, anchors = (applied[k] for k in ("t", "d", "valid", "tag", "node", "anchors"))
     use = valid & np.isfinite(t) & np.isfinite(d) & np.isin(node, list(anchors))
     idx = np.nonzero(use)[0]
     if len(idx) > p["offset_max_ranges"]:
@@ -417,7 +427,7 @@ def _offset_from_ranges(ctx: StageContext, exp: Experiment, series, levers: dict
         return None
 
 
-def _range_residuals(ctx: StageContext, exp: Experiment, series, levers: dict, gap: float, offset: float,
+def _range_residuals(ctx: StageContext, applied: dict | None, series, levers: dict, gap: float, offset: float,
                      schema) -> dict:
     """``range_residuals.parquet``: every range of apply/ranges.parquet to a surveyed anchor
     against the true distance at its own time; returns per link (``tag:node``) the figures
@@ -426,18 +436,9 @@ def _range_residuals(ctx: StageContext, exp: Experiment, series, levers: dict, g
     planar otherwise."""
     from uwbloc.core import association as asc
 
-    if not (exp.stage_dir("apply") / "ranges.parquet").exists():
+    if applied is None:
         return {}
-    tab = ctx.read_table("apply", "ranges")
-    n = tab.num_rows
-    anchors = {a.id: a for a in exp.anchors if a.known and a.x is not None and a.y is not None}
-    node = _str_col(tab, "node")
-    tag = _str_col(tab, "tag")
-    tcol = "t_node" if "t_node" in tab.column_names else "t_package"
-    t = _col(tab, tcol, n)
-    d = _col(tab, "distance_m", n)
-    raw = _col(tab, "distance_raw_m", n) if "distance_raw_m" in tab.column_names else np.full(n, np.nan)
-    valid = np.asarray(tab.column("valid").to_numpy(zero_copy_only=False), bool)
+    t, d, raw, valid, tag, node, anchors = (applied[k] for k in ("t", "d", "raw", "valid", "tag", "node", "anchors"))
     keep = np.nonzero(np.isin(node, list(anchors)) & np.isfinite(t) & np.isfinite(d))[0]
     keep = keep[np.lexsort((node[keep], tag[keep], t[keep]))]
     true_d = np.full(len(keep), np.nan)
