@@ -103,7 +103,7 @@ def _external(exp: Experiment, algs: list[str]) -> list[dict]:
     ``format`` (any ground-truth format: ``csv`` with ``columns``/``time_unit``, ``tum``, ...;
     the same options), optional ``tag`` (default: the experiment's only tag). Times must be on
     the UWB clock."""
-    raw = exp.data.get("localize", {}).get("external", []) if isinstance(exp.data.get("localize"), dict) else []
+    raw = _external_entries(exp)
     if not isinstance(raw, list) or not all(isinstance(e, dict) for e in raw):
         raise ConfigError(exp.config_path, "localize.external", "an array of tables ([[localize.external]])", raw)
     out = []
@@ -122,6 +122,12 @@ def _external(exp: Experiment, algs: list[str]) -> list[dict]:
         out.append({"name": e["name"], "file": exp.resolve(e["file"]), "format": e["format"], "tag": tag,
                     "options": opts})
     return out
+
+
+def _external_entries(exp: Experiment) -> Any:
+    """``[[localize.external]]`` as written (unvalidated: :func:`_external` checks it)."""
+    loc = exp.data.get("localize")
+    return loc.get("external", []) if isinstance(loc, dict) else []
 
 
 def _read_external(exp: Experiment, e: dict):
@@ -144,8 +150,8 @@ def _inputs(exp: Experiment) -> list[Path]:
     out = []
     if exp.ground_truth is not None and exp.ground_truth.file.exists():
         out.append(exp.ground_truth.file)
-    raw = exp.data.get("localize", {}).get("external", []) if isinstance(exp.data.get("localize"), dict) else []
-    for e in raw if isinstance(raw, list) else []:
+    raw = _external_entries(exp)
+    for e in raw if isinstance(raw, list) else []:  # lenient: a bad entry is _external's error
         if isinstance(e, dict) and isinstance(e.get("file"), str):
             out.append(exp.resolve(e["file"]))
     return out

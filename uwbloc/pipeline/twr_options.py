@@ -61,11 +61,12 @@ def _fitted_delays(exp: Experiment, ref: str) -> dict[str, float]:
     import pyarrow.parquet as pq
 
     path = delays_file(exp)
-    if path.parent.parent.parent == exp.root.resolve():
+    source = path.parents[2]  # <experiment>/artifacts/calibrate/antenna_delays.parquet
+    if source == exp.root.resolve():
         raise ConfigError(exp.config_path, "twr.antenna_delays_from", "another (calibration) experiment", ref)
     if not path.exists():
         raise StageInputError(f"{exp.config_path}: [twr] antenna_delays_from = {ref!r}: {path} does not exist; "
-                              f"run the calibration experiment first (uwbloc run {path.parent.parent.parent})")
+                              f"run the calibration experiment first (uwbloc run {source})")
     rows = pq.read_table(path, columns=["node", "delay_ticks"]).to_pylist()
     return {str(r["node"]): float(r["delay_ticks"]) for r in rows if r["delay_ticks"] is not None}
 
@@ -84,7 +85,7 @@ def twr_options(exp: Experiment) -> TwrOptions:
     explicit: dict[str, float] = {}
     for k in list(delays_sec.data):
         explicit[str(k)] = delays_sec.float(k)
-    ref = s.str("antenna_delays_from", None) if s.has("antenna_delays_from") else None
+    ref = s.str("antenna_delays_from", None)
     known = set(exp.anchor_ids()) | {t.id for t in exp.tags}
     delays: dict[str, float] = {}
     if ref is not None:
