@@ -34,6 +34,7 @@ from uwbloc.config import Experiment, load_experiment
 from uwbloc.errors import StageInputError
 from uwbloc.io import atomic, parquet
 from uwbloc.io.mcap_io import Recording
+from uwbloc.io.safe_names import check_inside
 from uwbloc.schemas import SCHEMA_VERSION
 
 SUMMARY = "summary.json"
@@ -137,9 +138,14 @@ class StageContext:
         """Register an output file (figure, table, text) and return its final path.
 
         Write it atomically (``uwbloc.io.atomic``); the runner hashes it at the end.
+        ``filename`` must resolve inside the stage folder (no ``..``, absolute path or
+        symlink out of it): a name built from an id goes through
+        :func:`uwbloc.io.safe_names.safe_name`; anything else raises ``UnsafePathError``.
         """
-        p = self.out_dir / filename
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        p = check_inside(self.out_dir, filename)
         p.parent.mkdir(parents=True, exist_ok=True)
+        check_inside(self.out_dir, filename)  # again: a parent may be a symlink made meanwhile
         self.outputs[filename] = p
         return p
 
