@@ -1,0 +1,158 @@
+"""ROS 2 output: ``uwbloc export ros2`` writes an MCAP (ros2 profile, CDR) that rosbags reads
+back losslessly and on which ``evo_ape`` reproduces scores.json's RMSE."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from tests.conftest import ROOT, run_cli
+
+EVO_APE = ROOT / ".venv" / "bin" / "evo_ape"
+
+
+def _set_toml(p: Path, pattern: str, repl: str) -> None:
+    s = p.read_text()
+    s2 = re.sub(pattern, repl, s, flags=re.M)
+    assert s2 != s, pattern
+    p.write_text(s2)
+
+
+@pytest.fixture(scope="module")
+def scored(tmp_path_factory) -> Path:
+    """A small simulated experiment run to the score stage, with an estimated clock offset
+    (the reference is interpolated truth, not truth samples) and a lever arm."""
+    root = tmp_path_factory.mktemp("ros2") / "sim-ros2"
+    run_cli("simulate", root, "--seed", "11", "--points", "120", "--no-bias")
+    cfg = root / "experiment.toml"
+    _set_toml(cfg, r"^algorithms = .*$", 'algorithms = ["ekf-normal", "rts"]')
+    _set_toml(cfg, r"^clock_offset_s = .*$", 'clock_offset_s = "estimate"')
+    _set_toml(cfg, r'^\[\[tags\]\]\nid = "T1"$', '[[tags]]\nid = "T1"\nlever_arm = [0.10, -0.05, 0.0]')
+    for stage in ("ingest", "stamp", "trim", "apply", "localize", "score"):
+        run_cli(stage, root, "-q")
+    run_cli("export", "ros2", root, "--path-updates", "7")
+    return root
+
+
+def _scores(root: Path) -> dict:
+    return json.loads((root / "artifacts" / "score" / "scores.json").read_text())
+
+
+def test_evo_ape_equals_our_rmse(scored, tmp_path):
+    exp = scored / "artifacts" / "export"
+    manifest = json.loads((exp / "ros2.json").read_text())
+    scores = _scores(scored)
+    assert set(manifest["evo_ape"]) == set(scores) == {"ekf-normal/T1", "rts/T1"}
+    for key, spec in manifest["evo_ape"].items():
+        res = tmp_path / f"{key.replace('/', '_')}.zip"
+        cmd = [str(EVO_APE)] + spec["command"][1:] + ["--save_results", str(res), "--no_warnings"]
+        p = subprocess.run(cmd, cwd=exp, capture_output=True, text=True)
+        assert p.returncode == 0, p.stdout + p.stderr
+        with zipfile.ZipFile(res) as z:
+            stats = json.loads(z.read("stats.json"))
+        assert abs(stats["rmse"] - scores[key]["rmse_m"]) < 1e-6, (key, stats["rmse"], scores[key]["rmse_m"])
+        assert abs(stats["max"] - scores[key]["max_m"]) < 1e-6
+        assert spec["n"] == scores[key]["n"]
+
+
+def _read_back(path: Path) -> dict[str, list]:
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    out: dict[str, list] = {}
+    with Reader(path) as r:
+        for conn, log_ns, raw in r.messages():
+            out.setdefault(conn.topic, []).append((conn.msgtype, log_ns, ts.deserialize_cdr(raw, conn.msgtype)))
+    return out
+
+
+def _ns(stamp) -> int:
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+
+def _pos(m) -> tuple:
+    return (m.pose.position.x, m.pose.position.y, m.pose.position.z)
+
+
+def test_round_trip_through_rosbags_is_lossless(scored):
+    from mcap.reader import make_reader
+
+    path = scored / "artifacts" / "export" / "ros2.mcap"
+    with open(path, "rb") as f:
+        r = make_reader(f)
+        assert r.get_header().profile == "ros2"
+        summ = r.get_summary()
+        assert {c.message_encoding for c in summ.channels.values()} == {"cdr"}
+        assert {s.encoding for s in summ.schemas.values()} == {"ros2msg"}
+    msgs = _read_back(path)
+    manifest = json.loads(path.with_suffix(".json").read_text())
+    assert set(msgs) == set(manifest["topics"])
+
+    traj = pq.read_table(scored / "artifacts" / "localize" / "trajectory.parquet").to_pylist()
+    for alg in ("ekf-normal", "rts"):
+        rows = sorted((r for r in traj if r["algorithm"] == alg), key=lambda r: r["t"])
+        got = msgs[f"/uwbloc/{alg.replace('-', '_')}/T1/pose"]
+        assert len(got) == len(rows) > 50
+        for (typ, log_ns, m), row in zip(got, rows):
+            assert typ == "geometry_msgs/msg/PoseStamped" and m.header.frame_id == "world"
+            assert _pos(m) == (row["x"], row["y"], row["z"])  # float64 exact
+            assert _ns(m.header.stamp) == round(row["t"] * 1e9) == log_ns
+            q = m.pose.orientation
+            assert q.x == 0.0 and q.y == 0.0 and abs(q.z ** 2 + q.w ** 2 - 1) < 1e-12
+            if row["vx"] is not None and np.hypot(row["vx"], row["vy"]) > 0.05:  # heading from the velocity
+                yaw = 2 * np.arctan2(q.z, q.w)
+                assert abs(np.angle(np.exp(1j * (yaw - np.arctan2(row["vy"], row["vx"]))))) < 1e-9
+        # the growing path: 7 updates, each the prefix of the poses so far, the last one all of them
+        paths = msgs[f"/uwbloc/{alg.replace('-', '_')}/T1/path"]
+        assert len(paths) == 7
+        sizes = [len(m.poses) for _, _, m in paths]
+        assert sizes == sorted(sizes) and sizes[-1] == len(rows)
+        assert [_pos(p) for p in paths[-1][2].poses] == [_pos(m) for _, _, m in got]
+        assert _ns(paths[-1][2].header.stamp) == _ns(got[-1][2].header.stamp)
+
+    err = pq.read_table(scored / "artifacts" / "score" / "errors.parquet").to_pylist()
+    ok = sorted((r for r in err if r["algorithm"] == "rts" and r["status"] == "ok"), key=lambda r: r["t"])
+    ref = msgs["/uwbloc/rts/T1/reference"]
+    assert [_pos(m) for _, _, m in ref] == [(r["truth_x"], r["truth_y"], r["truth_z"]) for r in ok]
+
+    truth = pq.read_table(scored / "artifacts" / "score" / "truth_track.parquet").to_pylist()
+    got = msgs["/uwbloc/truth/T1/pose"]
+    assert [(_ns(m.header.stamp),) + _pos(m) for _, _, m in got] == [
+        (round(r["t"] * 1e9), r["x"], r["y"], r["z"]) for r in truth]
+
+    anchors = pq.read_table(scored / "artifacts" / "localize" / "anchors.parquet")
+    for row in anchors.to_pylist():
+        m = msgs[f"/uwbloc/anchors/{row['algorithm']}/n{row['node']}"]
+        assert len(m) == 1 and _pos(m[0][2]) == (row["x"], row["y"], row["z"])
+
+
+def test_export_without_localize_is_a_clear_error(tmp_path):
+    root = tmp_path / "e"
+    run_cli("simulate", root, "--seed", "1", "--points", "5")
+    p = run_cli("export", "ros2", root, check=False)
+    assert p.returncode == 2 and "run `uwbloc localize" in p.stderr
+    assert not (root / "artifacts" / "export").exists() or not any((root / "artifacts" / "export").iterdir())
+
+
+def test_heading_and_path_updates_units():
+    from uwbloc.io import ros2
+
+    t = np.arange(5.0)
+    pos = np.c_[[0, 1, 1, 1, 1], [0, 0, 1, 1, 1], np.zeros(5)]
+    yaw = ros2.heading(t, pos)  # +x, then diagonal, then +y, then standing still: heading held
+    assert np.allclose(yaw, [0, np.pi / 4, np.pi / 2, np.pi / 2, np.pi / 2])
+    vel = np.c_[[0, 0, -1, 0, 0], [0, 0, 0, 0, 0], np.zeros(5)]  # velocity wins where it is above min_speed
+    assert np.isclose(ros2.heading(t, pos, vel)[2], np.pi)
+    assert ros2.path_update_indices(10, 3) == [3, 6, 9]
+    assert ros2.path_update_indices(2, 50) == [0, 1]
+    assert ros2.topic_token("ekf-normal") == "ekf_normal" and ros2.topic_token("0x1") == "n0x1"
+    q = ros2.yaw_quaternions(np.array([np.pi / 2, np.nan]))
+    assert np.allclose(q, [[0, 0, np.sqrt(0.5), np.sqrt(0.5)], [0, 0, 0, 1]])
