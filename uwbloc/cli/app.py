@@ -19,19 +19,26 @@ from typing import Annotated, Any, Optional
 import typer
 from rich.console import Console
 from rich.markup import escape
-from rich.table import Table
 
 from uwbloc.errors import UwblocError
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
                   help="UWB ranging logs -> calibrated, scored indoor trajectories.")
-console = Console(stderr=True)
+console = Console(stderr=True, soft_wrap=True)  # an error stays one line (greppable) when piped
 out = Console()
 
 ExperimentsArg = Annotated[list[Path], typer.Argument(help="experiment folder(s), or a folder of them (e.g. data/)")]
 ForceOpt = Annotated[bool, typer.Option("--force", help="run even when the artifacts are fresh")]
 SetOpt = Annotated[Optional[list[str]], typer.Option("--set", help="override an option of this stage: KEY=TOML_VALUE")]
 QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="print nothing on success")]
+
+
+@app.callback()
+def _global_options(
+        debug: Annotated[bool, typer.Option("--debug", help="show the full traceback of an error (anywhere on the line)")] = False):
+    """UWB ranging logs -> calibrated, scored indoor trajectories."""
+    # --debug is taken out of the arguments by main() before typer parses them; declared
+    # here so that it shows in --help
 
 
 def parse_overrides(items: list[str] | None) -> dict[str, Any]:
@@ -52,6 +59,10 @@ def expand_experiments(paths: list[Path]) -> list[Path]:
 
     found: list[Path] = []
     for p in paths:
+        if not p.exists():
+            raise UwblocError(f"{p}: no such folder")
+        if not p.is_dir():
+            raise UwblocError(f"{p}: not a folder (give an experiment folder, or a folder of them)")
         exps = find_experiments(p)
         if not exps:
             raise UwblocError(f"{p}: no experiment.toml here or in its sub-folders")
@@ -60,6 +71,8 @@ def expand_experiments(paths: list[Path]) -> list[Path]:
 
 
 def print_summary(stage: str, exp: Path, result) -> None:
+    from rich.table import Table
+
     from uwbloc.pipeline.base import REGISTRY
 
     s = REGISTRY[stage]
@@ -79,8 +92,9 @@ def print_summary(stage: str, exp: Path, result) -> None:
 
 def _stage_command(stage_name: str, help_text: str):
     def cmd(experiments: ExperimentsArg, force: ForceOpt = False, set_: SetOpt = None, quiet: QuietOpt = False):
-        from uwbloc.pipeline.base import run_stage
+        from uwbloc.pipeline.base import load_stages, run_stage
 
+        load_stages()
         overrides = parse_overrides(set_)
         for exp in expand_experiments(experiments):
             r = run_stage(exp, stage_name, force=force, quiet=quiet, overrides=overrides)
@@ -92,13 +106,14 @@ def _stage_command(stage_name: str, help_text: str):
 
 
 def _register_stage_commands() -> None:
-    from uwbloc.pipeline.base import load_stages, stages_in_order
+    # from a static table, not the registry: importing the pipeline (pyarrow, the stage
+    # modules) would make every command, --help included, pay for it (issue 12)
+    from uwbloc.cli.stages import STAGE_COMMANDS
 
-    load_stages()
     existing = {c.name for c in app.registered_commands}
-    for s in stages_in_order():
-        if s.name not in existing:
-            app.command(name=s.name, help=s.help)(_stage_command(s.name, s.help))
+    for name, help_text in STAGE_COMMANDS:
+        if name not in existing:
+            app.command(name=name, help=help_text)(_stage_command(name, help_text))
 
 
 def _load_command_modules() -> None:

@@ -33,7 +33,9 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import stats as _st
+
+# scipy.stats costs ~1 s to import (more under load) and every CLI command imported this
+# module at start-up: it is imported where it is used, in the two functions below.
 
 DIRECTION = "true_from_meas"
 NORMALITY_TEST = "dagostino_pearson_k2"
@@ -91,6 +93,8 @@ def point_stats(x: np.ndarray, trim_fraction: float = 0.05, min_samples: int = 1
         # a constant sample: its mean is usable, its spread says nothing about the noise
         reason = "identical_samples (no spread: normality cannot be tested)"
     elif n >= MIN_NORMALITY_N:
+        from scipy import stats as _st
+
         r = _st.normaltest(x)
         stat, p = float(r.statistic), float(r.pvalue)
     k = (n - t.size) // 2
@@ -104,6 +108,8 @@ def trimmed_std_factor(f: float) -> float:
     Dividing a trimmed sample's std by it estimates the untrimmed sigma (0.789 for 5 %)."""
     if f <= 0:
         return 1.0
+    from scipy import stats as _st
+
     z = float(_st.norm.ppf(1.0 - f))
     return math.sqrt(1.0 - 2.0 * z * float(_st.norm.pdf(z)) / (1.0 - 2.0 * f))
 

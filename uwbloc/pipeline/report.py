@@ -147,6 +147,7 @@ def _run(ctx: StageContext) -> dict:
 
 
 register(Stage(
-    name="report", run=_run, help="Write the experiment's report: tables (Markdown, LaTeX), figures (PNG, PDF), page (HTML, Markdown).",
+    name="report", run=_run, help="Write the experiment's report: score table first, error CDF, error over time, tracks, then the thesis "
+         "sections (PNG figures; --set formats='[\"png\",\"pdf\"]' adds PDF).",
     upstream=tuple(s for s in STAGE_ORDER if s != "report"),
 ))
