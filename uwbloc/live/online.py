@@ -1,0 +1,368 @@
+"""Online EKF in separated form (thesis 6.2) and its robust variant, one range at a time.
+
+The offline filters (:mod:`uwbloc.core.estimators.filtering`) run the whole log through
+one compiled loop; here the same two numba kernels, :func:`~uwbloc.core.estimators.kernels.predict_nb`
+and :func:`~uwbloc.core.estimators.kernels.update_nb`, are called step by step as each
+measurement set arrives, so a pose is out as soon as its line is in. Per set:
+
+1. each polled node's time by the slot rule of the stamp stage (thesis 6.2):
+   ``t_node = t_set - (N - k + 1) * slot_s`` (k = poll position, N = nodes in the set);
+2. per valid range in time order: predict over ``t_node - t_state`` (WNA, Eq. 6.4), update
+   with the single range (scalar EKF update; the robust variant reweights it by its
+   prior-standardised innovation and applies the re-acquisition rule of robust.py);
+3. the state after the set's last range, predicted to ``t_set``, is the set's estimate
+   (what the offline filter reports, so both are scored alike).
+
+Initialisation: the first set with at least D + 1 valid ranges whose multilateration
+passes the chi-square test of the offline filter (its best local minimum: online there is
+no look-ahead to tell a mirror image, the offline filter's ``init_lookahead_s``); the
+filter starts at the mean time of those ranges. Logs with fewer ranges per set pool the
+latest range of each anchor within ``init_window_s``.
+
+Parameters and their defaults come from the offline definition of each variant, so
+``ekf-separated`` and ``ekf-separated-robust`` mean the same online and offline
+(``tests/test_live.py`` checks the online estimates against the offline filters').
+"""
+
+from __future__ import annotations
+
+import inspect
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+ALGORITHMS = ("ekf-separated", "ekf-separated-robust")
+
+
+def variant_params(name: str, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The offline filter's parameters of variant ``name`` (with ``overrides``), loss as an
+    integer code for the kernels and its constant resolved."""
+    overrides = dict(overrides or {})
+    if name not in ALGORITHMS:
+        raise ValueError(f"online algorithm {name!r}: known {', '.join(ALGORITHMS)}")
+    try:  # the parameter record of the estimators (one place for every default)
+        from uwbloc.core.estimators import losses
+        from uwbloc.core.estimators import params as P
+
+        p = P.variant(name, overrides).as_dict()
+        p["loss_code"] = losses.CODES[p["loss"]]
+    except ImportError:  # older layout: defaults in filtering.py and robust.py
+        from uwbloc.core.estimators.filtering import resolve_params
+        from uwbloc.core.estimators.robust import LOSSES, ROBUST_DEFAULTS
+
+        base = dict(ROBUST_DEFAULTS) if name.endswith("robust") else {"gate_prob": 0.0, "loss": "none"}
+        p = resolve_params({**base, **overrides})
+        p["loss_code"] = LOSSES[p["loss"]]
+    return p
+
+
+def _n_outputs(fn) -> int:
+    """Number of per-range output arrays update_nb takes (its signature has grown before)."""
+    py = getattr(fn, "py_func", fn)
+    names = list(inspect.signature(py).parameters)
+    return len(names) - names.index("out_status")
+
+
+@dataclass
+class Estimate:
+    """One set's online estimate."""
+
+    algorithm: str
+    tag: str
+    t: float
+    pos: np.ndarray                # (3,)
+    vel: np.ndarray                # (3,)
+    cov_pos: np.ndarray            # (3, 3)
+    nis: float
+    nis_dof: int
+    n_used: int
+    n_rejected: int
+    nodes: list[str]
+    innovation: list[float | None]
+    status: list[str]
+    init: bool = False
+
+
+@dataclass
+class _State:
+    x: np.ndarray | None = None
+    P: np.ndarray | None = None
+    t: float = 0.0
+    run: int = 0
+    resets: int = 0
+    pool: dict = field(default_factory=dict)   # anchor column -> (t_node, d, sigma) before init
+
+
+class OnlineFilter:
+    """Online separated-form EKFs (one state per tag and algorithm) over fixed anchors.
+
+    ``anchors``: (N, 3) positions (NaN = unknown: such anchors are not used), ``anchor_ids``
+    their ids; ``sigma_m``: per-anchor range standard deviation (m), a scalar or (N,);
+    ``params``: overrides of the filter parameters (``accel_sigma``, ...).
+    """
+
+    def __init__(self, anchors: np.ndarray, anchor_ids: list[str], sigma_m, dimension: int = 2,
+                 tag_height: float | None = None, slot_s: float = 0.03,
+                 algorithms: tuple[str, ...] = ALGORITHMS, params: dict[str, Any] | None = None,
+                 max_distance_m: float = 500.0):
+        from uwbloc.core.estimators import kernels
+        from uwbloc.core.estimators.motion import MODELS
+        from uwbloc.core.estimators.ranging import vertical_offsets
+
+        self.k = kernels
+        self.n_out = _n_outputs(kernels.update_nb)
+        self.anchor_ids = list(anchor_ids)
+        self.col = {a: j for j, a in enumerate(self.anchor_ids)}
+        A = np.asarray(anchors, float).reshape(len(self.anchor_ids), 3)
+        self.anchors_raw = A
+        self.usable = np.all(np.isfinite(A[:, :2]), axis=1)
+        self.anchors = np.ascontiguousarray(np.nan_to_num(A, nan=0.0))
+        self.D = int(dimension)
+        self.dz = vertical_offsets(A, self.D, tag_height)
+        self.tag_height = tag_height
+        self.slot_s = float(slot_s)
+        self.max_distance_m = float(max_distance_m)
+        self.sigma = np.broadcast_to(np.asarray(sigma_m, float), (len(self.anchor_ids),)).copy()
+        self.algorithms = tuple(algorithms)
+        self.overrides = dict(params or {})
+        self.params = {a: variant_params(a, self.overrides) for a in self.algorithms}
+        self.models = MODELS
+        self.states: dict[tuple[str, str], _State] = {}
+        self.noise_source = "configured"
+
+    # ------------------------------------------------------------------ configuration
+    def set_noise(self, sigma_m=None, accel_sigma: float | None = None, source: str = "identified") -> None:
+        """Switch the range sigmas and/or the acceleration sigma (e.g. after identification)."""
+        if sigma_m is not None:
+            s = np.asarray(sigma_m, float)
+            ok = np.isfinite(s) & (s > 0)
+            self.sigma = np.where(ok, s, self.sigma)
+        if accel_sigma is not None and np.isfinite(accel_sigma) and accel_sigma > 0:
+            self.overrides["accel_sigma"] = float(accel_sigma)
+            self.params = {a: variant_params(a, self.overrides) for a in self.algorithms}
+        self.noise_source = source
+
+    # ------------------------------------------------------------------ one set
+    def columns(self, nodes: list[str], mm: list[int]):
+        """(columns, distances m, node times offsets) of a set's valid ranges, in poll order."""
+        N = len(nodes)
+        cols, dist, off = [], [], []
+        for k, (nd, v) in enumerate(zip(nodes, mm)):
+            j = self.col.get(nd)
+            if j is None or v is None or v < 0 or not self.usable[j]:
+                continue
+            d = v / 1000.0
+            if not (0.0 < d <= self.max_distance_m):
+                continue
+            cols.append(j)
+            dist.append(d)
+            off.append(0.0 if N == 1 else (N - k) * self.slot_s)   # slot k+1 of N: (N - (k+1) + 1)
+        return cols, dist, off
+
+    def process(self, tag: str, t_set: float, nodes: list[str], mm: list[int]) -> list[Estimate]:
+        """Feed one measurement set (poll order; mm < 0 = missing); return an estimate per
+        initialised algorithm."""
+        cols, dist, off = self.columns(nodes, mm)
+        out = []
+        for alg in self.algorithms:
+            st = self.states.get((tag, alg))
+            if st is None:
+                st = self.states[(tag, alg)] = _State()
+            e = self._step(alg, st, tag, float(t_set), cols, dist, off, nodes)
+            if e is not None:
+                out.append(e)
+        return out
+
+    def _init(self, p, st: _State, t_set, cols, dist, off) -> tuple[list[int], float] | None:
+        from scipy.stats import chi2
+
+        from uwbloc.core.estimators.ranging import multilaterate
+
+        D = self.D
+        N = len(self.anchor_ids)
+        rs = np.sqrt(float(p["r_factor"]))
+        d = np.full(N, np.nan)
+        sg = np.full(N, np.nan)
+        tn = np.full(N, np.nan)
+        if len(cols) >= D + 1:
+            d[cols] = dist
+            sg[cols] = self.sigma[cols] * rs
+            tn[cols] = t_set - np.asarray(off)
+            used = list(cols)
+        else:
+            for j, dd, o in zip(cols, dist, off):
+                st.pool[j] = (t_set - o, dd)
+            win = float(p["init_window_s"])
+            have = [j for j, (tt, _) in st.pool.items() if t_set - tt <= win]
+            if len(have) < D + 1:
+                return None
+            for j in have:
+                tn[j], d[j] = st.pool[j]
+                sg[j] = self.sigma[j] * rs
+            used = have
+        fits = multilaterate(d, sg, self.anchors_raw, self.dz, D, all_minima=True)
+        m = int(np.isfinite(d).sum())
+        ok = []
+        for pos, cov, ssr in fits or []:
+            if p.get("init_gate_prob", 0) and m > D and ssr > chi2.ppf(float(p["init_gate_prob"]), m - D):
+                continue
+            ok.append((pos, cov))
+        if not ok:
+            return None
+        pos, cov = ok[0]
+        S = 2 * D
+        st.x = np.zeros(S)
+        st.x[:D] = pos
+        st.P = np.zeros((S, S))
+        st.P[:D, :D] = cov
+        st.P[D:, D:] = np.eye(D) * float(p["init_vel_sigma"]) ** 2
+        st.t = float(np.nanmean(tn[used])) if len(cols) >= D + 1 else float(t_set)
+        st.pool.clear()
+        return used, st.t
+
+    def _step(self, alg, st: _State, tag, t_set, cols, dist, off, nodes) -> Estimate | None:
+        p = self.params[alg]
+        D = self.D
+        k = self.k
+        N = len(self.anchor_ids)
+        innov = np.full(N, np.nan)
+        status = np.full(N, "missing", dtype=object)
+        for j in range(N):
+            if not self.usable[j]:
+                status[j] = "anchor_unknown"
+        sigma_a = float(p["accel_sigma"]) * np.sqrt(float(p["q_factor"]))
+        model = self.models[p["motion_model"]]
+        nis_sum, dof, n_rej = 0.0, 0, 0
+        init = False
+        if st.x is None:
+            r = self._init(p, st, t_set, cols, dist, off)
+            if r is None:
+                return None
+            used, _ = r
+            for j in cols:
+                status[j] = "used" if j in used else "not_processed"
+            init = True
+        else:
+            order = np.argsort(-np.asarray(off), kind="stable")  # earliest first (largest offset)
+            gate = np.inf
+            if float(p["gate_prob"]) > 0:
+                from scipy.stats import chi2
+
+                gate = float(chi2.ppf(float(p["gate_prob"]), 1))
+            idx = np.zeros(1, np.int64)
+            dd = np.zeros(1)
+            var = np.zeros(1)
+            outs = [np.zeros(1, np.int8)] + [np.zeros(1) for _ in range(self.n_out - 1)]
+            for i in order:
+                j = cols[i]
+                tn = t_set - off[i]
+                dt = tn - st.t
+                if dt > 0:
+                    k.predict_nb(st.x, st.P, dt, D, sigma_a, model)
+                    st.t = tn
+                use_gate = True
+                if int(p["gate_reset"]) > 0 and st.run >= int(p["gate_reset"]):
+                    use_gate = False
+                    st.resets += 1
+                    st.run = 0
+                    for a in range(D):
+                        st.P[a, a] += float(p["reset_sigma"]) ** 2
+                        st.P[D + a, D + a] += float(p["init_vel_sigma"]) ** 2
+                idx[0] = j
+                dd[0] = dist[i]
+                var[0] = self.sigma[j] ** 2 * float(p["r_factor"])
+                nv, nd, _, nf = k.update_nb(st.x, st.P, idx, dd, var, self.anchors, self.dz, D, gate,
+                                            int(p["loss_code"]), float(p["loss_c"]), int(p["irls_iters"]), use_gate,
+                                            *outs)
+                st.run = st.run + 1 if (nf < 1) else 0
+                innov[j] = outs[1][0]
+                code = int(outs[0][0])
+                status[j] = {0: "used", 2: "gated", 3: "downweighted"}.get(code, "not_processed")
+                if code in (2, 3):
+                    n_rej += 1
+                if nd > 0:
+                    nis_sum += nv
+                    dof += int(nd)
+        # report: the state predicted to the set's time (mean and covariance)
+        x = st.x.copy()
+        P = st.P.copy()
+        dt = t_set - st.t
+        if dt > 0:
+            k.predict_nb(x, P, dt, D, sigma_a, model)
+        pos = np.zeros(3)
+        vel = np.zeros(3)
+        cov = np.zeros((3, 3))
+        pos[:D] = x[:D]
+        vel[:D] = x[D:]
+        cov[:D, :D] = P[:D, :D]
+        if D == 2:
+            pos[2] = self.tag_height if self.tag_height is not None else 0.0
+        n_used = int(sum(1 for s in status if s == "used"))
+        return Estimate(alg, tag, t_set, pos, vel, cov, nis_sum if dof else float("nan"), dof, n_used, n_rej,
+                        self.anchor_ids, [None if not np.isfinite(v) else float(v) for v in innov],
+                        [str(s) for s in status], init)
+
+
+class SetBuffer:
+    """The sets of one tag seen so far, as the offline estimators' input (for the noise
+    identification, and for checking the online filter against the offline one)."""
+
+    def __init__(self, anchor_ids: list[str], max_sets: int | None = None):
+        self.anchor_ids = list(anchor_ids)
+        self.col = {a: j for j, a in enumerate(self.anchor_ids)}
+        self.t: list[float] = []
+        self.rows: list[np.ndarray] = []
+        self.slots: list[np.ndarray] = []
+        self.max_sets = max_sets
+
+    def add(self, t_set: float, nodes: list[str], mm: list[int], max_distance_m: float = 500.0) -> None:
+        N = len(self.anchor_ids)
+        d = np.full(N, np.nan)
+        off = np.full(N, np.nan)
+        n = len(nodes)
+        for k, (nd, v) in enumerate(zip(nodes, mm)):
+            j = self.col.get(nd)
+            if j is None:
+                continue
+            off[j] = 0.0 if n == 1 else (n - k)
+            if v is not None and v >= 0 and 0 < v / 1000.0 <= max_distance_m:
+                d[j] = v / 1000.0
+        self.t.append(float(t_set))
+        self.rows.append(d)
+        self.slots.append(off)
+        if self.max_sets and len(self.t) > self.max_sets:
+            del self.t[0], self.rows[0], self.slots[0]
+
+    @property
+    def span_s(self) -> float:
+        return self.t[-1] - self.t[0] if len(self.t) > 1 else 0.0
+
+    def estimator_input(self, tag: str, anchors: np.ndarray, sigma, dimension: int = 2,
+                        tag_height: float | None = None, slot_s: float = 0.03):
+        from uwbloc.core.estimators.api import EstimatorInput
+
+        t = np.asarray(self.t)
+        d = np.vstack(self.rows) if self.rows else np.zeros((0, len(self.anchor_ids)))
+        off = np.vstack(self.slots) if self.slots else d.copy()
+        t_node = np.where(np.isfinite(d), t[:, None] - off * slot_s, np.nan)
+        N = len(self.anchor_ids)
+        sig = np.broadcast_to(np.asarray(sigma, float), (N,))
+        A = np.asarray(anchors, float)
+        return EstimatorInput(tag=tag, t_set=t, t_node=t_node, d=d, sigma=np.tile(sig, (len(t), 1)),
+                              anchors=A, anchor_known=np.all(np.isfinite(A[:, :2]), axis=1),
+                              anchor_ids=list(self.anchor_ids), dimension=dimension, tag_height=tag_height,
+                              slot_s=slot_s, set_index=np.arange(len(t), dtype=np.int64))
+
+
+def identify(buf: SetBuffer, tag: str, anchors, sigma, dimension=2, tag_height=None, slot_s=0.03):
+    """The offline path's noise identification on the data so far, when the estimators
+    provide it (``uwbloc.core.estimators.noise.identify_noise``): -> (sigma_m (N,),
+    accel_sigma) or None when it is not available."""
+    try:
+        from uwbloc.core.estimators.noise import identify_noise
+    except ImportError:
+        return None
+    inp = buf.estimator_input(tag, anchors, sigma, dimension, tag_height, slot_s)
+    res = identify_noise(inp, form="separated")
+    return np.asarray(res.sigma_m, float), float(res.accel_sigma)
