@@ -35,3 +35,77 @@ def finish(out: Path, doc: TomlDoc) -> Path:
     p = doc.write(out / CONFIG_NAME)
     load_experiment(out)
     return out
+
+
+# --- experiment options every importer accepts (docs/import.md, "Experiment options") -----------
+
+EXPERIMENT_KEYS = ("tag_height", "tag_heights", "lever_arm", "lever_arms", "windows", "anchor_z", "score_dimension")
+
+
+def _number(v, what: str) -> float:
+    from uwbloc.errors import UwblocError
+
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or v != v:
+        raise UwblocError(f"{what}: expected a number, got {v!r}")
+    return float(v)
+
+
+def _vector(v, what: str) -> list[float]:
+    from uwbloc.errors import UwblocError
+
+    if not isinstance(v, list) or len(v) not in (2, 3):
+        raise UwblocError(f"{what}: expected [x, y] or [x, y, z] in metres, got {v!r}")
+    out = [_number(x, what) for x in v]
+    return out + [0.0] * (3 - len(out))
+
+
+def tag_tables(tags: list[str], o: dict) -> list[dict]:
+    """``[[tags]]`` items: ``tag_height`` / ``lever_arm`` for every tag, ``tag_heights`` /
+    ``lever_arms`` (tables keyed by tag id) per tag; a key naming a tag the log does not
+    have is an error (a typo would otherwise be ignored)."""
+    from uwbloc.errors import UwblocError
+
+    per_h = o.get("tag_heights", {}) or {}
+    per_l = o.get("lever_arms", {}) or {}
+    for what, d in (("tag_heights", per_h), ("lever_arms", per_l)):
+        if not isinstance(d, dict):
+            raise UwblocError(f"{what}: expected a table {{ TAG = value }}, got {d!r}")
+        bad = sorted(set(map(str, d)) - set(tags))
+        if bad:
+            raise UwblocError(f"{what}: tag {bad[0]!r} is not in the log (tags: {', '.join(tags)})")
+    out = []
+    for t in tags:
+        item: dict = {"id": t}
+        lv = per_l.get(t, o.get("lever_arm"))
+        if lv is not None:
+            item["lever_arm"] = _vector(lv, f"lever_arm of tag {t}")
+        h = per_h.get(t, o.get("tag_height"))
+        if h is not None:
+            item["height"] = _number(h, f"tag_height of tag {t}")
+        out.append(item)
+    return out
+
+
+def anchor_z(anchors: list[tuple], o: dict) -> list[tuple]:
+    """``anchor_z``: the height of every anchor whose file gave none."""
+    if "anchor_z" not in o:
+        return anchors
+    z = _number(o["anchor_z"], "anchor_z")
+    return [(a, x, y, z if az is None else az) for a, x, y, az in anchors]
+
+
+def score_table(o: dict) -> dict | None:
+    """``[score]`` from ``windows`` ([[t0, t1], ...], UWB clock) and ``score_dimension``."""
+    from uwbloc.errors import UwblocError
+
+    sc: dict = {}
+    if "windows" in o:
+        w = o["windows"]
+        if not isinstance(w, list) or not all(isinstance(x, list) and len(x) == 2 for x in w):
+            raise UwblocError(f"windows: expected [[t0, t1], ...] (seconds, UWB clock), got {w!r}")
+        sc["windows"] = [[_number(a, "windows"), _number(b, "windows")] for a, b in w]
+        if any(not a < b for a, b in sc["windows"]):
+            raise UwblocError(f"windows: each window needs t0 < t1, got {w!r}")
+    if "score_dimension" in o:
+        sc["dimension"] = int(_number(o["score_dimension"], "score_dimension"))
+    return sc or None
