@@ -12,6 +12,7 @@ The full format is documented in README.md ("Experiment folders").
 from __future__ import annotations
 
 import math
+import os
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -282,6 +283,7 @@ def load_experiment(folder: str | Path) -> Experiment:
         raise ConfigError(path, "anchors", "at least 3 [[anchors]] for a localization experiment", len(anchors))
 
     tags: list[Tag] = []
+    seen_tags: set[str] = set()
     for i, t in enumerate(top.list("tags", [])):
         if not isinstance(t, dict):
             raise ConfigError(path, f"tags[{i}]", "a table with id")
@@ -289,6 +291,9 @@ def load_experiment(folder: str | Path) -> Experiment:
         tid = _id(s.raw("id"))
         if tid is None:
             raise ConfigError(path, f"tags[{i}].id", "a non-empty string or integer", t.get("id"))
+        if tid in seen_tags:
+            raise ConfigError(path, f"tags[{i}].id", "a unique tag id", tid)
+        seen_tags.add(tid)
         lever = s.vector("lever_arm", (2, 3), (0.0, 0.0, 0.0))
         if len(lever) == 2:
             lever = (lever[0], lever[1], 0.0)
@@ -347,3 +352,108 @@ def find_experiments(folder: str | Path) -> list[Path]:
     if (base / CONFIG_NAME).exists():
         return [base]
     return sorted(p.parent for p in base.glob(f"*/{CONFIG_NAME}"))
+
+
+# --------------------------------------------------------------------------------------
+# the whole config, validated up front (``uwbloc run`` calls this before any stage runs)
+
+#: top-level tables read by shared code; every stage's own table is allowed too
+SHARED_TABLES = ("experiment", "anchors", "tags", "raw", "timing", "ground_truth")
+#: tables written by ``uwbloc simulate`` / TWR tools and read by stages or the report
+EXTRA_TABLES = ("twr", "simulation", "twr_simulation")
+#: formats whose [[raw]] table names the one tag of the whole file (option key)
+FIXED_TAG_OPTION = {"table43-csv": "tag", "hanyang-static": "tag", "hanyang-ros": "tag", "librsf": "tag",
+                    "long-csv": "tag_value"}
+
+
+def check_input_file(path: Path, what: str, cfg: Path | None = None) -> None:
+    """The input-file rule (docs/ingest.md): an input must exist and be a regular file
+    (a symlink to one is fine; a directory, device, FIFO or socket is refused, so that
+    ``/dev/zero`` cannot hang a run). Absolute and outside-the-folder paths are allowed
+    (ingest lists them in its summary). Raises :class:`ConfigError`."""
+    import stat
+
+    cfg = cfg or path
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise ConfigError(cfg, what, "an existing file", str(path)) from None
+    except OSError as e:
+        raise ConfigError(cfg, what, f"a readable file ({e.strerror})", str(path)) from None
+    if not stat.S_ISREG(st.st_mode):
+        kind = ("a directory" if stat.S_ISDIR(st.st_mode) else "a device" if stat.S_ISCHR(st.st_mode)
+                or stat.S_ISBLK(st.st_mode) else "a FIFO" if stat.S_ISFIFO(st.st_mode) else "not a regular file")
+        raise ConfigError(cfg, what, f"a regular file (this is {kind})", str(path))
+
+
+def validate_experiment(folder: str | Path | Experiment) -> Experiment:
+    """Validate the whole ``experiment.toml`` of ``folder`` before any stage runs.
+
+    Beyond :func:`load_experiment` (shared keys, duplicate anchor and tag ids): no unknown
+    top-level table; every ``[[raw]]`` names a known format, only that format's option keys
+    (and the common ones), and a regular file; ``[ground_truth]`` a known format, its keys and
+    a regular file; a fixed-tag format's tag is a ``[[tags]]`` id and every ``[[tags]]`` id
+    can get ranges; every stage that applies validates its own table (``params``, the same
+    validators the stages use). Raises :class:`ConfigError` (one line) on the first problem.
+    """
+    from uwbloc.errors import StageInputError
+    from uwbloc.io.formats import (RANGE_READER_KEYS, TRUTH_READER_KEYS, known_range_formats,
+                                   known_truth_formats)
+    from uwbloc.pipeline.base import load_stages, stage_params, stages_in_order
+
+    exp = folder if isinstance(folder, Experiment) else load_experiment(folder)
+    path = exp.config_path
+    load_stages()
+    stages = stages_in_order()
+    allowed = set(SHARED_TABLES) | set(EXTRA_TABLES) | {st.name for st in stages}
+    for k in exp.data:
+        if k not in allowed:
+            raise ConfigError(path, k, "no such table (typo?); known tables: " + ", ".join(sorted(allowed)))
+    rfmts, tfmts = known_range_formats(), known_truth_formats()
+    declared = [t.id for t in exp.tags] if "tags" in exp.data else None
+    fixed: list[str | None] = []
+    for raw in exp.raw:
+        key = f"raw[{raw.index}]"
+        if raw.format not in rfmts:
+            raise ConfigError(path, f"{key}.format", "one of " + ", ".join(map(repr, rfmts)), raw.format)
+        keys = RANGE_READER_KEYS.get(raw.format)
+        if keys is not None:
+            for k in sorted(set(raw.options) | {"file", "format"}):
+                if k not in keys:
+                    raise ConfigError(path, f"{key}.{k}", f"no such key for format {raw.format!r} (typo?); known keys: "
+                                      + ", ".join(sorted(keys)))
+        check_input_file(raw.file, f"{key}.file", path)
+        opt = FIXED_TAG_OPTION.get(raw.format)
+        if opt is None or (raw.format == "long-csv" and opt not in raw.options):
+            fixed.append(None)
+            continue
+        tv = raw.options.get(opt, exp.tags[0].id)
+        if isinstance(tv, bool) or not isinstance(tv, (str, int)):
+            raise ConfigError(path, f"{key}.{opt}", "a tag id (string)", tv)
+        if declared is not None and str(tv) not in declared:
+            raise ConfigError(path, f"{key}.{opt}", "one of the [[tags]] ids (" + ", ".join(declared) + ")", tv)
+        fixed.append(str(tv))
+    if declared is not None and fixed and all(f is not None for f in fixed):
+        for i, t in enumerate(declared):
+            if t not in fixed:
+                raise ConfigError(path, f"tags[{i}].id", "a tag some [[raw]] file gives ranges for (the files' tags: "
+                                  + ", ".join(sorted(set(f for f in fixed if f))) + ")", t)
+    gt = exp.ground_truth
+    if gt is not None:
+        if gt.format not in tfmts:
+            raise ConfigError(path, "ground_truth.format", "one of " + ", ".join(map(repr, tfmts)), gt.format)
+        keys = TRUTH_READER_KEYS.get(gt.format)
+        if keys is not None:
+            for k in sorted(set(gt.options)):
+                if k not in keys:
+                    raise ConfigError(path, f"ground_truth.{k}", f"no such key for format {gt.format!r} (typo?); "
+                                      "known keys: " + ", ".join(sorted(keys)))
+        check_input_file(gt.file, "ground_truth.file", path)
+    for st in stages:
+        if not st.applies_to(exp):
+            continue
+        try:
+            stage_params(st, exp)
+        except StageInputError:
+            pass   # needs another experiment's artifacts: checked when the stage runs
+    return exp

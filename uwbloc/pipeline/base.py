@@ -18,6 +18,7 @@ Artifacts are deterministic (no wall-clock times or absolute paths inside), so a
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -238,6 +239,9 @@ def fingerprint(stage: Stage, exp: Experiment, params: dict) -> tuple[str, dict]
     for p in input_files(stage, exp):
         if not p.exists():
             raise StageInputError(f"{exp.config_path}: stage '{stage.name}' needs input file {p}, which does not exist")
+        if not p.is_file():   # the input-file rule: never hash (read) a directory, device or FIFO
+            raise StageInputError(f"{exp.config_path}: stage '{stage.name}': input {p} is not a regular file "
+                                  "(directories, devices and FIFOs are refused)")
         key = _rel(p, exp.root)
         inputs[key] = _upstream_fp(p) if p.name == SUMMARY else sha256_file(p)
     for u in upstream_of(stage, exp):
@@ -286,14 +290,71 @@ class StageResult:
     elapsed_s: float = 0.0
 
 
+LOCK_NAME = ".lock"
+_HELD: dict[str, list] = {}   # experiment root -> [fd, depth] (re-entrant within one process)
+
+
+@contextlib.contextmanager
+def experiment_lock(exp: Experiment, quiet: bool = False) -> Iterator[None]:
+    """Hold the experiment's lock (``artifacts/.lock``, an exclusive ``flock``) while a stage
+    runs, so two runs of one folder never interleave inside a stage (each one's clean-up
+    would delete the other's in-flight temporaries). A second run *waits* for the first,
+    saying so once on stderr; the kernel drops the lock of a killed process, so a SIGKILL
+    never leaves a stale lock. Re-entrant within one process."""
+    import fcntl
+    import sys
+
+    key = str(exp.root.resolve())
+    held = _HELD.get(key)
+    if held is not None:
+        held[1] += 1
+        try:
+            yield
+        finally:
+            held[1] -= 1
+        return
+    exp.artifacts.mkdir(parents=True, exist_ok=True)
+    path = exp.artifacts / LOCK_NAME
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            try:
+                other = os.pread(fd, 64, 0).decode("ascii", "replace").strip() or "?"
+            except OSError:
+                other = "?"
+            if not quiet:
+                print(f"uwbloc: {exp.root}: waiting for another run of this experiment (pid {other}) to finish a stage",
+                      file=sys.stderr, flush=True)
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        _HELD[key] = [fd, 1]
+        try:
+            yield
+        finally:
+            del _HELD[key]
+    finally:
+        os.close(fd)   # closing the descriptor releases the flock
+
+
 def run_stage(folder: str | Path | Experiment, name: str, force: bool = False, quiet: bool = False,
               overrides: dict[str, Any] | None = None) -> StageResult:
-    """Run one stage on one experiment folder (skipping it when fresh)."""
+    """Run one stage on one experiment folder (skipping it when fresh), holding the
+    experiment's lock (:func:`experiment_lock`) from the freshness check to the summary."""
     exp = folder if isinstance(folder, Experiment) else load_experiment(folder)
     if overrides:
         sec = dict(exp.data.get(name, {}))
         sec.update(overrides)
         exp.data[name] = sec
+    if name in REGISTRY and REGISTRY[name].applies_to(exp):
+        with experiment_lock(exp, quiet):
+            return _run_stage(exp, name, force, quiet)
+    return _run_stage(exp, name, force, quiet)
+
+
+def _run_stage(exp: Experiment, name: str, force: bool, quiet: bool) -> StageResult:
     if name not in REGISTRY:
         raise StageInputError(f"unknown stage {name!r}; stages: {', '.join(s.name for s in stages_in_order())}")
     stage = REGISTRY[name]

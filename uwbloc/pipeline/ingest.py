@@ -30,8 +30,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from uwbloc.config import Experiment, RawLog
-from uwbloc.io.formats import get_range_reader
+from uwbloc.config import Experiment, RawLog, check_input_file
+from uwbloc.io.formats import _rules, get_range_reader
 from uwbloc.io.mcap_io import to_ns
 from uwbloc.io.parquet import to_table
 from uwbloc.pipeline.base import Stage, StageContext, register
@@ -85,6 +85,30 @@ def _source(raw: RawLog, exp: Experiment) -> str:
         return str(raw.file)
 
 
+def _outside(raw: RawLog, exp: Experiment) -> bool:
+    """True when a raw file lies outside the experiment folder (allowed, but reported)."""
+    try:
+        raw.file.resolve().relative_to(exp.root.resolve())
+        return False
+    except ValueError:
+        return True
+
+
+def _enforce_rule(cols: dict, max_distance_m: float) -> int:
+    """Apply the shared validity rule to a reader's columns; return how many ranges it
+    had to invalidate (0 for every reader that applies the rule itself)."""
+    d = np.asarray(cols["distance_m"], dtype=np.float64)
+    v = np.asarray(cols["valid"], dtype=bool)
+    if not np.any(v & ~_rules.range_ok(d, max_distance_m)):
+        return 0
+    r = cols["reason"]
+    reasons = r.to_pylist() if isinstance(r, (pa.Array, pa.ChunkedArray)) else list(r)
+    v = v.copy()
+    n = _rules.enforce_valid_ranges(v, d, reasons, max_distance_m)
+    cols["valid"], cols["reason"] = v, np.array(reasons, dtype=object)
+    return n
+
+
 def _const_dict(value: str, n: int) -> pa.DictionaryArray:
     return pa.DictionaryArray.from_arrays(pa.array(np.zeros(n, np.int8)), pa.array([value], pa.string()))
 
@@ -96,10 +120,14 @@ def _run(ctx: StageContext) -> dict:
     for raw in exp.raw:
         where = f"{exp.config_path}: raw[{raw.index}] ({raw.file.name}): "
         reader = get_range_reader(raw.format, where)
+        check_input_file(raw.file, f"raw[{raw.index}].file", exp.config_path)
         parsed = reader(raw, exp)
         parsed.check_accounting()
         src = _source(raw, exp)
         cols = dict(parsed.columns)
+        # the shared validity rule once more, on whatever the reader returned: no valid
+        # range is NaN, infinite, negative or above max_distance_m (docs/ingest.md)
+        invalidated = _enforce_rule(cols, ingest_options(exp, raw)["max_distance_m"])
         n = len(cols["set_index"])
         si = np.asarray(cols["set_index"], dtype=np.int64) + set_base
         cols["set_index"] = si
@@ -132,7 +160,8 @@ def _run(ctx: StageContext) -> dict:
             "lines_accepted": parsed.lines_accepted, "lines_rejected": len(parsed.quarantine),
             "rejected_by_reason": dict(sorted(rej.items())), "lines_skipped": sum(parsed.skipped.values()),
             "lines_skipped_by_kind": dict(sorted(parsed.skipped.items())), "sets": n_sets,
-            "ranges": n, "ranges_valid": int(valid.sum()),
+            "ranges": n, "ranges_valid": int(valid.sum()), "ranges_invalidated_by_rule": invalidated,
+            "outside_experiment": _outside(raw, exp),
             **({"fast_path_lines": parsed.extras["fast_path_lines"]} if "fast_path_lines" in parsed.extras else {}),
         })
         if parsed.lines_total and not parsed.lines_accepted:
@@ -166,7 +195,14 @@ def _run(ctx: StageContext) -> dict:
     order = {a: i for i, a in enumerate(exp.anchor_ids())}
     nodes = sorted(by_node, key=lambda x: (order.get(x, 1 << 30), x))
     tags = sorted(pc.unique(pc.cast(ranges.column("tag"), pa.string())).to_pylist()) if ranges.num_rows else []
+    no_ranges = [t.id for t in exp.tags if t.id not in set(tags)] if "tags" in exp.data else []
+    if no_ranges:
+        ctx.warn(f"[[tags]] without any range in the raw logs: {', '.join(no_ranges)}")
+    outside = [f["source"] for f in per_file if f["outside_experiment"]]
+    if outside:
+        ctx.warn(f"raw file(s) outside the experiment folder: {', '.join(outside)}")
     return {
+        "tags_without_ranges": no_ranges,
         "lines_total": sum(f["lines_total"] for f in per_file),
         "lines_accepted": sum(f["lines_accepted"] for f in per_file),
         "lines_rejected": sum(f["lines_rejected"] for f in per_file),
@@ -194,7 +230,9 @@ def _write_mcap(ctx: StageContext, ranges: pa.Table, qrows: list, qtimes: list[f
             bounds = np.flatnonzero(np.diff(si)) + 1
             starts = np.concatenate([[0], bounds]).astype(np.int64)
             ends = np.concatenate([bounds, [n]]).astype(np.int64)
-            t_ns = np.round(np.maximum(ranges.column("t_package").to_numpy()[starts], 0.0) * 1e9).astype(np.int64)
+            # readers bound times (|t| < 9.2e9 s, docs/ingest.md); the clip only keeps the cast safe
+            t_pk = np.nan_to_num(ranges.column("t_package").to_numpy()[starts], nan=0.0)
+            t_ns = np.round(np.clip(t_pk, 0.0, _rules.MAX_ABS_TIME_S) * 1e9).astype(np.int64)
             sec_l, nsec_l = (t_ns // 1_000_000_000).tolist(), (t_ns % 1_000_000_000).tolist()
             t_l = t_ns.tolist()
             si_l = si[starts].tolist()
@@ -222,7 +260,7 @@ def _write_mcap(ctx: StageContext, ranges: pa.Table, qrows: list, qtimes: list[f
                        f'"tag":{tp[1]},"nodes":[{nl}],"distance_m":[{d}],"valid":[{v}],"line":{line_l[j]}}}')
                 rec.write(tp[0], "uwbloc.RangeSet", t_l[j], msg.encode())
         for (sname, ln, rawb, reason, detail), qt in zip(qrows, qtimes):
-            t = to_ns(qt)
+            t = to_ns(min(max(qt, 0.0), _rules.MAX_ABS_TIME_S) if qt == qt else 0.0)
             text = f"{reason}: {detail or ''} | raw={rawb[:200]!r}"
             rec.write("/quarantine", "foxglove.Log", t,
                       {"timestamp": time_msg(t), "level": 3, "message": text, "name": "ingest",

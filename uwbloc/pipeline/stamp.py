@@ -19,6 +19,7 @@ import pyarrow.compute as pc
 
 from uwbloc.config import Experiment
 from uwbloc.core.stamping import node_times
+from uwbloc.io.formats._rules import MAX_ABS_TIME_S
 from uwbloc.pipeline.base import Stage, StageContext, register
 from uwbloc.schemas.ranges import STAMPED
 
@@ -44,7 +45,8 @@ def _run(ctx: StageContext) -> dict:
     with ctx.recording("stamp") as rec:
         if n:
             # pre-encoded JSON (one message per range: the bulk of the stage's time)
-            t_ns = np.round(np.maximum(t_node, 0.0) * 1e9).astype(np.int64)
+            # ingest bounds times (|t| < 9.2e9 s); the clip keeps the int64 cast safe whatever the slot options
+            t_ns = np.round(np.clip(np.nan_to_num(t_node, nan=0.0), 0.0, MAX_ABS_TIME_S) * 1e9).astype(np.int64)
             t_l = t_ns.tolist()
             sec_l, nsec_l = (t_ns // 1_000_000_000).tolist(), (t_ns % 1_000_000_000).tolist()
             si = r.column("set_index").to_numpy().tolist()

@@ -66,19 +66,30 @@ TruthReader = Callable[..., Truth]       # (gt: GroundTruth, exp: Experiment) ->
 
 RANGE_READERS: dict[str, RangeReader] = {}
 TRUTH_READERS: dict[str, TruthReader] = {}
+# the option keys of each format's [[raw]] / [ground_truth] table (None: not declared, then the
+# up-front config check leaves that table's keys to the reader)
+RANGE_READER_KEYS: dict[str, frozenset[str] | None] = {}
+TRUTH_READER_KEYS: dict[str, frozenset[str] | None] = {}
+# keys every [[raw]] table may carry whatever its format: ingest's and calibration's
+COMMON_RAW_KEYS = frozenset({"file", "format", "max_distance_m", "true_distance_m", "pose"})
+COMMON_TRUTH_KEYS = frozenset({"file", "format", "clock_offset_s"})
 _loaded = False
 
 
-def range_reader(name: str):
+def range_reader(name: str, keys: tuple[str, ...] | None = None):
+    """Register a range reader; ``keys``: its own ``[[raw]]`` option keys (besides the common ones)."""
     def deco(f: RangeReader) -> RangeReader:
         RANGE_READERS[name] = f
+        RANGE_READER_KEYS[name] = None if keys is None else COMMON_RAW_KEYS | frozenset(keys)
         return f
     return deco
 
 
-def truth_reader(name: str):
+def truth_reader(name: str, keys: tuple[str, ...] | None = None):
+    """Register a truth reader; ``keys``: its own ``[ground_truth]`` option keys."""
     def deco(f: TruthReader) -> TruthReader:
         TRUTH_READERS[name] = f
+        TRUTH_READER_KEYS[name] = None if keys is None else COMMON_TRUTH_KEYS | frozenset(keys)
         return f
     return deco
 
@@ -99,6 +110,16 @@ def get_range_reader(name: str, where: str = "") -> RangeReader:
     if name not in RANGE_READERS:
         raise UwblocError(f"{where}unknown raw log format {name!r}; known: {', '.join(sorted(RANGE_READERS))}")
     return RANGE_READERS[name]
+
+
+def known_range_formats() -> list[str]:
+    _load()
+    return sorted(RANGE_READERS)
+
+
+def known_truth_formats() -> list[str]:
+    _load()
+    return sorted(TRUTH_READERS)
 
 
 def get_truth_reader(name: str, where: str = "") -> TruthReader:

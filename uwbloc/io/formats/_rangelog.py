@@ -20,6 +20,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import pyarrow as pa
 
+from uwbloc.io.formats import _rules
+
 # line-level reason codes (quarantine), in the order they are checked
 INVALID_UTF8 = "invalid_utf8"
 GARBAGE = "garbage_bytes"
@@ -200,6 +202,9 @@ def contextual_checks(b: LineBatch, opts: CheckOptions, node_names: list[str], t
     row_start = np.cumsum(b.nrows, dtype=np.int64) - b.nrows
     has_rows = b.nrows > 0
 
+    # a time that does not fit int64 nanoseconds (any path: the exact parser checks it too)
+    reason[~_rules.time_ok(b.t)] = 5
+
     def any_per_line(rowflag: np.ndarray) -> np.ndarray:
         out = np.zeros(n, bool)
         if len(rowflag) and rowflag.any():
@@ -244,7 +249,7 @@ def contextual_checks(b: LineBatch, opts: CheckOptions, node_names: list[str], t
     return reason, detail
 
 
-CONTEXT_REASONS = (UNKNOWN_TAG, UNKNOWN_NODE, ABSURD, DUPLICATE_LINE, TIME_BACKWARDS)
+CONTEXT_REASONS = (UNKNOWN_TAG, UNKNOWN_NODE, ABSURD, DUPLICATE_LINE, TIME_BACKWARDS, _rules.TIME_OUT_OF_RANGE)
 
 
 def context_detail(code: int, b: LineBatch, i: int, opts: CheckOptions, node_names: list[str],
@@ -262,6 +267,8 @@ def context_detail(code: int, b: LineBatch, i: int, opts: CheckOptions, node_nam
         return f"distance {m / 1000.0:g} m > max_distance_m {opts.max_distance_m:g}"
     if r == DUPLICATE_LINE:
         return "identical to the previous data line"
+    if r == _rules.TIME_OUT_OF_RANGE:
+        return f"time {float(b.t[i])!r} s is not below {_rules.MAX_ABS_TIME_S:g} s"
     return f"time {float(b.t[i])!r} s is before {prev_t!r} s of an earlier line"
 
 

@@ -75,7 +75,7 @@ def _options(gt, exp) -> tuple[Section, dict]:
     return s, opts
 
 
-@truth_reader("csv")
+@truth_reader("csv", keys=("columns", "time_unit", "length_unit", "angle_unit", "delimiter", "header", "z"))
 def read_csv_truth(gt, exp=None) -> Truth:
     s, o = _options(gt, exp)
     s.check_unknown()

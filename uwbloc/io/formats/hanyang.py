@@ -33,7 +33,9 @@ from pathlib import Path
 import numpy as np
 
 from uwbloc.errors import UwblocError
-from uwbloc.io.formats import ParsedLog, Truth, range_reader, truth_reader
+from uwbloc.io.formats import ParsedLog, Truth, _rules, range_reader, truth_reader
+
+DEFAULT_MAX_DISTANCE_M = 500.0
 from uwbloc.io.formats.tum import finish_truth
 
 STATIC_FIELDS = 21
@@ -53,6 +55,15 @@ def _lines(path: Path) -> list[bytes]:
     return [ln[:-1] if ln.endswith(b"\r") else ln for ln in lines]
 
 
+def _raw_lines(path: Path) -> list[bytes]:
+    """Raw lines by the shared line rule (CR kept: the quarantine holds a line's exact bytes)."""
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise UwblocError(f"{path}: cannot read ({e.strerror})") from None
+    return _rules.split_lines(data)
+
+
 def _node_id(v: float) -> str:
     return str(int(v)) if float(v).is_integer() else repr(float(v))
 
@@ -64,8 +75,10 @@ def _tag(exp, raw) -> str:
     return exp.tags[0].id if exp is not None and exp.tags else "T1"
 
 
-def _parsed(rows: dict[str, list], quarantine, lines_total, skipped, tag, extras) -> ParsedLog:
+def _parsed(rows: dict[str, list], quarantine, lines_total, skipped, tag, extras,
+            max_distance_m: float = DEFAULT_MAX_DISTANCE_M) -> ParsedLog:
     n = len(rows["t"])
+    _rules.enforce_valid_ranges(rows["valid"], np.asarray(rows["d"], dtype=float), rows["reason"], max_distance_m)
     cols = {
         "set_index": np.arange(n, dtype=np.int64),
         "t_package": np.asarray(rows["t"], dtype=float),
@@ -84,14 +97,19 @@ def _parsed(rows: dict[str, list], quarantine, lines_total, skipped, tag, extras
     return log
 
 
-def parse_static(path: Path, tag: str = "T1") -> ParsedLog:
-    lines = _lines(path)
+def parse_static(path: Path, tag: str = "T1", max_distance_m: float = DEFAULT_MAX_DISTANCE_M) -> ParsedLog:
+    lines = _raw_lines(path)
     quarantine: list[tuple[int, bytes, str, str | None]] = []
     skipped: dict[str, int] = {}
     rows: dict[str, list] = {k: [] for k in ("t", "node", "d", "valid", "reason", "line")}
     summary: dict[str, float] = {}
     header_seen = False
-    for no, ln in enumerate(lines, 1):
+    for no, raw_ln in enumerate(lines, 1):
+        ln = _rules.content(raw_ln)
+        bound = _rules.line_bound_reason(ln)
+        if bound:
+            quarantine.append((no, raw_ln, *bound))
+            continue
         if not ln.strip(b" \t"):
             skipped["blank"] = skipped.get("blank", 0) + 1
             continue
@@ -101,18 +119,18 @@ def parse_static(path: Path, tag: str = "T1") -> ParsedLog:
             continue
         if b"\x00" in ln:
             nul = ln.count(b"\x00")
-            quarantine.append((no, ln, "hanyang_nul_bytes", f"{nul} NUL bytes (truncated write)"))
+            quarantine.append((no, raw_ln, "hanyang_nul_bytes", f"{nul} NUL bytes (truncated write)"))
             continue
         parts = ln.split(b",")
         if ln.startswith(SUMMARY_PREFIXES) and len(parts) == 2:
-            quarantine.append((no, ln, "hanyang_summary_row", "per-file summary written by the recorder, not a range"))
+            quarantine.append((no, raw_ln, "hanyang_summary_row", "per-file summary written by the recorder, not a range"))
             try:
                 summary[parts[0].decode()] = float(parts[1])
             except (ValueError, UnicodeDecodeError):
                 pass
             continue
         if len(parts) != STATIC_FIELDS:
-            quarantine.append((no, ln, "hanyang_bad_field_count", f"{len(parts)} fields, expected {STATIC_FIELDS}"))
+            quarantine.append((no, raw_ln, "hanyang_bad_field_count", f"{len(parts)} fields, expected {STATIC_FIELDS}"))
             continue
         try:
             t = float(parts[0])
@@ -120,10 +138,13 @@ def parse_static(path: Path, tag: str = "T1") -> ParsedLog:
             a = float(parts[STATIC_ANCHOR_COL])
         except ValueError:
             bad = next(i for i in (0, STATIC_DISTANCE_COL, STATIC_ANCHOR_COL) if not _is_float(parts[i]))
-            quarantine.append((no, ln, "hanyang_bad_number", f"column {bad + 1}: {parts[bad][:40]!r} is not a number"))
+            quarantine.append((no, raw_ln, "hanyang_bad_number", f"column {bad + 1}: {parts[bad][:40]!r} is not a number"))
             continue
         if not (math.isfinite(t) and math.isfinite(d) and math.isfinite(a)):
-            quarantine.append((no, ln, "hanyang_bad_number", "non-finite time, distance or anchor id"))
+            quarantine.append((no, raw_ln, "hanyang_bad_number", "non-finite time, distance or anchor id"))
+            continue
+        if not _rules.time_ok(t):
+            quarantine.append((no, raw_ln, _rules.TIME_OUT_OF_RANGE, f"time {t!r} s is not below {_rules.MAX_ABS_TIME_S:g} s"))
             continue
         rows["t"].append(t)
         rows["node"].append(_node_id(a))
@@ -131,7 +152,7 @@ def parse_static(path: Path, tag: str = "T1") -> ParsedLog:
         rows["valid"].append(True)
         rows["reason"].append(None)
         rows["line"].append(no)
-    return _parsed(rows, quarantine, len(lines), skipped, tag, {"summary_rows": summary})
+    return _parsed(rows, quarantine, len(lines), skipped, tag, {"summary_rows": summary}, max_distance_m)
 
 
 def _is_float(b: bytes) -> bool:
@@ -145,15 +166,21 @@ def _is_float(b: bytes) -> bool:
 ROS_COLS = ("%time", "field.stamp", "field.id", "field.x", "field.y", "field.z", "field.distanceFromTag")
 
 
-def parse_ros(path: Path, tag: str = "T1", time: str = "stamp") -> ParsedLog:
-    lines = _lines(path)
+def parse_ros(path: Path, tag: str = "T1", time: str = "stamp",
+              max_distance_m: float = DEFAULT_MAX_DISTANCE_M) -> ParsedLog:
+    lines = _raw_lines(path)
     quarantine: list[tuple[int, bytes, str, str | None]] = []
     skipped: dict[str, int] = {}
     rows: dict[str, list] = {k: [] for k in ("t", "node", "d", "valid", "reason", "line")}
     idx: dict[str, int] | None = None
     pos0 = None
     nf = 0
-    for no, ln in enumerate(lines, 1):
+    for no, raw_ln in enumerate(lines, 1):
+        ln = _rules.content(raw_ln)
+        bound = _rules.line_bound_reason(ln)
+        if bound and idx is not None:
+            quarantine.append((no, raw_ln, *bound))
+            continue
         if not ln.strip():
             skipped["blank"] = skipped.get("blank", 0) + 1
             continue
@@ -170,10 +197,10 @@ def parse_ros(path: Path, tag: str = "T1", time: str = "stamp") -> ParsedLog:
                 continue
             raise UwblocError(f"{path}: line {no}: expected the rostopic-echo header starting with %time")
         if b"\x00" in ln:
-            quarantine.append((no, ln, "hanyang_nul_bytes", "NUL bytes (truncated write)"))
+            quarantine.append((no, raw_ln, "hanyang_nul_bytes", "NUL bytes (truncated write)"))
             continue
         if len(parts) != nf:
-            quarantine.append((no, ln, "hanyang_bad_field_count", f"{len(parts)} fields, expected {nf}"))
+            quarantine.append((no, raw_ln, "hanyang_bad_field_count", f"{len(parts)} fields, expected {nf}"))
             continue
         try:
             t_recv = int(parts[idx["%time"]])
@@ -182,25 +209,31 @@ def parse_ros(path: Path, tag: str = "T1", time: str = "stamp") -> ParsedLog:
             p = (float(parts[idx["field.x"]]), float(parts[idx["field.y"]]), float(parts[idx["field.z"]]))
             d = float(parts[idx["field.distanceFromTag"]])
         except ValueError:
-            quarantine.append((no, ln, "hanyang_bad_number", "a time, id, position or distance is not a number"))
+            quarantine.append((no, raw_ln, "hanyang_bad_number", "a time, id, position or distance is not a number"))
             continue
         if pos0 is None:
             pos0 = (node, p)
         elif node != pos0[0] or max(abs(a - b) for a, b in zip(p, pos0[1])) > 1e-3:
-            quarantine.append((no, ln, "hanyang_anchor_moved",
+            quarantine.append((no, raw_ln, "hanyang_anchor_moved",
                                f"anchor {node} at {p}, the file's first row says {pos0[0]} at {pos0[1]}"))
             continue
+        ti = (t_stamp if time == "stamp" else t_recv) * 1e-9
+        if not _rules.time_ok(ti):
+            quarantine.append((no, raw_ln, _rules.TIME_OUT_OF_RANGE, f"time {ti!r} s is not below {_rules.MAX_ABS_TIME_S:g} s"))
+            continue
         ok = math.isfinite(d)
-        rows["t"].append((t_stamp if time == "stamp" else t_recv) * 1e-9)
+        rows["t"].append(ti)
         rows["node"].append(node)
         rows["d"].append(d if ok else math.nan)
         rows["valid"].append(ok)
         rows["reason"].append(None if ok else "missing")
         rows["line"].append(no)
+    if idx is None and len(lines) == skipped.get("blank", 0):
+        return _parsed(rows, quarantine, len(lines), skipped, tag, {"anchor": None}, max_distance_m)  # empty file
     if idx is None:
         raise UwblocError(f"{path}: empty file (no rostopic-echo header)")
     extras = {"anchor": {"id": pos0[0], "position": list(pos0[1])} if pos0 else None}
-    return _parsed(rows, quarantine, len(lines), skipped, tag, extras)
+    return _parsed(rows, quarantine, len(lines), skipped, tag, extras, max_distance_m)
 
 
 def ros_anchor(path: Path) -> tuple[str, tuple[float, float, float]]:
@@ -212,16 +245,22 @@ def ros_anchor(path: Path) -> tuple[str, tuple[float, float, float]]:
     return a["id"], tuple(a["position"])
 
 
-@range_reader("hanyang-static")
+def _max_d(raw, exp) -> float:
+    from uwbloc.pipeline.ingest import ingest_options
+
+    return ingest_options(exp, raw)["max_distance_m"]
+
+
+@range_reader("hanyang-static", keys=("tag",))
 def read_hanyang_static(raw, exp) -> ParsedLog:
-    return parse_static(raw.file, _tag(exp, raw))
+    return parse_static(raw.file, _tag(exp, raw), _max_d(raw, exp))
 
 
-@range_reader("hanyang-ros")
+@range_reader("hanyang-ros", keys=("tag", "time"))
 def read_hanyang_ros(raw, exp) -> ParsedLog:
     s = raw.section(exp.config_path)
     time = s.str("time", "stamp", choices=("stamp", "receive"))
-    return parse_ros(raw.file, _tag(exp, raw), time)
+    return parse_ros(raw.file, _tag(exp, raw), time, _max_d(raw, exp))
 
 
 def read_rtk(path: Path, z_offset_m: float = 1.0) -> Truth:
@@ -258,7 +297,7 @@ def read_rtk(path: Path, z_offset_m: float = 1.0) -> Truth:
     return tr
 
 
-@truth_reader("hanyang-rtk")
+@truth_reader("hanyang-rtk", keys=("z_offset_m",))
 def read_hanyang_rtk(gt, exp=None) -> Truth:
     from uwbloc.config import Section
 

@@ -37,7 +37,7 @@ import numpy as np
 
 from uwbloc.core.rigid_body import CONVENTIONS, quat_from_components
 from uwbloc.errors import UwblocError
-from uwbloc.io.formats import ParsedLog, Truth, range_reader, truth_reader
+from uwbloc.io.formats import ParsedLog, Truth, _rules, range_reader, truth_reader
 
 N_ANCHORS = 8
 N_TAGS = 3
@@ -70,9 +70,9 @@ class LiasMatrix:
     ``reason`` (n, 8, 3) object (None, ``dropout_zero`` or ``missing``), ``line`` (n,) 1-based.
     """
 
-    def __init__(self, path: Path, every: int = 1):
+    def __init__(self, path: Path, every: int = 1, max_distance_m: float = 500.0):
         self.path = Path(path)
-        raw = self.path.read_bytes().splitlines()
+        raw = _rules.split_lines(self.path.read_bytes())   # the shared line rule: LF only, CR kept
         self.lines_total = len(raw)
         self.quarantine: list[tuple[int, bytes, str, str | None]] = []
         self.skipped: dict[str, int] = {}
@@ -86,19 +86,27 @@ class LiasMatrix:
             if not b.strip():
                 self.skipped["blank"] = self.skipped.get("blank", 0) + 1
                 continue
+            bound = _rules.line_bound_reason(_rules.content(b))
+            if bound:
+                self.quarantine.append((i, b, *bound))
+                continue
             try:
-                s = b.decode("utf-8")
+                s = _rules.content(b).decode("utf-8")
             except UnicodeDecodeError:
                 self.quarantine.append((i, b, "bad_encoding", "not UTF-8"))
                 continue
-            f = s.rstrip("\r").split(",")
+            f = s.split(",")
             if len(f) < nexp:
                 self.quarantine.append((i, b, "too_few_columns", f"{len(f)} fields, expected {nexp}"))
                 continue
             try:
                 ti = parse_wallclock(f[0])
             except ValueError as e:
-                self.quarantine.append((i, b, "bad_time", str(e)))
+                self.quarantine.append((i, b, "bad_time", str(e)[:200]))
+                continue
+            if not _rules.time_ok(ti):
+                self.quarantine.append((i, b, _rules.TIME_OUT_OF_RANGE,
+                                        f"time {ti!r} s is not below {_rules.MAX_ABS_TIME_S:g} s"))
                 continue
             r = [x.strip() for x in f[1:nexp]]
             self.extra_nonempty += sum(1 for x in f[nexp:] if x.strip())
@@ -114,18 +122,18 @@ class LiasMatrix:
             try:
                 v = [float(x) if x else np.nan for x in r]
             except ValueError as e:
-                self.quarantine.append((i, b, "bad_number", str(e)))
+                self.quarantine.append((i, b, "bad_number", str(e)[:200]))
                 continue
             t.append(ti)
             vals.append(v)
             lines.append(i)
         self.t = np.asarray(t, dtype=float)
         arr = np.asarray(vals, dtype=float).reshape(-1, N_ANCHORS, N_TAGS)
-        reason = np.full(arr.shape, None, dtype=object)
-        reason[np.isnan(arr)] = "missing"
+        # the shared validity rule (NaN missing, inf, negative, above max_distance_m), and
+        # this format's own: 0 is a dropout
+        reason = _rules.range_reasons(arr, max_distance_m)
+        reason[arr == 0] = "dropout_zero"
         bad = ~np.isnan(arr) & ((arr <= 0) | ~np.isfinite(arr))
-        reason[bad & (arr == 0)] = "dropout_zero"
-        reason[bad & (arr != 0)] = "negative_range"
         arr[bad] = np.nan
         self.ranges = arr
         self.reason = reason
@@ -148,7 +156,7 @@ def _tag_subset(opts: dict, tag_ids: list[str]) -> list[int]:
     return out
 
 
-@range_reader("lias")
+@range_reader("lias", keys=("tag_columns", "anchor_columns", "use_tags", "every"))
 def read_lias(raw, exp) -> ParsedLog:
     s = raw.section(exp.config_path)
     tag_ids = [str(x) for x in s.list("tag_columns", list(DEFAULT_TAGS), item=str)]
@@ -159,7 +167,9 @@ def read_lias(raw, exp) -> ParsedLog:
     s.list("use_tags", None, item=str)  # validated; other keys (pose, ...) belong to later stages
     every = s.int("every", 1, min=1)
     use = _tag_subset(raw.options, tag_ids)
-    m = LiasMatrix(raw.file, every)
+    from uwbloc.pipeline.ingest import ingest_options
+
+    m = LiasMatrix(raw.file, every, ingest_options(exp, raw)["max_distance_m"])
     n = m.line.size
     T = len(use)
     # one set per (line, tag): set order = line order, then tag order
@@ -222,7 +232,7 @@ def read_mocap(path: Path, orientation: str = "flipped-yaw") -> Truth:
                          "duplicate_times": int((~keep).sum())})
 
 
-@truth_reader("lias-mocap")
+@truth_reader("lias-mocap", keys=("orientation",))
 def read_lias_mocap(gt, exp) -> Truth:
     orientation = gt.options.get("orientation", "flipped-yaw")
     if not isinstance(orientation, str) or orientation not in CONVENTIONS:

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from uwbloc.errors import UwblocError
-from uwbloc.io.formats import ParsedLog, Truth, range_reader, truth_reader
+from uwbloc.io.formats import ParsedLog, Truth, _rules, range_reader, truth_reader
 
 
 def scan_range2(path: Path) -> dict[str, tuple[float, float, int]]:
@@ -37,20 +37,29 @@ def scan_range2(path: Path) -> dict[str, tuple[float, float, int]]:
     return {k: (v[0], v[1], v[2]) for k, v in out.items()}
 
 
-@range_reader("librsf")
+@range_reader("librsf", keys=("tag", "anchor_tolerance_m", "sets"))
 def read_librsf(raw, exp) -> ParsedLog:
     s = raw.section(exp.config_path)
     tag = s.str("tag", exp.tags[0].id)
     tol = s.float("anchor_tolerance_m", 0.05, min=0.0)
     grouping = s.str("sets", "cycle", choices=("cycle", "record"))
     known = {a.id: a for a in exp.anchors}
-    lines = Path(raw.file).read_bytes().splitlines()
+    from uwbloc.pipeline.ingest import ingest_options
+
+    max_d = ingest_options(exp, raw)["max_distance_m"]
+    lines = _rules.split_lines(Path(raw.file).read_bytes())   # the shared line rule: LF only, CR kept
     q: list[tuple[int, bytes, str, str | None]] = []
     skipped: dict[str, int] = {}
     t, d, node, line, variance = [], [], [], [], []
     moved: dict[str, int] = {}
+    t_max = -math.inf
     for i, b in enumerate(lines, start=1):
-        f = b.decode("utf-8", "replace").split()
+        c = _rules.content(b)
+        bound = _rules.line_bound_reason(c, b" ")
+        if bound:
+            q.append((i, b, *bound))
+            continue
+        f = c.decode("utf-8", "replace").split()
         if not f:
             skipped["blank"] = skipped.get("blank", 0) + 1
             continue
@@ -67,15 +76,22 @@ def read_librsf(raw, exp) -> ParsedLog:
         try:
             ti, ri, vi, ax, ay = (float(x) for x in f[1:6])
         except ValueError as e:
-            q.append((i, b, "bad_number", str(e)))
+            q.append((i, b, "bad_number", str(e)[:200]))
             continue
         if not all(math.isfinite(v) for v in (ti, ri, vi, ax, ay)):
             q.append((i, b, "bad_number", "non-finite value"))
             continue
+        if not _rules.time_ok(ti):
+            q.append((i, b, _rules.TIME_OUT_OF_RANGE, f"time {ti!r} s is not below {_rules.MAX_ABS_TIME_S:g} s"))
+            continue
         aid = f[6]
         if aid not in known:
-            q.append((i, b, "unknown_anchor", f"anchor {aid!r} is not in [[anchors]]"))
+            q.append((i, b, "unknown_anchor", f"anchor {aid[:40]!r} is not in [[anchors]]"))
             continue
+        if ti < t_max:
+            q.append((i, b, "time_backwards", f"time {ti!r} s is before {t_max!r} s of an earlier record"))
+            continue
+        t_max = ti
         a = known[aid]
         if a.known and a.x is not None and math.hypot(a.x - ax, a.y - ay) > tol:
             moved[aid] = moved.get(aid, 0) + 1
@@ -110,8 +126,10 @@ def read_librsf(raw, exp) -> ParsedLog:
         np.maximum.at(last, set_index, t_arr)
     t_pkg = last[set_index] + (exp.slot_s if grouping == "cycle" else 0.0) if n else t_arr
     dist = np.asarray(d, dtype=float)
-    valid = np.isfinite(dist) & (dist > 0)
-    reason = np.where(valid, None, "nonpositive_range").astype(object)
+    # the shared validity rule (NaN, inf, negative, above max_distance_m), and this format's: 0 is no range
+    reason = _rules.range_reasons(dist, max_d)
+    reason[np.isfinite(dist) & (dist <= 0)] = "nonpositive_range"
+    valid = np.array([r is None for r in reason], dtype=bool)
     cols = {
         "set_index": set_index,
         "t_package": t_pkg,
@@ -125,8 +143,6 @@ def read_librsf(raw, exp) -> ParsedLog:
         "method": np.full(n, "reported", dtype=object),
         "line": np.asarray(line, dtype=np.int64),
     }
-    if n > 1 and np.any(np.diff(t_arr) < 0):
-        raise UwblocError(f"{raw.file}: range2 records are not in time order")
     log = ParsedLog(cols, q, len(lines), n, skipped,
                     extras={"variance_m2": np.asarray(variance), "anchor_moved_records": moved})
     log.check_accounting()
@@ -154,6 +170,6 @@ def read_point2(path: Path) -> Truth:
     return Truth(t=t[keep], pos=pos, quat=None, vel=None, extras={"samples": int(keep.sum())})
 
 
-@truth_reader("librsf-gt")
+@truth_reader("librsf-gt", keys=())
 def read_librsf_gt(gt, exp) -> Truth:
     return read_point2(gt.file)

@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from uwbloc.errors import UwblocError
-from uwbloc.io.formats import ParsedLog, range_reader
+from uwbloc.io.formats import ParsedLog, _rules, range_reader
 
 RANGE_UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
@@ -54,17 +54,51 @@ def column_index(spec: Any, header: list[str] | None, what: str, where: str) -> 
 
 
 def split_rows(path: Path, delimiter: str) -> tuple[list[bytes], list[list[str] | None]]:
-    """Physical lines and their CSV fields (None for a line that is not valid text)."""
-    raw = Path(path).read_bytes().splitlines()
+    """Physical lines and their CSV fields (None for a line that cannot be split)."""
+    raw, rows, _ = split_rows_checked(path, delimiter)
+    return raw, rows
+
+
+def split_rows_checked(path: Path, delimiter: str):
+    """Physical lines (raw bytes by the line rule, docs/ingest.md), their CSV fields, and why
+    a line could not be split.
+
+    Returns ``(raw, rows, bad)``; ``rows[i]`` is None for a line in ``bad`` (index ->
+    ``(reason, detail)``): not UTF-8 (``bad_encoding``), over the line-length or field-count
+    bound, or a CSV error (``bad_csv``). Each line is parsed on its own (a quoted field never
+    spans lines: the log is one row per line).
+    """
+    raw = _rules.split_lines(Path(path).read_bytes())
     rows: list[list[str] | None] = []
-    for b in raw:
-        try:
-            s = b.decode("utf-8-sig")
-        except UnicodeDecodeError:
+    bad: dict[int, tuple[str, str]] = {}
+    sep = delimiter.encode("utf-8") if delimiter else b","
+    for i, b in enumerate(raw):
+        c = _rules.content(b)
+        bound = _rules.line_bound_reason(c, sep)
+        if bound:
+            bad[i] = bound
             rows.append(None)
             continue
-        rows.append(next(csv.reader(io.StringIO(s), delimiter=delimiter), []))
-    return raw, rows
+        try:
+            s = c.decode("utf-8-sig" if i == 0 else "utf-8")
+        except UnicodeDecodeError as e:
+            bad[i] = ("bad_encoding", f"not UTF-8 (byte {c[e.start]:#04x} at column {e.start + 1})")
+            rows.append(None)
+            continue
+        try:
+            rows.append(next(csv.reader(io.StringIO(s, newline=""), delimiter=delimiter, strict=True), []))
+        except csv.Error as e:
+            bad[i] = ("bad_csv", f"not a CSV row: {e}")
+            rows.append(None)
+    return raw, rows, bad
+
+
+def _empty_columns() -> dict:
+    z = np.zeros(0, np.int64)
+    o = np.zeros(0, dtype=object)
+    return {"set_index": z, "t_package": np.zeros(0), "tag": o, "node": o, "slot": np.zeros(0, np.int16),
+            "n_slots": np.zeros(0, np.int16), "distance_m": np.zeros(0), "valid": np.zeros(0, bool),
+            "reason": o, "method": o, "line": z}
 
 
 def _float(s: str) -> float:
@@ -74,7 +108,9 @@ def _float(s: str) -> float:
     return float(s)
 
 
-@range_reader("long-csv")
+@range_reader("long-csv", keys=("time", "tag", "tag_value", "anchor", "range", "range_unit", "time_unit",
+                                "delimiter", "header", "set_column", "anchor_x", "anchor_y", "anchor_z",
+                                "anchor_tolerance_m"))
 def read_long_csv(raw, exp) -> ParsedLog:
     s = raw.section(exp.config_path)
     where = f"{exp.config_path}: raw[{raw.index}]."
@@ -83,16 +119,25 @@ def read_long_csv(raw, exp) -> ParsedLog:
     runit = s.str("range_unit", "m", choices=tuple(RANGE_UNITS))
     tunit = s.str("time_unit", "s", choices=tuple(TIME_UNITS))
     tol = s.float("anchor_tolerance_m", 0.05, min=0.0)
-    lines, rows = split_rows(raw.file, delim)
+    from uwbloc.pipeline.ingest import ingest_options
+
+    max_d = ingest_options(exp, raw)["max_distance_m"]
+    lines, rows, bad = split_rows_checked(raw.file, delim)
     header = None
     first = 0
     skipped: dict[str, int] = {}
     if has_header:
-        while first < len(rows) and (rows[first] is None or not any(x.strip() for x in rows[first])):
+        while first < len(rows) and rows[first] is not None and not any(x.strip() for x in rows[first]):
             skipped["blank"] = skipped.get("blank", 0) + 1
             first += 1
         if first == len(rows):
-            raise UwblocError(f"{raw.file}: empty file (no header line)")
+            # an empty (or all-blank) file: nothing to read, every line accounted for
+            log = ParsedLog(_empty_columns(), [], len(lines), 0, skipped, extras={"t_range": np.zeros(0)})
+            log.check_accounting()
+            return log
+        if rows[first] is None:
+            why = bad[first]
+            raise UwblocError(f"{raw.file}: line {first + 1}: the header line cannot be read ({why[0]}: {why[1]})")
         header = rows[first]
         skipped["header"] = 1
         first += 1
@@ -116,7 +161,7 @@ def read_long_csv(raw, exp) -> ParsedLog:
         ln = i + 1
         f = rows[i]
         if f is None:
-            q.append((ln, lines[i], "bad_encoding", "not UTF-8"))
+            q.append((ln, lines[i], *bad[i]))
             continue
         if not any(x.strip() for x in f):
             skipped["blank"] = skipped.get("blank", 0) + 1
@@ -132,7 +177,10 @@ def read_long_csv(raw, exp) -> ParsedLog:
         except ValueError:
             ti = math.nan
         if not math.isfinite(ti):
-            q.append((ln, lines[i], "bad_time", f"time field {f[ci['time']]!r}"))
+            q.append((ln, lines[i], "bad_time", f"time field {f[ci['time']][:40]!r}"))
+            continue
+        if not _rules.time_ok(ti):
+            q.append((ln, lines[i], _rules.TIME_OUT_OF_RANGE, f"time {ti!r} s is not below {_rules.MAX_ABS_TIME_S:g} s"))
             continue
         tg = tag_const if tag_const is not None else f[ci["tag"]].strip()
         an = f[ci["anchor"]].strip()
@@ -140,12 +188,15 @@ def read_long_csv(raw, exp) -> ParsedLog:
             q.append((ln, lines[i], "missing_id", "empty tag or anchor field"))
             continue
         if known and an not in known:
-            q.append((ln, lines[i], "unknown_anchor", f"anchor {an!r} is not in [[anchors]]"))
+            q.append((ln, lines[i], "unknown_anchor", f"anchor {an[:40]!r} is not in [[anchors]]"))
             continue
         try:
             r = _float(f[ci["range"]]) * RANGE_UNITS[runit]
         except ValueError:
-            q.append((ln, lines[i], "bad_number", f"range field {f[ci['range']]!r}"))
+            q.append((ln, lines[i], "bad_number", f"range field {f[ci['range']][:40]!r}"))
+            continue
+        if r > max_d:   # the shared rule's absurd_distance; as the serial reader, the line is quarantined
+            q.append((ln, lines[i], _rules.ABSURD, f"distance {r:g} m > max_distance_m {max_d:g}"))
             continue
         if "anchor_x" in ci and an in known and known[an].known:
             try:
@@ -160,27 +211,40 @@ def read_long_csv(raw, exp) -> ParsedLog:
         dist.append(r)
         line.append(ln)
         setkey.append(f[ci["set"]].strip() if "set" in ci else f[ci["time"]].strip())
-    n = len(t)
     # measurement sets: consecutive rows with the same tag and set key (time by default)
-    set_index = np.zeros(n, dtype=np.int64)
-    slot = np.ones(n, dtype=np.int16)
+    sid = np.zeros(len(t), dtype=np.int64)
     k = -1
-    for i in range(n):
+    for i in range(len(t)):
         if i == 0 or tags[i] != tags[i - 1] or setkey[i] != setkey[i - 1]:
             k += 1
-            slot[i] = 1
-        else:
-            slot[i] = slot[i - 1] + 1
-        set_index[i] = k
+        sid[i] = k
+    if len(t):
+        counts = np.bincount(sid)
+        big = counts > _rules.MAX_SET_ROWS
+        if big.any():
+            # a set over the bound: every line of it quarantined (the slot counters stay small)
+            drop = big[sid]
+            for i in np.flatnonzero(drop).tolist():
+                q.append((line[i], lines[line[i] - 1], _rules.SET_TOO_LARGE,
+                          f"set of {int(counts[sid[i]])} rows > {_rules.MAX_SET_ROWS}"))
+            keep = np.flatnonzero(~drop).tolist()
+            t, tags, nodes, dist, line = ([x[i] for i in keep] for x in (t, tags, nodes, dist, line))
+            sid = np.unique(sid[keep], return_inverse=True)[1].astype(np.int64) if keep else sid[:0]
+            q.sort(key=lambda r: r[0])
+            k = int(sid.max()) if len(sid) else -1
+    n = len(t)
+    set_index = sid
     n_slots = np.zeros(n, dtype=np.int16)
+    slot = np.ones(n, dtype=np.int16)
     if n:
         counts = np.bincount(set_index)
         n_slots = counts[set_index].astype(np.int16)
+        first_row = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        slot = (np.arange(n) - first_row[set_index] + 1).astype(np.int16)
     d = np.asarray(dist, dtype=float)
-    reason = np.full(n, None, dtype=object)
-    reason[np.isnan(d)] = "missing"
-    reason[np.isfinite(d) & (d <= 0)] = "nonpositive_range"
-    reason[np.isinf(d)] = "bad_number"
+    reason = _rules.range_reasons(d, max_d)            # the shared rule (NaN missing, inf, < 0, > max)
+    reason[np.isfinite(d) & (d == 0)] = "nonpositive_range"   # and this format's own: 0 is no range
+    reason[np.isfinite(d) & (d < 0)] = "nonpositive_range"
     tp = np.asarray(t, dtype=float)
     # a set's package time is its last range's time (the log's rows are the node times)
     if n:

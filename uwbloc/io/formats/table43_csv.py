@@ -26,6 +26,7 @@ import numpy as np
 
 from uwbloc.io.formats import ParsedLog, range_reader
 from uwbloc.io.formats import _rangelog as R
+from uwbloc.io.formats import _rules
 from uwbloc.io.formats.uwbloc_serial import DEFAULT_MAX_DISTANCE_M, Reject, _time, _uint
 
 _RE_HEAD = re.compile(r"sample,time((?:,dist\d+)+)")
@@ -35,10 +36,8 @@ _RE_NEG = re.compile(rb"-\s*\d+(?:\.\d*)?")
 def parse(path, anchors: list[str], tag: str, tags: list[str] | None = None,
           max_distance_m: float = DEFAULT_MAX_DISTANCE_M) -> ParsedLog:
     data = open(path, "rb").read()
-    lines = data.split(b"\n")
+    lines = _rules.split_lines(data)          # the line rule (docs/ingest.md): LF only, CR kept
     has_last_eol = data.endswith(b"\n")
-    if has_last_eol:
-        lines = lines[:-1]
     quarantine: list[tuple[int, bytes, str, str | None]] = []
     skipped: dict[str, int] = {}
     tags_i, nodes_i = R.Interner(), R.Interner()
@@ -52,7 +51,8 @@ def parse(path, anchors: list[str], tag: str, tags: list[str] | None = None,
         offset += len(raw) + 1
         content = raw[:-1] if raw.endswith(b"\r") else raw
         if i == 1:
-            h = content.decode("utf-8", "replace").replace(" ", "").lower()
+            bound = _rules.line_bound_reason(content)
+            h = "" if bound else content.decode("utf-8", "replace").replace(" ", "").lower()
             m = _RE_HEAD.fullmatch(h)
             ks = [int(k) for k in re.findall(r"dist(\d+)", m.group(1))] if m else []
             if not m or ks != list(range(1, len(ks) + 1)):
@@ -110,6 +110,9 @@ def parse(path, anchors: list[str], tag: str, tags: list[str] | None = None,
 
 
 def _parse_row(content: bytes, n_nodes: int, has_eol: bool):
+    bound = _rules.line_bound_reason(content)
+    if bound:
+        raise Reject(*bound)
     try:
         content.decode("utf-8")
     except UnicodeDecodeError as e:
@@ -142,7 +145,7 @@ def _parse_row(content: bytes, n_nodes: int, has_eol: bool):
     return (sample, t, mm)
 
 
-@range_reader("table43-csv")
+@range_reader("table43-csv", keys=("tag",))
 def read(raw, exp) -> ParsedLog:
     """``[[raw]] format = "table43-csv"``; options ``tag``, ``max_distance_m``."""
     from uwbloc.pipeline.ingest import ingest_options

@@ -49,7 +49,7 @@ def finish_truth(path: Path, t: list[float], pos: list[list[float]], quat: list[
                          "rejected": rejected, "skipped": skipped})
 
 
-@truth_reader("tum")
+@truth_reader("tum", keys=())
 def read_tum(gt, exp=None) -> Truth:
     path = Path(gt.file) if not isinstance(gt, (str, Path)) else Path(gt)
     if exp is not None and getattr(gt, "options", None):

@@ -33,6 +33,7 @@ import pyarrow.compute as pc
 
 from uwbloc.io.formats import ParsedLog, range_reader
 from uwbloc.io.formats import _rangelog as R
+from uwbloc.io.formats import _rules
 
 VERSION = 1
 HEADER_PREFIX = b"#uwbloc-serial"
@@ -79,7 +80,10 @@ def _time(s: bytes) -> float:
     digits = ip + fp
     if len(digits) > 15:
         raise Reject(R.BAD_VALUE, f"time {s!r} has more than 15 significant digits")
-    return int(digits) / 10.0 ** len(fp)
+    t = int(digits) / 10.0 ** len(fp)
+    if not _rules.time_ok(t):
+        raise Reject(_rules.TIME_OUT_OF_RANGE, f"time {s.decode()} s is not below {_rules.MAX_ABS_TIME_S:g} s")
+    return t
 
 
 def _uint(s: bytes, what: str, maxlen: int = 18) -> int:
@@ -100,6 +104,8 @@ def parse_line(b: bytes, has_eol: bool = True):
     Returns ``("skip", kind)``, ``("D", t, tag, seq, nodes, mm)`` or
     ``("T", t, tag, seq, slot, n_slots, node, method, ts6)``; raises :class:`Reject`.
     """
+    if len(b) > _rules.MAX_LINE_BYTES:
+        raise Reject(_rules.LINE_TOO_LONG, f"{len(b)} bytes > {_rules.MAX_LINE_BYTES}")
     try:
         b.decode("utf-8")
     except UnicodeDecodeError as e:
@@ -140,6 +146,8 @@ def parse_line(b: bytes, has_eol: bool = True):
     if body.endswith((b",", b"=")) and not has_cs:
         raise Reject(R.TRUNCATED, "ends inside a field")
     f = body.split(b",")
+    if len(f) > _rules.MAX_FIELDS:
+        raise Reject(_rules.TOO_MANY_FIELDS, f"{len(f)} fields > {_rules.MAX_FIELDS}")
     if letter == b"D":
         if len(f) < 5:
             raise Reject(R.BAD_FIELD_COUNT, f"{len(f)} fields; a D record has D,t,tag,seq and >= 1 node=mm")
@@ -521,15 +529,18 @@ def parse(path: str | Path, anchors: list[str], tags: list[str] | None = None,
     offset = 0
     with open(path, "rb") as fh:
         rest = b""
+        pending: list[bytes] = []   # blocks of one long line without LF (joined once: no quadratic copying)
         while True:
             block = fh.read(chunk_bytes)
             if not block:
                 break
-            data = rest + block
-            cut = data.rfind(b"\n")
+            cut = block.rfind(b"\n")
             if cut < 0:
-                rest = data
+                pending.append(block)
                 continue
+            data = b"".join([rest, *pending, block]) if pending else rest + block
+            pending = []
+            cut += len(data) - len(block)
             complete, rest = data[:cut + 1], data[cut + 1:]
             if ch.header_state is None:
                 # line 1 goes through the exact path (header check) before the fast path runs
@@ -543,6 +554,8 @@ def parse(path: str | Path, anchors: list[str], tags: list[str] | None = None,
             nlines = ch.chunk(complete, offset, lineno)
             lineno += nlines
             offset += len(complete)
+        if pending:
+            rest = b"".join([rest, *pending])
         if rest:
             recs = []
             ch.exact(lineno, offset, rest, False, recs)
@@ -604,7 +617,7 @@ def _finish(ch: _Chunker, lines_total: int, anchors, tags, max_distance_m, twr, 
     t_rows = None
     acc_t = [i for i in b.t_records if accepted[i]]
     if acc_t:
-        t_rows, twr_cols = _twr_rows(b, acc_t, ch, twr)
+        t_rows, twr_cols = _twr_rows(b, acc_t, ch, twr, float(max_distance_m))
         # set_index of each exchange, as in the ranges table
         twr_cols["set_index"] = _set_index_of_lines(b, accepted, acc_t)
         extras["twr"] = twr_cols
@@ -625,7 +638,7 @@ def _set_index_of_lines(b: R.LineBatch, accepted: np.ndarray, which: list[int]) 
     return set_of[pos].astype(np.int64)
 
 
-def _twr_rows(b: R.LineBatch, idx: list[int], ch: _Chunker, twr):
+def _twr_rows(b: R.LineBatch, idx: list[int], ch: _Chunker, twr, max_distance_m: float):
     """Distances of the accepted T lines via the TWR core (``[twr]`` options)."""
     if twr is None:
         from uwbloc.pipeline.twr_options import TwrOptions
@@ -643,6 +656,13 @@ def _twr_rows(b: R.LineBatch, idx: list[int], ch: _Chunker, twr):
     tag = np.array([ch.tags.values[b.tag[i]] for i in idx], dtype=object)
     meth, tof, dist, reason = convert(twr, np.array([r[2] for r in recs], dtype=object), node, tag,
                                       *(ts[:, j] for j in range(6)))
+    # the shared validity rule on the computed distances (e.g. a DS-TWR exchange with equal
+    # timestamps gives NaN; an absurd clock gives 1e6 m): never a valid NaN/inf/negative/absurd range
+    reason = list(reason)
+    rule = _rules.range_reasons(np.asarray(dist, np.float64), max_distance_m, _rules.NONFINITE)
+    for j, r in enumerate(rule.tolist()):
+        if reason[j] is None and r is not None:
+            reason[j] = r
     rows = {}
     for j, i in enumerate(idx):
         rows[i] = (recs[j][0], recs[j][1], RANGE_METHOD[str(meth[j])], float(dist[j]), reason[j])
@@ -659,7 +679,7 @@ def _twr_rows(b: R.LineBatch, idx: list[int], ch: _Chunker, twr):
     return rows, cols
 
 
-@range_reader("uwbloc-serial")
+@range_reader("uwbloc-serial", keys=())
 def read(raw, exp) -> ParsedLog:
     """``[[raw]] format = "uwbloc-serial"``; options: ``max_distance_m`` (else ``[ingest]``)."""
     from uwbloc.pipeline.ingest import ingest_options

@@ -109,7 +109,7 @@ def read_truth_csv(path: str | Path) -> Truth:
     return Truth(t=t, pos=pos, quat=quat, vel=vel, extras={"format": FORMAT, "file": str(path)})
 
 
-@truth_reader(FORMAT)
+@truth_reader(FORMAT, keys=())
 def read_uwbloc_truth(gt, exp=None) -> Truth:
     """Registered reader: ``[ground_truth] format = "uwbloc-truth"``."""
     return read_truth_csv(gt.file)
