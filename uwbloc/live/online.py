@@ -130,6 +130,10 @@ class OnlineFilter:
         self.models = MODELS
         self.states: dict[tuple[str, str], _State] = {}
         self.noise_source = "configured"
+        self._const: dict[str, tuple] = {}
+        self._status0 = ["missing" if u else "anchor_unknown" for u in self.usable]
+        self._scratch = (np.zeros(1, np.int64), np.zeros(1), np.zeros(1),
+                         [np.zeros(1, np.int8)] + [np.zeros(1) for _ in range(self.n_out - 1)])
 
     # ------------------------------------------------------------------ configuration
     def set_noise(self, sigma_m=None, accel_sigma: float | None = None, source: str = "identified") -> None:
@@ -141,6 +145,7 @@ class OnlineFilter:
         if accel_sigma is not None and np.isfinite(accel_sigma) and accel_sigma > 0:
             self.overrides["accel_sigma"] = float(accel_sigma)
             self.params = {a: variant_params(a, self.overrides) for a in self.algorithms}
+        self._const = {}
         self.noise_source = source
 
     # ------------------------------------------------------------------ one set
@@ -221,22 +226,34 @@ class OnlineFilter:
         st.pool.clear()
         return used, st.t
 
+    def _consts(self, alg: str) -> tuple:
+        """Per-algorithm constants of the step, computed once per parameter change."""
+        c = self._const.get(alg)
+        if c is None:
+            p = self.params[alg]
+            gate = np.inf
+            if float(p["gate_prob"]) > 0:
+                from scipy.stats import chi2
+
+                gate = float(chi2.ppf(float(p["gate_prob"]), 1))
+            c = self._const[alg] = (
+                float(p["accel_sigma"]) * np.sqrt(float(p["q_factor"])), self.models[p["motion_model"]], gate,
+                int(p["loss_code"]), float(p["loss_c"]), int(p["irls_iters"]), int(p["gate_reset"]),
+                float(p["reset_sigma"]) ** 2, float(p["init_vel_sigma"]) ** 2,
+                (self.sigma ** 2 * float(p["r_factor"])).tolist())
+        return c
+
     def _step(self, alg, st: _State, tag, t_set, cols, dist, off, nodes) -> Estimate | None:
-        p = self.params[alg]
         D = self.D
         k = self.k
         N = len(self.anchor_ids)
-        innov = np.full(N, np.nan)
-        status = np.full(N, "missing", dtype=object)
-        for j in range(N):
-            if not self.usable[j]:
-                status[j] = "anchor_unknown"
-        sigma_a = float(p["accel_sigma"]) * np.sqrt(float(p["q_factor"]))
-        model = self.models[p["motion_model"]]
+        innov: list = [None] * N
+        status = list(self._status0)
+        sigma_a, model, gate, loss, loss_c, irls, gate_reset, reset_var, reset_vvar, var_j = self._consts(alg)
         nis_sum, dof, n_rej = 0.0, 0, 0
         init = False
         if st.x is None:
-            r = self._init(p, st, t_set, cols, dist, off)
+            r = self._init(self.params[alg], st, t_set, cols, dist, off)
             if r is None:
                 return None
             used, _ = r
@@ -244,42 +261,35 @@ class OnlineFilter:
                 status[j] = "used" if j in used else "not_processed"
             init = True
         else:
-            order = np.argsort(-np.asarray(off), kind="stable")  # earliest first (largest offset)
-            gate = np.inf
-            if float(p["gate_prob"]) > 0:
-                from scipy.stats import chi2
-
-                gate = float(chi2.ppf(float(p["gate_prob"]), 1))
-            idx = np.zeros(1, np.int64)
-            dd = np.zeros(1)
-            var = np.zeros(1)
-            outs = [np.zeros(1, np.int8)] + [np.zeros(1) for _ in range(self.n_out - 1)]
+            idx, dd, var, outs = self._scratch
+            x, P = st.x, st.P
+            # earliest range first: the largest offset before t_set (stable for ties)
+            order = sorted(range(len(cols)), key=lambda i: -off[i])
             for i in order:
                 j = cols[i]
                 tn = t_set - off[i]
                 dt = tn - st.t
                 if dt > 0:
-                    k.predict_nb(st.x, st.P, dt, D, sigma_a, model)
+                    k.predict_nb(x, P, dt, D, sigma_a, model)
                     st.t = tn
                 use_gate = True
-                if int(p["gate_reset"]) > 0 and st.run >= int(p["gate_reset"]):
+                if gate_reset > 0 and st.run >= gate_reset:
                     use_gate = False
                     st.resets += 1
                     st.run = 0
                     for a in range(D):
-                        st.P[a, a] += float(p["reset_sigma"]) ** 2
-                        st.P[D + a, D + a] += float(p["init_vel_sigma"]) ** 2
+                        P[a, a] += reset_var
+                        P[D + a, D + a] += reset_vvar
                 idx[0] = j
                 dd[0] = dist[i]
-                var[0] = self.sigma[j] ** 2 * float(p["r_factor"])
-                nv, nd, _, nf = k.update_nb(st.x, st.P, idx, dd, var, self.anchors, self.dz, D, gate,
-                                            int(p["loss_code"]), float(p["loss_c"]), int(p["irls_iters"]), use_gate,
-                                            *outs)
-                st.run = st.run + 1 if (nf < 1) else 0
-                innov[j] = outs[1][0]
+                var[0] = var_j[j]
+                nv, nd, _, nf = k.update_nb(x, P, idx, dd, var, self.anchors, self.dz, D, gate, loss, loss_c, irls,
+                                            use_gate, *outs)
+                st.run = st.run + 1 if nf < 1 else 0
+                innov[j] = float(outs[1][0])
                 code = int(outs[0][0])
-                status[j] = {0: "used", 2: "gated", 3: "downweighted"}.get(code, "not_processed")
-                if code in (2, 3):
+                status[j] = _STATUS.get(code, "not_processed")
+                if code == 2 or code == 3:
                     n_rej += 1
                 if nd > 0:
                     nis_sum += nv
@@ -298,10 +308,12 @@ class OnlineFilter:
         cov[:D, :D] = P[:D, :D]
         if D == 2:
             pos[2] = self.tag_height if self.tag_height is not None else 0.0
-        n_used = int(sum(1 for s in status if s == "used"))
+        n_used = status.count("used")
         return Estimate(alg, tag, t_set, pos, vel, cov, nis_sum if dof else float("nan"), dof, n_used, n_rej,
-                        self.anchor_ids, [None if not np.isfinite(v) else float(v) for v in innov],
-                        [str(s) for s in status], init)
+                        self.anchor_ids, innov, status, init)
+
+
+_STATUS = {0: "used", 2: "gated", 3: "downweighted"}
 
 
 class SetBuffer:
