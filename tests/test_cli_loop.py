@@ -43,3 +43,117 @@ def test_missing_folder_is_named_as_missing(tmp_path):
     empty.mkdir()
     p = run_cli("ingest", empty, check=False)
     assert p.returncode == 2 and "no experiment.toml" in p.stderr
+
+
+# --- uwbloc run --------------------------------------------------------------------------
+
+import json  # noqa: E402
+import os  # noqa: E402
+import re  # noqa: E402
+import shutil  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import pytest  # noqa: E402
+
+FAST = '["ekf-normal", "rts"]'  # two quick estimators keep these runs short
+
+
+@pytest.fixture(scope="module")
+def sims(tmp_path_factory):
+    """A calibration experiment and a localization experiment that references it (60 points)."""
+    base = tmp_path_factory.mktemp("loop")
+    run_cli("simulate", base / "cal", "--seed", "5", "--calibration")
+    run_cli("simulate", base / "loc", "--seed", "1", "--points", "60", "--calibration-ref", "../cal")
+    cfg = base / "loc" / "experiment.toml"
+    cfg.write_text(re.sub(r"(?m)^algorithms = .*$", f"algorithms = {FAST}", cfg.read_text()))
+    return base
+
+
+def _fresh(sims: Path, tmp_path: Path) -> Path:
+    dst = tmp_path / "d"
+    for name in ("cal", "loc"):
+        shutil.copytree(sims / name, dst / name, ignore=shutil.ignore_patterns("artifacts"))
+    return dst
+
+
+def _stages_done(exp: Path) -> list[str]:
+    a = exp / "artifacts"
+    return sorted(p.parent.name for p in a.glob("*/summary.json")) if a.exists() else []
+
+
+def test_run_brings_the_referenced_calibration_up_first(sims, tmp_path):
+    d = _fresh(sims, tmp_path)
+    p = run_cli("run", d / "loc")  # only the localization experiment is named
+    assert "is needed by" in p.stdout and "up to calibrate" in p.stdout
+    assert _stages_done(d / "cal") == ["calibrate", "ingest", "trim"]  # as far as loc needs, no report
+    assert _stages_done(d / "loc") == ["apply", "ingest", "localize", "report", "score", "stamp", "trim"]
+    apply_sum = json.loads((d / "loc" / "artifacts" / "apply" / "summary.json").read_text())
+    assert apply_sum["calibration"] == "../cal"
+
+
+def test_until_stops_after_the_stage_whether_or_not_it_ran(sims, tmp_path):
+    d = _fresh(sims, tmp_path)
+    run_cli("run", d, "--until", "score", "-q")
+    # cal has no score stage: its report must not run either
+    assert "report" not in _stages_done(d / "cal") and "report" not in _stages_done(d / "loc")
+    assert "score" in _stages_done(d / "loc")
+    p = run_cli("run", d, "--until", "score")  # all fresh now: still stops after score
+    assert "score:" in p.stdout and "report:" not in p.stdout
+    assert "report" not in _stages_done(d / "loc")
+
+
+def test_unknown_stage_and_bad_config_stop_before_anything_runs(sims, tmp_path):
+    d = _fresh(sims, tmp_path)
+    p = run_cli("run", d / "loc", "--until", "localise", check=False)
+    assert p.returncode == 2 and "no such stage" in p.stderr and "'localize'" in p.stderr
+    cfg = d / "loc" / "experiment.toml"
+    cfg.write_text(cfg.read_text() + "\n[score]\nwindowz = [[0.0, 10.0]]\n")
+    p = run_cli("run", d / "loc", check=False)
+    assert p.returncode == 2 and "score.windowz" in p.stderr
+    assert _stages_done(d / "loc") == [] and _stages_done(d / "cal") == []  # nothing ran
+
+
+def test_reference_to_a_folder_that_is_no_experiment(sims, tmp_path):
+    d = _fresh(sims, tmp_path)
+    cfg = d / "loc" / "experiment.toml"
+    cfg.write_text(cfg.read_text().replace('calibration = "../cal"', 'calibration = "../nowhere"'))
+    p = run_cli("run", d / "loc", check=False)
+    assert p.returncode == 2 and "nowhere" in p.stderr and "not an experiment folder" in p.stderr
+    assert _stages_done(d / "loc") == []
+
+
+def test_set_on_run_overrides_a_stage_option(sims, tmp_path):
+    d = _fresh(sims, tmp_path)
+    run_cli("run", d / "loc", "--until", "localize", "--set", 'localize.algorithms=["rts"]', "-q")
+    s = json.loads((d / "loc" / "artifacts" / "localize" / "summary.json").read_text())
+    assert s["algorithms"] == ["rts"]
+    p = run_cli("run", d / "loc", "--set", "algorithms=1", check=False)
+    assert p.returncode == 2 and "SECTION.KEY" in p.stderr
+
+
+def test_progress_on_a_terminal_and_none_when_piped(sims, tmp_path):
+    d = _fresh(sims, tmp_path)
+    p = run_cli("run", d / "loc", "--until", "trim")
+    assert "\x1b[" not in p.stdout and "━" not in p.stdout  # piped: no progress bar, no escapes
+    import pty
+
+    d2 = _fresh(sims, tmp_path / "tty")
+    pid, fd = pty.fork()
+    if pid == 0:  # child: stdout is the pseudo-terminal
+        os.environ["COLUMNS"] = "120"
+        os.execv(sys.executable, [sys.executable, "-m", "uwbloc", "run", str(d2 / "loc"), "--until", "localize"])
+    chunks = []
+    while True:
+        try:
+            b = os.read(fd, 65536)
+        except OSError:
+            break
+        if not b:
+            break
+        chunks.append(b)
+    _, status = os.waitpid(pid, 0)
+    text = b"".join(chunks).decode("utf-8", "replace")
+    assert os.waitstatus_to_exitcode(status) == 0, text[-2000:]
+    assert "localize: " in text and "━" in text  # the bar, naming the running stage
+    p = run_cli("run", d2 / "loc", "--until", "localize", "-q")
+    assert p.stdout == ""

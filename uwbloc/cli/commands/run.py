@@ -7,18 +7,50 @@ from typing import Annotated, Optional
 
 import typer
 
-from uwbloc.cli.app import ExperimentsArg, ForceOpt, QuietOpt, app, expand_experiments, print_summary
+from uwbloc.cli.app import ExperimentsArg, ForceOpt, QuietOpt, app, expand_experiments, out, parse_overrides, print_summary
+from uwbloc.errors import UwblocError
 
 
 @app.command()
 def run(experiments: ExperimentsArg, force: ForceOpt = False, quiet: QuietOpt = False,
-        until: Annotated[Optional[str], typer.Option(help="stop after this stage")] = None):
-    """Run every stage that applies, in order, on each experiment (calibration experiments first)."""
-    from uwbloc.pipeline.runner import run_all
+        until: Annotated[Optional[str], typer.Option(help="stop after this stage (whether or not it had to run)")] = None,
+        set_: Annotated[Optional[list[str]], typer.Option(
+            "--set", help="override an option for this run: SECTION.KEY=TOML_VALUE (e.g. localize.algorithms='[\"rts\"]')")] = None):
+    """Run every stage that applies, in order, on each experiment; the experiments they read
+    (a referenced calibration) are brought up to date first. The whole config is checked
+    before any stage runs."""
+    import sys
 
-    for exp, stage, result in run_all(expand_experiments(experiments), force=force, quiet=quiet, until=until):
-        if not quiet:
-            print_summary(stage, exp, result)
+    from uwbloc.pipeline.plan import execute, parse_run_overrides, plan_run
+
+    overrides = parse_run_overrides(parse_overrides(set_))
+    steps = plan_run(expand_experiments(experiments), until=until, overrides=overrides)
+    show = not quiet and sys.stdout.isatty()  # progress only on a terminal
+    total = sum(len(s.stages) for s in steps)
+    if not quiet:
+        for s in steps:
+            if not s.named:
+                out.print(f"[dim]{s.root} is needed by {', '.join(s.needed_by)}: running it "
+                          f"{'up to ' + s.until if s.until else 'first'}[/dim]", highlight=False, soft_wrap=True)
+    if not show:
+        for step, stage, result in execute(steps, force=force, quiet=True, overrides=overrides):
+            if not quiet:
+                print_summary(stage, step.root, result)
+        return
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+    with Progress(SpinnerColumn(), TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                  TimeElapsedColumn(), console=out, transient=True) as prog:
+        task = prog.add_task("run", total=total)
+        it = execute(steps, force=force, quiet=False, overrides=overrides)
+        done = 0
+        for step in steps:
+            for stage in step.stages:
+                prog.update(task, description=f"{stage}: {step.root}")
+                _, name, result = next(it)
+                done += 1
+                prog.update(task, completed=done)
+                print_summary(name, step.root, result)
 
 
 @app.command()
