@@ -11,7 +11,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from tests.conftest import run_cli
+from conftest import run_cli
 
 # interface definitions of the drivers (message field lists, as published by the drivers)
 NLINK_NODE2 = "uint8 role\nuint8 id\nfloat32 dis\nfloat32 fpRssi\nfloat32 rxRssi\n"

@@ -39,7 +39,7 @@ def finish(out: Path, doc: TomlDoc) -> Path:
 
 # --- experiment options every importer accepts (docs/import.md, "Experiment options") -----------
 
-EXPERIMENT_KEYS = ("tag_height", "tag_heights", "lever_arm", "lever_arms", "windows", "anchor_z", "score_dimension")
+EXPERIMENT_KEYS = ("tag_height", "tag_heights", "lever_arm", "lever_arms", "windows", "anchor_height", "score_dimension")
 
 
 def _number(v, what: str) -> float:
@@ -87,10 +87,10 @@ def tag_tables(tags: list[str], o: dict) -> list[dict]:
 
 
 def anchor_z(anchors: list[tuple], o: dict) -> list[tuple]:
-    """``anchor_z``: the height of every anchor whose file gave none."""
-    if "anchor_z" not in o:
+    """``anchor_height``: the height (m) of every anchor whose file gave none."""
+    if "anchor_height" not in o:
         return anchors
-    z = _number(o["anchor_z"], "anchor_z")
+    z = _number(o["anchor_height"], "anchor_height")
     return [(a, x, y, z if az is None else az) for a, x, y, az in anchors]
 
 
@@ -109,3 +109,17 @@ def score_table(o: dict) -> dict | None:
     if "score_dimension" in o:
         sc["dimension"] = int(_number(o["score_dimension"], "score_dimension"))
     return sc or None
+
+
+_warnings: list[str] = []
+
+
+def warn(msg: str) -> None:
+    """A warning about the imported recording; ``uwbloc import`` prints them after the run."""
+    _warnings.append(msg)
+
+
+def take_warnings() -> list[str]:
+    out = list(_warnings)
+    _warnings.clear()
+    return out

@@ -33,7 +33,7 @@ from typing import Any
 
 from uwbloc.errors import UwblocError
 from uwbloc.importers import Importer
-from uwbloc.importers._common import TomlDoc, finish, ref
+from uwbloc.importers._common import EXPERIMENT_KEYS, TomlDoc, anchor_z, finish, ref, score_table, tag_tables, warn
 from uwbloc.io.formats.long_csv import RANGE_UNITS, TIME_UNITS, column_index, split_rows
 
 RAW_KEYS = ("time", "tag", "tag_value", "anchor", "range", "range_unit", "time_unit", "delimiter", "header",
@@ -42,7 +42,8 @@ TRUTH_COLS = {"truth_time": "t", "truth_x": "x", "truth_y": "y", "truth_z": "z",
               "truth_qx": "qx", "truth_qy": "qy", "truth_qz": "qz", "truth_qw": "qw"}
 KNOWN = set(RAW_KEYS) | set(TRUTH_COLS) | {
     "ranges", "anchors", "anchor_unit", "truth", "truth_time_unit", "truth_length_unit", "truth_delimiter",
-    "truth_angle_unit", "clock_offset_s", "name", "dimension", "sigma_m", "calibration", "slot_s", "description"}
+    "truth_angle_unit", "clock_offset_s", "name", "dimension", "sigma_m", "calibration", "slot_s", "description",
+    *EXPERIMENT_KEYS}
 
 
 def read_anchors_file(path: Path, unit: str = "m") -> list[tuple[str, float, float, float | None]]:
@@ -131,15 +132,18 @@ def run(src: Path, out: Path, opts: dict[str, Any]) -> list[Path]:
     else:
         raise UwblocError("csv importer: give an anchors file (--set anchors=FILE with id,x,y[,z]) "
                           "or anchor position columns (--set anchor_x=... --set anchor_y=...)")
+    anchors = anchor_z(anchors, o)
     tags = sorted(_tags(ranges, o))
+    t_span = _check_ranges(ranges, o)
     name = str(o.get("name", out.name))
     doc = TomlDoc(f"Imported by `uwbloc import csv` from {ranges.name} (long-format ranges), referenced in place.")
     doc.table("experiment", {"name": name, "kind": "localization", "dimension": int(o.get("dimension", 2)),
                              "description": str(o.get("description", f"long-format CSV {ranges.name}"))})
     for aid, x, y, z in anchors:
         doc.array_item("anchors", {"id": aid, "x": x, "y": y, "z": z})
-    for t in tags:
-        doc.array_item("tags", {"id": t})
+    tag_items = tag_tables(tags, o)
+    for item in tag_items:
+        doc.array_item("tags", item)
     raw = {"file": ref(ranges, out), "format": "long-csv"}
     raw.update({k: o[k] for k in RAW_KEYS if k in o})
     doc.array_item("raw", raw)
@@ -152,12 +156,97 @@ def run(src: Path, out: Path, opts: dict[str, Any]) -> list[Path]:
               "clock_offset_s": o.get("clock_offset_s", 0.0), "columns": cols,
               "time_unit": o.get("truth_time_unit"), "length_unit": o.get("truth_length_unit"),
               "angle_unit": o.get("truth_angle_unit"), "delimiter": o.get("truth_delimiter")}
+        heights = {i.get("height") for i in tag_items}
+        if "z" not in cols:
+            if len(heights) == 1 and None not in heights:
+                gt["z"] = heights.pop()  # the truth's height = the (one) tag height: residuals in 3D
+            elif any(z is not None for *_, z in anchors):
+                warn("the truth has no z column and the tags no (common) height: the range residuals of the score "
+                     "stage take the truth at z = 0 against anchors with heights; give truth_z or tag_height")
+        _check_truth(gt, out, anchors, t_span, o)
         doc.table("ground_truth", gt)
     ap = {"sigma_m": float(o.get("sigma_m", 0.1)), "min_valid_m": 0.0}
     if "calibration" in o:
         ap["calibration"] = str(o["calibration"])
     doc.table("apply", ap)
+    sc = score_table(o)
+    if sc:
+        doc.table("score", sc)
     return [finish(out, doc)]
+
+
+def _check_ranges(ranges: Path, o: dict[str, Any]) -> tuple[float, float]:
+    """The mapping against the range file, before anything is written: every mapped column
+    exists (column_index raises with the header's names), the ranges' unit is plausible
+    (median of the readable ranges between 5 cm and 1 km once converted), and the time
+    column gives at least one number. Returns the time span (s)."""
+    delim = o.get("delimiter", ",")
+    lines, rows = split_rows(ranges, delim)
+    header = None
+    body = rows
+    if o.get("header", True):
+        while body and (body[0] is None or not any(x.strip() for x in body[0])):
+            body = body[1:]
+        header, body = (body[0], body[1:]) if body else (None, [])
+    where = f"{ranges}: "
+    keys = [k for k in ("time", "anchor", "range", "tag", "set_column", "anchor_x", "anchor_y", "anchor_z") if k in o]
+    ci = {k: column_index(o[k], header, k, where) for k in keys}
+    ts, rs = [], []
+    for r in body:
+        if not r or r[0].lstrip().startswith("#") or len(r) <= max(ci.values()):
+            continue
+        try:
+            ts.append(float(r[ci["time"]]) * TIME_UNITS[o.get("time_unit", "s")])
+        except ValueError:
+            continue
+        try:
+            v = float(r[ci["range"]]) * RANGE_UNITS[o.get("range_unit", "m")]
+            if v == v and v > 0:
+                rs.append(v)
+        except ValueError:
+            pass
+    if not ts:
+        raise UwblocError(f"{ranges}: no row has a number in the time column {o['time']!r}")
+    if rs:
+        med = sorted(rs)[len(rs) // 2]
+        if not 0.05 <= med <= 1000.0:
+            raise UwblocError(f"{ranges}: the median range is {med:g} m with range_unit = "
+                              f"{o.get('range_unit', 'm')!r}: implausible for UWB (5 cm .. 1 km); check range_unit")
+    return min(ts), max(ts)
+
+
+def _check_truth(gt: dict[str, Any], out: Path, anchors: list, t_span: tuple[float, float], o: dict[str, Any]) -> None:
+    """Read the truth with the reader the experiment will use (columns exist, rows parse),
+    then check its unit against the anchors (the truth lies within 10x the anchors'
+    extent of their centre) and its time span against the ranges' (they overlap, with the
+    clock offset; with "estimate", within 10 s)."""
+    import numpy as np
+
+    from uwbloc.config import GroundTruth
+    from uwbloc.io.formats import get_truth_reader
+
+    opts = {k: v for k, v in gt.items() if k not in ("file", "format", "clock_offset_s") and v is not None}
+    off = gt["clock_offset_s"]
+    g = GroundTruth(Path(out, gt["file"]).resolve() if not Path(gt["file"]).is_absolute() else Path(gt["file"]),
+                    "csv", off, opts)
+    if not g.file.exists():
+        raise UwblocError(f"ground truth file {g.file} does not exist")
+    tr = get_truth_reader("csv")(g, None)
+    a = np.array([[x, y] for _, x, y, _ in anchors], float)
+    centre = a.mean(axis=0)
+    extent = max(float(np.max(np.linalg.norm(a - centre, axis=1))), 0.1)
+    far = float(np.median(np.linalg.norm(tr.pos[:, :2] - centre, axis=1)))
+    if far > 10 * extent:
+        raise UwblocError(f"{g.file}: the truth lies a median {far:g} m from the anchors' centre, which are "
+                          f"{extent:g} m apart from it: check truth_length_unit ({o.get('truth_length_unit', 'm')!r}) "
+                          f"and anchor_unit ({o.get('anchor_unit', 'm')!r})")
+    shift = off if isinstance(off, (int, float)) else 0.0
+    slack = 10.0 if off == "estimate" else 0.0
+    lo, hi = max(t_span[0] + shift, float(tr.t[0])), min(t_span[1] + shift, float(tr.t[-1]))
+    if not lo < hi + slack:
+        raise UwblocError(f"{g.file}: the truth ({tr.t[0]:.3f}..{tr.t[-1]:.3f} s) does not overlap the ranges "
+                          f"({t_span[0]:.3f}..{t_span[1]:.3f} s, clock offset {off}); check time_unit "
+                          f"({o.get('time_unit', 's')!r}), truth_time_unit and clock_offset_s")
 
 
 def _tags(ranges: Path, o: dict[str, Any]) -> set[str]:

@@ -12,8 +12,8 @@ Options (``--set KEY=VALUE``; file paths as given, i.e. relative to the current 
 ranges   ``range_topics`` (list; default every supported range topic), ``tag_value``,
          ``time_source`` (auto | header | bag), ``set_tolerance_s``
 anchors  ``anchors`` (file ``id,x,y[,z]``), ``anchor_unit`` (m | cm | mm), or
-         ``anchor_positions = { "1" = [x, y, z], ... }``; ``anchor_z`` (height of anchors
-         given without one)
+         ``anchor_positions = { "1" = [x, y, z], ... }``; ``anchor_height`` (height of
+         anchors given without one)
 truth    ``truth_topic`` (PoseStamped, PoseWithCovarianceStamped, Odometry or TF),
          ``truth_child_frame`` / ``truth_parent_frame`` (TF), ``truth`` (another bag;
          default: the same), ``clock_offset_s`` (default 0: one ROS clock)

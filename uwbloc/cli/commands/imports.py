@@ -18,9 +18,16 @@ def import_(kind: Annotated[str, typer.Argument(help="source kind (lias, hanyang
     """Write an experiment folder (config + references to the original files) for a recording."""
     from uwbloc.importers import get_importer
 
+    from rich.markup import escape
+
+    from uwbloc.cli.app import console
+    from uwbloc.importers._common import take_warnings
+
     written = get_importer(kind).run(src.resolve(), out_dir, parse_overrides(set_))
     for p in written:
         out.print(f"wrote {p}")
+    for w in take_warnings():
+        console.print(f"[yellow]warning[/yellow] {escape(w)}", highlight=False)
 
 
 @app.command(name="import-datasets")

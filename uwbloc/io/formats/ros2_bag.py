@@ -140,7 +140,6 @@ def read_ros2_ranges(raw, exp) -> ParsedLog:
     tag_value = s.str("tag_value", None)
     time_source = s.str("time_source", "auto", choices=("auto", "header", "bag"))
     tol = s.float("set_tolerance_s", 0.0, min=0.0)
-    s.check_unknown()
     scan = scan_ranges(raw.file, topics, tag_value, time_source)
     known = {a.id for a in exp.anchors}
     q = list(scan["rejected"])

@@ -1,0 +1,128 @@
+"""``uwbloc import csv``: experiment options (tag height, lever arm, score windows, anchor z)
+and the mapping checked against the files at import (issue 14)."""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import run_cli
+
+ANCHORS = {"A1": (0.0, 0.0), "A2": (15.0, 0.0), "A3": (15.0, 10.0), "A4": (0.0, 10.0)}
+ANCHOR_Z = 2.5
+TAG_H = 0.8
+
+
+def _path(t):
+    return np.c_[7.5 + 5 * np.cos(0.15 * t), 5 + 3.5 * np.sin(0.25 * t)]
+
+
+def write_recording(d: Path, seed: int = 3) -> None:
+    """Ranges in mm, one row per range, stamped per range (ms); anchors in m without z;
+    truth in m at 20 Hz without z (tag at TAG_H, anchors at ANCHOR_Z: 3D ranges)."""
+    rng = np.random.default_rng(seed)
+    d.mkdir(parents=True, exist_ok=True)
+    rows = ["t_ms,round,tag,anchor,d_mm"]
+    for k, t0 in enumerate(np.arange(2.0, 80.0, 0.25)):
+        for j, (a, (x, y)) in enumerate(ANCHORS.items()):
+            t = t0 + 0.01 * j
+            p = _path(np.array([t]))[0]
+            dist = np.sqrt((p[0] - x) ** 2 + (p[1] - y) ** 2 + (TAG_H - ANCHOR_Z) ** 2) + rng.normal(0, 0.04)
+            rows.append(f"{t * 1000:.0f},{k},robot,{a},{dist * 1000:.0f}")
+    (d / "ranges.csv").write_text("\n".join(rows) + "\n")
+    (d / "anchors.csv").write_text("id,x,y\n" + "".join(f"{a},{x},{y}\n" for a, (x, y) in ANCHORS.items()))
+    tt = np.arange(0.0, 85.0, 0.05)
+    p = _path(tt)
+    (d / "truth.csv").write_text("time,px,py\n" + "".join(f"{t:.3f},{x:.5f},{y:.5f}\n" for t, (x, y) in zip(tt, p)))
+
+
+BASE = ["--set", "time=t_ms", "--set", "time_unit=ms", "--set", "tag=tag", "--set", "anchor=anchor",
+        "--set", "range=d_mm", "--set", "range_unit=mm", "--set", "set_column=round", "--set", "anchors=anchors.csv",
+        "--set", "truth=truth.csv", "--set", "truth_time=time", "--set", "truth_x=px", "--set", "truth_y=py"]
+
+
+@pytest.fixture(scope="module")
+def rec(tmp_path_factory) -> Path:
+    d = tmp_path_factory.mktemp("csvopt") / "rec"
+    write_recording(d)
+    return d
+
+
+@pytest.fixture(scope="module")
+def imported(rec, tmp_path_factory) -> tuple[Path, str]:
+    out = tmp_path_factory.mktemp("csvopt-out") / "exp"
+    p = run_cli("import", "csv", rec / "ranges.csv", out, *BASE, "--set", f"anchor_height={ANCHOR_Z}",
+                "--set", f"tag_height={TAG_H}", "--set", "lever_arm=[0.0, 0.0, 0.0]",
+                "--set", "windows=[[10.0, 40.0], [40.0, 70.0]]")
+    cfg = out / "experiment.toml"
+    cfg.write_text(cfg.read_text() + '\n[localize]\nalgorithms = ["ekf-normal", "rts"]\n')
+    run_cli("run", out, "--until", "score", "-q")
+    return out, p.stderr
+
+
+def test_options_reach_the_config(imported):
+    out, stderr = imported
+    cfg = tomllib.loads((out / "experiment.toml").read_text())
+    assert [a["z"] for a in cfg["anchors"]] == [ANCHOR_Z] * 4
+    assert cfg["tags"] == [{"id": "robot", "lever_arm": [0.0, 0.0, 0.0], "height": TAG_H}]
+    assert cfg["score"]["windows"] == [[10.0, 40.0], [40.0, 70.0]]
+    assert cfg["ground_truth"]["z"] == TAG_H  # no truth z column: the tag height is the truth's z
+    assert "warning" not in stderr
+
+
+def test_residuals_use_the_tag_height_and_windows_are_scored(imported):
+    out, _ = imported
+    sc = json.loads((out / "artifacts" / "score" / "summary.json").read_text())
+    res = sc["range_residuals"]
+    assert len(res) == 4
+    for link, r in res.items():
+        # 3D true distance (truth z = 0.8 m, anchor z = 2.5 m): unbiased; with z = 0 the bias would
+        # be ~ +0.1 m at 10 m (sqrt(d^2 + 1.7^2) - sqrt(d^2 + 2.5^2))
+        assert abs(r["median_m"]) < 0.01, (link, r)
+    win = json.loads((out / "artifacts" / "score" / "windows.json").read_text())
+    assert [w["t0"] for w in win["rts/robot"]] == [10.0, 40.0]
+    assert all(40 < w["n"] < 130 for w in win["rts/robot"])
+    scores = json.loads((out / "artifacts" / "score" / "scores.json").read_text())
+    assert scores["rts/robot"]["rmse_m"] < 0.06
+
+
+def test_warning_when_no_height_is_known(rec, tmp_path):
+    p = run_cli("import", "csv", rec / "ranges.csv", tmp_path / "e", *BASE, "--set", f"anchor_height={ANCHOR_Z}")
+    err = " ".join(p.stderr.split())
+    assert "warning" in err and "truth at z = 0" in err and "tag_height" in err
+    assert "z" not in tomllib.loads((tmp_path / "e" / "experiment.toml").read_text())["ground_truth"]
+
+
+def _fails(rec: Path, out: Path, *extra: str) -> str:
+    args = list(BASE)
+    for kv in extra:  # replace a BASE option or add one
+        k = kv.split("=", 1)[0]
+        idx = [i for i in range(1, len(args), 2) if args[i].split("=", 1)[0] == k]
+        if idx:
+            args[idx[0]] = kv
+        else:
+            args += ["--set", kv]
+    p = run_cli("import", "csv", rec / "ranges.csv", out, *args, check=False)
+    assert p.returncode == 2, p.stdout + p.stderr
+    assert not out.exists()  # nothing written
+    return " ".join(p.stderr.split())
+
+
+def test_mapping_checked_at_import(rec, tmp_path):
+    assert "'pz'" in _fails(rec, tmp_path / "a", "truth_z=pz") and "time" in _fails(rec, tmp_path / "a2", "truth_z=pz")
+    assert "'dist'" in _fails(rec, tmp_path / "b", "range=dist") and "d_mm" in _fails(rec, tmp_path / "b2", "range=dist")
+    e = _fails(rec, tmp_path / "c", "range_unit=m")
+    assert "median range is" in e and "check range_unit" in e
+    e = _fails(rec, tmp_path / "d", "truth_time_unit=ms")
+    assert "does not overlap the ranges" in e
+    for i, unit in enumerate(("cm", "mm")):  # anchors given in m, declared smaller: the truth is far off
+        e = _fails(rec, tmp_path / f"f{i}", f"anchor_unit={unit}")
+        assert "the truth lies a median" in e and f"anchor_unit ('{unit}')" in e
+    e = _fails(rec, tmp_path / "h", "tag_heights={ other = 0.5 }")
+    assert "tag 'other' is not in the log" in e
+    e = _fails(rec, tmp_path / "i", "windows=[[5.0, 1.0]]")
+    assert "t0 < t1" in e
