@@ -2,14 +2,19 @@
 
 Localization (:func:`simulate_localization`):
 
-- Motion: the thesis' random walk, i.e. the discrete white-noise acceleration model
-  (piecewise-constant acceleration, Bar-Shalom's "DWNA"): per axis and step
-  ``a_j ~ N(0, accel_sigma^2)`` held constant on ``[t_j, t_j + dt)``, so
-  ``v_{j+1} = v_j + a_j dt`` and ``p_{j+1} = p_j + v_j dt + a_j dt^2 / 2``; the process noise
-  of a constant-velocity filter with this model is
-  ``Q = accel_sigma^2 [[dt^4/4, dt^3/2], [dt^3/2, dt^2]]`` per axis. x0 = (0, 0, 1, 1),
-  dt = 0.5 s, 1000 points, ``accel_sigma = 0.1 m/s^2`` by default (speeds stay near walking
-  pace: the top speed of an accepted walk is typically 1.4-2.1 m/s).
+- Motion (``motion_model``): white-noise acceleration per axis, in one of two forms.
+  ``"cwna"`` (default): the *continuous* white-noise acceleration model (Bar-Shalom 6.2.2)
+  with power spectral density ``q = accel_sigma^2`` ((m/s^2)^2/Hz), sampled exactly on the
+  grid of every instant that matters (each polled slot's measurement time and each package
+  time): over a step h, ``[p, v] += [h v, 0] + w``, ``w ~ N(0, q [[h^3/3, h^2/2], [h^2/2, h]])``.
+  The model is closed under splitting a step, so the filters' process model (the same
+  continuous WNA, their default) and the Cramer-Rao bound are exact for it whatever the
+  range timing; ``accel_sigma = 0.07`` by default (q dt = the thesis' sigma^2 dt^2 for
+  sigma = 0.1, dt = 0.5: the same velocity diffusion per point). ``"dwna"``: the thesis'
+  random walk, the discrete WNA (piecewise-constant acceleration, Bar-Shalom's "DWNA"):
+  ``a_j ~ N(0, accel_sigma^2)`` held on ``[t_j, t_j + dt)``, so ``v_{j+1} = v_j + a_j dt``,
+  ``p_{j+1} = p_j + v_j dt + a_j dt^2 / 2`` (accel_sigma 0.1). Either way x0 = (0, 0, 1, 1),
+  dt = 0.5 s, 1000 points (speeds stay near walking pace).
 - Area: 4 anchors at the corners of a 150 m x 150 m square. A free random walk starting at
   1.4 m/s drifts ~700 m in 500 s, so the walk is *conditioned* on staying inside: walks are
   drawn from the seeded generator until one fits in the square (placed on the walk's
@@ -19,8 +24,9 @@ Localization (:func:`simulate_localization`):
   defaults).
 - Timing: set j's package (host receive) time is ``t0 + j*dt``; the range to the k-th polled
   node (1-based, N nodes) is *measured* at ``t_package - (N - k + 1) * slot`` (thesis 6.2),
-  and the true distance is taken at that instant (exact on the piecewise-quadratic path;
-  before the first point the walk is extended backwards at constant velocity).
+  and the true distance is taken at that instant (exact: a grid point of the cwna walk, or
+  on the dwna's piecewise-quadratic path; before the first point the walk is extended
+  backwards at constant velocity).
 - Ranges: ``d_meas = bias(d_true) + N(0, sigma_i^2) [+ NLOS excess]``, sigma_i = Table 5.4 (the
   row means of Table 5.2). Bias (optional): the inverse of the Table 5.3 fit, which was made
   as ``d_true = a1 * d_meas + a2``, so ``d_meas = (d_true - a2) / a1``. NLOS (optional): with
@@ -50,6 +56,10 @@ from typing import Any
 import numpy as np
 
 THESIS_NODES = ("0x1", "0x2", "0x3", "0x4", "0x5")
+MOTION_MODELS = ("cwna", "dwna")
+# the accel_sigma default of each model: cwna's q = 0.07^2 diffuses the velocity per 0.5 s
+# point as the thesis' dwna with 0.1 m/s^2 does (q dt = sigma^2 dt^2)
+DEFAULT_ACCEL = {"cwna": 0.07, "dwna": 0.1}
 
 # Table 5.2: mean absolute deviation (mm) of the 500 measurements at 3, 4, 5, 6, 8 m
 # (the 0x5 row was scattered by the text extraction; its values are in the brief/contract).
@@ -85,7 +95,8 @@ class SimParams:
     n_points: int = 1000
     dt_s: float = 0.5
     x0: tuple[float, float, float, float] = (0.0, 0.0, 1.0, 1.0)
-    accel_sigma_mps2: float = 0.1
+    accel_sigma_mps2: float = 0.07
+    motion_model: str = "cwna"         # "cwna" (continuous WNA, exact) or "dwna" (thesis 7.1)
     area_m: float = 150.0
     min_anchor_distance_m: float = 2.0
     t0_s: float = 1.0
@@ -109,6 +120,8 @@ class SimParams:
             raise ValueError("n_points must be >= 2")
         if not (self.dt_s > 0 and self.accel_sigma_mps2 >= 0 and self.area_m > 0 and self.slot_s >= 0):
             raise ValueError("dt_s, area_m must be > 0; accel_sigma_mps2, slot_s >= 0")
+        if self.motion_model not in MOTION_MODELS:
+            raise ValueError(f"motion_model must be one of {MOTION_MODELS}")
         if self.slot_s * len(self.nodes) >= self.dt_s:
             raise ValueError("the slots of one set must fit in one sampling interval (N * slot < dt)")
         if not (0.0 <= self.nlos_rate <= 1.0) or self.nlos_scale_m < 0 or self.nlos_shape <= 0:
@@ -130,8 +143,12 @@ class Walk:
     t: np.ndarray      # (n,) point times (s)
     pos: np.ndarray    # (n, 2)
     vel: np.ndarray    # (n, 2)
-    acc: np.ndarray    # (n - 1, 2) acceleration held on [t_j, t_j+1)
+    acc: np.ndarray | None  # (n - 1, 2) acceleration held on [t_j, t_j+1) (dwna; None for cwna)
     tries: int = 1
+    # cwna: the walk on its whole grid (every slot and package time), where it is exact
+    t_grid: np.ndarray | None = None
+    pos_grid: np.ndarray | None = None
+    vel_grid: np.ndarray | None = None
 
 
 @dataclass
@@ -194,17 +211,57 @@ def square_anchors(pos: np.ndarray, area: float, min_dist: float) -> np.ndarray 
     return corners
 
 
+def cwna_walks(rng: np.random.Generator, n_walks: int, t_grid: np.ndarray, x0, q: float):
+    """``n_walks`` continuous-WNA walks sampled exactly on ``t_grid``: pos, vel (n_walks, G, 2)."""
+    x0 = np.asarray(x0, float)
+    h = np.diff(t_grid)
+    z = rng.normal(0.0, 1.0, size=(n_walks, len(h), 2, 2))
+    sq = np.sqrt(q)
+    # Cholesky of q [[h^3/3, h^2/2], [h^2/2, h]] = L L^T: L = sqrt(q) [[sqrt(h^3/3), 0], [sqrt(3h)/2, sqrt(h)/2]]
+    wp = sq * np.sqrt(h ** 3 / 3.0)[None, :, None] * z[..., 0]
+    wv = sq * (np.sqrt(3.0 * h) / 2.0)[None, :, None] * z[..., 0] + sq * (np.sqrt(h) / 2.0)[None, :, None] * z[..., 1]
+    vel = np.empty((n_walks, len(t_grid), 2))
+    vel[:, 0] = x0[2:4]
+    vel[:, 1:] = x0[2:4] + np.cumsum(wv, axis=1)
+    pos = np.empty((n_walks, len(t_grid), 2))
+    pos[:, 0] = x0[0:2]
+    pos[:, 1:] = x0[0:2] + np.cumsum(h[None, :, None] * vel[:, :-1] + wp, axis=1)
+    return pos, vel
+
+
+def walk_grid(p: SimParams) -> tuple[np.ndarray, np.ndarray]:
+    """(t_grid, index of each package time in it): every slot's measurement time and every
+    package time, from the first package time on (earlier slots: constant velocity backwards)."""
+    t = p.t0_s + p.dt_s * np.arange(p.n_points)
+    n_nodes = len(p.nodes)
+    k = np.arange(1, n_nodes + 1)
+    slots = (t[:, None] - (n_nodes - k + 1)[None, :] * p.slot_s).ravel()
+    g = np.unique(np.concatenate([t, slots[slots > t[0]]]))
+    return g, np.searchsorted(g, t)
+
+
 def conditioned_walk(p: SimParams, rng: np.random.Generator, batch: int = 256) -> tuple[Walk, np.ndarray]:
     """The first walk drawn from ``rng`` that fits the square (see module doc)."""
     tried = 0
     t = p.t0_s + p.dt_s * np.arange(p.n_points)
+    if p.motion_model == "cwna":
+        g, at = walk_grid(p)
+        batch = max(8, min(batch, int(2e7 // (len(g) * 8))))
     while tried < p.max_tries:
-        pos, vel, acc = random_walks(rng, batch, p.n_points, p.dt_s, p.x0, p.accel_sigma_mps2)
+        if p.motion_model == "cwna":
+            pos_g, vel_g = cwna_walks(rng, batch, g, p.x0, p.accel_sigma_mps2 ** 2)
+            pos, vel, acc = pos_g[:, at], vel_g[:, at], None
+        else:
+            pos, vel, acc = random_walks(rng, batch, p.n_points, p.dt_s, p.x0, p.accel_sigma_mps2)
         ext = pos.max(axis=1) - pos.min(axis=1)
         for i in np.flatnonzero((ext <= p.area_m).all(axis=1)):
             corners = square_anchors(pos[i], p.area_m, p.min_anchor_distance_m)
             if corners is not None:
-                return Walk(t, pos[i].copy(), vel[i].copy(), acc[i].copy(), tries=tried + int(i) + 1), corners
+                w = Walk(t, pos[i].copy(), vel[i].copy(), None if acc is None else acc[i].copy(),
+                         tries=tried + int(i) + 1)
+                if p.motion_model == "cwna":
+                    w.t_grid, w.pos_grid, w.vel_grid = g, pos_g[i].copy(), vel_g[i].copy()
+                return w, corners
         tried += batch
     raise ValueError(f"no random walk of {p.n_points} points with accel_sigma={p.accel_sigma_mps2} m/s^2 stayed "
                      f"inside a {p.area_m} m square in {tried} tries: fewer points, a larger area or another "
@@ -212,11 +269,17 @@ def conditioned_walk(p: SimParams, rng: np.random.Generator, batch: int = 256) -
 
 
 def position_at(walk: Walk, tq: np.ndarray) -> np.ndarray:
-    """Exact position on the piecewise-constant-acceleration path at times ``tq`` (any shape).
+    """Exact position of the walk at times ``tq`` (any shape).
 
-    Before the first point: constant velocity backwards; after the last: constant velocity."""
+    dwna: on the piecewise-constant-acceleration path; cwna: at the walk's grid points
+    (exact), between them the cubic Hermite of the two ends' positions and velocities (the
+    conditional mean of the continuous WNA). Before the first point: constant velocity
+    backwards; after the last: constant velocity."""
     tq = np.asarray(tq, float)
     flat = tq.ravel()
+    if walk.t_grid is not None:
+        out = hermite_at(walk.t_grid, walk.pos_grid, walk.vel_grid, flat)
+        return out.reshape(tq.shape + (2,))
     t = walk.t
     j = np.clip(np.searchsorted(t, flat, side="right") - 1, 0, len(t) - 1)
     tau = flat - t[j]
@@ -224,6 +287,22 @@ def position_at(walk: Walk, tq: np.ndarray) -> np.ndarray:
     a = np.where((flat < t[0])[:, None] | (j == len(t) - 1)[:, None], 0.0, a)
     out = walk.pos[j] + walk.vel[j] * tau[:, None] + 0.5 * a * (tau * tau)[:, None]
     return out.reshape(tq.shape + (2,))
+
+
+def hermite_at(t: np.ndarray, pos: np.ndarray, vel: np.ndarray, tq: np.ndarray) -> np.ndarray:
+    """Cubic Hermite interpolation of samples (t, pos, vel) at tq (exact at the samples; constant
+    velocity outside them)."""
+    tq = np.asarray(tq, float)
+    j = np.clip(np.searchsorted(t, tq, side="right") - 1, 0, len(t) - 2)
+    h = t[j + 1] - t[j]
+    s = np.clip((tq - t[j]) / h, 0.0, 1.0)[:, None]
+    h00, h10, h01, h11 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s, -2 * s**3 + 3 * s**2, s**3 - s**2
+    out = h00 * pos[j] + h10 * h[:, None] * vel[j] + h01 * pos[j + 1] + h11 * h[:, None] * vel[j + 1]
+    before = tq < t[0]
+    after = tq > t[-1]
+    out[before] = pos[0] + vel[0] * (tq[before] - t[0])[:, None]
+    out[after] = pos[-1] + vel[-1] * (tq[after] - t[-1])[:, None]
+    return out
 
 
 def missing_mask(rng: np.random.Generator, n_sets: int, n_nodes: int, model: str | float) -> np.ndarray:
@@ -344,7 +423,7 @@ def describe(p: SimParams) -> dict[str, Any]:
     nodes = list(p.nodes)
     d: dict[str, Any] = {
         "seed": int(p.seed),
-        "motion_model": "dwna",
+        "motion_model": p.motion_model,
         "n_points": int(p.n_points),
         "dt_s": float(p.dt_s),
         "t0_s": float(p.t0_s),

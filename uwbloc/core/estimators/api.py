@@ -155,19 +155,60 @@ class EstimatorResult:
 
 Estimator = Callable[[EstimatorInput, dict[str, Any]], EstimatorResult]
 
+
+@dataclass(frozen=True)
+class AlgorithmInfo:
+    """What the localize stage needs to know of a registered algorithm.
+
+    - ``multi_tag``: called once with the list of every tag's input (joint estimators:
+      rigid body, self-localization) and returns a list of results, one per tag.
+    - ``params``: which of the stage's common ``[localize]`` parameters it takes: ``"filter"``
+      = every :class:`~uwbloc.core.estimators.params.FilterParams` key (the EKF family), a
+      tuple of key names (e.g. the batch smoothers: accel_sigma, q_factor, r_factor), or ``()``.
+    - ``extra_params``: further keys its ``[localize.<name>]`` table may hold.
+    - ``bound``: the Cramer-Rao bound of its own kind that the score stage compares it with:
+      ``"filter-normal"``, ``"filter-separated"`` (a causal filter's PCRLB), ``"smoother"``
+      (the fixed-interval smoothing bound) or None (no bound: e.g. self-localization).
+    """
+
+    name: str
+    fn: Callable
+    help: str
+    multi_tag: bool = False
+    params: str | tuple[str, ...] = ()
+    extra_params: tuple[str, ...] = ()
+    bound: str | None = None
+
+
 ALGORITHMS: dict[str, Estimator] = {}
 ALGORITHM_HELP: dict[str, str] = {}
+INFO: dict[str, AlgorithmInfo] = {}
+BOUND_KINDS = ("filter-normal", "filter-separated", "smoother")
 
 
-def register_algorithm(name: str, help: str = "") -> Callable[[Estimator], Estimator]:
-    """Decorator: ``@register_algorithm("ekf-normal", "one update per set")``."""
+def register_algorithm(name: str, help: str = "", *, multi_tag: bool = False,
+                       params: str | tuple[str, ...] = (), extra_params: tuple[str, ...] = (),
+                       bound: str | None = None) -> Callable[[Estimator], Estimator]:
+    """Decorator: ``@register_algorithm("ekf-normal", "one update per set", params="filter",
+    bound="filter-normal")`` (see :class:`AlgorithmInfo`)."""
+    if bound is not None and bound not in BOUND_KINDS:
+        raise ValueError(f"bound: expected one of {BOUND_KINDS} or None, got {bound!r}")
 
     def deco(fn: Estimator) -> Estimator:
+        h = help or (fn.__doc__ or "").strip().split("\n")[0]
         ALGORITHMS[name] = fn
-        ALGORITHM_HELP[name] = help or (fn.__doc__ or "").strip().split("\n")[0]
+        ALGORITHM_HELP[name] = h
+        INFO[name] = AlgorithmInfo(name, fn, h, multi_tag, params, tuple(extra_params), bound)
         return fn
 
     return deco
+
+
+def info(name: str) -> AlgorithmInfo:
+    load_algorithms()
+    if name not in INFO:
+        raise KeyError(f"unknown localization algorithm {name!r}; known: {', '.join(sorted(INFO))}")
+    return INFO[name]
 
 
 def load_algorithms() -> None:

@@ -22,13 +22,14 @@ The estimate minimises, over all knot states and the nuisance parameters theta,
                                     Q(h) = q [[h^3/3, h^2/2], [h^2/2, h]] = L L^T, q = accel_sigma^2 q_factor
   + 1/2 theta^T Lambda theta                                                   nuisance prior
 
-with ``rho`` the Huber loss (``loss_c`` = 1.345 sigmas; "gm" for Geman-McClure) and
-``sigma_i = max(sigma_m * sqrt(r_factor), sigma_floor_m)``. The floor (0.1 m, the DW1000's
-stated ranging accuracy) is there because the per-range sigma of a static calibration
-(Hanyang: 0.017 m from ~90 samples at rest) measures only the noise at rest; in motion the
-multipath error changes slowly and is correlated over seconds, which a smoother that
-trusts 0.017 m follows into lateral wiggles (measured on the Hanyang runs: a floor of
-0.07-0.2 m is a plateau, 0.02 m is worse by 0.1-0.3 m RMSE).
+with ``rho`` the Huber loss (:mod:`~uwbloc.core.estimators.losses`: ``loss_c`` = 1.345 sigmas;
+"gm" Geman-McClure, "hampel") and ``sigma_i = max(sigma_m * sqrt(r_factor), sigma_floor_m)``.
+There is no fixed floor (``sigma_floor_m = 0``): the localize stage identifies each anchor's
+range sigma from the run itself (:mod:`~uwbloc.core.estimators.noise`), so the sigma of a
+static calibration, which measures only the noise at rest (Hanyang: 0.017 m, while in motion
+the multipath error is several times that and correlated over seconds), is rescaled by the
+data rather than floored at a constant (the 0.1 m floor of earlier versions was chosen on
+the Hanyang runs). ``sigma_floor_m`` remains available as a setting.
 
 Per-anchor self-calibration (``batch-selfcal``)
 -----------------------------------------------
@@ -73,23 +74,24 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
-from uwbloc.core.estimators import api
+from uwbloc.core.estimators import api, losses
 from uwbloc.core.estimators.api import EstimatorInput, EstimatorResult, register_algorithm
+from uwbloc.core.estimators.filtering import run_ekf
+from uwbloc.core.estimators.params import COMMON, DEFAULTS as FILTER_DEFAULTS
 from uwbloc.core.estimators.ranging import vertical_offsets
 
 BATCH_DEFAULTS: dict[str, Any] = {
-    "accel_sigma": 0.5, "q_factor": 1.0, "r_factor": 1.0,
-    "knot_s": 0.1, "sigma_floor_m": 0.1, "loss": "huber", "loss_c": None,
+    **{k: getattr(FILTER_DEFAULTS, k) for k in COMMON},
+    "knot_s": 0.1, "sigma_floor_m": 0.0, "loss": "huber", "loss_c": None,
     "max_iters": 50, "tol_m": 1e-4,
     "anchor_bias_sigma": 0.0, "anchor_bias_common_sigma": 0.05,
     "anchor_scale_sigma": 0.0, "anchor_scale_common_sigma": None,
     "init_vel_sigma": 10.0,
 }
 SELFCAL_DEFAULTS = {"anchor_bias_sigma": 0.1, "anchor_bias_common_sigma": 0.05, "anchor_scale_sigma": 0.001}
-LOSS_C = {"huber": 1.345, "gm": 3.0, "none": 0.0}
 # the common filter parameters of [localize] this estimator takes (the localize stage
 # passes exactly these; filter-only keys such as gate_prob do not apply to a batch solve)
-COMMON_PARAMS = ("accel_sigma", "q_factor", "r_factor")
+COMMON_PARAMS = COMMON
 
 
 def resolve_params(params: dict[str, Any], defaults: dict[str, Any] | None = None) -> dict[str, Any]:
@@ -99,10 +101,7 @@ def resolve_params(params: dict[str, Any], defaults: dict[str, Any] | None = Non
     if unknown:
         raise ValueError(f"unknown batch parameter(s): {sorted(unknown)}; known: {sorted(p)}")
     p.update({k: v for k, v in params.items() if v is not None})
-    if p["loss"] not in LOSS_C:
-        raise ValueError(f"loss: expected one of {sorted(LOSS_C)}, got {p['loss']!r}")
-    if p["loss_c"] is None:
-        p["loss_c"] = LOSS_C[p["loss"]]
+    p["loss_c"] = losses.constant(p["loss"], p["loss_c"])
     if p["anchor_scale_common_sigma"] is None:
         p["anchor_scale_common_sigma"] = p["anchor_scale_sigma"]
     for k in ("knot_s", "accel_sigma", "q_factor", "r_factor"):
@@ -121,18 +120,8 @@ def resolve_params(params: dict[str, Any], defaults: dict[str, Any] | None = Non
 
 # ------------------------------------------------------------------------ robust loss
 def _rho_w(e: np.ndarray, loss: str, c: float) -> tuple[np.ndarray, np.ndarray]:
-    """(rho(e), IRLS weight psi(e)/e) for standardised residuals e."""
-    a = np.abs(e)
-    if loss == "huber":
-        rho = np.where(a <= c, 0.5 * e * e, c * a - 0.5 * c * c)
-        w = np.where(a <= c, 1.0, c / np.maximum(a, 1e-300))
-    elif loss == "gm":  # Geman-McClure, scaled so rho ~ e^2/2 near 0
-        u = (e / c) ** 2
-        rho = 0.5 * c * c * u / (1.0 + u)
-        w = 1.0 / (1.0 + u) ** 2
-    else:
-        rho, w = 0.5 * e * e, np.ones_like(e)
-    return rho, w
+    """(rho(e), IRLS weight psi(e)/e) for standardised residuals e (losses.py)."""
+    return losses.rho_w(e, loss, c)
 
 
 def hermite(tau: np.ndarray):
@@ -367,11 +356,8 @@ class _Problem:
 
 
 def _initial_trajectory(inp: EstimatorInput, p: dict, prob: _Problem):
-    from uwbloc.core.estimators.filtering import run_ekf
-    from uwbloc.core.estimators.robust import ROBUST_DEFAULTS
-
-    fp = {**ROBUST_DEFAULTS, "accel_sigma": p["accel_sigma"], "q_factor": p["q_factor"], "r_factor": p["r_factor"]}
-    r0 = run_ekf(inp, fp, form="separated", algorithm="rts", smooth=True)
+    fp = {k: p[k] for k in COMMON}
+    r0 = run_ekf(inp, fp, form="separated", algorithm="rts", smooth=True, variant="ekf-separated-robust")
     if len(r0.t) < 2:
         return None
     D = prob.D
@@ -523,15 +509,14 @@ def _result(inp, p, prob: _Problem, x, hist, converged, iters, algorithm, res) -
     return res
 
 
-@register_algorithm("batch", "robust batch MAP smoother: WNA Gaussian-process trajectory, Huber IRLS, sparse Gauss-Newton")
+@register_algorithm("batch", "robust batch MAP smoother: WNA Gaussian-process trajectory, Huber IRLS, sparse Gauss-Newton",
+                    params=COMMON_PARAMS, bound="smoother")
 def batch(inp: EstimatorInput, params: dict) -> EstimatorResult:
     return run_batch(inp, params, "batch")
 
 
-@register_algorithm("batch-selfcal", "batch smoother that also estimates a range bias and scale per anchor")
+@register_algorithm("batch-selfcal", "batch smoother that also estimates a range bias and scale per anchor",
+                    params=COMMON_PARAMS, bound="smoother")
 def batch_selfcal(inp: EstimatorInput, params: dict) -> EstimatorResult:
     return run_batch(inp, params, "batch-selfcal", SELFCAL_DEFAULTS)
 
-
-batch.common_params = COMMON_PARAMS  # type: ignore[attr-defined]
-batch_selfcal.common_params = COMMON_PARAMS  # type: ignore[attr-defined]

@@ -35,19 +35,13 @@ so numpy cannot vectorise it over time; a plain-Python loop with small numpy mat
 
 from __future__ import annotations
 
-import numpy as np
-
 from uwbloc.core.estimators.api import EstimatorInput, EstimatorResult, register_algorithm
+from uwbloc.core.estimators.filtering import run_ekf
 from uwbloc.core.estimators.kernels import update_nb  # noqa: F401  (re-export)
-
-LOG2PI = float(np.log(2.0 * np.pi))
-
+from uwbloc.core.estimators.losses import LOG2PI  # noqa: F401  (re-export)
 
 
-
-
-@register_algorithm("ekf-normal", "EKF in normal form (thesis 6.1): all valid ranges of a set in one update")
+@register_algorithm("ekf-normal", "EKF in normal form (thesis 6.1): all valid ranges of a set in one update",
+                    bound="filter-normal", params="filter")
 def ekf_normal(inp: EstimatorInput, params: dict) -> EstimatorResult:
-    from uwbloc.core.estimators.filtering import run_ekf
-
-    return run_ekf(inp, {"gate_prob": 0.0, "loss": "none", **params}, form="normal", algorithm="ekf-normal")
+    return run_ekf(inp, params, form="normal", algorithm="ekf-normal", variant="ekf-normal")

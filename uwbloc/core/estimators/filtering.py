@@ -1,79 +1,63 @@
 """The shared EKF loop behind ekf-normal, ekf-separated, ekf-robust, their separated robust
-variant and the RTS smoother: epochs, parameters, initialisation, result assembly.
+variant and the RTS smoother: epochs, initialisation, result assembly.
 
 An *epoch* is one update time with its ranges (CSR arrays): in normal form one epoch per
 measurement set (at ``t_set``, all its valid ranges); in separated form one epoch per valid
-range (at its ``t_node``). :func:`filter_epochs` (numba) runs predict/update over the epochs
-and stores the filtered (and, for the smoother, predicted) states and covariances; the
-per-set estimates are then read off the epochs (see ekf_separated.py for the reporting time).
+range (at its ``t_node``). :func:`~uwbloc.core.estimators.kernels.run_filter` (numba) runs
+predict/update over the epochs and stores the filtered (and, for the smoother, predicted)
+states and covariances; the per-set estimates are then read off the epochs (see
+ekf_separated.py for the reporting time).
 
-Parameters (all optional; the localize stage validates them from ``[localize]``):
+Parameters: one record, :class:`~uwbloc.core.estimators.params.FilterParams` (its module
+lists every key and default); the variants differ by the overrides in ``params.VARIANTS``.
 
-=================  =========  ==========================================================
-accel_sigma        0.5        white-noise acceleration std per axis (m/s^2), Eq. 6.3
-q_factor           1.0        Q multiplier (tuning, thesis 7.2): Q = q_factor Q(accel_sigma)
-r_factor           1.0        R multiplier: R = r_factor diag(sigma_j^2)
-motion_model       piecewise  "piecewise" (thesis Eq. 6.4) or "continuous" WNA
-gate_prob          0 / .9999  chi-square gate probability per range (0 = no gate)
-loss               none / gm  "none", "huber", "gm" (Geman-McClure)
-loss_c             1.345 / 2  loss tuning constant (in sigmas)
-irls_iters         5          IRLS iterations per update (robust losses only)
-gate_reset         5          re-acquire after this many updates in a row with a rejection and fewer than D
-                              (normal form) / 1 (separated) fully weighted ranges (0 = never):
-                              gate off once, position variance += reset_sigma^2, velocity
-                              variance += init_vel_sigma^2
-reset_sigma        10.0       (m) see gate_reset
-init_gate_prob     0.999      the initial set's multilateration must pass a chi-square test
-                              of its residuals at this probability (sets with > D + 1 ranges)
-init_window_s      1.0        pooled initialisation window (s) for one-range-per-set logs
-init_lookahead_s   30.0       when the initial fit has several local minima (a mirror image),
-                              the one whose plain-EKF run explains the next this-many seconds
-                              best (innovation log-likelihood) starts the filter
-init_pos_sigma     1.0        prior position std (m) when the input has prior_pos
-init_vel_sigma     1.0        initial velocity std (m/s)
-=================  =========  ==========================================================
+Initialisation (:func:`initial_state`), from any stream, in bounded time:
+
+1. a prior position in the input, else
+2. scanning forward from the first range, at most ``init_max_tries`` attempts: a set with
+   >= D + 1 valid ranges is fitted alone (multilateration, the thesis' start); otherwise the
+   ranges of the window ``[t, t + init_window_s]`` are fitted with a constant-velocity model
+   (position and velocity at the window's last range; each range at its own time), which
+   starts one-range-per-set logs, individually stamped ranges and fast motion alike. A fit
+   must pass the chi-square test of its residuals (``init_gate_prob``); after a failed
+   attempt the scan moves on by one set (single-set fits) or half a window;
+3. when every attempt failed the test, the attempt with the smallest residual per degree of
+   freedom starts the filter (``extras["init"] = "relaxed"``) rather than no estimate at all.
+
+Several local minima of a fit (a mirror image, e.g. far from a clustered anchor set) are
+resolved by a plain-EKF look-ahead of ``init_lookahead_s`` (:func:`_pick_hypothesis`).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy.stats import chi2
 
-from uwbloc.core.estimators import api
+from uwbloc.core.estimators import api, losses
 from uwbloc.core.estimators.api import EstimatorInput, EstimatorResult
-from uwbloc.core.estimators.ekf_normal import LOG2PI
-from uwbloc.core.estimators.kernels import filter_epochs  # noqa: F401
-from uwbloc.core.estimators.motion import MODELS
+from uwbloc.core.estimators.kernels import run_filter, rts_nb
+from uwbloc.core.estimators.losses import LOG2PI
+from uwbloc.core.estimators.motion import MODELS, process_noise, transition
+from uwbloc.core.estimators.params import FilterParams, variant
 from uwbloc.core.estimators.ranging import multilaterate, vertical_offsets
-from uwbloc.core.estimators.robust import DEFAULT_C, LOSSES
-
-DEFAULTS: dict[str, Any] = {"accel_sigma": 0.5, "q_factor": 1.0, "r_factor": 1.0, "motion_model": "piecewise",
-                            "gate_prob": 0.0, "loss": "none", "loss_c": None, "irls_iters": 5, "gate_reset": 5,
-                            "init_pos_sigma": 1.0, "init_vel_sigma": 1.0, "reset_sigma": 10.0, "init_gate_prob": 0.999,
-                            "init_window_s": 1.0, "init_lookahead_s": 30.0}
 
 
 def resolve_params(params: dict[str, Any]) -> dict[str, Any]:
-    p = dict(DEFAULTS)
-    p.update({k: v for k, v in params.items() if v is not None or k not in DEFAULTS})
-    unknown = set(p) - set(DEFAULTS) - {"smooth", "base"}
-    if unknown:
-        raise ValueError(f"unknown filter parameter(s): {sorted(unknown)}")
-    if p["loss"] not in LOSSES:
-        raise ValueError(f"loss: expected one of {sorted(LOSSES)}, got {p['loss']!r}")
-    if p["motion_model"] not in MODELS:
-        raise ValueError(f"motion_model: expected one of {sorted(MODELS)}, got {p['motion_model']!r}")
-    if not 0.0 <= float(p["gate_prob"]) < 1.0:
-        raise ValueError(f"gate_prob: expected 0 <= p < 1, got {p['gate_prob']}")
-    if p["loss_c"] is None:
-        p["loss_c"] = DEFAULT_C[p["loss"]]
-    return p
+    """Validated filter parameters as a dict (defaults from :class:`FilterParams`)."""
+    return FilterParams.from_dict(params, ignore=("smooth", "base")).as_dict()
+
+
+def chi2_ppf(prob: float, dof: int) -> float:
+    # scipy.stats costs seconds at import: imported on first use only
+    from scipy.stats import chi2
+
+    return float(chi2.ppf(prob, dof))
 
 
 def gate_threshold(gate_prob: float) -> float:
-    return float(chi2.ppf(gate_prob, 1)) if gate_prob > 0 else np.inf
+    return chi2_ppf(gate_prob, 1) if gate_prob > 0 else np.inf
 
 
 # ------------------------------------------------------------------------------ epochs
@@ -87,10 +71,8 @@ def build_epochs(inp: EstimatorInput, form: str):
         ep_ptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
         t_ep = inp.t_set.astype(float)
         ep_set = np.arange(n, dtype=np.int64)
-        order = np.arange(len(ks))
     elif form == "separated":
-        tn = inp.t_node[ks, js]
-        tn = np.where(np.isfinite(tn), tn, inp.t_set[ks])
+        tn = range_time(inp, ks, js)
         order = np.lexsort((js, ks, tn))  # by time, then set, then column
         ks, js, tn = ks[order], js[order], tn[order]
         t_ep = tn.astype(float)
@@ -102,116 +84,204 @@ def build_epochs(inp: EstimatorInput, form: str):
             np.ascontiguousarray(inp.d[ks, js], dtype=float), np.ascontiguousarray(inp.sigma[ks, js], dtype=float))
 
 
-def _fit_ok(d, sig, anchors, dz, D, p):
-    """Multilaterate: the local minima whose residuals pass the chi-square test (best first;
-    empty when none does). An NLOS range in the initial set would otherwise start the
-    filter confidently wrong; several minima = a mirror ambiguity (see initial_state)."""
-    fits = multilaterate(d, sig, anchors, dz, D, all_minima=True)
-    ok = np.isfinite(d)
-    m = int(ok.sum())
+def range_time(inp: EstimatorInput, ks: np.ndarray, js: np.ndarray) -> np.ndarray:
+    """The time of range (k, j): its t_node, else its set's time."""
+    tn = inp.t_node[ks, js]
+    return np.where(np.isfinite(tn), tn, inp.t_set[ks])
+
+
+def filter_args(inp: EstimatorInput, p: FilterParams, dz: np.ndarray) -> dict:
+    """The kernel keywords that depend on the parameters only (not on the epochs)."""
+    return dict(anchors=np.ascontiguousarray(np.nan_to_num(inp.anchors, nan=0.0), dtype=float), dz=dz,
+                dim=inp.dimension, sigma_a=p.accel_sigma * np.sqrt(p.q_factor), model=MODELS[p.motion_model])
+
+
+# ---------------------------------------------------------------------- initialisation
+@dataclass
+class Init:
+    """An initial state: x0, P0 at time t, from the ranges in ``mask`` (None for a prior);
+    ``k`` is the set row of the latest range used (the normal form starts after it)."""
+
+    x0: np.ndarray
+    P0: np.ndarray
+    k: int
+    mask: np.ndarray | None
+    t: float
+    kind: str            # "prior", "set" (one set's multilateration) or "window" (constant-velocity fit)
+    tries: int = 0
+    relaxed: bool = False  # no attempt passed the residual test: the best one was taken
+
+
+def _single_set(inp, p: FilterParams, dz, k, valid, rs):
+    """Candidates [(x0, P0, ssr/dof)] from set k's ranges alone (velocity 0 +- init_vel_sigma)."""
+    D = inp.dimension
+    d = np.where(valid[k], inp.d[k], np.nan)
+    fits = multilaterate(d, inp.sigma[k] * rs, inp.anchors, dz, D, all_minima=True)
+    m = int(np.isfinite(d).sum())
     out = []
     for pos, cov, ssr in fits:
-        if p.get("init_gate_prob", 0) and m > D and ssr > chi2.ppf(float(p["init_gate_prob"]), m - D):
+        x0 = np.zeros(2 * D)
+        P0 = np.zeros((2 * D, 2 * D))
+        x0[:D], P0[:D, :D] = pos, cov
+        P0[D:, D:] = np.eye(D) * p.init_vel_sigma ** 2
+        out.append((x0, P0, float(ssr), m - D))
+    mask = np.zeros_like(valid)
+    mask[k] = valid[k]
+    times = range_time(inp, np.full(int(valid[k].sum()), k), np.nonzero(valid[k])[0])
+    return out, mask, float(np.mean(times)) if len(times) else float(inp.t_set[k])
+
+
+def _window(inp, p: FilterParams, dz, valid, t_a, rs):
+    """Constant-velocity fit of the ranges in [t_a, t_a + init_window_s]: candidates
+    [(x0, P0, ssr, dof)] of (position, velocity) at the window's last range time, the mask of
+    those ranges, that time and the set row of the last range. Each range is modelled at its
+    own time, ``d_i = || p + v (t_i - t_end) - a_j ||`` (+ dz in 2D with heights), with the
+    velocity prior N(0, init_vel_sigma^2); Gauss-Newton from the multilateration of each
+    anchor's latest range in the window (all its local minima)."""
+    D = inp.dimension
+    ks, js = np.nonzero(valid)
+    t = range_time(inp, ks, js)
+    sel = (t >= t_a) & (t <= t_a + p.init_window_s)
+    ks, js, t = ks[sel], js[sel], t[sel]
+    m = len(ks)
+    if m < 2 * D + 1 or len(np.unique(js)) < D + 1:
+        return [], None, None, None
+    t_end = float(t.max())
+    d = inp.d[ks, js]
+    sg = inp.sigma[ks, js] * rs
+    A = np.nan_to_num(inp.anchors)
+    # latest range per anchor: the start positions
+    N = inp.n_anchors
+    dl = np.full(N, np.nan)
+    sl = np.full(N, np.nan)
+    o = np.argsort(t, kind="stable")
+    dl[js[o]] = d[o]
+    sl[js[o]] = sg[o]
+    starts = multilaterate(dl, sl, inp.anchors, dz, D, all_minima=True)
+    tau = t - t_end
+    vs = p.init_vel_sigma
+    out = []
+    for pos, _, _ in starts:
+        x = np.concatenate([pos, np.zeros(D)])
+        for _ in range(30):
+            q = x[:D][None, :] + tau[:, None] * x[D:][None, :]
+            diff = q - A[js, :D]
+            h = np.sqrt(np.sum(diff ** 2, axis=1) + (dz[js] ** 2 if D == 2 else 0.0))
+            u = diff / np.maximum(h, 1e-9)[:, None]
+            J = np.hstack([u, u * tau[:, None]]) / sg[:, None]
+            r = (d - h) / sg
+            Jp = np.vstack([J, np.hstack([np.zeros((D, D)), np.eye(D) / vs])])
+            rp = np.concatenate([r, -x[D:] / vs])
+            try:
+                dx = np.linalg.lstsq(Jp, rp, rcond=None)[0]
+            except np.linalg.LinAlgError:
+                break
+            x = x + dx
+            if np.max(np.abs(dx)) < 1e-6:
+                break
+        q = x[:D][None, :] + tau[:, None] * x[D:][None, :]
+        h = np.sqrt(np.sum((q - A[js, :D]) ** 2, axis=1) + (dz[js] ** 2 if D == 2 else 0.0))
+        u = (q - A[js, :D]) / np.maximum(h, 1e-9)[:, None]
+        J = np.hstack([u, u * tau[:, None]]) / sg[:, None]
+        info = J.T @ J
+        info[D:, D:] += np.eye(D) / vs ** 2
+        try:
+            P0 = np.linalg.inv(info)
+        except np.linalg.LinAlgError:
             continue
-        out.append((pos, cov))
-    return out
+        if not np.all(np.isfinite(P0)) or np.any(np.diag(P0) <= 0):
+            continue
+        ssr = float(np.sum(((d - h) / sg) ** 2))
+        if any(np.linalg.norm(x[:D] - c[0][:D]) < 0.1 for c in out):
+            continue
+        out.append((x, 0.5 * (P0 + P0.T), ssr, m - D))
+    out.sort(key=lambda c: c[2])
+    mask = np.zeros_like(valid)
+    mask[ks, js] = True
+    k_last = int(ks[np.argmax(t)])
+    return out, mask, t_end, k_last
 
 
-def _pick_hypothesis(inp, p, dz, fits, k):
-    """Among candidate initial positions (local minima of one fit, e.g. a tag far from a
+def _pick_hypothesis(inp, p: FilterParams, dz, cands, k, t0):
+    """Among candidate initial states (local minima of one fit, e.g. a tag far from a
     clustered anchor set and its mirror image), keep the one under which the plain EKF
     explains the next ``init_lookahead_s`` seconds of ranges best (innovation
     log-likelihood). Offline logs allow this look-ahead; a single fit cannot tell."""
-    if len(fits) == 1:
-        return fits[0]
-    from uwbloc.core.estimators.kernels import filter_epochs
-
-    D = inp.dimension
-    t_ep, ep_ptr, _, r_set, r_anchor, r_d, r_sigma = build_epochs(inp, "normal")
-    t0 = float(inp.t_set[k])
-    E = int(np.searchsorted(t_ep, t0 + float(p["init_lookahead_s"]), side="right"))
+    if len(cands) == 1:
+        return cands[0]
+    t_ep, ep_ptr, _, _, r_anchor, r_d, r_sigma = build_epochs(inp, "normal")
+    E = int(np.searchsorted(t_ep, t0 + p.init_lookahead_s, side="right"))
     if E <= k + 1:
-        return fits[0]
+        return cands[0]
     M = int(ep_ptr[E])
-    anchors = np.ascontiguousarray(np.nan_to_num(inp.anchors, nan=0.0), dtype=float)
-    sigma_a = float(p["accel_sigma"]) * np.sqrt(float(p["q_factor"]))
-    S = 2 * D
-    best, best_ll = fits[0], -np.inf
-    for pos, cov in fits:
-        x0 = np.zeros(S)
-        x0[:D] = pos
-        P0 = np.zeros((S, S))
-        P0[:D, :D] = cov
-        P0[D:, D:] = np.eye(D) * float(p["init_vel_sigma"]) ** 2
-        out = filter_epochs(t_ep[:E], ep_ptr[:E + 1], r_anchor[:M], r_d[:M],
-                            r_sigma[:M] ** 2 * float(p["r_factor"]), anchors, dz, D, x0, P0, k + 1, t0, sigma_a,
-                            MODELS[p["motion_model"]], gate_threshold(0.0), 0, 1.0, 1, 0, 1.0,
-                            float(p["init_vel_sigma"]) ** 2, D, False)
-        ep_nis, ep_dof, ep_logdet = out[8], out[9], out[10]
-        ok = ep_dof > 0
-        ll = float(-0.5 * np.sum(ep_nis[ok] + ep_logdet[ok] + ep_dof[ok] * LOG2PI))
+    best, best_ll = cands[0], -np.inf
+    for c in cands:
+        out = run_filter(t_ep=t_ep[:E], ep_ptr=ep_ptr[:E + 1], r_anchor=r_anchor[:M], r_d=r_d[:M],
+                         r_var=r_sigma[:M] ** 2 * p.r_factor, x0=c[0], P0=c[1], e0=k + 1, t0=t0,
+                         reset_vvar=p.init_vel_sigma ** 2, min_full=inp.dimension, **filter_args(inp, p, dz))
+        ok = out.dof > 0
+        ll = float(-0.5 * np.sum(out.nis[ok] + out.logdet[ok] + out.dof[ok] * LOG2PI))
         if np.isfinite(ll) and ll > best_ll:
-            best, best_ll = (pos, cov), ll
+            best, best_ll = c, ll
     return best
 
 
-def initial_state(inp: EstimatorInput, p: dict, dz: np.ndarray):
-    """-> (x0 (2D,), P0, k_init (set row of the initial state), init_mask ((n, N) bool: the
-    ranges the initialisation used; None for a prior)) or None when no initialisation exists.
-
-    1. a prior position in the input; else
-    2. the first set with >= D + 1 valid ranges whose multilateration passes the residual
-       test; else (round-robin logs: one range per set, e.g. the real datasets)
-    3. pooled: the latest range of each anchor within ``init_window_s`` before a set, at the
-       first set where >= D + 1 anchors are covered and the fit passes the test.
-    """
+def initial_state(inp: EstimatorInput, p: FilterParams | dict, dz: np.ndarray) -> Init | None:
+    """The filter's initial state (see the module docstring), or None without any fit."""
+    if isinstance(p, dict):
+        p = FilterParams.from_dict(p, ignore=("smooth", "base"))
     D = inp.dimension
     S = 2 * D
-    P0 = np.zeros((S, S))
-    x0 = np.zeros(S)
-    vs2 = float(p["init_vel_sigma"]) ** 2
-    P0[D:, D:] = np.eye(D) * vs2
     if inp.prior_pos is not None:
+        x0 = np.zeros(S)
+        P0 = np.zeros((S, S))
         x0[:D] = np.asarray(inp.prior_pos, float)[:D]
         if inp.prior_vel is not None:
             x0[D:] = np.asarray(inp.prior_vel, float)[:D]
-        P0[:D, :D] = np.eye(D) * float(p["init_pos_sigma"]) ** 2
-        return x0, P0, 0, None
+        P0[:D, :D] = np.eye(D) * p.init_pos_sigma ** 2
+        P0[D:, D:] = np.eye(D) * p.init_vel_sigma ** 2
+        t = float(inp.t_set[0]) if inp.n_sets else 0.0
+        return Init(x0, P0, 0, None, t, "prior")
     valid = inp.valid()
-    anchors = inp.anchors
-    rs = np.sqrt(float(p["r_factor"]))
-    for k in np.nonzero(valid.sum(axis=1) >= D + 1)[0]:
-        d = np.where(valid[k], inp.d[k], np.nan)
-        fits = _fit_ok(d, inp.sigma[k] * rs, anchors, dz, D, p)
-        if fits:
-            mask = np.zeros_like(valid)
-            mask[k] = valid[k]
-            x0[:D], P0[:D, :D] = _pick_hypothesis(inp, p, dz, fits, int(k))
-            return x0, P0, int(k), mask
-    win = float(p["init_window_s"])
-    n, N = valid.shape
-    last = np.full(N, -1, np.int64)
-    for k in range(n):
-        js = np.nonzero(valid[k])[0]
-        if not len(js):
-            continue
-        last[js] = k
-        have = (last >= 0)
-        have[have] = inp.t_set[k] - inp.t_set[last[have]] <= win
-        if have.sum() < D + 1:
-            continue
-        jj = np.nonzero(have)[0]
-        d = np.full(N, np.nan)
-        sg = np.full(N, np.nan)
-        d[jj] = inp.d[last[jj], jj]
-        sg[jj] = inp.sigma[last[jj], jj] * rs
-        fits = _fit_ok(d, sg, anchors, dz, D, p)
-        if fits:
-            mask = np.zeros_like(valid)
-            mask[last[jj], jj] = True
-            x0[:D], P0[:D, :D] = _pick_hypothesis(inp, p, dz, fits, int(k))
-            return x0, P0, int(k), mask
-    return None
+    n = inp.n_sets
+    rows = np.nonzero(valid.any(axis=1))[0]
+    if not len(rows):
+        return None
+    rs = np.sqrt(p.r_factor)
+    nvalid = valid.sum(axis=1)
+    best = None   # (ssr/dof, cands, mask, t, k) of the failed attempts: the relaxed start
+    tries = 0
+    i = 0
+    while i < len(rows) and tries < max(int(p.init_max_tries), 1):
+        k = int(rows[i])
+        tries += 1
+        if nvalid[k] >= D + 1:
+            cands, mask, t, kk = (*_single_set(inp, p, dz, k, valid, rs), k)
+            kind = "set"
+        else:
+            # the window opens at set k's earliest range
+            t_a = float(np.min(range_time(inp, np.full(int(nvalid[k]), k), np.nonzero(valid[k])[0])))
+            cands, mask, t, kk = _window(inp, p, dz, valid, t_a, rs)
+            kind = "window"
+        passed = [c for c in cands if c[3] <= 0 or p.init_gate_prob <= 0 or c[2] <= chi2_ppf(p.init_gate_prob, c[3])]
+        if passed:
+            x0, P0, *_ = _pick_hypothesis(inp, p, dz, passed, kk, float(inp.t_set[kk]))
+            return Init(x0, P0, kk, mask, t, kind, tries)
+        if cands:
+            score = cands[0][2] / max(cands[0][3], 1)
+            if best is None or score < best[0]:
+                best = (score, cands, mask, t, kk, kind)
+        # move on: one set after a single-set attempt, half a window after a window attempt
+        if kind == "set":
+            i += 1
+        else:
+            t_next = float(inp.t_set[k]) + 0.5 * p.init_window_s
+            i = max(i + 1, int(np.searchsorted(inp.t_set[rows], t_next, side="left")))
+    if best is None:
+        return None
+    _, cands, mask, t, kk, kind = best
+    x0, P0, *_ = _pick_hypothesis(inp, p, dz, cands, kk, float(inp.t_set[kk]))
+    return Init(x0, P0, kk, mask, t, kind, tries, relaxed=True)
 
 
 def _sets_from_epochs(inp, t_ep, ep_set, e_first, form):
@@ -227,55 +297,72 @@ def _sets_from_epochs(inp, t_ep, ep_set, e_first, form):
     return e_k, np.maximum(dt, 0.0)
 
 
-def run_ekf(inp: EstimatorInput, params: dict, form: str, algorithm: str, smooth: bool = False) -> EstimatorResult:
-    """Run one EKF variant (and optionally the RTS smoother) on one tag's sets."""
-    from uwbloc.core.estimators.kernels import rts_nb
+@dataclass
+class Pass:
+    """One forward filter pass (and optional RTS backward pass) at the epoch level."""
 
-    inp.validate()
-    p = resolve_params(params)
+    p: FilterParams
+    form: str
+    init: Init
+    t_ep: np.ndarray       # (E,) epoch times (the first epoch the initial state sits at: its time)
+    ep_set: np.ndarray     # (E,)
+    r_set: np.ndarray      # (M,) set row of each range, in epoch order
+    r_anchor: np.ndarray   # (M,)
+    r_d: np.ndarray        # (M,)
+    r_var: np.ndarray      # (M,) R of each range (sigma^2 r_factor)
+    ep_ptr: np.ndarray     # (E+1,)
+    e_first: int           # first epoch with a state
+    out: Any               # kernels.FilterOutput (status already marks the initialisation's ranges used)
+    xs: np.ndarray         # (E, 2D) smoothed (= filtered without smooth)
+    Ps: np.ndarray
+    sigma_a: float
+    model: int
+    in_init: np.ndarray | None   # (M,) bool: ranges the initialisation used
+
+
+def filter_pass(inp: EstimatorInput, p: FilterParams, form: str, smooth: bool = False,
+                init: Init | None = None, epochs: tuple | None = None) -> Pass | None:
+    """The epochs, the initial state and the filter (+ RTS) over them; None when the filter
+    cannot be initialised. ``init`` and ``epochs`` (:func:`build_epochs`' tuple, e.g. with
+    rescaled sigmas) reuse what an earlier pass computed (the noise identification)."""
     D = inp.dimension
-    n, N = inp.d.shape
     dz = vertical_offsets(inp.anchors, D, inp.tag_height)
-    anchors = np.ascontiguousarray(np.nan_to_num(inp.anchors, nan=0.0), dtype=float)
-    res = api.empty_result(algorithm, inp, 0)
-    t_ep, ep_ptr, ep_set, r_set, r_anchor, r_d, r_sigma = build_epochs(inp, form)
-    init = initial_state(inp, p, dz)
-    if init is None or len(t_ep) == 0:
-        res.params = p
-        res.extras = {"initialised": False}
-        return res
-    x0, P0, k_init, init_mask = init
+    t_ep, ep_ptr, ep_set, r_set, r_anchor, r_d, r_sigma = epochs if epochs is not None else build_epochs(inp, form)
+    if init is None:
+        init = initial_state(inp, p, dz) if len(t_ep) else None
+    if init is None:
+        return None
+    x0, P0, k_init, init_mask = init.x0, init.P0, init.k, init.mask
     used_by_init = init_mask is not None
-    sigma_a = float(p["accel_sigma"]) * np.sqrt(float(p["q_factor"]))
-    r_var = r_sigma**2 * float(p["r_factor"])
+    kw = filter_args(inp, p, dz)
+    sigma_a, model = kw["sigma_a"], kw["model"]
+    r_var = r_sigma**2 * p.r_factor
+    in_init = init_mask[r_set, r_anchor] if used_by_init else None
     if used_by_init:
-        # start after the initial set's ranges; its time = t_set (normal) / its ranges' mean time (separated)
-        in_init = init_mask[r_set, r_anchor]
         if form == "normal":
+            # start after the initial set; a window fit's state is carried to that set's time
             e0, t0 = k_init + 1, float(inp.t_set[k_init])
-        else:
+            if init.kind == "window" and t0 > init.t:
+                F = transition(t0 - init.t, D)
+                x0, P0 = F @ x0, F @ P0 @ F.T + process_noise(t0 - init.t, D, sigma_a, model)
+        else:  # after the last range the initialisation used, from the fit's time
             e0 = int(np.nonzero(in_init)[0].max()) + 1
-            t0 = float(np.mean(t_ep[in_init]))
+            t0 = float(init.t)
     else:
         e0, t0 = 0, float(t_ep[0]) if form == "separated" else float(inp.t_set[0])
-    model = MODELS[p["motion_model"]]
-    out = filter_epochs(t_ep, ep_ptr, r_anchor, r_d, r_var, anchors, dz, D, x0, P0, e0, t0, sigma_a, model,
-                        gate_threshold(float(p["gate_prob"])), LOSSES[p["loss"]], float(p["loss_c"]),
-                        int(p["irls_iters"]), int(p["gate_reset"]), float(p["reset_sigma"]) ** 2,
-                        float(p["init_vel_sigma"]) ** 2, D if form == "normal" else 1, smooth)
-    xf, Pf, xp, Pp, rstatus, rinnov, rweight, rnis, ep_nis, ep_dof, ep_logdet, resets = out
+    out = run_filter(t_ep=t_ep, ep_ptr=ep_ptr, r_anchor=r_anchor, r_d=r_d, r_var=r_var, x0=x0, P0=P0, e0=e0, t0=t0,
+                     gate=gate_threshold(p.gate_prob), loss=losses.code(p.loss), loss_c=p.c, n_iter=p.irls_iters,
+                     gate_reset=p.gate_reset, reset_var=p.reset_sigma ** 2, reset_vvar=p.init_vel_sigma ** 2,
+                     min_full=D if form == "normal" else 1, store_pred=smooth, **kw)
+    xf, Pf, xp, Pp = out.xf, out.Pf, out.xp, out.Pp
     if used_by_init:
-        rstatus[in_init] = api.USED
+        out.status[in_init] = api.USED
         # the initial set reports the initial state itself
-        if form == "normal":
-            xf[k_init], Pf[k_init] = x0, P0
-            if smooth:
-                xp[k_init], Pp[k_init] = x0, P0
         e_first = k_init if form == "normal" else e0 - 1
+        xf[e_first], Pf[e_first] = x0, P0
+        if smooth:
+            xp[e_first], Pp[e_first] = x0, P0
         if form == "separated":
-            xf[e_first], Pf[e_first] = x0, P0
-            if smooth:
-                xp[e_first], Pp[e_first] = x0, P0
             t_ep = t_ep.copy()
             t_ep[e_first] = t0
     else:
@@ -283,13 +370,38 @@ def run_ekf(inp: EstimatorInput, params: dict, form: str, algorithm: str, smooth
     xs, Ps = xf, Pf
     if smooth:
         xs, Ps = rts_nb(t_ep, xf, Pf, xp, Pp, e_first, D, sigma_a, model)
+    return Pass(p, form, init, t_ep, ep_set, r_set, r_anchor, r_d, r_var, ep_ptr, e_first, out, xs, Ps, sigma_a,
+                model, in_init)
+
+
+def run_ekf(inp: EstimatorInput, params: dict, form: str, algorithm: str, smooth: bool = False,
+            variant: str | None = None) -> EstimatorResult:
+    """Run one EKF variant (and optionally the RTS smoother) on one tag's sets.
+
+    ``variant`` (an entry of ``params.VARIANTS``) supplies the plain/robust defaults under
+    the caller's ``params``; without it ``params`` is taken as it is."""
+    inp.validate()
+    p = _variant(variant, params) if variant else FilterParams.from_dict(params, ignore=("smooth", "base"))
+    D = inp.dimension
+    n, N = inp.d.shape
+    res = api.empty_result(algorithm, inp, 0)
+    fp = filter_pass(inp, p, form, smooth)
+    if fp is None:
+        res.params = p.as_dict()
+        res.extras = {"initialised": False}
+        return res
+    init, out = fp.init, fp.out
+    k_init = init.k
+    t_ep, ep_set, e_first, xs, Ps = fp.t_ep, fp.ep_set, fp.e_first, fp.xs, fp.Ps
+    r_set, r_anchor = fp.r_set, fp.r_anchor
+    sigma_a, model = fp.sigma_a, fp.model
+    rstatus, rinnov, rweight = out.status, out.innovation, out.weight
+    ep_nis, ep_dof, ep_logdet = out.nis, out.dof, out.logdet
     e_k, dt = _sets_from_epochs(inp, t_ep, ep_set, e_first, form)
     rows = np.nonzero(e_k >= 0)[0]
     X = xs[e_k[rows]].copy()
     P = Ps[e_k[rows]].copy()
     # predict each reported state over its (small) dt to the set time
-    from uwbloc.core.estimators.motion import process_noise, transition
-
     for i in np.nonzero(dt[rows] > 0)[0]:
         F = transition(dt[rows][i], D)
         X[i] = F @ X[i]
@@ -331,14 +443,30 @@ def run_ekf(inp: EstimatorInput, params: dict, form: str, algorithm: str, smooth
     res.n_used, res.n_rejected = n_used[rows].astype(np.int64), n_rej[rows].astype(np.int64)
     res.status, res.innovation, res.weight = status, innovation, weight
     res.smoothed = smooth
-    res.params = p
+    res.params = p.as_dict()
     tot_dof = int(ep_dof.sum())
     res.extras = {
-        "initialised": True, "form": form, "init_set_row": int(k_init),
-        "init": "multilateration" if used_by_init else "prior",
+        "initialised": True, "form": form, "init_set_row": int(k_init), "init_t": float(init.t),
+        "init": {"set": "multilateration", "window": "window"}.get(init.kind, init.kind)
+        + (" (relaxed)" if init.relaxed else ""), "init_tries": int(init.tries),
         "n_updates": int(ok.sum()), "n_ranges_used": int((rstatus == api.USED).sum()),
         "n_gated": int((rstatus == api.GATED).sum()), "n_downweighted": int((rstatus == api.DOWNWEIGHTED).sum()),
-        "gate_resets": int(resets), "mean_nis_per_dof": float(ep_nis[ok].sum() / tot_dof) if tot_dof else None,
-        "log_likelihood": float(ll.sum()) if len(ll) else None,
+        "gate_resets": int(out.resets), "mean_nis_per_dof": float(ep_nis[ok].sum() / tot_dof) if tot_dof else None,
+        "log_likelihood": float(ll.sum()) if len(ll) else None, "nis_total_dof": tot_dof,
     }
+    if tot_dof:
+        lo, hi = nis_interval(tot_dof)
+        res.extras.update(nis_interval_lo=lo, nis_interval_hi=hi,
+                          nis_consistent=bool(lo <= res.extras["mean_nis_per_dof"] <= hi))
     return res
+
+
+def nis_interval(dof: int, prob: float = 0.95) -> tuple[float, float]:
+    """Two-sided chi-square interval of the mean NIS per dof of ``dof`` independent scalar
+    innovations of a consistent filter (chi2(dof) / dof)."""
+    a = 0.5 * (1.0 - prob)
+    return chi2_ppf(a, dof) / dof, chi2_ppf(1.0 - a, dof) / dof
+
+
+def _variant(name: str, params: dict) -> FilterParams:
+    return variant(name, params, ignore=("smooth", "base"))

@@ -20,6 +20,8 @@ costs tens of microseconds per step (as filterpy does), the compiled loop about 
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numba as nb
 import numpy as np
 
@@ -69,13 +71,24 @@ def range_and_jacobian_nb(x, anchors, dz, j, dim, Hrow):
 
 @nb.njit(cache=True)
 def weight_nb(r, loss, c):
-    """IRLS weight psi(r)/r for a standardised residual r."""
+    """IRLS weight psi(r)/r for a standardised residual r: losses.py's ``weight`` with its
+    integer codes (0 none, 1 Huber, 2 Geman-McClure, 3 Hampel (c, 2c, 4c))."""
+    a = abs(r)
     if loss == 1:
-        a = abs(r)
         return 1.0 if a <= c else c / a
     if loss == 2:
         u = r / c
         return 1.0 / ((1.0 + u * u) * (1.0 + u * u))
+    if loss == 3:
+        if a <= c:
+            return 1.0
+        b = 2.0 * c
+        cc = 4.0 * c
+        if a <= b:
+            return c / a
+        if a <= cc:
+            return c * (cc - a) / ((cc - b) * a)
+        return 0.0
     return 1.0
 
 
@@ -124,12 +137,14 @@ def _scalar_pass(x0, P0, H, y, var, w, keep, S_, xo, Po, PHt):
 
 @nb.njit(cache=True)
 def update_nb(x, P, idx, d, var, anchors, dz, dim, gate, loss, loss_c, n_iter, use_gate,
-              out_status, out_innov, out_weight, out_rnis):
+              out_status, out_innov, out_weight, out_rnis, out_s):
     """EKF update of (x, P) in place with the ranges d[k] to anchors idx[k] (one set).
 
     var: measurement variances (already scaled by r_factor). gate: chi-square threshold on
     each range's scalar NIS (inf = off; use_gate False suspends it). Writes per-range
-    status (0 used, 2 gated, 3 downweighted), innovation, weight and scalar NIS.
+    status (0 used, 2 gated, 3 downweighted), innovation, weight, scalar NIS and the prior
+    innovation variance s_k = H_k P^- H_k^T + var_k (unweighted: the noise identification's
+    likelihood uses it).
     Returns (nis, dof, logdet S, n_full) of the update (zeros when nothing was used);
     n_full = ranges used with weight >= 0.5. The maths: ekf_normal.py (batch form, computed
     as sequential scalar updates: :func:`_scalar_pass`) and robust.py (gate, IRLS).
@@ -153,6 +168,7 @@ def update_nb(x, P, idx, d, var, anchors, dz, dim, gate, loss, loss_c, n_iter, u
                 s += hrow[a] * P[a, b] * hrow[b]
         out_innov[k] = y[k]
         out_rnis[k] = y[k] * y[k] / s
+        out_s[k] = s
         if use_gate and out_rnis[k] > gate:
             out_status[k] = 2
             out_weight[k] = 0.0
@@ -204,9 +220,13 @@ def filter_epochs(t_ep, ep_ptr, r_anchor, r_d, r_var, anchors, dz, dim, x0, P0, 
                   sigma_a, model, gate, loss, loss_c, n_iter, gate_reset, reset_var, reset_vvar, min_full, store_pred):
     """Predict/update over epochs e0..E-1 starting from (x0, P0) at time t0.
 
-    Returns xf, Pf (filtered, NaN before e0), xp, Pp (predicted; only if store_pred, else
-    1-row dummies), per-range status/innovation/weight/scalar NIS, per-epoch nis, dof,
-    logdet(S), and the number of gate suspensions (re-admissions).
+    Per epoch e (time t_e, ranges ep_ptr[e]:ep_ptr[e+1]):
+
+        x^- = F(dt) x,  P^- = F(dt) P F(dt)^T + Q(dt),   dt = t_e - t_{e-1}    (predict_nb, Eq. 6.4)
+        x, P = update_nb(x^-, P^-, ranges of e)                                  (Eqs. 6.5-6.8)
+
+    with the re-acquisition rule of robust.py (``gate_reset``). Call it through
+    :func:`run_filter` (keywords in, :class:`FilterOutput` out).
     """
     E = t_ep.shape[0]
     M = r_d.shape[0]
@@ -220,6 +240,7 @@ def filter_epochs(t_ep, ep_ptr, r_anchor, r_d, r_var, anchors, dz, dim, x0, P0, 
     innov = np.full(M, np.nan)
     weight = np.full(M, np.nan)
     rnis = np.full(M, np.nan)
+    rs = np.full(M, np.nan)
     nis = np.full(E, np.nan)
     dof = np.zeros(E, dtype=np.int64)
     logdet = np.zeros(E)
@@ -251,7 +272,8 @@ def filter_epochs(t_ep, ep_ptr, r_anchor, r_d, r_var, anchors, dz, dim, x0, P0, 
                     P[i, i] += reset_var
                     P[dim + i, dim + i] += reset_vvar
             nv, nd, ld, nf = update_nb(x, P, r_anchor[a:b], r_d[a:b], r_var[a:b], anchors, dz, dim, gate, loss,
-                                   loss_c, n_iter, use_gate, status[a:b], innov[a:b], weight[a:b], rnis[a:b])
+                                       loss_c, n_iter, use_gate, status[a:b], innov[a:b], weight[a:b], rnis[a:b],
+                                       rs[a:b])
             # lost = some ranges rejected and fewer than min_full (or all present) fully used
             if nf < b - a and nf < min_full:
                 run += 1
@@ -263,7 +285,35 @@ def filter_epochs(t_ep, ep_ptr, r_anchor, r_d, r_var, anchors, dz, dim, x0, P0, 
                 logdet[e] = ld
         xf[e, :] = x
         Pf[e, :, :] = P
-    return xf, Pf, xp, Pp, status, innov, weight, rnis, nis, dof, logdet, resets
+    return xf, Pf, xp, Pp, status, innov, weight, rnis, rs, nis, dof, logdet, resets
+
+
+class FilterOutput(NamedTuple):
+    """What :func:`run_filter` returns (E epochs, M ranges)."""
+
+    xf: np.ndarray        # (E, 2D) filtered states (NaN before e0)
+    Pf: np.ndarray        # (E, 2D, 2D)
+    xp: np.ndarray        # (E, 2D) predicted states (store_pred only; else a 1-row dummy)
+    Pp: np.ndarray
+    status: np.ndarray    # (M,) int8 per range: 0 used, 2 gated, 3 down-weighted, 4 not processed
+    innovation: np.ndarray  # (M,) d - h(x^-)
+    weight: np.ndarray    # (M,) IRLS weight
+    rnis: np.ndarray      # (M,) scalar NIS y^2 / s of each range (prior)
+    s: np.ndarray         # (M,) prior innovation variance H P^- H^T + R (unweighted)
+    nis: np.ndarray       # (E,) NIS of the epoch's update
+    dof: np.ndarray       # (E,) scalar innovations in it
+    logdet: np.ndarray    # (E,) log det S of the update
+    resets: int           # re-acquisitions (gate_reset rule)
+
+
+def run_filter(*, t_ep, ep_ptr, r_anchor, r_d, r_var, anchors, dz, dim, x0, P0, e0, t0, sigma_a, model,
+               gate=np.inf, loss=0, loss_c=0.0, n_iter=1, gate_reset=0, reset_var=0.0, reset_vvar=0.0,
+               min_full=1, store_pred=False) -> FilterOutput:
+    """Keyword front of :func:`filter_epochs` (numba dispatches on positions)."""
+    return FilterOutput(*filter_epochs(t_ep, ep_ptr, r_anchor, r_d, r_var, anchors, dz, int(dim), x0, P0, int(e0),
+                                       float(t0), float(sigma_a), int(model), float(gate), int(loss), float(loss_c),
+                                       int(n_iter), int(gate_reset), float(reset_var), float(reset_vvar),
+                                       int(min_full), bool(store_pred)))
 
 
 @nb.njit(cache=True)
@@ -297,6 +347,7 @@ def grid_kernel(t_ep, ep_ptr, ep_set, r_anchor, r_d, r_var0, anchors, dz, dim, x
     inn = np.zeros(M)
     wt = np.zeros(M)
     rn = np.zeros(M)
+    rsv = np.zeros(M)
     for g in range(G):
         x = x0.copy()
         P = P0.copy()
@@ -325,7 +376,7 @@ def grid_kernel(t_ep, ep_ptr, ep_set, r_anchor, r_d, r_var0, anchors, dz, dim, x
                         P[i, i] += reset_var
                         P[dim + i, dim + i] += reset_vvar
                 nv, nd, ld, nf = update_nb(x, P, r_anchor[a:b], r_d[a:b], rv[a:b], anchors, dz, dim, gate, loss, loss_c,
-                                       n_iter, use_gate, st[a:b], inn[a:b], wt[a:b], rn[a:b])
+                                       n_iter, use_gate, st[a:b], inn[a:b], wt[a:b], rn[a:b], rsv[a:b])
                 if nf < b - a and nf < dim:
                     run += 1
                 else:

@@ -144,20 +144,132 @@ def bound_for_input(inp, truth_at, sim: dict, fparams: dict, form: str) -> np.nd
     pres = valid.copy()
     pres[: k0 + 1] = False
     acc = float(sim.get("accel_sigma_mps2", fparams.get("accel_sigma", 0.5)))
+    model = 1 if sim.get("motion_model") == "cwna" else 0
     t_set = inp.t_set.copy()
     tn = inp.t_node.copy()
     # the recursion starts at t_init with P0: put the initial set's time there
     if form == "normal":
-        B = pcrlb(t_set[k0:], truth_at, pres[k0:], sigma[k0:], A, dz, D, acc, P0, 0, "normal")
+        B = pcrlb(t_set[k0:], truth_at, pres[k0:], sigma[k0:], A, dz, D, acc, P0, model, "normal")
     else:  # the recursion starts from P0 at t_init, then one step per range
-        B = _separated_from(t_set[k0:], tn[k0:], pres[k0:], sigma[k0:], A, dz, D, acc, P0, t_init, truth_at)
+        B = _separated_from(t_set[k0:], tn[k0:], pres[k0:], sigma[k0:], A, dz, D, acc, P0, t_init, truth_at, model)
     out = np.full((n, D, D), np.nan)
     out[k0:] = B
     out[k0] = P0[:D, :D]
     return out
 
 
-def _separated_from(t_set, t_node, present, sigma, A, dz, D, acc, P0, t_init, truth_at):
+def kind_bounds(inp, truth_at, sim: dict, fparams: dict) -> dict[str, np.ndarray]:
+    """The bound of each estimator kind per set, ``{"filter": (n, D, D), "smoother": (n, D, D)}``,
+    for a localize input of a simulated experiment.
+
+    One recursion over the true process of the simulation (``[simulation] motion_model``:
+    ``cwna`` = the continuous WNA, exact on any grid; ``dwna`` = the thesis' piecewise
+    model, applied per step as the filters do), with a step at every valid range's own time
+    (the information of that range, H at the true position) and a measurement-free step at
+    every set time, started as :func:`bound_for_input` (J_0 at the first set with >= D + 1
+    ranges). ``filter`` is the causal bound at the set times (the PCRLB of any filter that
+    sees the same ranges: for ranges taken at the set time it equals the normal-form bound),
+    ``smoother`` the fixed-interval bound: the RTS covariance recursion over the same steps,
+
+        C_i = P_i F_i+1^T (P^-_i+1)^-1,    P^s_i = P_i + C_i (P^s_i+1 - P^-_i+1) C_i^T
+
+    which is the inverse of the whole trajectory's Fisher information restricted to the step
+    (the Bayesian CRLB of a smoother for a linear-Gaussian model with H at the truth).
+    """
+    from uwbloc.core.estimators.motion import CONTINUOUS, PIECEWISE
+    from uwbloc.core.estimators.ranging import vertical_offsets
+
+    D = inp.dimension
+    S = 2 * D
+    n = inp.n_sets
+    valid = inp.valid()
+    sig_node = sim.get("sigma_m", {}) if isinstance(sim.get("sigma_m"), dict) else {}
+    sigma = inp.sigma.copy()
+    for j, aid in enumerate(inp.anchor_ids):
+        if aid in sig_node:
+            sigma[:, j] = float(sig_node[aid])
+    dz = vertical_offsets(inp.anchors, D, inp.tag_height)
+    A = np.nan_to_num(inp.anchors)
+    model = CONTINUOUS if sim.get("motion_model") == "cwna" else PIECEWISE
+    acc = float(sim.get("accel_sigma_mps2", fparams.get("accel_sigma", 0.5)))
+    out = {"filter": np.full((n, D, D), np.nan), "smoother": np.full((n, D, D), np.nan)}
+    cand = np.nonzero(valid.sum(axis=1) >= D + 1)[0]
+    if not len(cand):
+        return out
+    k0 = int(cand[0])
+    js0 = np.nonzero(valid[k0])[0]
+    tn = np.where(np.isfinite(inp.t_node), inp.t_node, inp.t_set[:, None])
+    t_init = float(np.mean(tn[k0, js0]))
+    p = truth_at(np.array([t_init]))[0]
+    h = predicted_ranges(p[None, :D], A[js0], dz[js0], D)[0]
+    H = (p[None, :D] - A[js0, :D]) / np.maximum(h, 1e-9)[:, None]
+    J0 = np.zeros((S, S))
+    J0[:D, :D] = H.T @ (H / sigma[k0, js0][:, None] ** 2)
+    J0[D:, D:] = np.eye(D) / float(fparams.get("init_vel_sigma", 1.0)) ** 2
+    P0 = np.linalg.inv(J0)
+    pres = valid.copy()
+    pres[: k0 + 1] = False
+    ks, js = np.nonzero(pres)
+    # steps: (time, set row, anchor or -1 for a set time); ranges before sets at equal times
+    st = np.concatenate([tn[ks, js], inp.t_set[k0:]])
+    sk = np.concatenate([ks, np.arange(k0, n)])
+    sj = np.concatenate([js, np.full(n - k0, -1)])
+    order = np.lexsort((sj < 0, sj, sk, st))
+    st, sk, sj = st[order], sk[order], sj[order]
+    keep = st >= t_init
+    st, sk, sj = st[keep], sk[keep], sj[keep]
+    pos = truth_at(st) if len(st) else np.zeros((0, D))
+    m = len(st)
+    Pp = np.zeros((m, S, S))
+    Pf = np.zeros((m, S, S))
+    Pb = P0.copy()
+    t_prev = t_init
+    for i in range(m):
+        dt = st[i] - t_prev
+        if dt > 0:
+            F = transition(dt, D)
+            Pb = F @ Pb @ F.T + process_noise(dt, D, acc, model)
+            t_prev = st[i]
+        Pp[i] = Pb
+        j = sj[i]
+        if j >= 0:
+            pp = pos[i]
+            hh = predicted_ranges(pp[None, :D], A[[j]], dz[[j]], D)[0]
+            Hr = np.zeros((1, S))
+            Hr[0, :D] = (pp[:D] - A[j, :D]) / max(hh[0], 1e-9)
+            # covariance-form update (Joseph-free: Pb stays symmetric positive definite)
+            s_ = float((Hr @ Pb @ Hr.T)[0, 0]) + sigma[sk[i], j] ** 2
+            K = Pb @ Hr.T / s_
+            Pb = Pb - K @ Hr @ Pb
+            Pb = 0.5 * (Pb + Pb.T)
+        Pf[i] = Pb
+    Ps = Pf.copy()
+    for i in range(m - 2, -1, -1):
+        dt = max(st[i + 1] - st[i], 0.0)
+        F = transition(dt, D)
+        C = Pf[i] @ F.T @ np.linalg.inv(Pp[i + 1])
+        Ps[i] = Pf[i] + C @ (Ps[i + 1] - Pp[i + 1]) @ C.T
+    at_set = np.nonzero(sj < 0)[0]
+    for i in at_set:
+        out["filter"][sk[i]] = Pf[i][:D, :D]
+        out["smoother"][sk[i]] = Ps[i][:D, :D]
+    return out
+
+
+def truth_interpolator(sim: dict, t: np.ndarray, pos: np.ndarray, vel: np.ndarray):
+    """The true position at any time from the truth's samples: exact on the dwna path; the
+    cubic Hermite (the conditional mean, within millimetres over 0.5 s) for the cwna walk."""
+    if sim.get("motion_model") == "cwna":
+        from uwbloc.core.simulate import hermite_at
+
+        t = np.asarray(t, float)
+        pos = np.asarray(pos, float)
+        vel = np.asarray(vel, float)
+        return lambda tq: hermite_at(t, pos, vel, np.asarray(tq, float))
+    return dwna_truth_interpolator(t, pos, vel)
+
+
+def _separated_from(t_set, t_node, present, sigma, A, dz, D, acc, P0, t_init, truth_at, model=0):
     ks, js = np.nonzero(present)
     tn = t_node[ks, js]
     order = np.lexsort((js, ks, tn))
@@ -172,7 +284,7 @@ def _separated_from(t_set, t_node, present, sigma, A, dz, D, acc, P0, t_init, tr
         dt = t - t_prev
         if dt > 0:
             F = transition(dt, D)
-            Pb = F @ Pb @ F.T + process_noise(dt, D, acc, 0)
+            Pb = F @ Pb @ F.T + process_noise(dt, D, acc, model)
             t_prev = t
         j = js[i]
         pp = pos[ii]
@@ -194,7 +306,7 @@ def _separated_from(t_set, t_node, present, sigma, A, dz, D, acc, P0, t_init, tr
         dt = t_set[k] - st[e_k[k]]
         if dt > 0:
             F = transition(dt, D)
-            Pk = F @ Pk @ F.T + process_noise(dt, D, acc, 0)
+            Pk = F @ Pk @ F.T + process_noise(dt, D, acc, model)
         B[k] = Pk[:D, :D]
     return B
 
@@ -217,32 +329,3 @@ def dwna_truth_interpolator(t: np.ndarray, pos: np.ndarray, vel: np.ndarray):
         return pos[j] + vel[j] * tau[:, None] + 0.5 * a * tau[:, None] ** 2
 
     return at
-
-
-def score_bound(exp, algorithm: str, tag: str, t: np.ndarray) -> float | None:
-    """For the score stage: the PCRLB RMSE for ``algorithm``'s estimates of ``tag`` at times t.
-
-    Reads ``artifacts/localize/pcrlb.parquet`` (written by the localize stage for simulated
-    experiments; this helper is the one place the bound module touches a file). The
-    separated-form bound is used for ``ekf-separated*`` and an ``rts`` over a separated base,
-    the normal-form bound otherwise. None when there is no bound table.
-    """
-    import pyarrow.parquet as pq
-
-    path = exp.stage_dir("localize") / "pcrlb.parquet"
-    if not path.exists():
-        return None
-    tab = pq.read_table(path).to_pydict()
-    form = "separated" if algorithm.startswith("ekf-separated") else "normal"
-    if algorithm == "rts":
-        base = (exp.data.get("localize", {}).get("rts", {}) or {}).get("base", "ekf-separated-robust")
-        form = "separated" if str(base).startswith("ekf-separated") else "normal"
-    sel = [(tt, b) for f, g, tt, b in zip(tab["form"], tab["tag"], tab["t"], tab["bound_mse_m2"])
-           if f == form and g == tag and b is not None]
-    if not sel:
-        return None
-    tb = {round(tt, 9): b for tt, b in sel}
-    vals = [tb[round(float(x), 9)] for x in np.asarray(t, float) if round(float(x), 9) in tb]
-    if not vals:
-        return None
-    return float(np.sqrt(np.mean(vals)))

@@ -24,7 +24,7 @@ Robustness: a range whose normalised innovation exceeds ``chi2.ppf(gate_prob, 1)
 gated (status GATED), except during the first ``warmup`` updates.
 
 This module is multi-tag: the localize stage calls ``fn(inputs, params)`` once with every
-tag's :class:`EstimatorInput` (attribute ``multi_tag = True``) and ``params["lever_arms"]``
+tag's :class:`EstimatorInput` (registered ``multi_tag=True``) and ``params["lever_arms"]``
 = {tag: [x, y, z]}; it returns one :class:`EstimatorResult` per input, in order.
 """
 
@@ -35,10 +35,12 @@ from typing import Any
 
 import numpy as np
 
+from uwbloc.core.estimators.params import DEFAULTS as FILTER_DEFAULTS
+
 from uwbloc.core.estimators.api import GATED, MISSING, NO_ANCHOR, NOT_PROCESSED, USED, EstimatorInput, \
     EstimatorResult, register_algorithm
 
-DEFAULTS = {"accel_sigma": 0.5, "yaw_accel_sigma": 1.0, "gate_prob": 0.9999, "warmup": 20,
+DEFAULTS = {"accel_sigma": FILTER_DEFAULTS.accel_sigma, "yaw_accel_sigma": 1.0, "gate_prob": 0.9999, "warmup": 20,
             "init_vel_sigma": 1.0, "r_factor": 1.0, "q_factor": 1.0}
 
 
@@ -295,15 +297,14 @@ def _run(inputs: list[EstimatorInput], params: dict[str, Any], smooth: bool, nam
     return results
 
 
-@register_algorithm("rigid-ekf", "rigid body (x, y, yaw): every tag's ranges in one EKF (lever arms)")
+@register_algorithm("rigid-ekf", "rigid body (x, y, yaw): every tag's ranges in one EKF (lever arms)",
+                    multi_tag=True, params="filter", extra_params=("lever_arms",), bound=None)
 def rigid_ekf(inputs, params):
     return _run(list(inputs), params, smooth=False, name="rigid-ekf")
 
 
-@register_algorithm("rigid-rts", "rigid body (x, y, yaw): EKF over every tag's ranges + RTS smoother")
+@register_algorithm("rigid-rts", "rigid body (x, y, yaw): EKF over every tag's ranges + RTS smoother",
+                    multi_tag=True, params="filter", extra_params=("lever_arms",), bound=None)
 def rigid_rts(inputs, params):
     return _run(list(inputs), params, smooth=True, name="rigid-rts")
 
-
-rigid_ekf.multi_tag = True  # type: ignore[attr-defined]
-rigid_rts.multi_tag = True  # type: ignore[attr-defined]

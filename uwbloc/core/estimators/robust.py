@@ -20,9 +20,9 @@ Two mechanisms act inside every EKF update of :mod:`uwbloc.core.estimators.filte
    update with a single range (separated form) is weighted once by its prior-standardised
    innovation, ``w = psi(u) / u`` with ``u = y / sqrt(s)``: the posterior residual of a lone
    range is mostly absorbed by the state and says little.
-   Losses: Huber (``w = min(1, c/|r|)``, convex, c = 1.345 by default) and Geman-McClure
-   (``w = 1 / (1 + (r/c)^2)^2``, redescending: a 1 m NLOS bias at sigma 0.1 m gets w ~ 1e-4,
-   so it barely moves the estimate; c = 4 by default). Ranges that end with ``w < 0.5`` are
+   Losses: :mod:`~uwbloc.core.estimators.losses` (Huber, Geman-McClure c = 4, Hampel's
+   three-part redescending psi (2, 4, 8); that module says which variant uses which and
+   why). Ranges that end with ``w < 0.5`` are
    counted as rejected (status ``downweighted``). The covariance uses the final weights
    (Joseph form), so a down-weighted node costs little information and is re-admitted as
    soon as its residuals are back to normal: no state is kept per node.
@@ -34,45 +34,30 @@ made things worse (20 seeds: RMSE/bound 1.35 without the gate, 1.99 with it at 1
 2.1 at 0.9999): a few small undetectable outliers make the filter briefly overconfident and
 biased, the gate then rejects the *good* ranges until the re-acquisition rule fires, while
 the redescending loss down-weights smoothly and recovers by itself. ``ekf-separated-robust``
-is the same in separated form.
+is the same in separated form with the Hampel loss.
 """
 
 from __future__ import annotations
 
-import numpy as np
-
-from uwbloc.core.estimators.kernels import weight_nb  # noqa: F401  (re-export)
+from uwbloc.core.estimators import losses
 from uwbloc.core.estimators.api import EstimatorInput, EstimatorResult, register_algorithm
+from uwbloc.core.estimators.filtering import run_ekf
+from uwbloc.core.estimators.params import ROBUST
 
-LOSSES = {"none": 0, "huber": 1, "gm": 2}
-DEFAULT_C = {"none": 0.0, "huber": 1.345, "gm": 3.0}
-
-
-
-
-
-def weight(r: np.ndarray, loss: str, c: float) -> np.ndarray:
-    r = np.asarray(r, float)
-    if loss == "huber":
-        a = np.abs(r)
-        return np.where(a <= c, 1.0, c / np.maximum(a, 1e-300))
-    if loss == "gm":
-        return 1.0 / (1.0 + (r / c) ** 2) ** 2
-    return np.ones_like(r)
+# kept names (the loss module is the one definition)
+LOSSES = losses.CODES
+DEFAULT_C = losses.DEFAULT_C
+weight = losses.weight
+ROBUST_DEFAULTS = ROBUST
 
 
-ROBUST_DEFAULTS = {"gate_prob": 0.0, "loss": "gm", "loss_c": 4.0, "irls_iters": 5, "gate_reset": 5}
-
-
-@register_algorithm("ekf-robust", "normal-form EKF with NIS gating and Geman-McClure IRLS reweighting")
+@register_algorithm("ekf-robust", "normal-form EKF with Geman-McClure IRLS reweighting (gate optional)",
+                    bound="filter-normal", params="filter")
 def ekf_robust(inp: EstimatorInput, params: dict) -> EstimatorResult:
-    from uwbloc.core.estimators.filtering import run_ekf
-
-    return run_ekf(inp, {**ROBUST_DEFAULTS, **params}, form="normal", algorithm="ekf-robust")
+    return run_ekf(inp, params, form="normal", algorithm="ekf-robust", variant="ekf-robust")
 
 
-@register_algorithm("ekf-separated-robust", "separated-form EKF with NIS gating and Geman-McClure reweighting")
+@register_algorithm("ekf-separated-robust", "separated-form EKF with Hampel IRLS reweighting (gate optional)",
+                    bound="filter-separated", params="filter")
 def ekf_separated_robust(inp: EstimatorInput, params: dict) -> EstimatorResult:
-    from uwbloc.core.estimators.filtering import run_ekf
-
-    return run_ekf(inp, {**ROBUST_DEFAULTS, **params}, form="separated", algorithm="ekf-separated-robust")
+    return run_ekf(inp, params, form="separated", algorithm="ekf-separated-robust", variant="ekf-separated-robust")

@@ -20,30 +20,22 @@ rejected/down-weighted ranges are those of the forward pass.
 
 from __future__ import annotations
 
-import numpy as np
-
-from uwbloc.core.estimators.kernels import rts_nb  # noqa: F401  (re-export)
 from uwbloc.core.estimators.api import EstimatorInput, EstimatorResult, register_algorithm
-from uwbloc.core.estimators.robust import ROBUST_DEFAULTS
+from uwbloc.core.estimators.filtering import run_ekf
+from uwbloc.core.estimators.kernels import rts_nb  # noqa: F401  (re-export)
+from uwbloc.core.estimators.params import VARIANTS
 
-BASES = {"ekf-normal": ("normal", False), "ekf-separated": ("separated", False),
-         "ekf-robust": ("normal", True), "ekf-separated-robust": ("separated", True)}
-
-
-
+BASES = VARIANTS
 
 
-@register_algorithm("rts", "RTS smoother over the robust separated-form EKF (base configurable)")
+@register_algorithm("rts", "RTS smoother over the robust separated-form EKF (base configurable)",
+                    bound="smoother", params="filter", extra_params=("base",))
 def rts(inp: EstimatorInput, params: dict) -> EstimatorResult:
-    from uwbloc.core.estimators.filtering import run_ekf
-
     params = dict(params)
     base = params.pop("base", "ekf-separated-robust")
     if base not in BASES:
         raise ValueError(f"rts base: expected one of {sorted(BASES)}, got {base!r}")
-    form, robust = BASES[base]
-    p = {**ROBUST_DEFAULTS, **params} if robust else {"gate_prob": 0.0, "loss": "none", **params}
-    res = run_ekf(inp, p, form=form, algorithm="rts", smooth=True)
+    res = run_ekf(inp, params, form=BASES[base][0], algorithm="rts", smooth=True, variant=base)
     res.extras["base"] = base
     res.params["base"] = base
     return res

@@ -963,12 +963,11 @@ def estimate_multi(inps: list, params: dict) -> list:
 
 
 @_api.register_algorithm("selfloc", "calibration-free self-localization: anchors and tag points jointly "
-                                    "(LM / sparse trust region), then into the global frame from >= 3 known anchors")
+                                    "(LM / sparse trust region), then into the global frame from >= 3 known anchors",
+                             multi_tag=True, params=(), bound=None)
 def estimate(inp, params: dict):
     """One tag's input -> its result; a list of inputs (all tags, shared anchors) -> list of results."""
     if isinstance(inp, (list, tuple)):
         return estimate_multi(list(inp), params)
     return estimate_multi([inp], params)[0]
 
-
-estimate.multi_tag = True   # the localize stage calls it once with every tag's input (joint solve)

@@ -31,11 +31,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from uwbloc.core.estimators import losses
 from uwbloc.core.estimators.api import EstimatorInput
+from uwbloc.core.estimators.filtering import build_epochs, gate_threshold, initial_state, resolve_params
 from uwbloc.core.estimators.kernels import grid_kernel, grid_plain_kernel
 from uwbloc.core.estimators.motion import MODELS
 from uwbloc.core.estimators.ranging import vertical_offsets
-from uwbloc.core.estimators.robust import LOSSES
 
 CRITERIA = ("rmse", "loglik", "nis")
 DEFAULT_Q_FACTORS = (0.1, 0.3, 1.0, 3.0, 10.0)
@@ -69,8 +70,6 @@ def tune_grid(inp: EstimatorInput, params: dict, q_factors=DEFAULT_Q_FACTORS, r_
     Returns None when the filter cannot be initialised. ``params`` as for the filters
     (gate/loss included: tune the variant you will run).
     """
-    from uwbloc.core.estimators.filtering import build_epochs, gate_threshold, initial_state, resolve_params
-
     if criterion not in CRITERIA:
         raise ValueError(f"criterion: expected one of {CRITERIA}, got {criterion!r}")
     if criterion == "rmse" and truth_pos_set is None:
@@ -83,19 +82,19 @@ def tune_grid(inp: EstimatorInput, params: dict, q_factors=DEFAULT_Q_FACTORS, r_
     init = initial_state(inp, {**p, "r_factor": 1.0}, dz)
     if init is None:
         return None
-    x0, P0, k_init, init_mask = init
+    x0, P0, k_init, init_mask = init.x0, init.P0, init.k, init.mask
     e0, t0 = (k_init + 1, float(inp.t_set[k_init])) if init_mask is not None else (0, float(inp.t_set[0]))
     Q, R = np.meshgrid(np.asarray(q_factors, float), np.asarray(r_factors, float), indexing="ij")
     qf, rf = Q.ravel(), R.ravel()
     has_truth = truth_pos_set is not None
     truth = np.ascontiguousarray(truth_pos_set if has_truth else np.zeros((inp.n_sets, D)), dtype=float)
-    if LOSSES[p["loss"]] == 0 and float(p["gate_prob"]) == 0.0:  # plain EKF: all G filters vectorised
+    if losses.code(p["loss"]) == 0 and float(p["gate_prob"]) == 0.0:  # plain EKF: all G filters vectorised
         out = grid_plain_kernel(t_ep, ep_ptr, ep_set, r_anchor, r_d, r_sigma**2, anchors, dz, D, x0, P0, e0, t0,
                                 float(p["accel_sigma"]), MODELS[p["motion_model"]], qf, rf, truth, has_truth)
     else:
         out = grid_kernel(t_ep, ep_ptr, ep_set, r_anchor, r_d, r_sigma**2, anchors, dz, D, x0, P0, e0, t0,
                       float(p["accel_sigma"]), MODELS[p["motion_model"]], gate_threshold(float(p["gate_prob"])),
-                          LOSSES[p["loss"]], float(p["loss_c"]), int(p["irls_iters"]), int(p["gate_reset"]),
+                          losses.code(p["loss"]), float(p["loss_c"]), int(p["irls_iters"]), int(p["gate_reset"]),
                           float(p["reset_sigma"]) ** 2, float(p["init_vel_sigma"]) ** 2, qf, rf,
                           truth, has_truth)
     rmse = np.where(out[:, 1] > 0, np.sqrt(out[:, 0] / np.maximum(out[:, 1], 1)), np.nan) if has_truth else np.full(len(qf), np.nan)

@@ -1,0 +1,304 @@
+"""Noise identification: each anchor's range sigma and the process noise, from the ranges
+alone (no ground truth), so that the filters' R and Q come from the recording itself.
+
+Model. Range i to anchor j has standard deviation ``sigma_i = s_j * sigma0_i``, with
+``sigma0_i`` what the apply stage gave (a calibration's sigma model, or the constant
+fallback ``[apply] sigma_m``) and ``s_j`` a per-anchor scale to identify; the motion is the
+filters' white-noise acceleration with std ``accel_sigma`` (in the filters' own motion
+model, ``piecewise`` by default). A calibration therefore keeps its *shape* (e.g. a sigma
+growing with distance) while the run fixes its *level*: a static calibration measures the
+noise at rest, and a moving tag sees several times that (multipath changes with the pose).
+
+Method: maximum likelihood, by alternating two exact conditional steps until both change by
+less than ``tol`` (relative) or ``max_iters``:
+
+1. **Q given R** -- the innovation log-likelihood of the separated-form EKF (every range at
+   its own time),
+
+       l(accel) = -1/2 sum_i [ rho(y_i / sqrt(s_i)) * 2 + log s_i ],   s_i = H_i P_i^- H_i^T + R_i
+
+   maximised over log(accel_sigma) with Brent's bounded method (``scipy.optimize``);
+   ``rho`` is Huber's loss at 3 (the Gaussian log-likelihood for 99.7 % of the innovations:
+   a gross NLOS excess cannot drag the process noise up).
+2. **R given Q** -- one EM step (Shumway and Stoffer 1982) on the RTS-smoothed states: with
+   the smoothed residual ``e_i = d_i - h_i(x_i^s)`` and its smoothed variance
+   ``c_i = H_i P_i^s H_i^T``, ``E[v_i^2 | all ranges] = e_i^2 + c_i`` and
+
+       s_j^2 = mean_i (e_i^2 + c_i) / sigma0_i^2          over anchor j's ranges.
+
+   Robust form: residuals beyond 3 standard deviations (``|e_i| > 3 sqrt(sigma_i^2 - c_i)``
+   at the current sigma) are left out and the mean of the others is divided by the
+   truncated-Gaussian factor ``E[Z^2 | |Z| < 3] = 0.9733``, so that the estimate is
+   consistent for Gaussian noise and an NLOS excess does not inflate sigma. The fraction
+   left out, minus the Gaussian 0.27 %, is reported as the anchor's outlier fraction.
+
+The forward filter is the robust separated-form EKF (Hampel loss, as ``ekf-separated-robust``)
+and it is started once (the filters' initialisation, retried without the residual test
+when the input sigma is far too small for the test to pass). The identified ``accel_sigma``
+is also identified for the ``continuous`` model (a third 1-D search), which the batch
+smoothers' Gaussian-process prior uses.
+
+Uncertainty: ``sigma_se_j = s_j sigma_j / sqrt(2 n_j)`` (the Gaussian standard error of a
+standard deviation from n_j residuals) and, for accel_sigma, the curvature of the
+log-likelihood in log(accel): ``se = accel / sqrt(-d2 l / d(log accel)^2)``.
+
+Cost: one filter pass per likelihood evaluation (~1 us per range, numba) plus one RTS pass
+per EM step; ``max_ranges`` (default 60 000) bounds the identification to the first that
+many valid ranges of a long recording (the noise of a stationary setup does not need more:
+the standard error of a sigma from 15 000 ranges an anchor is 0.6 %).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from uwbloc.core.estimators import losses
+from uwbloc.core.estimators.api import EstimatorInput
+from uwbloc.core.estimators.filtering import Init, build_epochs, filter_pass, initial_state
+from uwbloc.core.estimators.params import FilterParams, variant
+from uwbloc.core.estimators.ranging import vertical_offsets
+
+TRIM_K = 3.0
+HUBER_K = 3.0
+
+
+def _truncated_factor(k: float) -> float:
+    """E[Z^2 | |Z| < k] for Z ~ N(0, 1)."""
+    p_in = math.erf(k / math.sqrt(2.0))
+    phi = math.exp(-0.5 * k * k) / math.sqrt(2.0 * math.pi)
+    return 1.0 - 2.0 * k * phi / p_in
+
+
+@dataclass
+class NoiseEstimate:
+    """The identified noise of one tag's input (see the module docstring)."""
+
+    anchor_ids: list[str]
+    scale: np.ndarray          # (N,) s_j (NaN for an anchor without ranges: left at 1 by apply())
+    sigma_m: np.ndarray        # (N,) median identified sigma of anchor j's ranges (m)
+    sigma_se_m: np.ndarray     # (N,) its standard error
+    n_ranges: np.ndarray       # (N,) ranges of anchor j the EM step used
+    outlier_fraction: np.ndarray  # (N,) beyond 3 sigma, minus the Gaussian 0.27 %
+    accel_sigma: float         # in the filters' motion model
+    accel_se: float
+    accel_sigma_continuous: float  # the same for the continuous WNA (batch smoothers)
+    motion_model: str
+    iterations: int
+    converged: bool
+    loglik: float
+    identified: tuple[str, ...]   # which of "sigma", "accel" were identified
+    method: str = "ML: Brent on the robust innovation log-likelihood (Q) alternated with robust EM (R)"
+    history: list[dict[str, Any]] = field(default_factory=list)
+
+    def apply(self, inp: EstimatorInput) -> EstimatorInput:
+        """A copy of ``inp`` with each anchor's sigma scaled by its identified ``s_j``."""
+        if "sigma" not in self.identified:
+            return inp
+        s = np.where(np.isfinite(self.scale), self.scale, 1.0)
+        return replace(inp, sigma=inp.sigma * s[None, :])
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-able figures for localize/summary.json."""
+        def f(v):
+            return None if not np.isfinite(v) else round(float(v), 6)
+
+        return {"method": self.method, "identified": list(self.identified), "iterations": self.iterations,
+                "converged": self.converged, "motion_model": self.motion_model,
+                "accel_sigma": f(self.accel_sigma), "accel_sigma_se": f(self.accel_se),
+                "accel_sigma_continuous": f(self.accel_sigma_continuous), "log_likelihood": f(self.loglik),
+                "anchors": {a: {"sigma_m": f(self.sigma_m[j]), "sigma_se_m": f(self.sigma_se_m[j]),
+                                "scale": f(self.scale[j]), "n_ranges": int(self.n_ranges[j]),
+                                "outlier_fraction": f(self.outlier_fraction[j])}
+                            for j, a in enumerate(self.anchor_ids) if self.n_ranges[j] > 0}}
+
+
+def _first_ranges(inp: EstimatorInput, max_ranges: int) -> EstimatorInput:
+    """The input cut to the sets holding its first ``max_ranges`` valid ranges."""
+    valid = inp.valid()
+    cum = np.cumsum(valid.sum(axis=1))
+    if not len(cum) or cum[-1] <= max_ranges:
+        return inp
+    n = int(np.searchsorted(cum, max_ranges, side="left")) + 1
+    return replace(inp, t_set=inp.t_set[:n], t_node=inp.t_node[:n], d=inp.d[:n], sigma=inp.sigma[:n],
+                   set_index=None if inp.set_index is None else inp.set_index[:n], truth_t=None, truth_pos=None)
+
+
+class _Problem:
+    def __init__(self, inp: EstimatorInput, p: FilterParams):
+        self.inp = inp
+        self.p = p
+        self.D = inp.dimension
+        self.dz = vertical_offsets(inp.anchors, self.D, inp.tag_height)
+        self.A = np.nan_to_num(inp.anchors)
+        self.init: Init | None = None
+        self.epochs = build_epochs(inp, "separated")   # built once: only the sigmas change
+
+    def _epochs(self, s: np.ndarray) -> tuple:
+        e = self.epochs
+        return (*e[:6], e[6] * s[e[4]])
+
+    def scaled(self, s: np.ndarray) -> EstimatorInput:
+        return replace(self.inp, sigma=self.inp.sigma * s[None, :])
+
+    def start(self, s: np.ndarray, accel: float) -> bool:
+        inp = self.scaled(s)
+        p = self.p.replace(accel_sigma=accel)
+        self.init = initial_state(inp, p, self.dz)
+        if self.init is None:  # sigma far too small for the residual test: start anyway
+            self.init = initial_state(inp, p.replace(init_gate_prob=0.0), self.dz)
+        return self.init is not None
+
+    def loglik(self, s: np.ndarray, accel: float, model: str | None = None) -> float:
+        p = self.p.replace(accel_sigma=float(accel), **({"motion_model": model} if model else {}))
+        fp = filter_pass(self.inp, p, "separated", smooth=False, init=self.init, epochs=self._epochs(s))
+        o = fp.out
+        ok = np.isfinite(o.s) & (o.s > 0) & np.isfinite(o.innovation)
+        if fp.in_init is not None:
+            ok &= ~fp.in_init
+        u = o.innovation[ok] / np.sqrt(o.s[ok])
+        return float(-0.5 * np.sum(2.0 * losses.rho(u, "huber", HUBER_K) + np.log(o.s[ok]) + losses.LOG2PI))
+
+    def em_sigma(self, s: np.ndarray, accel: float):
+        """One robust EM step for the per-anchor scales: -> (s_new, n, outlier fraction)."""
+        fp = filter_pass(self.inp, self.p.replace(accel_sigma=float(accel)), "separated", smooth=True, init=self.init,
+                         epochs=self._epochs(s))
+        D = self.D
+        E = len(fp.t_ep)
+        ep = np.arange(E)
+        use = ep >= fp.e_first
+        if fp.in_init is not None:
+            use &= ~fp.in_init
+        use &= np.all(np.isfinite(fp.xs), axis=1)
+        idx = np.nonzero(use)[0]      # separated form: epoch e = range e
+        j = fp.r_anchor[idx]
+        x = fp.xs[idx, :D]
+        diff = x - self.A[j, :D]
+        h = np.sqrt(np.sum(diff ** 2, axis=1) + (self.dz[j] ** 2 if D == 2 else 0.0))
+        u = diff / np.maximum(h, 1e-9)[:, None]
+        c = np.einsum("ni,nij,nj->n", u, fp.Ps[idx, :D, :D], u)
+        e = fp.r_d[idx] - h
+        sig0 = self.inp.sigma[fp.r_set[idx], j]
+        var_now = (sig0 * s[j]) ** 2
+        resid_var = np.maximum(var_now - c, 0.05 * var_now)
+        inlier = e ** 2 <= TRIM_K ** 2 * resid_var
+        beta = _truncated_factor(TRIM_K)
+        N = self.inp.n_anchors
+        s_new = s.copy()
+        n = np.zeros(N, np.int64)
+        out_frac = np.full(N, np.nan)
+        p_out = 1.0 - math.erf(TRIM_K / math.sqrt(2.0))
+        for a in range(N):
+            m = j == a
+            n[a] = int(m.sum())
+            if n[a] < 10:
+                continue
+            mi = m & inlier
+            if mi.sum() < 5:
+                continue
+            # E[e^2 | inlier] = beta (sigma^2 - c): undo the truncation, add the smoothed variance back
+            s2 = np.mean((e[mi] ** 2 / beta + c[mi]) / sig0[mi] ** 2)
+            s_new[a] = math.sqrt(max(s2, 1e-12))
+            out_frac[a] = max(0.0, 1.0 - mi.sum() / n[a] - p_out)
+        return s_new, n, out_frac
+
+
+def _brent(f, x0: float, span: float, xatol: float) -> tuple[float, float]:
+    """Maximise f(log x) over [log x0 - span, log x0 + span]: -> (x, f)."""
+    from scipy.optimize import minimize_scalar
+
+    lo, hi = math.log(x0) - span, math.log(x0) + span
+    r = minimize_scalar(lambda v: -f(math.exp(v)), bounds=(lo, hi), method="bounded", options={"xatol": xatol})
+    return math.exp(float(r.x)), -float(r.fun)
+
+
+def _parabola(f, x: float, h: float = 0.1, step: bool = True) -> tuple[float, float, float]:
+    """f at log x - h, log x, log x + h: -> (the parabola's maximiser (clamped to +-0.5 in
+    log; x itself with ``step=False``), f there (the middle value when not stepped), the
+    curvature d2f / d(log x)^2)."""
+    lm, l0, lp = f(x * math.exp(-h)), f(x), f(x * math.exp(h))
+    curv = (lp - 2.0 * l0 + lm) / h ** 2
+    if not step:
+        return x, l0, curv
+    if curv < 0:
+        dx = float(np.clip(-(lp - lm) / (2.0 * h) / curv, -0.5, 0.5))
+    else:  # not concave here: move to the better side
+        dx = 0.5 if lp > lm else -0.5
+    x_new = x * math.exp(dx)
+    return x_new, f(x_new), curv
+
+
+def identify_noise(inp: EstimatorInput, params: dict[str, Any] | FilterParams | None = None, *,
+                   sigma: bool = True, accel: bool = True, max_iters: int = 30, tol: float = 0.003,
+                   max_ranges: int = 60_000) -> NoiseEstimate | None:
+    """Identify the per-anchor range sigma (``sigma``) and/or the acceleration std
+    (``accel``) of one tag's input; None when the filter cannot be started. ``params``: the
+    filter parameters (their ``accel_sigma`` is the start, or the fixed value with
+    ``accel=False``; ``motion_model`` the model it is identified in)."""
+    base = params if isinstance(params, FilterParams) else FilterParams.from_dict(
+        dict(params or {}), ignore=("smooth", "base"))
+    p = variant("ekf-separated-robust", {"accel_sigma": base.accel_sigma, "motion_model": base.motion_model,
+                                         "q_factor": base.q_factor, "init_vel_sigma": base.init_vel_sigma,
+                                         "init_window_s": base.init_window_s,
+                                         "init_lookahead_s": base.init_lookahead_s})
+    work = _first_ranges(inp, int(max_ranges))
+    prob = _Problem(work, p)
+    N = work.n_anchors
+    s = np.ones(N)
+    a = float(base.accel_sigma)
+    if not prob.start(s, a):
+        return None
+    hist: list[dict[str, Any]] = []
+    n = np.zeros(N, np.int64)
+    out_frac = np.full(N, np.nan)
+    converged = False
+    it = 0
+    ll = float("nan")
+    curv = float("nan")
+    for it in range(1, int(max_iters) + 1):
+        a_old, s_old = a, s.copy()
+        if accel:
+            if it == 1:  # far from the optimum: Brent over four decades
+                a, ll = _brent(lambda v: prob.loglik(s, v), a, math.log(100.0), 0.05)
+            else:        # near it: one parabolic (Newton) step in log(accel) from three evaluations
+                a, ll, curv = _parabola(lambda v: prob.loglik(s, v), a)
+        if sigma:
+            s, n, out_frac = prob.em_sigma(s, a)
+        hist.append({"iteration": it, "accel_sigma": a, "scale": [float(v) for v in s]})
+        ds = float(np.max(np.abs(np.log(s / s_old)))) if sigma else 0.0
+        da = abs(math.log(a / a_old)) if accel else 0.0
+        if it > 1 and ds < tol and da < 3 * tol:
+            converged = True
+            break
+        if not sigma and it > 1:
+            converged = da < 3 * tol
+            if converged:
+                break
+        if it == 1 and sigma:  # the first sigma step changes the scale a lot: restart from it
+            prob.start(s, a)
+    if not sigma:
+        _, n, out_frac = prob.em_sigma(s, a)
+    # the accel's standard error from the curvature of l in log(accel)
+    if accel:
+        a, ll, curv = _parabola(lambda v: prob.loglik(s, v), a, step=False)
+        a_se = a / math.sqrt(-curv) if curv < 0 else float("nan")
+        a_cont = a if base.motion_model == "continuous" else _brent(
+            lambda v: prob.loglik(s, v, "continuous"), a, math.log(100.0), 0.02)[0]
+    else:
+        ll = prob.loglik(s, a)
+        a_se, a_cont = float("nan"), a
+    sig_med = np.full(N, np.nan)
+    valid = work.valid()
+    for j in range(N):
+        if valid[:, j].any():
+            sig_med[j] = float(np.median(work.sigma[valid[:, j], j])) * s[j]
+    scale = np.where(n > 0, s, np.nan)
+    se = sig_med / np.sqrt(2.0 * np.maximum(n, 1))
+    return NoiseEstimate(anchor_ids=list(work.anchor_ids), scale=scale, sigma_m=np.where(n > 0, sig_med, np.nan),
+                         sigma_se_m=np.where(n > 0, se, np.nan), n_ranges=n, outlier_fraction=out_frac,
+                         accel_sigma=a, accel_se=a_se, accel_sigma_continuous=a_cont, motion_model=base.motion_model,
+                         iterations=it, converged=converged, loglik=ll,
+                         identified=tuple(k for k, on in (("sigma", sigma), ("accel", accel)) if on), history=hist)
