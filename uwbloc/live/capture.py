@@ -134,6 +134,7 @@ class Capture:
         self.lines_in = 0          # complete lines received from the port (device lines)
         self.comment_lines = 0     # lines the capture wrote itself (headers, gaps)
         self.connections = 0
+        self.waited_s: float | None = None   # seconds waited for the port before the first connection
         self._fh = None
         self._buf = b""
 
@@ -241,13 +242,17 @@ class Capture:
                         self.on_status(self)
                 if self.reader.ser is None:
                     if self.reader.open():
+                        if not self.connections and self.waited_s is not None:
+                            self.waited_s = round(time.time() - self.waited_s, 3)
                         self.connections += 1
                         if gap is not None:
                             self._reconnected(gap)
                             gap = None
                     else:
-                        if gap is None:
+                        if gap is None and self.connections:
                             gap = {"start": time.time(), "reason": "port not available", "partial_line": False}
+                        elif not self.connections and self.waited_s is None:
+                            self.waited_s = time.time()   # not a gap: the port was never there yet
                         self._stop.wait(self.reconnect_s)
                         continue
                 try:
@@ -281,6 +286,7 @@ class Capture:
             "started": utc_stamp(self.started), "updated": utc_stamp(),
             "bytes_received": self.bytes_in, "device_lines": self.lines_in, "capture_lines": self.comment_lines,
             "connections": self.connections, "gaps": list(self.gaps),
+            "waited_for_port_s": self.waited_s if self.connections else None,
             "partial_lines_at_disconnect": self.partial_at_disconnect,
             "parts": [dict(p) for p in self.parts],
         }

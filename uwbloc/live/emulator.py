@@ -49,16 +49,19 @@ DEFAULT_ANCHORS = np.array([[0.0, 0.0, 2.0], [8.0, 0.0, 2.0], [8.0, 6.0, 2.0], [
 
 
 # ----------------------------------------------------------------------------- lines
-def format_lines(t: np.ndarray, tag: str, seq: np.ndarray, nodes: list[str], mm: np.ndarray) -> list[bytes]:
+def format_lines(t: np.ndarray, tag, seq: np.ndarray, nodes: list[str], mm: np.ndarray) -> list[bytes]:
     """D records (``\\n``-terminated, with checksum) for a batch of sets: the same bytes as
     :func:`uwbloc.io.serial_writer.format_d_record` (the test suite checks), the checksums
-    computed for the whole batch at once with numpy."""
-    bodies = []
-    for i in range(len(t)):
-        parts = [f"D,{t[i]:.3f},{tag},{int(seq[i])}"]
-        for n, v in zip(nodes, mm[i]):
-            parts.append(f"{n}={'-' if v < 0 else int(v)}")
-        bodies.append(",".join(parts).encode("ascii"))
+    computed for the whole batch at once with numpy. ``tag``: one for all, or one per line."""
+    strs = np.asarray(mm).astype(np.int64).astype(str).astype(object)
+    strs[np.asarray(mm) < 0] = "-"
+    tl, ql, rl = np.asarray(t, float).tolist(), np.asarray(seq).tolist(), strs.tolist()
+    if isinstance(tag, str):
+        tmpl = f"D,%.3f,{tag},%d," + ",".join(f"{n}=%s" for n in nodes)
+        bodies = [(tmpl % (tt, int(q), *row)).encode("ascii") for tt, q, row in zip(tl, ql, rl)]
+    else:   # one tag per line
+        tmpl = "D,%.3f,%s,%d," + ",".join(f"{n}=%s" for n in nodes)
+        bodies = [(tmpl % (tt, g, int(q), *row)).encode("ascii") for tt, g, q, row in zip(tl, tag, ql, rl)]
     if not bodies:
         return []
     lens = np.fromiter((len(b) for b in bodies), np.int64, len(bodies))
@@ -136,12 +139,12 @@ def multi_tag_lines(n_tags: int, rate_hz: float, duration_s: float | None = None
         mm = np.round((d + rng.normal(0.0, sigma_m, d.shape)) * 1000.0)
         mm = np.where(rng.random(d.shape) < p_link, mm, -1).astype(np.int64)
         seq = np.repeat(ks, n_tags)[order] + 1
-        for i in range(len(t)):
+        names = [f"T{i + 1}" for i in tag_i.tolist()]
+        for tt, line in zip(t.tolist(), format_lines(t, names, seq, nodes, mm)):
             if n_lines is not None and emitted >= n_lines:
                 return
-            line = format_lines(t[i:i + 1], f"T{tag_i[i] + 1}", seq[i:i + 1], nodes, mm[i:i + 1])[0]
             emitted += 1
-            yield float(t[i]), line
+            yield tt, line
         k0 += per_chunk
 
 

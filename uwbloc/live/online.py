@@ -367,14 +367,24 @@ class SetBuffer:
                               slot_s=slot_s, set_index=np.arange(len(t), dtype=np.int64))
 
 
-def identify(buf: SetBuffer, tag: str, anchors, sigma, dimension=2, tag_height=None, slot_s=0.03):
+def identify(buf: SetBuffer, tag: str, anchors, sigma, dimension=2, tag_height=None, slot_s=0.03,
+             params: dict[str, Any] | None = None):
     """The offline path's noise identification on the data so far, when the estimators
     provide it (``uwbloc.core.estimators.noise.identify_noise``): -> (sigma_m (N,),
-    accel_sigma) or None when it is not available."""
+    accel_sigma), ``"no_result"`` when it could not identify (e.g. the filter could not be
+    started on the data), or None when the function does not exist."""
     try:
         from uwbloc.core.estimators.noise import identify_noise
     except ImportError:
         return None
     inp = buf.estimator_input(tag, anchors, sigma, dimension, tag_height, slot_s)
-    res = identify_noise(inp, form="separated")
+    names = inspect.signature(identify_noise).parameters
+    kw: dict[str, Any] = {}
+    if "form" in names:
+        kw["form"] = "separated"
+    if "params" in names and params:
+        kw["params"] = {k: v for k, v in params.items() if k in ("accel_sigma", "motion_model", "q_factor")}
+    res = identify_noise(inp, **kw)
+    if res is None:
+        return "no_result"
     return np.asarray(res.sigma_m, float), float(res.accel_sigma)

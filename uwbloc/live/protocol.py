@@ -154,17 +154,16 @@ def draw_sets(p: ProtocolParams, n_sets: int, rng: np.random.Generator, t0: floa
         ends = storm & (u[:, 2] < p.p_end)
         storm = (storm & ~ends) | start
     active = t + p.report_s
-    # the tag sleeps at least sleep_min_s, then wakes at the next broadcast tick
-    t_host = np.empty(S)
-    t_node = np.full((S, N), np.nan)
-    jit = rng.random(S) * p.jitter_s
+    # the tag sleeps at least sleep_min_s, then wakes at the next broadcast tick: set k starts
+    # at tick m_k, m_{k+1} = m_k + ceil((active_k + sleep_min_s) / tick)
     tick = p.wake_period_s
-    start = math.ceil(t0 / tick) * tick
-    for k in range(S):
-        t_host[k] = start + active[k] + jit[k]
-        t_node[k] = start + t_end[k]
-        wake_ok = start + active[k] + p.sleep_min_s
-        start = math.ceil(wake_ok / tick - 1e-9) * tick
+    m0 = math.ceil(t0 / tick - 1e-9)
+    inc = np.ceil((active + p.sleep_min_s) / tick - 1e-9).astype(np.int64)
+    m = m0 + np.concatenate([[0], np.cumsum(inc[:-1])])
+    start = m * tick
+    jit = rng.random(S) * p.jitter_s
+    t_host = start + active + jit
+    t_node = start[:, None] + t_end
     return SetDraw(t_host=t_host, obtained=ok, t_node=t_node, storm_exchanges=storms)
 
 

@@ -269,13 +269,16 @@ class LiveRunner:
     def _identify(self, tag: str, buf: SetBuffer) -> None:
         try:
             res = identify(buf, tag, self.cfg.anchors, self.sigma, self.cfg.dimension, self.cfg.tag_height.get(tag),
-                           self.cfg.slot_s)
+                           self.cfg.slot_s, self.params)
         except Exception as e:  # noqa: BLE001 - the live run goes on with the configured values; reported
             self.noise.update({"status": "failed", "error": f"{type(e).__name__}: {e}"})
             return
         if res is None:
             self.noise.update({"status": "unavailable",
                                "detail": "uwbloc.core.estimators.noise.identify_noise not found: configured values kept"})
+            return
+        if isinstance(res, str):
+            self.noise.update({"status": res, "detail": "the identification gave no estimate: configured values kept"})
             return
         sigma, accel = res
         self.sigma = np.where(np.isfinite(sigma) & (sigma > 0), sigma, self.sigma)
