@@ -39,13 +39,15 @@ class SimOptions:
     nlos_rate: float = 0.0
     nlos_scale_m: float = 1.0
     calibration_ref: str | None = None
-    accel_sigma_mps2: float = 0.1
+    accel_sigma_mps2: float | None = None   # None = the motion model's default (simulate.DEFAULT_ACCEL)
+    motion_model: str = "cwna"
 
     def params(self) -> sim.SimParams:
         missing: str | float = "table4.4" if self.missing_rate is None else float(self.missing_rate)
+        acc = sim.DEFAULT_ACCEL.get(self.motion_model, 0.1) if self.accel_sigma_mps2 is None else self.accel_sigma_mps2
         return sim.SimParams(seed=int(self.seed), n_points=int(self.points), missing=missing, bias=bool(self.bias),
                              nlos_rate=float(self.nlos_rate), nlos_scale_m=float(self.nlos_scale_m),
-                             accel_sigma_mps2=float(self.accel_sigma_mps2))
+                             accel_sigma_mps2=float(acc), motion_model=self.motion_model)
 
     def args(self) -> list[str]:
         """The command-line arguments (after OUT_DIR) that reproduce these options."""
@@ -60,7 +62,9 @@ class SimOptions:
             a.append("--no-bias")
         if self.nlos_rate:
             a += ["--nlos-rate", _num(self.nlos_rate), "--nlos-scale", _num(self.nlos_scale_m)]
-        if self.accel_sigma_mps2 != 0.1:
+        if self.motion_model != "cwna":
+            a += ["--motion-model", self.motion_model]
+        if self.accel_sigma_mps2 is not None:
             a += ["--accel-sigma", _num(self.accel_sigma_mps2)]
         if self.calibration_ref is not None:
             a += ["--calibration-ref", self.calibration_ref]

@@ -36,13 +36,13 @@ import numpy as np
 import pyarrow as pa
 
 from uwbloc.config import Experiment
+from uwbloc.core.estimators import losses
 from uwbloc.errors import ConfigError, StageInputError
 from uwbloc.io import parquet
 from uwbloc.io.mcap_io import to_ns
 from uwbloc.pipeline.base import Stage, StageContext, register
 
 DEFAULT_ALGORITHMS = ["ekf-normal", "ekf-separated", "ekf-robust", "rts", "batch", "batch-selfcal"]
-FILTERS = ("ekf-normal", "ekf-separated", "ekf-robust", "ekf-separated-robust", "rts")
 
 
 def _params(exp: Experiment) -> dict:
@@ -55,28 +55,33 @@ def _params(exp: Experiment) -> dict:
         if a not in api.ALGORITHMS:
             raise ConfigError(exp.config_path, "localize.algorithms",
                               "names of registered algorithms: " + ", ".join(sorted(api.ALGORITHMS)), a)
-    sim = exp.data.get("simulation", {}) if isinstance(exp.data.get("simulation"), dict) else {}
-    acc_default = float(sim.get("accel_sigma_mps2", 0.5)) if sim.get("accel_sigma_mps2", 0) else 0.5
-    common: dict[str, Any] = {"accel_sigma": s.float("accel_sigma", acc_default, min=0.0, min_exclusive=True),
-                              "q_factor": s.float("q_factor", 1.0, min=0.0, min_exclusive=True),
-                              "r_factor": s.float("r_factor", 1.0, min=0.0, min_exclusive=True),
-                              "motion_model": s.str("motion_model", "piecewise", choices=("piecewise", "continuous"))}
+    # only what the user writes: every default comes from core.estimators.params.FilterParams
+    common: dict[str, Any] = {}
+    for k in ("accel_sigma", "q_factor", "r_factor"):
+        if s.has(k):
+            common[k] = s.float(k, min=0.0, min_exclusive=True)
+    if s.has("motion_model"):
+        common["motion_model"] = s.str("motion_model", choices=("piecewise", "continuous"))
     for k, kind in (("gate_prob", "float"), ("loss", "str"), ("loss_c", "float"), ("irls_iters", "int"),
-                    ("gate_reset", "int"), ("init_vel_sigma", "float"), ("init_window_s", "float"), ("init_lookahead_s", "float"),
-                    ("reset_sigma", "float")):
+                    ("gate_reset", "int"), ("init_vel_sigma", "float"), ("init_window_s", "float"),
+                    ("init_lookahead_s", "float"), ("init_max_tries", "int"), ("reset_sigma", "float")):
         if s.has(k):
             if kind == "str":
-                common[k] = s.str(k, choices=("none", "huber", "gm"))
+                common[k] = s.str(k, choices=tuple(losses.CODES))
             elif kind == "int":
                 common[k] = s.int(k, min=0)
             else:
                 common[k] = s.float(k, min=0.0)
     if "gate_prob" in common and not common["gate_prob"] < 1.0:
         raise ConfigError(exp.config_path, "localize.gate_prob", "a probability < 1", common["gate_prob"])
+    noise = s.str("noise", "auto", choices=("auto", "off"))
+    app = exp.data.get("apply") if isinstance(exp.data.get("apply"), dict) else {}
+    sigma_written = "sigma_m" in app and not app.get("calibration")
     has_truth = exp.ground_truth is not None and not isinstance(exp.ground_truth.clock_offset, str)
     tune = s.str("tune", "off", choices=("off",) + tuning.CRITERIA)
-    crit = s.str("tune_criterion", "rmse" if has_truth else "loglik", choices=tuning.CRITERIA)
-    if tune == "rmse" or crit == "rmse":
+    crit = s.str("tune_criterion", tune if tune != "off" else ("rmse" if has_truth else "loglik"),
+                 choices=tuning.CRITERIA)
+    if tune == "rmse" or (tune != "off" and crit == "rmse"):
         if not has_truth:
             raise ConfigError(exp.config_path, "localize.tune", "a criterion that needs no ground truth "
                               "(loglik or nis): no [ground_truth] with a numeric clock_offset_s", "rmse")
@@ -85,13 +90,14 @@ def _params(exp: Experiment) -> dict:
     per: dict[str, dict] = {}
     for a in algs:
         if s.has(a):
-            sub = s.sub(a)
-            per[a] = dict(sub.data)
+            per[a] = dict(s.sub(a).data)
     external = _external(exp, algs)
     # a table of a registered algorithm that this run does not use (e.g. --set algorithms=[...]
     # narrowed the list) is kept for later runs, not an error; a misspelt name still is
     s.check_unknown(allowed_extra=tuple(per) + tuple(a for a in api.ALGORITHMS if s.has(a)) + ("external",))
     return {"algorithms": algs, "filter": common, "per_algorithm": per, "tune": tune, "tune_criterion": crit,
+            "noise": noise, "identify_sigma": noise == "auto" and not sigma_written and "r_factor" not in common,
+            "identify_accel": noise == "auto" and "accel_sigma" not in common,
             "q_factors": [float(v) for v in qf], "r_factors": [float(v) for v in rf],
             "external": [{k: (str(v) if isinstance(v, Path) else v) for k, v in e.items()} for e in external]}
 
@@ -264,172 +270,285 @@ def truth_positions(exp: Experiment, t: np.ndarray, dim: int) -> np.ndarray | No
 
 # ------------------------------------------------------------------------------ run
 def _run(ctx: StageContext) -> dict:
-    from uwbloc.core.estimators import api, tuning
-    from uwbloc.schemas.trajectory import ANCHORS, RANGES_USED, TRAJECTORY, TUNING
+    """Load apply/ranges.parquet -> per tag: noise identification, every estimator -> write."""
+    from uwbloc.core.estimators import api
 
     exp, p = ctx.exp, ctx.params
     tab = ctx.read_table("apply", "ranges")
     per_tag = build_inputs(exp, tab)
     if not per_tag:
         raise StageInputError(f"{exp.root}: apply/ranges.parquet has no ranges to localize")
-    reasons_in = _strs(tab, "reason") if "reason" in tab.column_names else np.full(tab.num_rows, None, dtype=object)
-    valid_in = _col(tab, "valid").astype(bool)
-    d_in = np.asarray(tab.column("distance_m").to_numpy(zero_copy_only=False), dtype=float)
-    sig_in = np.asarray(tab.column("sigma_m").to_numpy(zero_copy_only=False), dtype=float)
-    tnode_in = range_times(tab, exp.slot_s)
     if "t_node" not in tab.column_names:
         ctx.warn("apply/ranges.parquet has no t_node (no stamp stage upstream): range times taken as "
                  "t_package - (n_slots - slot + 1) * slot_s (thesis 6.2)")
-    nodes_in = _strs(tab, "node")
-    setidx_in = _col(tab, "set_index").astype(np.int64)
+    summary: dict[str, Any] = {"algorithms": p["algorithms"], "tags": [], "estimates": {}, "tuning": {},
+                               "noise": {}}
+    tune_rows: dict[str, list] = {}
+    tagp = [_tag_setup(ctx, exp, p, inp, summary, tune_rows) for inp, *_ in per_tag]
+    joint = _run_joint(exp, p, [t[0] for t in tagp], [t[1] for t in tagp])
+    out = _Outputs(tab, exp.slot_s)
+    for (inp, fprm, noise), (_, rows, k, j, dup) in zip(tagp, per_tag):
+        summary["tags"].append(inp.tag)
+        for alg in p["algorithms"]:
+            res = joint.get((alg, inp.tag)) or _estimate(exp, p, alg, inp, fprm, noise)
+            res.validate(inp)
+            _check_result(ctx, alg, inp, res, summary)
+            out.add(alg, inp, res, rows, k, j, dup)
+    ext_tracks = [_add_external(exp, e, out, summary) for e in p["external"]]
+    summary["external"] = [e["name"] for e in p["external"]]
+    out.write(ctx, tune_rows, exp, [t[0] for t in tagp])
+    bound = _pcrlb_table(ctx, exp, [t[0] for t in tagp], p)
+    if bound:
+        summary["pcrlb_rmse_m"] = bound
+    first = tagp[0][0]
+    _write_mcap(ctx, exp, out.results, first.anchor_ids, first.anchors, out.anchor_est, ext_tracks)
+    summary["range_status"] = out.status_counts()
+    return summary
 
-    traj: dict[str, list] = {f.name: [] for f in TRAJECTORY}
-    used: dict[str, list] = {f.name: [] for f in RANGES_USED}
-    tune_rows: dict[str, list] = {f.name: [] for f in TUNING}
-    results: list[tuple[str, Any]] = []
-    summary: dict[str, Any] = {"algorithms": p["algorithms"], "tags": [], "estimates": {}, "tuning": {}}
-    anchor_est: dict[str, np.ndarray] = {}
-    # multi-tag algorithms (attribute multi_tag, e.g. rigid-rts): one call with every tag's
-    # input and the tags' lever arms; their per-tag results are picked up in the loop below
+
+def _tag_setup(ctx: StageContext, exp: Experiment, p: dict, inp, summary: dict, tune_rows: dict):
+    """One tag: identify its noise (unless the user fixed it), then the tuning grid when asked.
+    -> (the input with the identified sigma, the filter parameters, the NoiseEstimate or None)."""
+    from uwbloc.core.estimators.noise import identify_noise
+
+    fprm = dict(p["filter"])
+    noise = None
+    if p["identify_sigma"] or p["identify_accel"]:
+        noise = identify_noise(inp, fprm, sigma=p["identify_sigma"], accel=p["identify_accel"])
+        if noise is None:
+            ctx.warn(f"{inp.tag}: noise identification impossible (the filter cannot be started): "
+                     "the configured noise is used")
+        else:
+            inp = noise.apply(inp)
+            if p["identify_accel"]:
+                fprm["accel_sigma"] = noise.accel_sigma
+            summary["noise"][inp.tag] = noise.summary()
+            _noise_warnings(ctx, exp, p, inp.tag, noise)
+    if p["tune"] != "off":
+        _tune(exp, p, inp, fprm, summary, tune_rows)
+    return inp, fprm, noise
+
+
+def _noise_warnings(ctx: StageContext, exp: Experiment, p: dict, tag: str, noise) -> None:
+    """The calibration cross-check and what the identification could not settle."""
+    if not noise.converged:
+        ctx.warn(f"{tag}: noise identification stopped after {noise.iterations} iterations without converging")
+    cal = isinstance(exp.data.get("apply"), dict) and exp.data["apply"].get("calibration")
+    for j, a in enumerate(noise.anchor_ids):
+        sc = noise.scale[j]
+        if cal and p["identify_sigma"] and np.isfinite(sc) and not 0.5 <= sc <= 2.0:
+            ctx.warn(f"{tag}/{a}: the calibration's range sigma is {sc:.2f} times what this run shows "
+                     f"(identified {noise.sigma_m[j]:.4f} m): the run's value is used")
+
+
+def _tune(exp: Experiment, p: dict, inp, fprm: dict, summary: dict, tune_rows: dict) -> None:
+    """The Q/R grid (thesis 7.2) around the current parameters; its best point is applied."""
+    from uwbloc.core.estimators import tuning
+
+    crit = p["tune"]
+    truth = truth_positions(exp, inp.t_set, inp.dimension) if crit == "rmse" else None
+    tr = tuning.tune_grid(inp, fprm, p["q_factors"], p["r_factors"], crit, truth)
+    if tr is None:
+        return
+    for row in tr.rows():
+        for c, v in (("algorithm", "ekf-normal"), ("tag", inp.tag), ("criterion", tr.criterion), *row.items()):
+            tune_rows.setdefault(c, []).append(None if isinstance(v, float) and not np.isfinite(v) else v)
+    b = tr.rows()[tr.best]
+    fprm["q_factor"] = fprm.get("q_factor", 1.0) * b["q_factor"]
+    fprm["r_factor"] = fprm.get("r_factor", 1.0) * b["r_factor"]
+    summary["tuning"][inp.tag] = {"criterion": tr.criterion, "best_q_factor": b["q_factor"],
+                                  "best_r_factor": b["r_factor"], "applied": True}
+
+
+def _algorithm_params(p: dict, alg: str, fprm: dict, noise) -> dict:
+    """The parameters of one algorithm: the common ones it declares (api registry), the
+    identified process noise in its own motion model, then its ``[localize.<alg>]`` table."""
+    from uwbloc.core.estimators import api
+
+    inf = api.info(alg)
+    if inf.params == "filter":
+        prm = dict(fprm)
+    else:
+        prm = {k: fprm[k] for k in inf.params if k in fprm}
+        if noise is not None and p["identify_accel"] and "accel_sigma" in inf.params:
+            prm["accel_sigma"] = noise.accel_sigma_continuous   # a continuous-WNA prior (batch)
+    prm.update(p["per_algorithm"].get(alg, {}))
+    return prm
+
+
+def _estimate(exp: Experiment, p: dict, alg: str, inp, fprm: dict, noise):
+    from uwbloc.core.estimators import api
+
+    try:
+        return api.get_algorithm(alg)(inp, _algorithm_params(p, alg, fprm, noise))
+    except ValueError as e:
+        raise ConfigError(exp.config_path, f"localize.{alg}", "valid parameters", str(e)) from None
+
+
+def _run_joint(exp: Experiment, p: dict, inputs: list, fprms: list[dict]) -> dict:
+    """Multi-tag algorithms (registered ``multi_tag``, e.g. rigid-rts, selfloc): one call with
+    every tag's input (and the lever arms where declared); their per-tag results by (alg, tag)."""
+    from uwbloc.core.estimators import api
+
     joint: dict[tuple[str, str], Any] = {}
     for alg in p["algorithms"]:
-        fn = api.get_algorithm(alg)
-        if getattr(fn, "multi_tag", False):
-            prm = dict(p["filter"])
-            prm.update(p["per_algorithm"].get(alg, {}))
+        inf = api.info(alg)
+        if not inf.multi_tag:
+            continue
+        prm = _algorithm_params(p, alg, fprms[0], None)
+        if "lever_arms" in inf.extra_params:
             prm["lever_arms"] = {t.id: list(t.lever_arm) for t in exp.tags}
-            try:
-                for r in fn([x[0] for x in per_tag], prm):
-                    joint[(alg, r.tag)] = r
-            except ValueError as e:
-                raise ConfigError(exp.config_path, f"localize.{alg}", "valid parameters", str(e)) from None
-    for inp, rows, k, j, dup in per_tag:
-        summary["tags"].append(inp.tag)
-        fparams = dict(p["filter"])
-        # tuning grid (normal-form EKF with the configured common parameters)
-        truth_set = truth_positions(exp, inp.t_set, inp.dimension) if p["tune_criterion"] == "rmse" else None
-        tr = tuning.tune_grid(inp, fparams, p["q_factors"], p["r_factors"], p["tune_criterion"], truth_set)
-        if tr is not None:
-            for row in tr.rows():
-                tune_rows["algorithm"].append("ekf-normal")
-                tune_rows["tag"].append(inp.tag)
-                tune_rows["criterion"].append(tr.criterion)
-                for c in ("q_factor", "r_factor", "rmse_m", "loglik", "nis_per_dof", "best"):
-                    v = row[c]
-                    tune_rows[c].append(None if isinstance(v, float) and not np.isfinite(v) else v)
-            b = tr.rows()[tr.best]
-            summary["tuning"][inp.tag] = {"criterion": tr.criterion, "best_q_factor": b["q_factor"],
-                                          "best_r_factor": b["r_factor"], "applied": p["tune"] != "off"}
-            if p["tune"] != "off":
-                tb = tr if tr.criterion == p["tune"] else tuning.tune_grid(
-                    inp, fparams, p["q_factors"], p["r_factors"], p["tune"],
-                    truth_positions(exp, inp.t_set, inp.dimension) if p["tune"] == "rmse" else None)
-                bb = tb.rows()[tb.best]
-                fparams["q_factor"] *= bb["q_factor"]
-                fparams["r_factor"] *= bb["r_factor"]
-                summary["tuning"][inp.tag].update(applied_q_factor=bb["q_factor"], applied_r_factor=bb["r_factor"],
-                                                  applied_criterion=p["tune"])
-        for alg in p["algorithms"]:
-            fn = api.get_algorithm(alg)
-            if alg in FILTERS:
-                prm = dict(fparams)
-            else:  # estimators that take some of the common parameters say which (e.g. batch)
-                prm = {kk: fparams[kk] for kk in getattr(fn, "common_params", ()) if kk in fparams}
-            prm.update(p["per_algorithm"].get(alg, {}))
-            try:
-                res = joint[(alg, inp.tag)] if (alg, inp.tag) in joint else fn(inp, prm)
-            except ValueError as e:
-                raise ConfigError(exp.config_path, f"localize.{alg}", "valid parameters", str(e)) from None
-            res.validate(inp)
-            results.append((alg, inp, res))
-            m = len(res.t)
-            summary["estimates"][f"{alg}/{inp.tag}"] = {"n": m, **{kk: v for kk, v in res.extras.items()
-                                                                 if _json_scalar(v) or (isinstance(v, dict) and all(
-                                                                     _json_scalar(vv) for vv in v.values()))}}
-            if res.extras.get("converged") is False:
-                ctx.warn(f"{alg}/{inp.tag}: the solver stopped after {res.extras.get('iterations')} iterations "
-                         "without converging (raise max_iters; the estimate is the last iterate)")
-            if m == 0:
-                ctx.warn(f"{alg}/{inp.tag}: no estimate (the filter could not be initialised: fewer than "
-                         f"{inp.dimension + 1} valid ranges in every set?)")
-            traj["algorithm"] += [alg] * m
-            traj["tag"] += [inp.tag] * m
-            traj["set_index"] += inp.set_index[res.set_row].tolist()
-            traj["t"] += res.t.tolist()
-            for c, a in (("x", res.pos[:, 0]), ("y", res.pos[:, 1]), ("z", res.pos[:, 2]), ("vx", res.vel[:, 0]),
-                         ("vy", res.vel[:, 1]), ("vz", res.vel[:, 2]), ("cov_xx", res.cov_pos[:, 0, 0]),
-                         ("cov_xy", res.cov_pos[:, 0, 1]), ("cov_xz", res.cov_pos[:, 0, 2]),
-                         ("cov_yy", res.cov_pos[:, 1, 1]), ("cov_yz", res.cov_pos[:, 1, 2]),
-                         ("cov_zz", res.cov_pos[:, 2, 2]), ("cov_vxvx", res.cov_vel[:, 0, 0]),
-                         ("cov_vyvy", res.cov_vel[:, 1, 1]), ("cov_vzvz", res.cov_vel[:, 2, 2]), ("nis", res.nis)):
-                traj[c] += [None if not np.isfinite(v) else float(v) for v in a]
-            traj["nis_dof"] += res.nis_dof.tolist()
-            traj["n_used"] += res.n_used.tolist()
-            traj["n_rejected"] += res.n_rejected.tolist()
-            traj["smoothed"] += [bool(res.smoothed)] * m
-            # per input row: status of (k, j); rows invalid upstream keep their reason
-            st = res.status[k, j]
-            reason_codes = res.reasons()[k, j]
-            status_names = np.array([api.STATUS[int(s)] for s in st], dtype=object)
-            bad = ~valid_in[rows] | ~np.isfinite(d_in[rows])
-            status_names[bad] = "missing"
-            rs = np.where(bad, np.where(reasons_in[rows] != None, reasons_in[rows], "missing_or_invalid"),  # noqa: E711
-                          reason_codes)
-            status_names[dup & ~bad] = "not_processed"
-            rs[dup & ~bad] = "duplicate_range"
-            used_flag = status_names == "used"
-            used["algorithm"] += [alg] * len(rows)
-            used["tag"] += [inp.tag] * len(rows)
-            used["set_index"] += setidx_in[rows].tolist()
-            used["node"] += nodes_in[rows].tolist()
-            used["t_node"] += [float(v) if np.isfinite(v) else None for v in tnode_in[rows]]
-            used["distance_m"] += [float(v) if np.isfinite(v) else None for v in d_in[rows]]
-            used["sigma_m"] += [float(v) if np.isfinite(v) else None for v in sig_in[rows]]
-            used["status"] += status_names.tolist()
-            used["used"] += used_flag.tolist()
-            used["reason"] += [None if r is None else str(r) for r in rs]
-            inn = res.innovation[k, j]
-            used["innovation_m"] += [float(v) if np.isfinite(v) and u else None for v, u in zip(inn, ~bad & ~dup)]
-            w = res.weight[k, j] if res.weight is not None else np.full(len(rows), np.nan)
-            used["weight"] += [float(v) if np.isfinite(v) else None for v in w]
-            if res.anchors_est is not None:
-                anchor_est[alg] = np.asarray(res.anchors_est, float)
-    # external trajectories (published estimates): scored like ours, not tied to a set
-    summary["external"] = []
-    ext_tracks = []
-    for e in p["external"]:
-        t_e, pos_e, n_rej = _read_external(exp, e)
-        m = len(t_e)
-        ext_tracks.append((e["name"], e["tag"], t_e, pos_e))
-        summary["external"].append(e["name"])
-        summary["estimates"][f"{e['name']}/{e['tag']}"] = {"n": m, "external": True, "file": e["file"],
-                                                           "rejected_lines": n_rej}
-        traj["algorithm"] += [e["name"]] * m
-        traj["tag"] += [e["tag"]] * m
-        traj["set_index"] += [-1] * m
-        traj["t"] += t_e.tolist()
-        for jj, c in enumerate("xyz"):
-            traj[c] += pos_e[:, jj].tolist()
-        for c in ("vx", "vy", "vz", "cov_xx", "cov_xy", "cov_xz", "cov_yy", "cov_yz", "cov_zz", "cov_vxvx",
-                  "cov_vyvy", "cov_vzvz", "nis"):
-            traj[c] += [None] * m
-        traj["nis_dof"] += [0] * m
-        traj["n_used"] += [0] * m
-        traj["n_rejected"] += [0] * m
-        traj["smoothed"] += [False] * m
-    ctx.write_table("trajectory", parquet.to_table(traj, TRAJECTORY), TRAJECTORY, "trajectory")
-    ctx.write_table("ranges_used", parquet.to_table(used, RANGES_USED), RANGES_USED, "ranges_used")
-    ctx.write_table("tuning", parquet.to_table(tune_rows, TUNING), TUNING, "tuning")
-    # anchors: configured positions, plus each estimating algorithm's estimate
-    ids = per_tag[0][0].anchor_ids
-    A = per_tag[0][0].anchors
-    known = per_tag[0][0].anchor_known
+        try:
+            for r in inf.fn(inputs, prm):
+                joint[(alg, r.tag)] = r
+        except ValueError as e:
+            raise ConfigError(exp.config_path, f"localize.{alg}", "valid parameters", str(e)) from None
+    return joint
+
+
+def _check_result(ctx: StageContext, alg: str, inp, res, summary: dict) -> None:
+    """Summary figures of one result, and the warnings a user must see (no estimate, a solver
+    that did not converge, a filter whose NIS is outside its chi-square interval)."""
+    from uwbloc.core.estimators import api
+
+    ex = {kk: v for kk, v in res.extras.items()
+          if _json_scalar(v) or (isinstance(v, dict) and all(_json_scalar(vv) for vv in v.values()))}
+    summary["estimates"][f"{alg}/{inp.tag}"] = {"n": len(res.t), "bound": api.info(alg).bound, **ex}
+    if res.extras.get("converged") is False:
+        ctx.warn(f"{alg}/{inp.tag}: the solver stopped after {res.extras.get('iterations')} iterations "
+                 "without converging (raise max_iters; the estimate is the last iterate)")
+    if len(res.t) == 0:
+        ctx.warn(f"{alg}/{inp.tag}: no estimate (the filter could not be initialised: no set or window of "
+                 f"ranges fixes a position with {inp.dimension + 1} or more anchors)")
+    nis, lo, hi = (res.extras.get(k) for k in ("mean_nis_per_dof", "nis_interval_lo", "nis_interval_hi"))
+    if nis is not None and lo is not None and not (lo <= nis <= hi) and not res.smoothed:
+        cause = ("the noise is over-stated (R or Q too large: a written sigma_m, r_factor or accel_sigma?)"
+                 if nis < lo else "the noise is under-stated or the ranges hold outliers (NLOS): R or Q too "
+                 "small, or non-Gaussian errors (a robust variant copes with them)")
+        ctx.warn(f"{alg}/{inp.tag}: NIS per dof {nis:.3f} outside its 95 % interval [{lo:.3f}, {hi:.3f}]: {cause}")
+
+
+def _add_external(exp: Experiment, e: dict, out: "_Outputs", summary: dict):
+    """One [[localize.external]] trajectory (published estimates): scored like ours."""
+    t_e, pos_e, n_rej = _read_external(exp, e)
+    summary["estimates"][f"{e['name']}/{e['tag']}"] = {"n": len(t_e), "external": True, "file": e["file"],
+                                                       "rejected_lines": n_rej}
+    out.add_external(e["name"], e["tag"], t_e, pos_e)
+    return e["name"], e["tag"], t_e, pos_e
+
+
+class _Outputs:
+    """The trajectory, ranges_used and anchors tables as they fill up (table builders next to
+    their schemas in uwbloc.schemas.trajectory)."""
+
+    _TRAJ_COLS = (("x", "pos", 0), ("y", "pos", 1), ("z", "pos", 2), ("vx", "vel", 0), ("vy", "vel", 1),
+                  ("vz", "vel", 2))
+    _COV_COLS = (("cov_xx", "cov_pos", 0, 0), ("cov_xy", "cov_pos", 0, 1), ("cov_xz", "cov_pos", 0, 2),
+                 ("cov_yy", "cov_pos", 1, 1), ("cov_yz", "cov_pos", 1, 2), ("cov_zz", "cov_pos", 2, 2),
+                 ("cov_vxvx", "cov_vel", 0, 0), ("cov_vyvy", "cov_vel", 1, 1), ("cov_vzvz", "cov_vel", 2, 2))
+
+    def __init__(self, tab: pa.Table, slot_s: float):
+        from uwbloc.schemas.trajectory import RANGES_USED, TRAJECTORY
+
+        self.traj: dict[str, list] = {f.name: [] for f in TRAJECTORY}
+        self.used: dict[str, list] = {f.name: [] for f in RANGES_USED}
+        self.results: list[tuple[str, Any, Any]] = []
+        self.anchor_est: dict[str, np.ndarray] = {}
+        self.reasons_in = _strs(tab, "reason") if "reason" in tab.column_names else np.full(tab.num_rows, None, object)
+        self.valid_in = _col(tab, "valid").astype(bool)
+        self.d_in = _col(tab, "distance_m").astype(float)
+        self.sig_in = _col(tab, "sigma_m").astype(float)
+        self.tnode_in = range_times(tab, slot_s)
+        self.nodes_in = _strs(tab, "node")
+        self.setidx_in = _col(tab, "set_index").astype(np.int64)
+
+    def add(self, alg: str, inp, res, rows, k, j, dup) -> None:
+        self.results.append((alg, inp, res))
+        self._add_track(alg, inp.tag, inp.set_index[res.set_row].tolist(), res.t, res.pos, res)
+        self._add_ranges(alg, inp, res, rows, k, j, dup)
+        if res.anchors_est is not None:
+            self.anchor_est[alg] = np.asarray(res.anchors_est, float)
+
+    def add_external(self, name: str, tag: str, t, pos) -> None:
+        self._add_track(name, tag, [-1] * len(t), t, pos, None)
+
+    def _add_track(self, alg, tag, set_index, t, pos, res) -> None:
+        T, m = self.traj, len(t)
+        T["algorithm"] += [alg] * m
+        T["tag"] += [tag] * m
+        T["set_index"] += list(set_index)
+        T["t"] += np.asarray(t, float).tolist()
+        vel = res.vel if res is not None else None
+        for c, src, i in self._TRAJ_COLS:
+            a = (pos if src == "pos" else vel)
+            T[c] += [None] * m if a is None else [None if not np.isfinite(v) else float(v) for v in a[:, i]]
+        for c, src, a_, b_ in self._COV_COLS:
+            T[c] += [None] * m if res is None else [None if not np.isfinite(v) else float(v)
+                                                    for v in getattr(res, src)[:, a_, b_]]
+        T["nis"] += [None] * m if res is None else [None if not np.isfinite(v) else float(v) for v in res.nis]
+        T["nis_dof"] += [0] * m if res is None else res.nis_dof.tolist()
+        T["n_used"] += [0] * m if res is None else res.n_used.tolist()
+        T["n_rejected"] += [0] * m if res is None else res.n_rejected.tolist()
+        T["smoothed"] += [bool(res.smoothed) if res is not None else False] * m
+
+    def _add_ranges(self, alg, inp, res, rows, k, j, dup) -> None:
+        """Per input row: the status of (k, j); rows invalid upstream keep their reason."""
+        from uwbloc.core.estimators import api
+
+        U = self.used
+        st = res.status[k, j]
+        reason_codes = res.reasons()[k, j]
+        names = np.array([api.STATUS[int(c)] for c in st], dtype=object)
+        bad = ~self.valid_in[rows] | ~np.isfinite(self.d_in[rows])
+        names[bad] = "missing"
+        rin = self.reasons_in[rows]
+        rs = np.where(bad, np.where(rin != None, rin, "missing_or_invalid"), reason_codes)  # noqa: E711
+        names[dup & ~bad] = "not_processed"
+        rs[dup & ~bad] = "duplicate_range"
+        n = len(rows)
+        U["algorithm"] += [alg] * n
+        U["tag"] += [inp.tag] * n
+        U["set_index"] += self.setidx_in[rows].tolist()
+        U["node"] += self.nodes_in[rows].tolist()
+        for c, a in (("t_node", self.tnode_in), ("distance_m", self.d_in), ("sigma_m", self.sig_in)):
+            U[c] += [float(v) if np.isfinite(v) else None for v in a[rows]]
+        U["status"] += names.tolist()
+        U["used"] += (names == "used").tolist()
+        U["reason"] += [None if r is None else str(r) for r in rs]
+        inn = res.innovation[k, j]
+        U["innovation_m"] += [float(v) if np.isfinite(v) and u else None for v, u in zip(inn, ~bad & ~dup)]
+        w = res.weight[k, j] if res.weight is not None else np.full(n, np.nan)
+        U["weight"] += [float(v) if np.isfinite(v) else None for v in w]
+
+    def status_counts(self) -> dict:
+        counts: dict[str, dict[str, int]] = {}
+        for s_, u in zip(self.used["status"], self.used["algorithm"]):
+            counts.setdefault(u, {}).setdefault(s_, 0)
+            counts[u][s_] += 1
+        return counts
+
+    def write(self, ctx: StageContext, tune_rows: dict, exp: Experiment, inputs: list) -> None:
+        from uwbloc.schemas.trajectory import RANGES_USED, TRAJECTORY, TUNING
+
+        ctx.write_table("trajectory", parquet.to_table(self.traj, TRAJECTORY), TRAJECTORY, "trajectory")
+        ctx.write_table("ranges_used", parquet.to_table(self.used, RANGES_USED), RANGES_USED, "ranges_used")
+        tune = {f.name: tune_rows.get(f.name, []) for f in TUNING}
+        ctx.write_table("tuning", parquet.to_table(tune, TUNING), TUNING, "tuning")
+        _write_anchors(ctx, exp, inputs[0], self.anchor_est)
+
+
+def _write_anchors(ctx: StageContext, exp: Experiment, inp, anchor_est: dict) -> None:
+    """anchors.parquet: the configured positions, plus each estimating algorithm's estimate."""
+    from uwbloc.schemas.trajectory import ANCHORS
+
+    ids, A, known = inp.anchor_ids, inp.anchors, inp.anchor_known
+    D = exp.dimension
     an: dict[str, list] = {f.name: [] for f in ANCHORS}
     for alg, est in [("config", A)] + sorted(anchor_est.items()):
         for jj, aid in enumerate(ids):
             e = est[jj]
-            err = float(np.linalg.norm((e - A[jj])[: exp.dimension])) if alg != "config" and known[jj] and np.all(
-                np.isfinite(e[: exp.dimension])) and np.all(np.isfinite(A[jj, : exp.dimension])) else None
+            err = float(np.linalg.norm((e - A[jj])[:D])) if alg != "config" and known[jj] and np.all(
+                np.isfinite(e[:D])) and np.all(np.isfinite(A[jj, :D])) else None
             an["algorithm"].append(alg)
             an["node"].append(aid)
             for c, v in zip("xyz", e):
@@ -438,20 +557,12 @@ def _run(ctx: StageContext) -> dict:
             an["estimated"].append(alg != "config")
             an["error_m"].append(err)
     ctx.write_table("anchors", parquet.to_table(an, ANCHORS), ANCHORS, "anchors")
-    bound = _pcrlb_table(ctx, exp, per_tag, p, results)
-    if bound:
-        summary["pcrlb_rmse_m"] = bound
-    _write_mcap(ctx, exp, results, ids, A, anchor_est, ext_tracks)
-    counts = {}
-    for s_, u in zip(used["status"], used["algorithm"]):
-        counts.setdefault(u, {}).setdefault(s_, 0)
-        counts[u][s_] += 1
-    summary["range_status"] = counts
-    return summary
 
 
-def _pcrlb_table(ctx: StageContext, exp: Experiment, per_tag, p, results) -> dict:
-    """Simulated experiments: PCRLB per set along the true path (normal and separated form)."""
+def _pcrlb_table(ctx: StageContext, exp: Experiment, inputs: list, p: dict) -> dict:
+    """Simulated experiments: the bound of each estimator kind per set along the true path
+    (``filter``: causal PCRLB; ``smoother``: fixed-interval bound), with the simulation's own
+    process and noise (uwbloc.core.estimators.pcrlb.kind_bounds)."""
     from uwbloc.core.estimators import pcrlb
 
     sim = exp.data.get("simulation")
@@ -463,26 +574,26 @@ def _pcrlb_table(ctx: StageContext, exp: Experiment, per_tag, p, results) -> dic
         gt = exp.ground_truth
         truth = get_truth_reader(gt.format, f"{exp.config_path}: ")(gt, exp)
         if truth.vel is None:
-            raise ValueError("the truth has no velocities (needed for the exact DWNA path)")
+            raise ValueError("the truth has no velocities (needed for the exact path)")
         off = 0.0 if isinstance(gt.clock_offset, str) else float(gt.clock_offset)
         D = exp.dimension
-        at = pcrlb.dwna_truth_interpolator(np.asarray(truth.t, float) - off, np.asarray(truth.pos, float)[:, :D],
-                                           np.asarray(truth.vel, float)[:, :D])
-        truth_at = at
+        truth_at = pcrlb.truth_interpolator(sim, np.asarray(truth.t, float) - off, np.asarray(truth.pos, float)[:, :D],
+                                            np.asarray(truth.vel, float)[:, :D])
     except Exception as e:  # noqa: BLE001 - reported, not fatal
         ctx.warn(f"PCRLB: cannot read the simulation's truth: {type(e).__name__}: {e}")
         return {}
+    from uwbloc.core.estimators.params import DEFAULTS
     from uwbloc.schemas.trajectory import PCRLB
 
     cols: dict[str, list] = {f.name: [] for f in PCRLB}
     out = {}
-    for inp, *_ in per_tag:
-        for form in ("normal", "separated"):
-            B = pcrlb.bound_for_input(inp, truth_at, sim, p["filter"], form)
-            key = f"{form}/{inp.tag}"
-            out[key] = pcrlb.rmse_bound(B)
+    for inp in inputs:
+        bounds = pcrlb.kind_bounds(inp, truth_at, sim, {"init_vel_sigma": p["filter"].get(
+            "init_vel_sigma", DEFAULTS.init_vel_sigma)})
+        for kind, B in bounds.items():
+            out[f"{kind}/{inp.tag}"] = pcrlb.rmse_bound(B)
             tr = np.trace(B, axis1=1, axis2=2)
-            cols["form"] += [form] * inp.n_sets
+            cols["form"] += [kind] * inp.n_sets
             cols["tag"] += [inp.tag] * inp.n_sets
             cols["set_index"] += inp.set_index.tolist()
             cols["t"] += inp.t_set.tolist()
@@ -551,8 +662,16 @@ def _table(s: dict) -> list[tuple[str, Any]]:
     for key, e in s.get("estimates", {}).items():
         rows.append((key, f"{e.get('n', 0)} estimates, {e.get('n_gated', 0)} gated, "
                           f"{e.get('n_downweighted', 0)} down-weighted, NIS/dof {e.get('mean_nis_per_dof')}"))
+    for tag, nz in s.get("noise", {}).items():
+        sig = ", ".join(f"{a} {v['sigma_m']:.4f}+-{v['sigma_se_m']:.4f}" for a, v in nz.get("anchors", {}).items()
+                        if v.get("sigma_m") is not None)
+        acc = nz.get("accel_sigma")
+        rows.append((f"noise {tag}", f"identified ({', '.join(nz.get('identified', []))}; "
+                                     f"{nz.get('iterations')} iterations): accel_sigma "
+                                     + (f"{acc:.4f}" if acc is not None else "?") + " m/s^2"
+                                     + (f", range sigma (m) {sig}" if "sigma" in nz.get("identified", []) else "")))
     for key, v in s.get("pcrlb_rmse_m", {}).items():
-        rows.append((f"PCRLB {key}", f"{v:.4f} m"))
+        rows.append((f"bound {key}", f"{v:.4f} m"))
     for tag, t in s.get("tuning", {}).items():
         rows.append((f"tuning {tag}", f"best q={t['best_q_factor']} r={t['best_r_factor']} ({t['criterion']})"
                      + (" applied" if t.get("applied") else "")))

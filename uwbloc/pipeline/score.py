@@ -22,7 +22,8 @@ Options (``[score]``)::
     offset_max_ranges = 20000  # ranges used by the range-residual method (evenly subsampled)
 
 Outputs: ``scores.json`` (the contract: per ``"<algorithm>/<tag>"``: rmse_m, min_m, max_m,
-median_m, p95_m, vel_rmse_mps, n, + pcrlb_rmse_m and ratio for simulated experiments, and
+median_m, p95_m, vel_rmse_mps, n, + pcrlb_kind, pcrlb_rmse_m and ratio for simulated experiments
+(the bound of the estimator's own kind: filter or smoother, over the sets both cover), and
 the exclusion counts), ``errors.parquet``, ``truth_track.parquet``, ``anchor_errors.parquet``
 (self-localization), ``windows.json``, ``score.mcap``, ``tum/<algorithm>_<tag>_{est,ref}.tum``
 (the associated pairs, for evo).
@@ -160,23 +161,41 @@ def _clean(d: dict) -> dict:
     return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
 
 
-def _pcrlb(ctx: StageContext, exp: Experiment, track: dict) -> float | None:
-    """PCRLB position RMSE for simulated experiments: the localize stage computes the bound
-    along the true trajectory (uwbloc.core.estimators.pcrlb) per filter form and tag and
-    lists it in its summary as ``pcrlb_rmse_m["<form>/<tag>"]``; an estimator's form is
-    ``estimates["<algorithm>/<tag>"]["form"]`` there (a smoother is compared with the bound
-    of the filter form it smooths). None when there is no bound."""
+def _bound_tables(ctx: StageContext, exp: Experiment) -> tuple[dict, dict]:
+    """Simulated experiments: localize/pcrlb.parquet as {(kind, tag): {t: bound mse}} and the
+    localize summary's estimates (each algorithm's bound kind); empty without a bound."""
     if "simulation" not in exp.data:
-        return None
+        return {}, {}
     try:
         loc = ctx.read_summary("localize")
-    except (StageInputError, ValueError):
-        return None
-    bounds = loc.get("pcrlb_rmse_m") or {}
-    key = f"{track['algorithm']}/{track['tag']}"
-    form = (loc.get("estimates", {}).get(key) or {}).get("form")
-    v = bounds.get(f"{form}/{track['tag']}") if form else None
-    return float(v) if isinstance(v, (int, float)) and math.isfinite(v) else None
+        tab = ctx.read_table("localize", "pcrlb").to_pydict()
+    except (StageInputError, ValueError, OSError):
+        return {}, {}
+    out: dict[tuple[str, str], dict] = {}
+    for kind, tag, t, b in zip(tab["form"], tab["tag"], tab["t"], tab["bound_mse_m2"]):
+        if b is not None:
+            out.setdefault((kind, tag), {})[round(float(t), 6)] = float(b)
+    return out, loc.get("estimates", {})
+
+
+def _pcrlb(bounds: dict, estimates: dict, track: dict, err: np.ndarray) -> dict:
+    """The bound of the estimator's own kind (``pcrlb_kind``: "filter" for the EKFs, the
+    fixed-interval "smoother" bound for rts and the batch smoothers; their ``bound`` in the
+    algorithm registry) over the sets the estimator and the bound share, and the estimator's
+    RMSE over those same sets: ``ratio`` = that RMSE / the bound. {} without a bound."""
+    kind = (estimates.get(f"{track['algorithm']}/{track['tag']}") or {}).get("bound")
+    kind = {"filter-normal": "filter", "filter-separated": "filter", "smoother": "smoother"}.get(kind)
+    tb = bounds.get((kind, track["tag"])) if kind else None
+    if not tb:
+        return {}
+    b = np.array([tb.get(round(float(t), 6), np.nan) for t in track["t"]])
+    ok = np.isfinite(b) & np.isfinite(err)
+    if not ok.any():
+        return {}
+    bound = float(np.sqrt(np.mean(b[ok])))
+    rmse = float(np.sqrt(np.mean(err[ok] ** 2)))
+    return {"pcrlb_kind": kind, "pcrlb_rmse_m": bound, "rmse_bound_sets_m": rmse, "n_bound": int(ok.sum()),
+            "ratio": rmse / bound if bound > 0 else None}
 
 
 def _run(ctx: StageContext) -> dict:
@@ -249,6 +268,7 @@ def _run(ctx: StageContext) -> dict:
         offset = float(off_cfg)
         offset_info.update(offset_s=offset, std_s=None)
 
+    bounds, loc_estimates = _bound_tables(ctx, exp)
     scores: dict[str, dict] = {}
     windows_out: dict[str, list] = {}
     err_cols: dict[str, list] = {k: [] for k in ERRORS.names}
@@ -268,10 +288,7 @@ def _run(ctx: StageContext) -> dict:
         s = metrics.summarize(en[ok], vn[ok] if has_vel else None)
         cnt = a.counts()
         s.update(n_total=len(a.t), n_outside_truth=cnt[asc.OUTSIDE], n_truth_gap=cnt[asc.GAP], dimension=dims)
-        b = _pcrlb(ctx, exp, tr)
-        if b is not None:
-            s["pcrlb_rmse_m"] = b
-            s["ratio"] = s["rmse_m"] / b if b > 0 else None
+        s.update(_pcrlb(bounds, loc_estimates, tr, np.where(ok, en, np.nan)))
         scores[key] = _clean(s)
         if p["windows"]:
             windows_out[key] = []

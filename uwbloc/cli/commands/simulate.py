@@ -22,16 +22,19 @@ def simulate(
     nlos_rate: Annotated[float, typer.Option("--nlos-rate", min=0.0, max=1.0, help="fraction of ranges with a positive heavy-tailed NLOS excess")] = 0.0,
     nlos_scale: Annotated[float, typer.Option("--nlos-scale", min=0.0, help="NLOS excess scale (m): Lomax(2) * scale, mean = scale")] = 1.0,
     calibration_ref: Annotated[Optional[str], typer.Option("--calibration-ref", help="written as [apply] calibration = PATH (relative to OUT_DIR)")] = None,
-    accel_sigma: Annotated[float, typer.Option("--accel-sigma", min=0.0, help="white-noise acceleration std per axis (m/s^2)")] = 0.1,
+    accel_sigma: Annotated[Optional[float], typer.Option("--accel-sigma", min=0.0, help="white-noise acceleration per axis: sqrt of the PSD for cwna ((m/s^2)/sqrt(Hz), default 0.07), the std for dwna (m/s^2, default 0.1)")] = None,
+    motion_model: Annotated[str, typer.Option("--motion-model", help="cwna (continuous white-noise acceleration, default) or dwna (the thesis' piecewise-constant random walk)")] = "cwna",
 ):
     """Write a complete simulated experiment: experiment.toml, raw/*.log, truth.csv."""
     from uwbloc.io.sim_experiment import SimOptions, write_experiment
 
+    if motion_model not in ("cwna", "dwna"):
+        raise UwblocError(f"simulate: --motion-model {motion_model!r}: expected cwna or dwna")
     if calibration and calibration_ref is not None:
         raise UwblocError("--calibration-ref applies to localization experiments, not with --calibration")
     opts = SimOptions(seed=seed, calibration=calibration, points=points, missing_rate=missing_rate, bias=bias,
                       nlos_rate=nlos_rate, nlos_scale_m=nlos_scale, calibration_ref=calibration_ref,
-                      accel_sigma_mps2=accel_sigma)
+                      accel_sigma_mps2=accel_sigma, motion_model=motion_model)
     try:
         written = write_experiment(out_dir, opts)
     except ValueError as e:
