@@ -11,6 +11,7 @@ import pyarrow.parquet as pq
 
 from uwbloc.io.atomic import atomic_path
 from uwbloc.schemas import SCHEMA_VERSION
+from uwbloc.schemas.columns import annotate
 
 PROVENANCE_KEY = b"uwbloc.provenance"
 SCHEMA_KEY = b"uwbloc.schema"
@@ -53,6 +54,7 @@ def write_table(path: str | Path, table: pa.Table, schema: pa.Schema, schema_nam
     """
     if not isinstance(table, pa.Table):  # polars DataFrame
         table = table.to_arrow()
+    schema = annotate(schema, schema_name)  # unit + description per field (uwbloc.schemas.columns)
     table = table.select(schema.names).cast(schema)
     meta = dict(schema.metadata or {})
     meta[SCHEMA_KEY] = json.dumps({"name": schema_name, "version": SCHEMA_VERSION}).encode()

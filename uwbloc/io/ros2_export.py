@@ -113,7 +113,10 @@ def export_ros2(exp_root: str | Path, out: str | Path | None = None, path_update
             ea, eg, st = _str(errors, "algorithm"), _str(errors, "tag"), _str(errors, "status")
             et = _np(errors, "t")
             ref = np.c_[_np(errors, "truth_x"), _np(errors, "truth_y"), _np(errors, "truth_z")]
+            estimated = set(_groups(alg, tag))
             for a, g in _groups(ea, eg):
+                if (a, g) not in estimated:  # scored before a localize re-run that dropped it
+                    continue
                 idx = np.nonzero((ea == a) & (eg == g) & (st == "ok"))[0]
                 idx = idx[np.argsort(et[idx], kind="stable")]
                 prefix = f"/uwbloc/{ros2.topic_token(a)}/{ros2.topic_token(g)}"
