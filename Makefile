@@ -17,7 +17,7 @@ UWBLOC_STAMP := $(VENV)/.installed
 RULES  ?= $(DATA)/.rules.mk
 
 .DEFAULT_GOAL := all
-.PHONY: all test bench venv clean rules
+.PHONY: all test bench fuzz venv clean rules
 
 venv: $(UWBLOC_STAMP)
 
@@ -48,7 +48,7 @@ $(RULES): $(wildcard $(DATA)/*/experiment.toml) $(UWBLOC_STAMP) $(IMPORT_STAMP) 
 
 rules: $(RULES)
 
-ifeq ($(filter clean venv test bench rules,$(MAKECMDGOALS)),)
+ifeq ($(filter clean venv test bench fuzz rules,$(MAKECMDGOALS)),)
 include $(RULES)
 endif
 
@@ -61,6 +61,9 @@ test: $(UWBLOC_STAMP)
 
 bench: $(UWBLOC_STAMP)
 	$(VENV)/bin/python -m bench
+
+fuzz: $(UWBLOC_STAMP)
+	$(VENV)/bin/python -m bench.bench_fuzz
 
 clean:
 	rm -rf build $(RULES) $(IMPORT_STAMP) $(CODE_STAMP) $(DATA)/*/artifacts bench/results.json
