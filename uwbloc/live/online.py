@@ -131,6 +131,8 @@ class OnlineFilter:
         self.states: dict[tuple[str, str], _State] = {}
         self.noise_source = "configured"
         self._const: dict[str, tuple] = {}
+        self._fit_cache: tuple = (None, None)
+        self._predict = self._update = None     # compiled entry points, once known
         self._status0 = ["missing" if u else "anchor_unknown" for u in self.usable]
         self._scratch = (np.zeros(1, np.int64), np.zeros(1), np.zeros(1),
                          [np.zeros(1, np.int8)] + [np.zeros(1) for _ in range(self.n_out - 1)])
@@ -206,13 +208,18 @@ class OnlineFilter:
                 tn[j], d[j] = st.pool[j]
                 sg[j] = self.sigma[j] * rs
             used = have
-        fits = multilaterate(d, sg, self.anchors_raw, self.dz, D, all_minima=True)
+        key = (d.tobytes(), sg.tobytes())
+        if self._fit_cache[0] == key:     # the other algorithm just fitted the same ranges
+            fits = self._fit_cache[1]
+        else:
+            fits = multilaterate(d, sg, self.anchors_raw, self.dz, D, all_minima=True)
+            self._fit_cache = (key, fits)
         m = int(np.isfinite(d).sum())
         ok = []
         for pos, cov, ssr in fits or []:
             if p.get("init_gate_prob", 0) and m > D and ssr > chi2.ppf(float(p["init_gate_prob"]), m - D):
                 continue
-            ok.append((pos, cov))
+            ok.append((np.array(pos, float), np.array(cov, float)))
         if not ok:
             return None
         pos, cov = ok[0]
@@ -243,6 +250,21 @@ class OnlineFilter:
                 (self.sigma ** 2 * float(p["r_factor"])).tolist())
         return c
 
+    def _entry_points(self, x, P, D, gate, loss, loss_c, irls, sigma_a, model) -> None:
+        """The kernels' compiled overloads for our argument types, called directly: numba's
+        dispatcher otherwise types all 18 arguments on every call (a quarter of the time)."""
+        k = self.k
+        idx, dd, var, outs = self._scratch
+        up = (x, P, idx, dd, var, self.anchors, self.dz, D, gate, loss, loss_c, irls, True, *outs)
+        pr = (x, P, 0.0, D, sigma_a, model)
+        try:
+            for fn, args, name in ((k.update_nb, up, "_update"), (k.predict_nb, pr, "_predict")):
+                fn.compile(tuple(fn.typeof_pyval(a) for a in args))
+                sig = tuple(fn.typeof_pyval(a) for a in args)
+                setattr(self, name, fn.overloads[sig].entry_point)
+        except Exception:  # noqa: BLE001 - any numba API difference: the dispatchers themselves
+            self._update, self._predict = k.update_nb, k.predict_nb
+
     def _step(self, alg, st: _State, tag, t_set, cols, dist, off, nodes) -> Estimate | None:
         D = self.D
         k = self.k
@@ -263,6 +285,8 @@ class OnlineFilter:
         else:
             idx, dd, var, outs = self._scratch
             x, P = st.x, st.P
+            if self._update is None:
+                self._entry_points(x, P, D, gate, loss, loss_c, irls, sigma_a, model)
             # earliest range first: the largest offset before t_set (stable for ties)
             order = sorted(range(len(cols)), key=lambda i: -off[i])
             for i in order:
@@ -270,7 +294,7 @@ class OnlineFilter:
                 tn = t_set - off[i]
                 dt = tn - st.t
                 if dt > 0:
-                    k.predict_nb(x, P, dt, D, sigma_a, model)
+                    self._predict(x, P, dt, D, sigma_a, model)
                     st.t = tn
                 use_gate = True
                 if gate_reset > 0 and st.run >= gate_reset:
@@ -283,8 +307,8 @@ class OnlineFilter:
                 idx[0] = j
                 dd[0] = dist[i]
                 var[0] = var_j[j]
-                nv, nd, _, nf = k.update_nb(x, P, idx, dd, var, self.anchors, self.dz, D, gate, loss, loss_c, irls,
-                                            use_gate, *outs)
+                nv, nd, _, nf = self._update(x, P, idx, dd, var, self.anchors, self.dz, D, gate, loss, loss_c, irls,
+                                             use_gate, *outs)
                 st.run = st.run + 1 if nf < 1 else 0
                 innov[j] = float(outs[1][0])
                 code = int(outs[0][0])
@@ -345,6 +369,11 @@ class SetBuffer:
         self.slots.append(off)
         if self.max_sets and len(self.t) > self.max_sets:
             del self.t[0], self.rows[0], self.slots[0]
+
+    def copy(self) -> "SetBuffer":
+        c = SetBuffer(self.anchor_ids, self.max_sets)
+        c.t, c.rows, c.slots = list(self.t), list(self.rows), list(self.slots)
+        return c
 
     @property
     def span_s(self) -> float:

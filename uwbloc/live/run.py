@@ -260,16 +260,24 @@ class LiveRunner:
             b = self.buffers.get(tag)
             if b is None:
                 b = self.buffers[tag] = SetBuffer(self.cfg.anchor_ids)
-            if self.noise["status"] == "pending":
+            if self.noise["status"] == "pending" and self._noise_thread is None:
                 b.add(t, nodes, mm, self.cfg.max_distance_m)
-                if b.span_s >= self.identify_after_s and self._noise_thread is None:
-                    self._noise_thread = threading.Thread(target=self._identify, args=(tag, b), daemon=True)
+                if b.span_s >= self.identify_after_s:
+                    snap = b.copy()   # the line loop goes on; the identification gets the data so far
+                    self.noise["status"] = "running"
+                    self._noise_thread = threading.Thread(target=self._identify, args=(tag, snap), daemon=True)
                     self._noise_thread.start()
 
     def _identify(self, tag: str, buf: SetBuffer) -> None:
         try:
-            res = identify(buf, tag, self.cfg.anchors, self.sigma, self.cfg.dimension, self.cfg.tag_height.get(tag),
-                           self.cfg.slot_s, self.params)
+            # in a separate process: the identification runs for seconds and would hold the
+            # GIL against the line loop (latency); "spawn": no fork of a threaded process
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor
+
+            with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn")) as ex:
+                res = ex.submit(identify, buf, tag, self.cfg.anchors, self.sigma, self.cfg.dimension,
+                                self.cfg.tag_height.get(tag), self.cfg.slot_s, self.params).result()
         except Exception as e:  # noqa: BLE001 - the live run goes on with the configured values; reported
             self.noise.update({"status": "failed", "error": f"{type(e).__name__}: {e}"})
             return
