@@ -1,5 +1,6 @@
-"""ROS 2 output: ``uwbloc export ros2`` writes an MCAP (ros2 profile, CDR) that rosbags reads
-back losslessly and on which ``evo_ape`` reproduces scores.json's RMSE."""
+"""Exports. ROS 2: ``uwbloc export ros2`` writes an MCAP (ros2 profile, CDR) that rosbags reads
+back losslessly and on which ``evo_ape`` reproduces scores.json's RMSE. Foxglove: ``uwbloc
+export foxglove`` writes one view MCAP (truth, estimates, anchors, growing paths, heading)."""
 
 from __future__ import annotations
 
@@ -38,6 +39,7 @@ def scored(tmp_path_factory) -> Path:
     for stage in ("ingest", "stamp", "trim", "apply", "localize", "score"):
         run_cli(stage, root, "-q")
     run_cli("export", "ros2", root, "--path-updates", "7")
+    run_cli("export", "foxglove", root, "--path-updates", "9", "--max-path-points", "40")
     return root
 
 
@@ -156,3 +158,73 @@ def test_heading_and_path_updates_units():
     assert ros2.topic_token("ekf-normal") == "ekf_normal" and ros2.topic_token("0x1") == "n0x1"
     q = ros2.yaw_quaternions(np.array([np.pi / 2, np.nan]))
     assert np.allclose(q, [[0, 0, np.sqrt(0.5), np.sqrt(0.5)], [0, 0, 0, 1]])
+
+
+def _conforms(msg, schema, path="$") -> list[str]:
+    """Where ``msg`` breaks the JSON Schema subset our Foxglove schemas use (type, required,
+    properties, items, oneOf consts, minimum/maximum)."""
+    out = []
+    if "oneOf" in schema:
+        if msg not in [c["const"] for c in schema["oneOf"]]:
+            out.append(f"{path}: {msg!r} not one of the enum values")
+        return out
+    t = schema.get("type")
+    ok = {"object": isinstance(msg, dict), "array": isinstance(msg, list), "string": isinstance(msg, str),
+          "boolean": isinstance(msg, bool), "integer": isinstance(msg, int) and not isinstance(msg, bool),
+          "number": isinstance(msg, (int, float)) and not isinstance(msg, bool)}.get(t, True)
+    if not ok:
+        return [f"{path}: {msg!r} is not {t}"]
+    if t == "object":
+        out += [f"{path}: missing {k}" for k in schema.get("required", []) if k not in msg]
+        for k, v in msg.items():
+            if k in schema.get("properties", {}):
+                out += _conforms(v, schema["properties"][k], f"{path}.{k}")
+    if t == "array" and "items" in schema:
+        for i, v in enumerate(msg):
+            out += _conforms(v, schema["items"], f"{path}[{i}]")
+    if t in ("integer", "number"):
+        if "minimum" in schema and msg < schema["minimum"] or "maximum" in schema and msg > schema["maximum"]:
+            out.append(f"{path}: {msg} out of range")
+    return out
+
+
+def test_foxglove_view(scored):
+    from uwbloc.io.mcap_io import read_messages
+    from uwbloc.schemas.foxglove import WELL_KNOWN
+
+    path = scored / "artifacts" / "export" / "view.mcap"
+    by_topic: dict[str, list] = {}
+    last = -1
+    for topic, schema, ns, msg in read_messages(path):
+        assert not _conforms(msg, WELL_KNOWN[schema]), (topic, _conforms(msg, WELL_KNOWN[schema])[:3])
+        assert ns >= last  # written in time order
+        last = ns
+        by_topic.setdefault(topic, []).append((schema, ns, msg))
+    traj = pq.read_table(scored / "artifacts" / "localize" / "trajectory.parquet").to_pylist()
+    truth = pq.read_table(scored / "artifacts" / "score" / "truth_track.parquet").to_pylist()
+    # one file: anchors, truth (pose + path) and every estimate (pose + path)
+    assert set(by_topic) == {"/view/anchors", "/view/truth/T1/pose", "/view/truth/T1/path",
+                             *(f"/view/{a}/T1/{k}" for a in ("ekf-normal", "rts") for k in ("pose", "path"))}
+    (sch, _, anchors), = by_topic["/view/anchors"]
+    assert sch == "foxglove.SceneUpdate" and len(anchors["entities"]) == 4
+    assert {e["texts"][0]["text"] for e in anchors["entities"]} == {"0x1", "0x2", "0x3", "0x4"}
+    for alg in ("ekf-normal", "rts"):
+        rows = sorted((r for r in traj if r["algorithm"] == alg), key=lambda r: r["t"])
+        poses = by_topic[f"/view/{alg}/T1/pose"]
+        assert len(poses) == len(rows)
+        yaws = [2 * np.arctan2(m["pose"]["orientation"]["z"], m["pose"]["orientation"]["w"]) for _, _, m in poses]
+        # orientation follows the heading (the walk heads roughly north-east), not +x
+        moving = [i for i, r in enumerate(rows) if np.hypot(r["vx"], r["vy"]) >= 0.05]
+        assert len(moving) > 0.9 * len(rows)
+        head = np.array([np.arctan2(rows[i]["vy"], rows[i]["vx"]) for i in moving])
+        assert np.allclose(np.angle(np.exp(1j * (np.array(yaws)[moving] - head))), 0, atol=1e-9)
+        assert abs(np.mean(yaws)) > 0.3
+        paths = by_topic[f"/view/{alg}/T1/path"]
+        assert len(paths) == 9
+        npts = [len(m["entities"][0]["lines"][0]["points"]) for _, _, m in paths]
+        assert npts == sorted(npts) and max(npts) == 40  # growing, decimated to 40
+        end = paths[-1][2]["entities"][0]["lines"][0]["points"][-1]
+        assert (end["x"], end["y"]) == (rows[-1]["x"], rows[-1]["y"])  # the newest point is kept
+        assert [ns for _, ns, _ in paths] == sorted(ns for _, ns, _ in paths)
+    tp = by_topic["/view/truth/T1/pose"]
+    assert len(tp) == len(truth) and tp[0][2]["pose"]["position"]["x"] == truth[0]["x"]

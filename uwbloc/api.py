@@ -176,6 +176,13 @@ class Experiment:
 
         return export_ros2(self.root, out, path_updates=path_updates)
 
+    def export_foxglove(self, out: str | Path | None = None, path_updates: int = 100,
+                        max_path_points: int = 1500) -> dict:
+        """The Foxglove view MCAP of :mod:`uwbloc.io.foxglove_view` (default artifacts/export/view.mcap)."""
+        from uwbloc.io.foxglove_view import export_view
+
+        return export_view(self.root, out, path_updates=path_updates, max_path_points=max_path_points)
+
 
 def _split(stage: str, name: str | None) -> tuple[str, str]:
     if name is None:

@@ -1,4 +1,4 @@
-"""``uwbloc export ros2 EXP...``: an experiment's results for other tools (docs/interop.md)."""
+"""``uwbloc export ros2|foxglove EXP...``: an experiment's results for other tools (docs/interop.md)."""
 
 from __future__ import annotations
 
@@ -33,3 +33,27 @@ def ros2(experiments: ExperimentsArg,
             n = sum(t["messages"] for t in m["topics"].values())
             dest = output if output is not None else Path(exp) / "artifacts" / "export" / "ros2.mcap"
             out.print(f"wrote {dest}: {len(m['topics'])} topics, {n} messages")
+
+
+@export_app.command(name="foxglove")
+def foxglove(experiments: ExperimentsArg,
+             output: Annotated[Optional[Path], typer.Option(
+                 "--out", help="the .mcap to write (one experiment only; default EXP/artifacts/export/view.mcap)")] = None,
+             path_updates: Annotated[int, typer.Option(
+                 "--path-updates", min=1, help="times each growing path is published")] = 100,
+             max_path_points: Annotated[int, typer.Option(
+                 "--max-path-points", min=2, help="points per path message at most (evenly decimated)")] = 1500,
+             quiet: QuietOpt = False):
+    """One Foxglove view MCAP: truth, every estimate, anchors, paths growing with time."""
+    from uwbloc.errors import UwblocError
+    from uwbloc.io.foxglove_view import export_view
+
+    exps = expand_experiments(experiments)
+    if output is not None and len(exps) != 1:
+        raise UwblocError(f"--out names one file but {len(exps)} experiments were given")
+    for exp in exps:
+        s = export_view(exp, output, path_updates=path_updates, max_path_points=max_path_points)
+        if not quiet:
+            dest = output if output is not None else Path(exp) / "artifacts" / "export" / "view.mcap"
+            out.print(f"wrote {dest}: {len(s['tracks'])} estimate tracks, {len(s['truth'])} truth tracks, "
+                      f"{s['messages']} messages")
