@@ -319,19 +319,20 @@ class OnlineFilter:
                     nis_sum += nv
                     dof += int(nd)
         # report: the state predicted to the set's time (mean and covariance)
-        x = st.x.copy()
-        P = st.P.copy()
         dt = t_set - st.t
         if dt > 0:
-            k.predict_nb(x, P, dt, D, sigma_a, model)
-        pos = np.zeros(3)
-        vel = np.zeros(3)
+            x = st.x.copy()
+            P = st.P.copy()
+            (self._predict or k.predict_nb)(x, P, dt, D, sigma_a, model)
+        else:
+            x, P = st.x, st.P
         cov = np.zeros((3, 3))
-        pos[:D] = x[:D]
-        vel[:D] = x[D:]
         cov[:D, :D] = P[:D, :D]
         if D == 2:
-            pos[2] = self.tag_height if self.tag_height is not None else 0.0
+            pos = np.array([x[0], x[1], self.tag_height if self.tag_height is not None else 0.0])
+            vel = np.array([x[2], x[3], 0.0])
+        else:
+            pos, vel = x[:3].copy(), x[3:].copy()
         n_used = status.count("used")
         return Estimate(alg, tag, t_set, pos, vel, cov, nis_sum if dof else float("nan"), dof, n_used, n_rej,
                         self.anchor_ids, innov, status, init)

@@ -247,7 +247,7 @@ class LiveRunner:
                 f'{{"timestamp":{ts},"frame_id":"world","pose":{{"position":{{"x":{x},"y":{y},"z":{z}}},'
                 f'"orientation":{{"x":0.0,"y":0.0,"z":0.0,"w":1.0}}}}}}').encode())
             tr = float(e.cov_pos[0, 0] + e.cov_pos[1, 1] + e.cov_pos[2, 2])
-            inn = ",".join("null" if v is None else _num(v) for v in e.innovation)
+            inn = ",".join("null" if v is None or v != v else repr(v) for v in e.innovation)
             stat = ",".join(f'"{s}"' for s in e.status)
             nodes_all = self._anchor_list
             self.pub.publish(f"{base}/innovation", "uwbloc.Innovation", tn, (
