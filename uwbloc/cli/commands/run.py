@@ -15,7 +15,11 @@ from uwbloc.errors import UwblocError
 def run(experiments: ExperimentsArg, force: ForceOpt = False, quiet: QuietOpt = False,
         until: Annotated[Optional[str], typer.Option(help="stop after this stage (whether or not it had to run)")] = None,
         set_: Annotated[Optional[list[str]], typer.Option(
-            "--set", help="override an option for this run: SECTION.KEY=TOML_VALUE (e.g. localize.algorithms='[\"rts\"]')")] = None):
+            "--set", help="override an option for this run: SECTION.KEY=TOML_VALUE (e.g. localize.algorithms='[\"rts\"]')")] = None,
+        engine: Annotated[str, typer.Option(help="serial (this process), local (a loopback Dask LocalCluster) "
+                                                 "or dask (the scheduler at --address): docs/scale.md")] = "serial",
+        workers: Annotated[int, typer.Option(min=1, help="--engine local: worker processes")] = 2,
+        address: Annotated[Optional[str], typer.Option(help="--engine dask: the scheduler, e.g. tcp://host:8786")] = None):
     """Run every stage that applies, in order, on each experiment; the experiments they read
     (a referenced calibration) are brought up to date first. The whole config is checked
     before any stage runs."""
@@ -24,6 +28,13 @@ def run(experiments: ExperimentsArg, force: ForceOpt = False, quiet: QuietOpt = 
     from uwbloc.pipeline.plan import execute, parse_run_overrides, plan_run
 
     overrides = parse_run_overrides(parse_overrides(set_))
+    if engine != "serial":  # issue 13: one Dask task per experiment, the same bytes
+        from uwbloc.scale.fanout import check_engine, executor
+
+        check_engine(engine, address)
+        execute = executor(engine, address, workers)  # noqa: F811 - same signature as plan.execute
+    elif address:
+        raise UwblocError("--address needs --engine dask")
     steps = plan_run(expand_experiments(experiments), until=until, overrides=overrides)
     show = not quiet and sys.stdout.isatty()  # progress only on a terminal
     total = sum(len(s.stages) for s in steps)

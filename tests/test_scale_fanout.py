@@ -1,0 +1,59 @@
+"""``uwbloc run --engine local``: many recordings on a real Dask LocalCluster (2 worker
+processes on loopback) write the serial run's bytes; the dependency of a localization
+experiment on its calibration experiment is found and honoured; clear errors."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+from scale_helpers import artifact_bytes, frozen_package, make_recordings, run
+
+from uwbloc.pipeline.plan import plan_run
+from uwbloc.scale.fanout import dependencies
+
+
+def test_local_cluster_writes_the_serial_bytes(tmp_path):
+    pkg = frozen_package(tmp_path)
+    a = tmp_path / "serial"
+    make_recordings(a, 3)
+    b = tmp_path / "cluster"
+    shutil.copytree(a, b)
+    run(pkg, "run", a, "--until", "score", "-q", cwd=tmp_path)
+    r = run(pkg, "run", b, "--until", "score", "--engine", "local", "--workers", "2", cwd=tmp_path)
+    want, got = artifact_bytes(a), artifact_bytes(b)
+    assert len(want) > 4 * 6 * 3                    # 4 experiments x their stages x several files
+    assert sorted(got) == sorted(want)
+    diff = [k for k in want if want[k] != got[k]]
+    assert not diff, diff[:10]
+    # printed like the serial run: one table per experiment and stage, calibration first
+    assert r.stdout.index("calibrate: ") < r.stdout.index("apply: ")
+    # a second run finds everything fresh (same fingerprints), on the cluster too
+    r2 = run(pkg, "run", b, "--until", "score", "--engine", "local", "--workers", "2", cwd=tmp_path)
+    n_tables = r.stdout.count("┌")
+    assert n_tables >= 4 * 5 and r2.stdout.count("┌") == n_tables
+    assert r2.stdout.count("(fresh, skipped)") == n_tables
+    assert artifact_bytes(b) == want
+
+
+def test_dependencies_follow_the_calibration_reference(tmp_path):
+    folders = make_recordings(tmp_path / "d", 3, minutes=0.1)
+    steps = plan_run(folders, until="score")
+    assert Path(steps[0].root).name == "cal"                  # the plan puts the prerequisite first
+    deps = dependencies(steps)
+    cal = (tmp_path / "d" / "cal").resolve()
+    assert deps[cal] == []
+    assert deps[(tmp_path / "d" / "e0").resolve()] == [cal]
+    assert deps[(tmp_path / "d" / "e1").resolve()] == []
+    assert deps[(tmp_path / "d" / "e2").resolve()] == [cal]
+
+
+def test_engine_errors_are_clear(tmp_path):
+    pkg = frozen_package(tmp_path)
+    folders = make_recordings(tmp_path / "x", 1, minutes=0.1, calibration=False)
+    r = run(pkg, "run", folders[0], "--engine", "dask", cwd=tmp_path, check=False)
+    assert r.returncode == 2 and "--engine dask needs --address" in r.stderr
+    r = run(pkg, "run", folders[0], "--engine", "serial", "--address", "tcp://127.0.0.1:1", cwd=tmp_path, check=False)
+    assert r.returncode == 2 and "--address needs --engine dask" in r.stderr
+    r = run(pkg, "run", folders[0], "--engine", "spark", cwd=tmp_path, check=False)
+    assert r.returncode == 2 and "expected one of serial, local, dask" in r.stderr

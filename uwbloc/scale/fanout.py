@@ -1,0 +1,158 @@
+"""``uwbloc run --engine local|dask``: the experiments of a run as tasks on a Dask cluster.
+
+The unit of work is one step of the run's plan (:func:`uwbloc.pipeline.plan.plan_run`: one
+experiment folder and the stages it needs): its stages run in order inside one task, through
+the same :func:`uwbloc.pipeline.base.run_stage` as the serial run (fingerprints, skip when
+fresh, atomic artifacts), so every artifact is the serial run's, byte for byte (artifacts
+hold no times, host names or absolute paths), and a killed run resumes the same way: stages
+whose summary matches are skipped. Experiments that read another experiment's artifacts (a
+localization experiment's ``[apply] calibration``) depend on it: a stage's input files
+inside another experiment folder of the run make that experiment a prerequisite, and Dask
+starts the task when the prerequisite's is done. Independent experiments run in parallel,
+one per worker thread.
+
+Per tag: the stages read and write one table per experiment, not per tag, so a tag is not a
+separate task (docs/scale.md says what that would need).
+
+Why Dask distributed (and not Ray): the tasks are coarse Python functions over files on a
+shared file system; Dask's futures with dependencies are exactly that, its ``LocalCluster``
+starts in-process with loopback-only workers (no daemon, no object store to size), it is
+pure Python wheels pinned like the rest, and a real cluster is a ``dask scheduler`` plus
+``dask worker`` processes on the machines that see the data (docs/scale.md).
+
+Results are yielded in the plan's order (dependencies first; stages in order), whatever order
+the tasks finish in, so the printed output is the serial run's too.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+from collections.abc import Iterator
+from dataclasses import asdict
+from pathlib import Path
+
+from uwbloc.errors import UwblocError
+from uwbloc.pipeline.base import REGISTRY, StageResult, code_hash, input_files, load_stages, run_stage
+from uwbloc.pipeline.plan import Step, load_for_run
+
+ENGINES = ("serial", "local", "dask")
+
+
+def dependencies(steps: list[Step], overrides: dict | None = None) -> dict[Path, list[Path]]:
+    """For each step (by resolved root), the other steps' roots whose files its stages read."""
+    load_stages()
+    roots = [Path(s.root).resolve() for s in steps]
+    deps: dict[Path, list[Path]] = {}
+    for step, root in zip(steps, roots):
+        exp = load_for_run(step.root, overrides if step.named else None)
+        found: list[Path] = []
+        for name in step.stages:
+            for f in input_files(REGISTRY[name], exp):
+                fr = Path(os.path.abspath(f))
+                for other in roots:
+                    if other != root and other in fr.parents and other not in found:
+                        found.append(other)
+        deps[root] = found
+    return deps
+
+
+def run_step(folder: str, stages: list[str], named: bool, force: bool = False, overrides: dict | None = None,
+             expected_code: str | None = None, *_after) -> dict:
+    """The stages of one experiment, in order, as :func:`uwbloc.pipeline.plan.execute` runs them (a
+    Dask task; ``_after``: the results of the steps it depends on, passed so that Dask runs it
+    after them).
+
+    Errors the user can act on come back as ``{"error": ...}`` (re-raised by the client as
+    :class:`UwblocError`): they need not survive pickling."""
+    host = socket.gethostname()
+    for prev in _after:
+        if isinstance(prev, dict) and "error" in prev:
+            return {"folder": folder, "error": f"{folder}: not run, a prerequisite failed: {prev['error']}",
+                    "host": host}
+    try:
+        root = Path(folder)
+        if not (root / "experiment.toml").is_file():
+            raise UwblocError(f"worker on {host}: {folder}/experiment.toml not found: experiment folders must be on "
+                              f"storage every worker mounts at the same path (docs/scale.md)")
+        if expected_code is not None and code_hash() != expected_code:
+            raise UwblocError(f"worker on {host} runs other uwbloc source than the client (code hash "
+                              f"{code_hash()[:12]} != {expected_code[:12]}): install the same uwbloc everywhere")
+        load_stages()
+        results = []
+        for name in stages:
+            exp = load_for_run(root, overrides if named else None)
+            r = run_stage(exp, name, force=force and named, quiet=True)
+            results.append(asdict(r))
+        return {"folder": folder, "results": results, "host": host, "pid": os.getpid()}
+    except UwblocError as e:
+        return {"folder": folder, "error": str(e), "host": host}
+
+
+def _result(d: dict) -> StageResult:
+    return StageResult(stage=d["stage"], experiment=Path(d["experiment"]), skipped=d["skipped"],
+                       summary=d["summary"], warnings=d["warnings"], elapsed_s=d["elapsed_s"])
+
+
+def check_engine(engine: str, address: str | None) -> None:
+    """Raise :class:`UwblocError` for an engine / address combination that cannot work."""
+    if engine not in ENGINES or engine == "serial":
+        raise UwblocError(f"--engine {engine!r}: expected one of {', '.join(ENGINES)}")
+    if engine == "local" and address:
+        raise UwblocError("--address is for --engine dask (a running scheduler); --engine local starts its own")
+    if engine == "dask" and not address:
+        raise UwblocError("--engine dask needs --address tcp://SCHEDULER:8786 (or use --engine local)")
+
+
+def client_for(engine: str, address: str | None = None, workers: int = 2):
+    """A Dask client: a new loopback LocalCluster (``local``) or the scheduler at ``address`` (``dask``).
+    Returns (client, cluster or None); close both."""
+    check_engine(engine, address)
+    from distributed import Client, LocalCluster
+
+    if engine == "local":
+        cluster = LocalCluster(n_workers=int(workers), threads_per_worker=1, processes=True, host="127.0.0.1",
+                               dashboard_address=None, silence_logs=40)
+        return Client(cluster), cluster
+    try:
+        return Client(address, timeout="30s"), None
+    except OSError as e:
+        raise UwblocError(f"cannot reach the Dask scheduler at {address}: {e}") from None
+
+
+def execute_on(client, steps: list[Step], force: bool = False, quiet: bool = True,
+               overrides: dict | None = None) -> Iterator[tuple[Step, str, StageResult]]:
+    """:func:`uwbloc.pipeline.plan.execute` with one Dask task per step; results in step order."""
+    deps = dependencies(steps, overrides)
+    code = code_hash()
+    futures: dict[Path, object] = {}
+    for step in steps:                  # the plan puts dependencies first
+        root = Path(step.root).resolve()
+        after = [futures[d] for d in deps[root] if d in futures]
+        futures[root] = client.submit(run_step, str(root), list(step.stages), bool(step.named), force,
+                                      overrides, code, *after,
+                                      key=f"uwbloc-run-{root.name}-{abs(hash(str(root))):x}", pure=False)
+    try:
+        for step in steps:
+            out = futures[Path(step.root).resolve()].result()
+            if "error" in out:
+                raise UwblocError(out["error"])
+            for d in out["results"]:
+                yield step, d["stage"], _result(d)
+    finally:
+        for f in futures.values():
+            f.cancel()
+
+
+def executor(engine: str, address: str | None = None, workers: int = 2):
+    """A drop-in for :func:`uwbloc.pipeline.plan.execute` running on ``engine``; the cluster (and the
+    client) close when the returned generator finishes or is closed."""
+    def run_steps(steps, force=False, quiet=True, overrides=None):
+        client, cluster = client_for(engine, address, workers)
+        try:
+            yield from execute_on(client, steps, force=force, quiet=quiet, overrides=overrides)
+        finally:
+            client.close()
+            if cluster is not None:
+                cluster.close()
+    return run_steps
