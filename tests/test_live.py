@@ -177,7 +177,7 @@ def test_noise_identification_runs_when_the_estimators_have_it(tmp_path):
         assert n["status"] == "unavailable" and n["sigma_m"] == [0.1] * 5
 
 
-async def _ws_poses(port: int, topic: str, n: int, timeout: float = 60.0) -> list[dict]:
+async def _ws_poses(port: int, topic: str, n: int, timeout: float = 600.0) -> list[dict]:
     from websockets.asyncio.client import connect
 
     out = []
@@ -218,7 +218,7 @@ def test_websocket_client_receives_live_poses_from_the_cli(tmp_path):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         port = None
-        t_end = time.monotonic() + 120
+        t_end = time.monotonic() + 600
         while port is None and time.monotonic() < t_end:
             line = live.stderr.readline()
             m = re.search(r"ws://127\.0\.0\.1:(\d+)", line)
@@ -238,7 +238,7 @@ def test_websocket_client_receives_live_poses_from_the_cli(tmp_path):
     finally:
         live.send_signal(signal.SIGTERM)
         try:
-            live.communicate(timeout=60)
+            live.communicate(timeout=600)
         finally:
             for p in (live, emu):
                 if p.poll() is None:

@@ -124,7 +124,26 @@ class LiveRunner:
         self._quoted: dict[str, str] = {}
         self._nodelists: dict[tuple, str] = {}
         self._anchor_list = ",".join(json.dumps(a) for a in cfg.anchor_ids)
+        self.warm_up()
         self.publish_anchors()
+
+    def warm_up(self) -> None:
+        """Load what the first set needs (scipy.stats, the numba kernels from their cache, the
+        parser) before the first line is read: otherwise the first lines wait seconds."""
+        from uwbloc.io.formats.uwbloc_serial import parse_line  # noqa: F401
+
+        A = self.cfg.anchors
+        ok = np.all(np.isfinite(A[:, :2]), axis=1)
+        if ok.sum() < self.cfg.dimension + 1:
+            return
+        c = np.nanmean(A[ok], axis=0)
+        c[2] = 0.0 if not np.isfinite(c[2]) else c[2] - 1.0
+        d = np.sqrt(np.nansum((np.nan_to_num(A) - c) ** 2, axis=1))
+        mm = [int(v * 1000) if o else -1 for v, o in zip(d, ok)]
+        f = OnlineFilter(A, self.cfg.anchor_ids, self.sigma, self.cfg.dimension, float(c[2]), self.cfg.slot_s,
+                         self.algorithms, self.params, self.cfg.max_distance_m)
+        for k in range(3):
+            f.process("warm-up", 0.5 * k, self.cfg.anchor_ids, mm)
 
     # ------------------------------------------------------------------ messages
     def publish_anchors(self) -> None:
