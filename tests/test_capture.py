@@ -177,3 +177,10 @@ def test_one_million_lines_ten_unplugs(tmp_path):
     chk = binomial_check(counts, np.asarray(man["expected_obtained_rate"]))
     assert chk["ok"], chk
     assert time.monotonic() - t0 < 120
+
+
+def test_capture_cli_ctrl_c(tmp_path):
+    """Ctrl-C (SIGINT) like SIGTERM: complete log, complete summary, the gaps in it."""
+    man, s, folder = capture_run(tmp_path, 2000, 2, sig=signal.SIGINT)
+    assert s["status"] == "complete" and s["lines_accepted"] == man["data_lines"] == 2000
+    assert len([g for g in s["gaps"] if not g.get("open_at_stop")]) == 2

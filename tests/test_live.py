@@ -246,3 +246,31 @@ def test_websocket_client_receives_live_poses_from_the_cli(tmp_path):
     s = json.loads((tmp_path / "s.json").read_text())
     assert s["poses"] > 0 and s["lines_rejected"] == 0
     assert s["latency_ms"]["n"] == s["lines_accepted"]
+
+
+def test_follow_reads_what_is_appended(tmp_path):
+    """FILE --follow: lines appended while live runs are localized as they come."""
+    from uwbloc.io.serial_writer import header
+    from uwbloc.live.run import FileSource
+
+    exp = make_experiment(tmp_path / "exp")
+    log = tmp_path / "grow.log"
+    lines = [ln for _, ln in protocol_lines(PRESETS["thesis-after"], 60, seed=6)]
+    log.write_bytes(header("T1", IDS) + b"".join(lines[:20]))
+    r, pub = _runner(exp)
+    stop = threading.Event()
+    box: dict = {}
+    th = threading.Thread(target=lambda: box.update(r.run(FileSource(log, follow=True), stop)), daemon=True)
+    th.start()
+    with open(log, "ab") as f:
+        for ln in lines[20:]:
+            f.write(ln)
+            f.flush()
+            time.sleep(0.005)
+    t_end = time.monotonic() + 300
+    while r.accepted < 60 and time.monotonic() < t_end:
+        time.sleep(0.05)
+    stop.set()
+    th.join(60)
+    pub.close()
+    assert box["lines_accepted"] == 60 and box["poses"] >= 2 * 55
