@@ -88,3 +88,45 @@ def test_heights_and_bad_rows():
         asv.survey(IDS, [0, 1], [1, 2], [5.0, 5.0])
     with pytest.raises(ValueError, match="not among the anchors"):
         asv.survey(IDS, i, j, d, known={"Z": (0.0, 0.0)})
+
+
+def test_survey_command_on_a_mixed_log(tmp_path):
+    """A long-format log with a tag's ranges and, mixed in, the anchors' ranges to each other
+    (5 % garbage): ``uwbloc survey`` with 2 known anchors recovers the others."""
+    import json
+
+    import pyarrow.parquet as pq
+
+    from conftest import run_cli
+
+    rng = np.random.default_rng(3)
+    lines = ["t,tag,anchor,d"]
+    t = 0.0
+    for k in range(40):  # a tag at the centre, ranged every 0.5 s
+        t += 0.5
+        for a, p in zip(IDS, TRUE):
+            lines.append(f"{t:.3f},robot,{a},{np.linalg.norm(p - [9.0, 7.0]) + rng.normal(0, SIGMA):.4f}")
+    i, j, d, g = simulate_rows(rng, per_pair=8, garbage=0.05)
+    for n, (a, b, v) in enumerate(zip(i, j, d)):
+        lines.append(f"{30 + 0.01 * n:.3f},{IDS[a]},{IDS[b]},{v:.4f}")
+    (tmp_path / "log.csv").write_text("\n".join(lines) + "\n")
+    # anchors file: A, B known; the others with rough guesses (known = false after import edit)
+    (tmp_path / "anchors.csv").write_text("id,x,y\n" + "".join(f"{a},{p[0]},{p[1]}\n" for a, p in zip(IDS, TRUE)))
+    exp = tmp_path / "exp"
+    run_cli("import", "csv", tmp_path / "log.csv", exp, "--set", "time=t", "--set", "tag=tag", "--set", "anchor=anchor",
+            "--set", "range=d", "--set", "anchors=anchors.csv")
+    run_cli("ingest", exp, "-q")
+    p = run_cli("survey", exp, "--known", "A", "--known", "B")
+    assert "frame two-known-side" in " ".join(p.stdout.split())
+    s = json.loads((exp / "artifacts" / "survey" / "summary.json").read_text())
+    assert s["rows"] == len(d) and s["rows_used"] + s["rows_rejected"] + s["rows_invalid"] == len(d)
+    assert s["rows_rejected"] >= int(0.8 * g.sum())
+    for a, pt in zip(IDS, TRUE):
+        assert np.hypot(*(np.array(s["positions"][a]) - pt)) < 5 * max(s["std_m"][a], 0.01), a
+    tab = pq.read_table(exp / "artifacts" / "survey" / "anchors.parquet")
+    assert tab.schema.field("x").metadata[b"unit"] == b"m"
+    rows = pq.read_table(exp / "artifacts" / "survey" / "rows.parquet")
+    assert rows.num_rows == len(d) and sum(rows.column("used").to_pylist()) == s["rows_used"]
+    assert "[[anchors]]" in s["toml"]
+    p = run_cli("survey", exp, "--known", "Z", check=False)
+    assert p.returncode == 2 and "known anchor 'Z'" in p.stderr

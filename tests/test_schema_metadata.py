@@ -8,7 +8,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from uwbloc.pipeline.apply import applied_schema
-from uwbloc.schemas import calibration, ranges, score, trajectory, twr
+from uwbloc.schemas import calibration, ranges, score, survey, trajectory, twr
 from uwbloc.schemas.columns import annotate, column_docs
 
 # (schema name given to write_table, schema) for every table the stages write
@@ -19,14 +19,15 @@ TABLES = [("ranges", ranges.RANGES), ("stamped", ranges.STAMPED), ("quarantine",
           ("ranges_used", trajectory.RANGES_USED), ("anchors", trajectory.ANCHORS), ("tuning", trajectory.TUNING),
           ("pcrlb", trajectory.PCRLB), ("calibration", calibration.CALIBRATION),
           ("calib_stats", calibration.CALIB_STATS), ("twr", twr.TWR_EXCHANGES),
-          ("antenna_delays", twr.ANTENNA_DELAYS)]
+          ("antenna_delays", twr.ANTENNA_DELAYS), ("survey_anchors", survey.SURVEY_ANCHORS),
+          ("survey_rows", survey.SURVEY_ROWS)]
 
 UNITS = {"", "1", "m", "s", "m/s", "m^2", "m^2/s^2", "ticks"}
 
 
 def test_every_schema_module_table_is_listed():
     listed = {id(s) for _, s in TABLES}
-    for mod in (calibration, ranges, score, trajectory, twr):
+    for mod in (calibration, ranges, score, survey, trajectory, twr):
         for name, v in vars(mod).items():
             if isinstance(v, pa.Schema):
                 assert id(v) in listed, f"{mod.__name__}.{name} is not in TABLES: document its columns"

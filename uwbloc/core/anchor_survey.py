@@ -15,7 +15,8 @@ image, so the known anchors, and where they do not suffice this convention, fix 
   through it parallel to +x (y = y_known, x > x_known), the ``side`` anchor at y > y_known.
 - 2 known: both keep their positions; the ``side`` anchor lies to the left of the directed
   line from the first known anchor to the second (the mirror image fits the ranges as
-  well: give ``side_left=False`` for the other one).
+  well: give ``side_left=False`` for the other one), or, when rough positions of the other
+  anchors are given (``guess``), the one of the two mirror images closer to them.
 - 3 or more known (not collinear): nothing else is needed.
 
 Model: ``d = ||p_i - p_j|| + e`` (planar; with anchor heights ``z`` the 3D distance with
@@ -148,7 +149,8 @@ def _to_frame(P: np.ndarray, known_pos: np.ndarray, known: np.ndarray, origin: i
 
 def survey(ids: list[str], i, j, d, sigma: float | None = None, known: dict[str, tuple[float, float]] | None = None,
            heights=None, origin: str | None = None, axis: str | None = None, side: str | None = None,
-           side_left: bool = True, reject_k: float = 4.0, max_nfev: int = 200) -> SurveyResult:
+           side_left: bool = True, guess: dict[str, tuple[float, float]] | None = None, reject_k: float = 4.0,
+           max_nfev: int = 200) -> SurveyResult:
     """Planar anchor positions from anchor-to-anchor ranges.
 
     ``ids`` the anchors; ``i``, ``j`` (R,) indices into ``ids`` of each row's two anchors;
@@ -156,7 +158,8 @@ def survey(ids: list[str], i, j, d, sigma: float | None = None, known: dict[str,
     deviation (None: estimated robustly from the residuals); ``known`` id -> (x, y) of the
     anchors whose position is known; ``heights`` (N,) anchor heights (m) when the ranges are
     3D (NaN/None = same height); ``origin``/``axis``/``side`` ids for the frame convention
-    (module docstring).
+    (module docstring). ``guess``: rough positions of unknown anchors; with 2 known
+    anchors they choose between the solution and its mirror image (instead of ``side``).
     """
     from scipy.optimize import least_squares
 
@@ -194,6 +197,16 @@ def survey(ids: list[str], i, j, d, sigma: float | None = None, known: dict[str,
     # range to the plane: remove the height difference for the start
     dd = np.sqrt(np.maximum(d[ok_row] ** 2 - dz2[ok_row], 1e-6))
     P0 = _to_frame(_mds(n, ii, jj, dd), kpos, kmask, o, ax, sd, side_left)
+    mirror_by = None
+    if int(kmask.sum()) == 2 and guess:
+        g = [(idx[a], np.asarray(v, float)) for a, v in guess.items() if a in idx and not kmask[idx[a]]]
+        if g:
+            P1 = _to_frame(_mds(n, ii, jj, dd), kpos, kmask, o, ax, sd, not side_left)
+            c0 = sum(float(np.sum((P0[k] - v) ** 2)) for k, v in g)
+            c1 = sum(float(np.sum((P1[k] - v) ** 2)) for k, v in g)
+            if c1 < c0:
+                P0 = P1
+            mirror_by = "guess"
     base = np.where(kmask[:, None], kpos, 0.0)
     if int(kmask.sum()) == 1:
         base[ax, 1] = kpos[kmask][0, 1]  # the axis anchor: on the line y = y_known
@@ -240,7 +253,7 @@ def survey(ids: list[str], i, j, d, sigma: float | None = None, known: dict[str,
     resid = -resid  # range minus the fitted distance
     return SurveyResult(ids=list(ids), positions=P, cov=cov, known=kmask, used=used, residual_m=resid, sigma_m=sig,
                         frame=frame, cost=float(r2.cost), n_iterations=int(r1.nfev + r2.nfev),
-                        extras={"origin": ids[o], "axis": ids[ax], "side": ids[sd],
+                        extras={"origin": ids[o], "axis": ids[ax], "side": ids[sd], "mirror_by": mirror_by or "side",
                                 "rows": int(len(d)), "rows_used": int(used.sum()),
                                 "rows_rejected": int(ok_row.sum() - inl.sum()), "rows_invalid": int((~ok_row).sum())})
 

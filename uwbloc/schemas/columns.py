@@ -137,6 +137,8 @@ COLUMNS: dict[str, tuple[str, str]] = {
     "n_outliers": ("1", "exchanges rejected as outliers in the fit"),
     "rms_residual_m": ("m", "RMS range residual after the fit"),
     "methods": ("", "TWR methods the fit used"),
+    "std_x_m": ("m", "standard deviation of x"),
+    "std_y_m": ("m", "standard deviation of y"),
 }
 
 TABLES: dict[str, dict[str, tuple[str, str]]] = {
@@ -165,6 +167,12 @@ TABLES: dict[str, dict[str, tuple[str, str]]] = {
                     "sigma_normal_m": ("m", "standard deviation from a normal fit of the point's ranges")},
     "antenna_delays": {"n": ("1", "exchanges in the fit")},
     "twr": {"distance_m": ("m", "distance from the timestamps (speed of light times tof_s)")},
+    "survey_anchors": {"x": ("m", "surveyed anchor x (survey frame: the known anchors' or the convention's)"),
+                       "y": ("m", "surveyed anchor y"), "known": ("", "true when the position was kept as known"),
+                       "rows_used": ("1", "anchor-to-anchor ranges of this anchor in the final fit")},
+    "survey_rows": {"tag": ("", "the ranging anchor (logged as the tag)"), "node": ("", "the anchor ranged to"),
+                    "used": ("", "true when the row entered the final fit (false: unusable or rejected)"),
+                    "residual_m": ("m", "range minus the surveyed distance")},
 }
 
 
