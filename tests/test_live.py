@@ -274,3 +274,38 @@ def test_follow_reads_what_is_appended(tmp_path):
     th.join(60)
     pub.close()
     assert box["lines_accepted"] == 60 and box["poses"] >= 2 * 55
+
+
+def test_live_on_a_port_that_goes_away(tmp_path):
+    """Serial source: a line the unplug cuts in half is rejected by itself, the next
+    connection's lines are localized, the disconnect is counted."""
+    from uwbloc.live.emulator import PtyPort
+    from uwbloc.live.run import SerialSource
+
+    exp = make_experiment(tmp_path / "exp")
+    lines = [ln for _, ln in protocol_lines(PRESETS["thesis-after"], 40, seed=8)]
+    port = PtyPort(tmp_path / "tty")
+    port.plug()
+    r, pub = _runner(exp)
+    stop = threading.Event()
+    box: dict = {}
+    th = threading.Thread(target=lambda: box.update(r.run(SerialSource(str(tmp_path / "tty")), stop)), daemon=True)
+    th.start()
+    assert port.wait_reader(settle_s=0.2)
+    port.write(b"".join(lines[:20]) + lines[20][:25])
+    assert port.drain(0.2)
+    port.unplug()
+    time.sleep(0.3)
+    port.plug()
+    assert port.wait_reader(settle_s=0.2)
+    port.write(b"".join(lines[21:]))
+    assert port.drain(0.2)
+    t_end = time.monotonic() + 300
+    while r.accepted < 39 and time.monotonic() < t_end:
+        time.sleep(0.05)
+    stop.set()
+    th.join(60)
+    port.unplug()
+    pub.close()
+    assert box["lines_accepted"] == 39 and box["lines_rejected"] == 1 and box["disconnects"] == 1
+    assert box["lines_total"] == 40

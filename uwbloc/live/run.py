@@ -72,6 +72,7 @@ class SerialSource:
         self.r = PortReader(port, baud, timeout_s=0.02)
         self.reconnect_s = reconnect_s
         self.gaps = 0
+        self.cut = False
 
     def read(self, stop: threading.Event) -> bytes | None:
         from uwbloc.live.capture import PortReader
@@ -83,7 +84,8 @@ class SerialSource:
             return self.r.read()
         except PortReader.Disconnected:
             self.gaps += 1
-            return b"\n"   # end a line the disconnect cut: it is rejected by itself
+            self.cut = True   # the runner ends a line the disconnect cut (it is rejected by itself)
+            return b""
 
     def close(self) -> None:
         self.r.close()
@@ -114,6 +116,7 @@ class LiveRunner:
         self.rejected: Counter = Counter()
         self.skipped: Counter = Counter()
         self.t_records = 0
+        self.disconnects = 0
         self.poses = 0
         self.latency: list[float] = []
         self.keep_latency = keep_latency
@@ -324,6 +327,12 @@ class LiveRunner:
                     break
                 if data:
                     self.feed(data, time.perf_counter())
+                if getattr(source, "cut", False):
+                    source.cut = False
+                    self.disconnects += 1
+                    if self._buf:
+                        self.line(self._buf, time.perf_counter(), False)
+                        self._buf = b""
                 if max_lines is not None and self.lines >= max_lines:
                     break
         finally:
@@ -339,6 +348,7 @@ class LiveRunner:
             "lines_rejected": int(sum(self.rejected.values())), "rejected_by_reason": dict(sorted(self.rejected.items())),
             "lines_skipped": int(sum(self.skipped.values())), "lines_skipped_by_kind": dict(sorted(self.skipped.items())),
             "tags": sorted(self.filters), "algorithms": list(self.algorithms), "poses": self.poses,
+            "disconnects": self.disconnects,
             "latency_ms": {"n": int(lat.size), "p50": q(50), "p99": q(99), "max": float(lat.max()) if lat.size else None},
             "noise_identification": dict(self.noise), "messages": self.pub.count,
             "pid": os.getpid(),
