@@ -126,3 +126,24 @@ def test_mapping_checked_at_import(rec, tmp_path):
     assert "tag 'other' is not in the log" in e
     e = _fails(rec, tmp_path / "i", "windows=[[5.0, 1.0]]")
     assert "t0 < t1" in e
+
+
+def test_set_tolerance_groups_individually_stamped_rows(rec, tmp_path):
+    """Without a set column, rows stamped 10 ms apart form one set per polling round with
+    set_tolerance_s = 0.05; without it, every row is its own set (its time differs)."""
+    import pyarrow.parquet as pq
+
+    pairs = [BASE[k + 1] for k in range(0, len(BASE), 2) if BASE[k + 1] != "set_column=round"]
+    args = [x for kv in pairs for x in ("--set", kv)]
+    assert len(args) == len(BASE) - 2
+    for tol, expect_max in (("0.05", 4), (None, 1)):
+        out = tmp_path / f"e{tol}"
+        run_cli("import", "csv", rec / "ranges.csv", out, *args, *(["--set", f"set_tolerance_s={tol}"] if tol else []))
+        run_cli("ingest", out, "-q")
+        r = pq.read_table(out / "artifacts" / "ingest" / "ranges.parquet")
+        sizes = np.bincount(np.asarray(r.column("set_index").to_pylist()))
+        n_rows = sum(1 for _ in (rec / "ranges.csv").open()) - 1
+        assert r.num_rows == n_rows
+        assert sizes.max() == expect_max
+        if tol:
+            assert len(sizes) == n_rows // 4  # one set per round of 4 anchors

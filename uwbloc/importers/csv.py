@@ -37,7 +37,7 @@ from uwbloc.importers._common import EXPERIMENT_KEYS, TomlDoc, anchor_z, finish,
 from uwbloc.io.formats.long_csv import RANGE_UNITS, TIME_UNITS, column_index, split_rows
 
 RAW_KEYS = ("time", "tag", "tag_value", "anchor", "range", "range_unit", "time_unit", "delimiter", "header",
-            "set_column", "anchor_x", "anchor_y", "anchor_z")
+            "set_column", "set_tolerance_s", "anchor_x", "anchor_y", "anchor_z")
 TRUTH_COLS = {"truth_time": "t", "truth_x": "x", "truth_y": "y", "truth_z": "z", "truth_yaw": "yaw",
               "truth_qx": "qx", "truth_qy": "qy", "truth_qz": "qz", "truth_qw": "qw"}
 KNOWN = set(RAW_KEYS) | set(TRUTH_COLS) | {

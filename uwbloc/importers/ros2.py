@@ -19,7 +19,8 @@ truth    ``truth_topic`` (PoseStamped, PoseWithCovarianceStamped, Odometry or TF
          default: the same), ``clock_offset_s`` (default 0: one ROS clock)
 tags     ``tag_height`` / ``tag_heights = { T = h }``, ``lever_arm`` / ``lever_arms``
 score    ``windows = [[t0, t1], ...]``, ``score_dimension``
-other    ``name``, ``description``, ``dimension`` (2), ``sigma_m`` (0.1), ``calibration``,
+other    ``name``, ``description``, ``dimension`` (2), ``sigma_m`` (default: identified by
+         localize), ``calibration``,
          ``slot_s`` (0)
 """
 
@@ -137,7 +138,8 @@ def run(src: Path, out: Path, opts: dict[str, Any]) -> list[Path]:
         if o.get("truth_parent_frame"):
             gt["parent_frame"] = str(o["truth_parent_frame"])
         doc.table("ground_truth", gt)
-    ap: dict[str, Any] = {"sigma_m": float(o.get("sigma_m", 0.1)), "min_valid_m": 0.0}
+    # sigma_m only when given: otherwise the localize stage identifies the range noise
+    ap: dict[str, Any] = {**({"sigma_m": float(o["sigma_m"])} if "sigma_m" in o else {}), "min_valid_m": 0.0}
     if "calibration" in o:
         ap["calibration"] = str(o["calibration"])
     doc.table("apply", ap)

@@ -13,6 +13,8 @@ writes them; docs/import.md has a worked example)::
     range_unit = "mm"       # m, cm, mm
     time_unit = "s"         # s, ms, us, ns
     delimiter = ","         # optional; header = true (optional)
+    set_tolerance_s = 0.02  # optional, without set_column: rows of one tag within this time of
+                            # the set's first row (distinct anchors) form one set
     set_column = "seq"      # optional: rows sharing (tag, set) form one measurement set;
                             # default: consecutive rows with the same tag and time
     anchor_x = "ax"         # optional anchor position columns (checked against [[anchors]])
@@ -110,7 +112,7 @@ def _float(s: str) -> float:
 
 @range_reader("long-csv", keys=("time", "tag", "tag_value", "anchor", "range", "range_unit", "time_unit",
                                 "delimiter", "header", "set_column", "anchor_x", "anchor_y", "anchor_z",
-                                "anchor_tolerance_m"))
+                                "anchor_tolerance_m", "set_tolerance_s"))
 def read_long_csv(raw, exp) -> ParsedLog:
     s = raw.section(exp.config_path)
     where = f"{exp.config_path}: raw[{raw.index}]."
@@ -119,6 +121,7 @@ def read_long_csv(raw, exp) -> ParsedLog:
     runit = s.str("range_unit", "m", choices=tuple(RANGE_UNITS))
     tunit = s.str("time_unit", "s", choices=tuple(TIME_UNITS))
     tol = s.float("anchor_tolerance_m", 0.05, min=0.0)
+    set_tol = s.float("set_tolerance_s", 0.0, min=0.0)
     from uwbloc.pipeline.ingest import ingest_options
 
     max_d = ingest_options(exp, raw)["max_distance_m"]
@@ -211,12 +214,21 @@ def read_long_csv(raw, exp) -> ParsedLog:
         dist.append(r)
         line.append(ln)
         setkey.append(f[ci["set"]].strip() if "set" in ci else f[ci["time"]].strip())
-    # measurement sets: consecutive rows with the same tag and set key (time by default)
+    # measurement sets: consecutive rows with the same tag and set key (time by default); with
+    # set_tolerance_s (and no set_column), consecutive rows of one tag less than that after the
+    # set's first row, each to an anchor not yet in the set (individually stamped ranges)
     sid = np.zeros(len(t), dtype=np.int64)
     k = -1
+    t0, members = 0.0, set()
     for i in range(len(t)):
-        if i == 0 or tags[i] != tags[i - 1] or setkey[i] != setkey[i - 1]:
+        if set_tol > 0 and "set" not in ci:
+            new = i == 0 or tags[i] != tags[i - 1] or t[i] - t0 >= set_tol or nodes[i] in members
+        else:
+            new = i == 0 or tags[i] != tags[i - 1] or setkey[i] != setkey[i - 1]
+        if new:
             k += 1
+            t0, members = t[i], set()
+        members.add(nodes[i])
         sid[i] = k
     if len(t):
         counts = np.bincount(sid)

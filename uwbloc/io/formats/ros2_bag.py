@@ -133,7 +133,7 @@ def scan_ranges(path: Path, topics: list[str] | None = None, tag_value: str | No
     return {"messages": msgs, "rejected": rejected, "skipped": skipped, "lines_total": line, "topics": sel}
 
 
-@range_reader("ros2")
+@range_reader("ros2", keys=("topics", "tag_value", "time_source", "set_tolerance_s"))
 def read_ros2_ranges(raw, exp) -> ParsedLog:
     s: Section = raw.section(exp.config_path)
     topics = s.list("topics", None, item=str)
@@ -259,7 +259,7 @@ def scan_truth(path: Path, topic: str, child: str | None = None, parent: str | N
             "lines_total": n, "type": mt}
 
 
-@truth_reader("ros2")
+@truth_reader("ros2", keys=("topic", "child_frame", "parent_frame"))
 def read_ros2_truth(gt, exp=None) -> Truth:
     from uwbloc.io.formats.tum import finish_truth
 
