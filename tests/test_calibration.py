@@ -304,16 +304,16 @@ def test_calibrate_single_distance_writes_nulls_and_warns(tmp_path, cli):
 
 def test_report_writes_tables_5_1_to_5_4_and_figures(simulated, cli):
     exp = simulated / "simcal"
-    cli("report", exp)
+    cli("report", exp, "--set", 'formats=["png", "pdf", "tex"]')  # PDF and LaTeX on request
     rep = exp / "artifacts" / "report"
-    for t in ("table_5_1", "table_5_2", "table_5_3", "table_5_4"):
+    for t in ("calibration_trimmed_means", "calibration_mad", "calibration_linear_model", "calibration_sigma"):
         assert (rep / "tables" / f"{t}.md").stat().st_size > 100
         assert "\\begin{tabular}" in (rep / "tables" / f"{t}.tex").read_text()
     c = read(exp / "artifacts" / "calibrate" / "calibration.parquet")
-    md = (rep / "tables" / "table_5_3.md").read_text()
+    md = (rep / "tables" / "calibration_linear_model.md").read_text()
     for nd, a1 in zip(c["node"], c["a1"]):
         assert f"| {nd} | {a1:.4f} |" in md
-    for f in ["figure_5_2"] + [f"fit_{nd}" for nd in sorted(set(c["node"]))]:
+    for f in ["range_histograms_per_node"] + [f"fit_{nd}" for nd in sorted(set(c["node"]))]:
         assert (rep / "figures" / f"{f}.png").read_bytes()[:4] == b"\x89PNG"
         assert (rep / "figures" / f"{f}.pdf").read_bytes()[:4] == b"%PDF"
     assert "Range calibration" in (rep / "index.md").read_text()

@@ -121,7 +121,8 @@ def _exp(tmp_path: Path) -> Path:
 
 def test_table43_through_the_cli(tmp_path, cli):
     d = _exp(tmp_path)
-    cli("run", d, "-q")
+    # the thesis' figures, PDF and LaTeX are drawn on request (issue 12)
+    cli("run", d, "-q", "--set", "report.thesis_figures=true", "--set", 'report.formats=["png", "pdf", "tex"]')
     s = json.loads((d / "artifacts/ingest/summary.json").read_text())
     assert (s["lines_total"], s["lines_accepted"], s["lines_rejected"], s["sets"]) == (16, 15, 0, 15)
     assert s["ranges"] == 75 and s["ranges_valid"] == 5 * 5 + 6 * 4 + 2 * 3 + 2 + 1
@@ -129,14 +130,14 @@ def test_table43_through_the_cli(tmp_path, cli):
     assert r.column("node").to_pylist()[:5] == ANCHORS
     assert r.column("distance_m").to_pylist()[:5] == [1.151, 4.742, 5.775, 7.269, 5.923]
     rep = d / "artifacts/report"
-    md = (rep / "tables/table_4_4_obtained_rate.md").read_text()
+    md = (rep / "tables/ranges_obtained_rate.md").read_text()
     row = md.strip().splitlines()[-1]
     assert row == "| 0.000 | 0.067 | 0.067 | 0.133 | 0.400 | 0.333 | 0.773 |"
-    tex = (rep / "tables/table_4_4_obtained_rate.tex").read_text()
+    tex = (rep / "tables/ranges_obtained_rate.tex").read_text()
     assert "0.400 & 0.333 & 0.773" in tex and "\\begin{tabular}" in tex
-    md42 = (rep / "tables/table_4_2_intervals.md").read_text()
+    md42 = (rep / "tables/sampling_intervals.md").read_text()
     assert "| table43.csv [T1] | 15 | 0.5910 | 0.6646 | 1.5046 |" in md42
-    for f in ("figure_4_8_intervals", "figure_4_9_obtained_rate"):
+    for f in ("sampling_intervals_histogram", "ranges_obtained_rate"):
         assert (rep / f"figures/{f}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         assert (rep / f"figures/{f}.pdf").read_bytes()[:5] == b"%PDF-"
     assert "Hardware statistics" in (rep / "index.md").read_text()

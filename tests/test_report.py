@@ -56,6 +56,9 @@ def runs(tmp_path_factory):
     a, b = tmp / "A", tmp / "B"
     for name, args in FOLDERS:
         _uwbloc(env, "simulate", a / "data" / name, *args)
+    # simA asks for everything (thesis figures, PDF figures, LaTeX tables); simB has the defaults
+    cfg = a / "data" / "simA" / "experiment.toml"
+    cfg.write_text(cfg.read_text() + '\n[report]\nthesis_figures = true\nformats = ["png", "pdf", "tex"]\n')
     shutil.copytree(a / "data", b / "data")  # same inputs (the simulator is byte-deterministic too)
     stamp = tmp / "venv.stamp"
     stamp.touch()  # the venv is installed: keep make from reinstalling it into the shared .venv
@@ -131,13 +134,40 @@ def test_experiment_pages_show_every_estimator_with_figures(runs):
         for key in scores:
             assert key in html_text
         srcs = set(page.imgs)
-        for fig in ("figure_7_1", "figure_7_2", "figure_7_3", "error_over_time"):
+        everything = name == "simA"
+        figs = ["error_cdf", "error_over_time", "track_view"]
+        if everything:
+            figs += ["simulated_trajectory", "estimates_vs_truth", "error_histograms"]
+        for fig in figs:
             assert f"figures/{fig}.png" in srcs
             assert (rep / "figures" / f"{fig}.png").stat().st_size > 5000
-            assert (rep / "figures" / f"{fig}.pdf").read_bytes().startswith(b"%PDF")
+            assert (rep / "figures" / f"{fig}.pdf").exists() == everything
+            if everything:
+                assert (rep / "figures" / f"{fig}.pdf").read_bytes().startswith(b"%PDF")
+        if not everything:  # defaults: PNG only, no LaTeX, no thesis figures (the page says how to get them)
+            assert not list(rep.rglob("*.pdf")) and not list(rep.rglob("*.tex"))
+            assert "figures/estimates_vs_truth.png" not in srcs and "thesis_figures=true" in html_text
         for src in srcs:
             assert (rep / src).exists(), src
-        t72 = (rep / "tables" / "table_7_2.md").read_text()
+        from urllib.parse import unquote
+
+        # links: the index, the calibration experiment's page (simA), the artifacts
+        local = [u for u in page.links if not u.startswith("#") and not re.match(r"https?:", u)]
+        assert any(u.endswith("reports/index.html") for u in local)
+        assert any("artifacts/score/" in str((rep / u).resolve()) for u in local)
+        if name == "simA":
+            assert any(u.endswith("cal/artifacts/report/index.html") for u in local)
+        for u in local:
+            assert (rep / unquote(u)).exists(), u
+        # answer first: the headline score table is the first section, before any thesis section
+        assert html_text.index('<section id="scores">') < min(
+            i for i in (html_text.find('<section id="range-residuals'), html_text.find('<section id="position-errors'))
+            if i >= 0)
+        head = (rep / "tables" / "scores.md").read_text()
+        for key, v in scores.items():
+            row = next(line for line in head.splitlines() if line.startswith(f"| {key} |"))
+            assert f"{v['rmse_m']:.4f}" in row
+        t72 = (rep / "tables" / "position_errors.md").read_text()
         for key, v in scores.items():
             row = next(line for line in t72.splitlines() if line.startswith(f"| {key} |"))
             assert f"{v['rmse_m']:.4f}" in row  # the table shows the scored numbers
@@ -145,7 +175,8 @@ def test_experiment_pages_show_every_estimator_with_figures(runs):
                 assert "pcrlb_rmse_m" not in v
             else:
                 assert "pcrlb_rmse_m" in v and v["ratio"] == pytest.approx(v["rmse_m"] / v["pcrlb_rmse_m"])
-        assert "\\begin{tabular}" in (rep / "tables" / "table_7_2.tex").read_text()
+        if everything:
+            assert "\\begin{tabular}" in (rep / "tables" / "position_errors.tex").read_text()
         assert (rep / "index.md").read_text().count("![") >= 4
     # the calibration experiment has a page too (no scores section)
     assert (a / "data" / "cal" / "artifacts" / "report" / "index.html").exists()

@@ -2,9 +2,22 @@
 
 Each topic contributes a section (``uwbloc/report/sections/``); this stage renders those
 that apply and assembles ``artifacts/report/index.md`` and ``artifacts/report/index.html``
-(the same content: the HTML is the Markdown rendered with markdown-it-py, plus a table of
-contents, a headline of the experiment's scores and a stylesheet; figures are ``<img>``
-with relative paths, so the folder can be moved or served as is). Deterministic bytes.
+(the same content: the HTML is the Markdown rendered with markdown-it-py, plus links, a
+table of contents and a stylesheet; figures are ``<img>`` with relative paths, so the folder
+can be moved or served as is). Deterministic bytes.
+
+The page answers first: the score table, the error CDF, error over time and the track
+(section ``headline``), then the per-anchor range residuals, then the thesis' sections. The
+header links the index over all experiments, the calibration experiment's page and the
+artifacts (listed at the end, from each stage's summary). The stage reads artifacts only:
+it never estimates.
+
+Options (``[report]``): ``formats`` = ``["png"]`` (default) or with ``"pdf"`` (figures as
+PDF too) and ``"tex"`` (tables as LaTeX too); ``thesis_figures`` = false (default) or true
+(also draw the thesis' own figures: 4.8, 4.9, 7.1-7.7; the tables are always there);
+``index`` = the index page, relative to the
+experiment folder (default ``../../reports/index.html``: ``make all``'s ``reports/`` beside
+``data/``).
 """
 
 from __future__ import annotations
@@ -16,7 +29,9 @@ import re
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 
-from uwbloc.pipeline.base import STAGE_ORDER, Stage, StageContext, register
+from uwbloc.pipeline.base import SUMMARY, STAGE_ORDER, Stage, StageContext, register
+
+DEFAULT_INDEX = "../../reports/index.html"
 
 CSS = """
 :root { --fg:#1d232a; --muted:#5b6670; --line:#d8dee4; --bg:#ffffff; --accent:#1f6feb; --soft:#f4f7fa; }
@@ -46,10 +61,11 @@ p em { color: var(--muted); }
 .card .v { font-size: 22px; font-weight: 600; }
 .card .s { font-size: 12px; color: var(--muted); }
 code { background: var(--soft); padding: 1px 4px; border-radius: 3px; }
+nav.links { margin-top: 6px; font-size: 14px; }
+nav.links a { margin-right: 16px; }
+section#scores h2 { margin-top: 14px; }
+ul.artifacts { columns: 2; font-size: 13px; }
 """
-
-
-MAX_CARDS = 8
 
 
 def _md_to_html(md: str) -> str:
@@ -62,38 +78,8 @@ def _slug(s: str) -> str:
     return re.sub(r"[^a-z0-9]+", "-", s.lower()).strip("-") or "section"
 
 
-def score_cards(exp) -> str:
-    """Headline cards (one per estimator: RMSE, n) from score/scores.json, if present."""
-    p = exp.stage_dir("score") / "scores.json"
-    if not p.exists():
-        return ""
-    try:
-        scores = json.loads(p.read_text())
-    except ValueError:
-        return ""
-    cards = []
-    best = min((v.get("rmse_m") for v in scores.values() if v.get("rmse_m") is not None), default=None)
-    items = list(scores.items())
-    more = ""
-    if len(items) > MAX_CARDS:  # many estimators x tags: the best ones, the rest in Table 7.2
-        items = sorted(items, key=lambda kv: (kv[1].get("rmse_m") is None, kv[1].get("rmse_m") or 0.0, kv[0]))
-        more = (f'<div class="card"><div class="k">{len(scores) - MAX_CARDS} more</div>'
-                f'<div class="v">…</div><div class="s">see Table 7.2 below</div></div>')
-        items = items[:MAX_CARDS]
-    for key, v in items:
-        r = v.get("rmse_m")
-        star = " ★" if r is not None and r == best and len(scores) > 1 else ""
-        extra = f"n = {v.get('n', 0)}"
-        if v.get("ratio") is not None:
-            extra += f" · {v['ratio']:.2f}× PCRLB"
-        cards.append(f'<div class="card"><div class="k">{html.escape(key)}{star}</div>'
-                     f'<div class="v">{"–" if r is None else f"{r:.3f} m"}</div>'
-                     f'<div class="s">RMSE · {html.escape(extra)}</div></div>')
-    return '<div class="cards">' + "".join(cards) + more + "</div>\n" if cards else ""
-
-
-def page_html(title: str, meta: str, sections: list[tuple[str, str]], cards: str = "") -> str:
-    """A full HTML page: header, table of contents, cards, sections (title, markdown)."""
+def page_html(title: str, meta: str, sections: list[tuple[str, str]], links: str = "", cards: str = "") -> str:
+    """A full HTML page: header (title, meta, links), table of contents, sections (title, markdown)."""
     toc = " ".join(f'<a href="#{_slug(t)}">{html.escape(t)}</a>' for t, _ in sections)
     body = []
     for t, md in sections:
@@ -101,9 +87,76 @@ def page_html(title: str, meta: str, sections: list[tuple[str, str]], cards: str
     return ("<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n"
             f"<meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">\n<title>{html.escape(title)}</title>\n"
             f"<style>{CSS}</style>\n</head>\n<body>\n<header class=\"top\"><h1>{html.escape(title)}</h1>"
-            f"<div class=\"meta\">{meta}</div></header>\n<main>\n"
-            + (f'<nav class="toc">{toc}</nav>\n' if sections else "") + cards + "".join(body)
+            f"<div class=\"meta\">{meta}</div>{links}</header>\n<main>\n"
+            + (f'<nav class="toc">{toc}</nav>\n' if len(sections) > 1 else "") + cards + "".join(body)
             + "</main>\n</body>\n</html>\n")
+
+
+def _params(exp) -> dict:
+    from uwbloc.errors import ConfigError
+    from uwbloc.report.base import FORMATS
+
+    s = exp.section("report")
+    fm = s.list("formats", ["png"], item=str)
+    bad = [f for f in fm if f not in FORMATS]
+    if bad:
+        raise ConfigError(exp.config_path, "report.formats", "a list of " + ", ".join(map(repr, FORMATS)), bad)
+    formats = ["png"] + [f for f in FORMATS if f in fm and f != "png"]
+    index = s.str("index", DEFAULT_INDEX)
+    thesis = s.bool("thesis_figures", False)
+    s.check_unknown()
+    return {"formats": formats, "index": index, "thesis_figures": thesis}
+
+
+def _rel_link(target, start) -> str:
+    return os.path.relpath(os.path.abspath(target), os.path.abspath(start)).replace(os.sep, "/")
+
+
+def _links(ctx: StageContext) -> tuple[str, str]:
+    """(HTML nav, Markdown line): the index, the calibration experiment's page, the artifacts."""
+    from urllib.parse import quote
+
+    exp = ctx.exp
+    out = ctx.out_dir
+    items: list[tuple[str, str]] = [("All experiments (index)", _rel_link(exp.root / ctx.params.get("index", DEFAULT_INDEX), out))]
+    cal = exp.data.get("apply", {}).get("calibration") if isinstance(exp.data.get("apply"), dict) else None
+    if isinstance(cal, str):
+        cdir = (exp.root / cal)
+        items.append((f"Calibration: {os.path.basename(os.path.normpath(cal))}",
+                      _rel_link(cdir / "artifacts" / "report" / "index.html", out)))
+    items.append(("Artifacts", "#artifacts"))
+    nav = '<nav class="links">' + "".join(f'<a href="{html.escape(quote(h, safe="/#:.-_~"))}">{html.escape(t)}</a>'
+                                          for t, h in items) + "</nav>"
+    md = " · ".join(f"[{t}]({quote(h, safe='/#:.-_~')})" for t, h in items)
+    return nav, md
+
+
+def _artifacts_md(ctx: StageContext) -> str:
+    """Every file the other stages list in their summaries, linked (relative)."""
+    from urllib.parse import quote
+
+    exp = ctx.exp
+    lines = []
+    for st in STAGE_ORDER:
+        if st == "report":
+            continue
+        sp = exp.stage_dir(st) / SUMMARY
+        if not sp.exists():
+            continue
+        try:
+            outs = sorted(json.loads(sp.read_text()).get("provenance", {}).get("outputs", {}))
+        except (OSError, ValueError, AttributeError):
+            outs = []
+        files = [f"[{html.escape(SUMMARY)}]({quote(f'../{st}/{SUMMARY}')})"]
+        for f in outs[:40]:
+            files.append(f"[{_md_escape(f)}]({quote(f'../{st}/{f}')})")
+        more = f" and {len(outs) - 40} more" if len(outs) > 40 else ""
+        lines.append(f"- **{st}**: " + ", ".join(files) + more)
+    return "\n".join(lines) + "\n" if lines else "No stage has written artifacts yet.\n"
+
+
+def _md_escape(s: str) -> str:
+    return re.sub(r"([\\`*_{}\[\]()<>#|!])", r"\\\1", s)
 
 
 def _run(ctx: StageContext) -> dict:
@@ -115,12 +168,12 @@ def _run(ctx: StageContext) -> dict:
     exp = ctx.exp
     intro = (f"{exp.description}\n\n" if exp.description else "") + \
         f"Kind: {exp.kind}; {len(exp.anchors)} anchors; tags: {', '.join(t.id for t in exp.tags)}.\n"
-    page = [f"# {exp.name}\n", intro]
+    nav, md_links = _links(ctx)
+    page = [f"# {exp.name}\n", intro, md_links + "\n"]
     sections: list[tuple[str, str]] = []
     rendered = []
-    for sec in load_sections():
-        if not sec.applies(exp):
-            continue
+    secs = [s for s in load_sections() if s.applies(exp)]
+    for sec in ctx.progress(secs, total=len(secs), description=f"report {exp.name}"):
         rc = ReportContext(ctx, sec)
         sec.render(rc)
         if not rc.blocks:
@@ -132,22 +185,27 @@ def _run(ctx: StageContext) -> dict:
             if b.kind == "text":
                 md.append(c["markdown"] + "\n")
             elif b.kind == "table":
-                md.append(f"**{c['caption']}** ([md](tables/{c['name']}.md), [tex](tables/{c['name']}.tex))\n\n"
-                          + c["markdown"] + (f"\n{c['note']}\n" if c.get("note") else ""))
+                fl = f"[md](tables/{c['name']}.md)" + (f", [tex]({c['tex']})" if c.get("tex") else "")
+                md.append(f"**{c['caption']}** ({fl})\n\n" + c["markdown"] + (f"\n{c['note']}\n" if c.get("note") else ""))
             elif b.kind == "figure":
-                md.append(f"![{c['caption']}]({c['png']})\n\n*{c['caption']}* ([pdf]({c['pdf']}))\n")
+                md.append(f"![{c['caption']}]({c['png']})\n\n*{c['caption']}*"
+                          + (f" ([pdf]({c['pdf']}))" if c.get("pdf") else "") + "\n")
         body = "\n".join(md)
         page.append(f"\n## {sec.title}\n")
         page.append(body)
         sections.append((sec.title, body))
+    art = _artifacts_md(ctx)
+    page.append("\n## Artifacts\n")
+    page.append(art)
+    sections.append(("Artifacts", art))
     ctx.write_text("index.md", "\n".join(page))
     meta = html.escape(intro.strip()).replace("\n\n", "<br>")
-    ctx.write_text("index.html", page_html(exp.name, meta, sections, score_cards(exp)))
-    return {"sections": rendered, "files": len(ctx.outputs)}
+    ctx.write_text("index.html", page_html(exp.name, meta, sections, nav))
+    return {"sections": rendered, "files": len(ctx.outputs), "formats": ctx.params["formats"]}
 
 
 register(Stage(
     name="report", run=_run, help="Write the experiment's report: score table first, error CDF, error over time, tracks, then the thesis "
          "sections (PNG figures; --set formats='[\"png\",\"pdf\"]' adds PDF).",
-    upstream=tuple(s for s in STAGE_ORDER if s != "report"),
+    upstream=tuple(s for s in STAGE_ORDER if s != "report"), params=_params,
 ))

@@ -69,13 +69,31 @@ def latex_table(header: Sequence[str], rows: Sequence[Sequence[Any]], caption: s
     return "\n".join(out) + "\n"
 
 
+PNG_DPI = 100  # ~900 px for a 9-inch figure: sharp on the page (max 1180 px wide), 2x cheaper than 150
+
+
 def figure_bytes(fig, fmt: str) -> bytes:
     """Render a matplotlib figure to bytes with no timestamps (same bytes every run)."""
     buf = io.BytesIO()
     md = {"png": {"Software": None}, "pdf": {"CreationDate": None, "ModDate": None, "Producer": None, "Creator": None},
           "svg": {"Date": None}}.get(fmt, {})
-    fig.savefig(buf, format=fmt, metadata=md, dpi=150 if fmt == "png" else None, bbox_inches="tight")
+    # no bbox_inches="tight": it draws the figure twice; every section lays its figures out
+    # itself (tight_layout or fixed margins)
+    fig.savefig(buf, format=fmt, metadata=md, dpi=PNG_DPI if fmt == "png" else None)
     return buf.getvalue()
+
+
+FORMATS = ("png", "pdf", "tex")  # [report] formats: PNG figures always; PDF figures, LaTeX tables on request
+
+
+def read_parquet(path, columns: Sequence[str] | None = None):
+    """A Parquet file as a pyarrow Table, through ``ParquetFile`` rather than
+    ``pq.read_table``: the latter imports ``pyarrow.dataset`` (0.4-0.6 s), a quarter of a
+    small report's time."""
+    import pyarrow.parquet as pq
+
+    with pq.ParquetFile(path) as f:
+        return f.read(columns=list(columns) if columns is not None else None)
 
 
 class ReportContext:
@@ -86,33 +104,57 @@ class ReportContext:
         self.exp: Experiment = stage_ctx.exp
         self.section = section
         self.blocks: list[Block] = []
+        params = getattr(stage_ctx, "params", None) or {}
+        self.formats: tuple[str, ...] = tuple(params.get("formats", ("png",)))
+        # the thesis' own figures (4.8, 4.9, 7.1-7.5, ...) cost most of a report's time and
+        # repeat what the headline figures show: drawn on request ([report] thesis_figures)
+        self.thesis_figures: bool = bool(params.get("thesis_figures", False))
+
+    def thesis_figures_note(self, which: str) -> None:
+        """Say on the page which thesis figures were left out and how to get them."""
+        self.text(f"*({which}: not drawn by default; `uwbloc report {self.exp.root} --force --set thesis_figures=true` "
+                  "draws them, or `[report] thesis_figures = true`.)*")
+
+    def read_table(self, stage: str, name: str, columns: Sequence[str] | None = None):
+        """``artifacts/<stage>/<name>.parquet`` (a clear error naming the stage when missing)."""
+        return read_parquet(self.stage.input_path(stage, f"{name}.parquet"), columns)
 
     def text(self, markdown: str) -> None:
         self.blocks.append(Block("text", self.section.name, {"markdown": markdown}))
 
     def table(self, name: str, caption: str, header: Sequence[str], rows: Sequence[Sequence[Any]],
               fmts: Sequence[str | None] | None = None, note: str | None = None) -> None:
-        """Write ``tables/<name>.md`` and ``tables/<name>.tex`` and add the table to the page."""
+        """Write ``tables/<name>.md`` (and ``tables/<name>.tex`` when LaTeX is asked for) and add
+        the table to the page."""
         from uwbloc.io import atomic
 
         md = markdown_table(header, rows, fmts)
-        tex = latex_table(header, rows, caption, f"tab:{name}", fmts)
         atomic.write_text(self.stage.path(f"tables/{name}.md"), f"{caption}\n\n{md}" + (f"\n{note}\n" if note else ""))
-        atomic.write_text(self.stage.path(f"tables/{name}.tex"), tex)
+        tex = None
+        if "tex" in self.formats:
+            tex = f"tables/{name}.tex"
+            atomic.write_text(self.stage.path(tex), latex_table(header, rows, caption, f"tab:{name}", fmts))
         self.blocks.append(Block("table", self.section.name, {"name": name, "caption": caption, "markdown": md,
-                                                              "note": note}))
+                                                              "note": note, "header": list(header),
+                                                              "rows": [list(r) for r in rows], "fmts": fmts,
+                                                              "tex": tex}))
 
     def figure(self, name: str, fig, caption: str) -> None:
-        """Write ``figures/<name>.png`` and ``.pdf`` (deterministic) and add it to the page."""
+        """Write ``figures/<name>.png`` (and ``.pdf`` when asked for; deterministic bytes) and
+        add it to the page. ``name`` says what the figure shows (``error_cdf``), not where
+        the thesis has it; an id from the data in it goes through ``safe_name``."""
         import matplotlib.pyplot as plt
 
         from uwbloc.io import atomic
 
+        out = {}
         for fmt in ("png", "pdf"):
-            atomic.write_bytes(self.stage.path(f"figures/{name}.{fmt}"), figure_bytes(fig, fmt))
+            if fmt == "png" or fmt in self.formats:
+                out[fmt] = f"figures/{name}.{fmt}"
+                atomic.write_bytes(self.stage.path(out[fmt]), figure_bytes(fig, fmt))
         plt.close(fig)
         self.blocks.append(Block("figure", self.section.name, {"name": name, "caption": caption,
-                                                               "png": f"figures/{name}.png", "pdf": f"figures/{name}.pdf"}))
+                                                               "png": out["png"], "pdf": out.get("pdf")}))
 
 
 def load_sections() -> list[ReportSection]:

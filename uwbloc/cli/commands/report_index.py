@@ -5,7 +5,8 @@ that exist): a comparison matrix (rows: experiment and tag, columns: estimators,
 position RMSE coloured from the row's best to its worst, linking to the experiment's
 page), a chart of the same numbers, and the full table (RMSE, min, max, median, p95,
 velocity RMSE, n, PCRLB ratio). Writes ``<out>/index.html``, ``<out>/index.md`` and
-``<out>/figures/rmse.{png,pdf}`` atomically; the bytes depend only on the inputs.
+``<out>/figures/rmse.png`` atomically; the bytes depend only on the inputs. Experiment cards
+clip descriptions at a word boundary.
 """
 
 from __future__ import annotations
@@ -140,10 +141,21 @@ def _chart(rows, algs, out_dir: Path) -> bool:
     ax.set_ylim(len(rows) - 0.5, -0.5)
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
     fig.tight_layout()
-    for fmt in ("png", "pdf"):
-        atomic.write_bytes(out_dir / "figures" / f"rmse.{fmt}", figure_bytes(fig, fmt))
+    atomic.write_bytes(out_dir / "figures" / "rmse.png", figure_bytes(fig, "png"))
     plt.close(fig)
     return True
+
+
+def clip_words(text: str, n: int) -> str:
+    """``text`` cut to at most ``n`` characters at a word boundary, with an ellipsis when cut."""
+    text = " ".join((text or "").split())
+    if len(text) <= n:
+        return text
+    cut = text[:n - 1]
+    sp = cut.rfind(" ")
+    if sp >= n // 2:
+        cut = cut[:sp]
+    return cut.rstrip(" ,;:.-") + "…"
 
 
 CSS_EXTRA = """
@@ -224,7 +236,7 @@ def build(data: Path, out_dir: Path) -> tuple[str, str]:
                     f", {ratio:.2f}x PCRLB" if isinstance(ratio, (int, float)) else "")
                 best = " best" if fin and v == lo and len(fin) > 1 else ""
                 inner = f"{v:.4f}" + (f" <small>({ratio:.2f}×)</small>" if isinstance(ratio, (int, float)) else "")
-                inner = f'<a href="{e(link)}#scores-against-ground-truth">{inner}</a>' if link else inner
+                inner = f'<a href="{e(link)}#scores">{inner}</a>' if link else inner
                 cells.append(f'<td class="cell{best}" style="background:{_color(v, lo, hi)}" title="{e(tip)}">{inner}</td>')
             parts.append(f"<tr><td>{name}{tag}{sim}</td>" + "".join(cells) + "</tr>")
         parts.append("</table><p><em>(n×) = RMSE / PCRLB for simulated experiments.</em></p>")
@@ -250,7 +262,7 @@ def build(data: Path, out_dir: Path) -> tuple[str, str]:
         err = f'<div class="d bad">{e(r["error"])}</div>' if r["error"] else ""
         thumb = ""
         if r["page"] is not None:  # the tracks figure as a thumbnail, if the page has one
-            for fig in ("figure_7_2.png", "figure_7_1.png"):
+            for fig in ("track_view.png", "estimates_vs_truth.png", "calibration_linear_model.png"):
                 fp = r["page"].parent / "figures" / fig
                 if fp.exists():
                     thumb = (f'<a href="{e(link)}"><img class="thumb" src="{e(_rel(fp, out_dir))}" '
@@ -258,7 +270,7 @@ def build(data: Path, out_dir: Path) -> tuple[str, str]:
                     break
         parts.append(f'<div class="exp"><div class="n">{name}</div><div class="d">{e(r["kind"])}'
                      f'{" · simulated" if r.get("simulated") else ""}</div><div class="d">{line}</div>'
-                     f'<div class="d">{e(r["description"][:160])}</div>{err}{thumb}</div>')
+                     f'<div class="d">{e(clip_words(r["description"], 160))}</div>{err}{thumb}</div>')
     parts.append("</div>")
     title = f"uwbloc results: {data.name or data}"
     text_html = ("<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n"

@@ -58,8 +58,8 @@ def _render_apply(rc) -> None:
 def _render_calibration(rc) -> None:
     import matplotlib.pyplot as plt
 
-    cal = rc.stage.read_table("calibrate", "calibration").to_pydict()
-    pts = rc.stage.read_table("calibrate", "points").to_pydict()
+    cal = rc.read_table("calibrate", "calibration").to_pydict()
+    pts = rc.read_table("calibrate", "points").to_pydict()
     summary = rc.stage.read_summary("calibrate")
     tags = sorted(set(pts["tag"]))
     single = len(tags) == 1
@@ -73,8 +73,8 @@ def _render_calibration(rc) -> None:
             f"trimmed means ({rc.stage.exp.data.get('calibrate', {}).get('trim_fraction', 0.05) * 100:g} % cut each side); "
             f"normality test: D'Agostino-Pearson K² on the untrimmed sample. "
             f"{summary.get('ranges_used')} ranges, {summary.get('points')} calibration points.")
-    for name, col, title in (("table_5_1", "trimmed_mean_m", "Table 5.1: trimmed mean of the measurements (mm)"),
-                             ("table_5_2", "mad_m", "Table 5.2: mean absolute deviation of the measurements (mm)")):
+    for name, col, title in (("calibration_trimmed_means", "trimmed_mean_m", "Table 5.1: trimmed mean of the measurements (mm)"),
+                             ("calibration_mad", "mad_m", "Table 5.2: mean absolute deviation of the measurements (mm)")):
         if shared and len(dists) <= 10:
             header = ["node"] + [f"{d:g} m" for d in dists]
             rows = [[lb] + [_mm(pts[col][by[(t, n, d)]]) for d in dists] for lb, (t, n) in zip(labels, links)]
@@ -102,10 +102,10 @@ def _render_calibration(rc) -> None:
             model = f"linear: {1000 * cal['sigma_b0_m'][i]:.2f} mm + {1000 * cal['sigma_b1'][i]:.3f} mm/m · d"
         rows4.append([lb, _mm(cal["sigma_m"][i]), _mm(cal["sigma_normal_m"][i]), model,
                       cal["sigma_reason"][i] or ("ok" if cal["sigma_valid"][i] else "")])
-    rc.table("table_5_3", "Table 5.3: linear model d_true = a1 * d_meas + a2 per node",
+    rc.table("calibration_linear_model", "Table 5.3: linear model d_true = a1 * d_meas + a2 per node",
              ["node", "a1", "se(a1)", "a2 (mm)", "se(a2) (mm)", "R²", "fit RMS (mm)", "points", "status"], rows3,
              [None, ".4f", ".4f", ".1f", ".1f", ".6f", ".1f", "d", None])
-    rc.table("table_5_4", "Table 5.4: deviation of the measurements per node (sigma_i of R)",
+    rc.table("calibration_sigma", "Table 5.4: deviation of the measurements per node (sigma_i of R)",
              ["node", "sigma: mean MAD (mm)", "normal-consistent sigma (mm)", "sigma model", "status"], rows4,
              [None, ".3f", ".3f", None, None])
     _fig_5_2(rc, plt, pts, links, labels, dists)
@@ -125,7 +125,7 @@ def _samples(rc):
     from uwbloc.pipeline import calibrate as cst
 
     exp = rc.stage.exp
-    t = rc.stage.read_table("trim", "ranges")
+    t = rc.read_table("trim", "ranges")
     t = t.filter(t.column("valid"))
     srcs = t.column("source").combine_chunks().cast("string").to_pylist()
     idx = cst._match_sources(exp, sorted(set(srcs)))
@@ -139,8 +139,6 @@ def _samples(rc):
 
 
 def _fig_5_2(rc, plt, pts, links, labels, dists) -> None:
-    from scipy import stats
-
     try:
         tag, node, point, d = _samples(rc)
     except Exception as e:  # the figure is optional; the tables above stand on their own
@@ -170,7 +168,7 @@ def _fig_5_2(rc, plt, pts, links, labels, dists) -> None:
         ax.hist(x, bins=bins, density=True, color="#4c72b0", alpha=0.75)
         if sd > 0:
             g = np.linspace(x.min(), x.max(), 200)
-            ax.plot(g, stats.norm.pdf(g, mu, sd), color="red", lw=1.2)
+            ax.plot(g, np.exp(-0.5 * ((g - mu) / sd) ** 2) / (sd * math.sqrt(2 * math.pi)), color="red", lw=1.2)
         p = pts["normality_p"][i]
         ax.set_title(f"{lb}" + ("" if shared else f" at {pts['d_true_m'][i]:.2f} m")
                      + f": μ={mu:.1f} mm, σ={sd:.1f} mm" + (f"\nK² p={p:.2g}" if p is not None else ""), fontsize=8)
@@ -178,7 +176,7 @@ def _fig_5_2(rc, plt, pts, links, labels, dists) -> None:
         ax.tick_params(labelsize=7)
     fig.tight_layout()
     where = f"d_true = {target:g} m" if shared else f"the point nearest to {FIG52_TARGET_M:g} m"
-    rc.figure("figure_5_2", fig, f"Figure 5.2: histograms of d_meas per node at {where}, "
+    rc.figure("range_histograms_per_node", fig, f"Figure 5.2: histograms of d_meas per node at {where}, "
                                  "with the best-fitting normal (red)")
 
 
@@ -211,8 +209,9 @@ def _fit_figure(rc, plt, cal, pts, t, n, lb, single) -> None:
     a1.set_xlabel("d_true (m)")
     a1.set_ylabel("residual (mm)")
     fig.tight_layout()
-    safe = "".join(c if c.isalnum() else "_" for c in lb)
-    rc.figure(f"fit_{safe}", fig, f"Calibration fit, node {lb}: measured vs true distance, fitted line, residuals")
+    from uwbloc.io.safe_names import safe_name
+
+    rc.figure(f"fit_{safe_name(lb)}", fig, f"Calibration fit, node {lb}: measured vs true distance, fitted line, residuals")
 
 
 SECTION = ReportSection(name="calibration", title="Range calibration", render=_render, applies=_applies, order=30)

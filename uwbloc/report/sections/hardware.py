@@ -41,7 +41,7 @@ def streams(ranges):
 def _render(rc) -> None:
     import matplotlib.pyplot as plt
 
-    ranges = rc.stage.read_table("ingest", "ranges")
+    ranges = rc.read_table("ingest", "ranges")
     s = streams(ranges)
     if s is None:
         rc.text("No measurement set was accepted at ingest: no hardware statistics.")
@@ -58,7 +58,7 @@ def _render(rc) -> None:
     st = hwstats.interval_stats(iv)
     if len(labels) > 1:
         rows.append(["all", int(len(s["t"])), st.min_s, st.mean_s, st.max_rate_hz])
-    rc.table("table_4_2_intervals", "Sampling intervals between package times (cf. thesis Table 4.2)",
+    rc.table("sampling_intervals", "Sampling intervals between package times (cf. thesis Table 4.2)",
              ["stream", "sets", "min interval (s)", "mean interval (s)", "max sampling rate 1/mean (Hz)"],
              rows, [None, "d", ".4f", ".4f", ".4f"])
 
@@ -69,10 +69,13 @@ def _render(rc) -> None:
     note = None
     if not full.all():
         note = f"{int((~full).sum())} sets polled fewer than N = {N} nodes and are not counted."
-    rc.table("table_4_4_obtained_rate", f"Measurements obtained rate P(n) of n valid distances in a set of N = {N} "
+    rc.table("ranges_obtained_rate", f"Measurements obtained rate P(n) of n valid distances in a set of N = {N} "
              "(cf. thesis Table 4.4); total = sum(n P(n)) / N",
              [f"n={n}" for n in range(N + 1)] + ["total"], [[*p.tolist(), total]], [".3f"] * (N + 2), note=note)
 
+    if not rc.thesis_figures:
+        rc.thesis_figures_note("Figures 4.8 and 4.9 (sampling intervals, obtained rate)")
+        return
     if iv.size:
         edges, frac = hwstats.interval_histogram(iv, bin_s=_bin(iv))
         fig, ax = plt.subplots(figsize=(6, 3.5))
@@ -85,7 +88,8 @@ def _render(rc) -> None:
         ax.set_title(f"{rc.exp.name}: sampling intervals")
         ax.legend()
         ax.grid(alpha=0.3)
-        rc.figure("figure_4_8_intervals", fig, "Normalised histogram of the sampling intervals (cf. thesis Fig. 4.8)")
+        fig.tight_layout()
+        rc.figure("sampling_intervals_histogram", fig, "Normalised histogram of the sampling intervals (cf. thesis Fig. 4.8)")
 
     fig, ax = plt.subplots(figsize=(6, 3.5))
     ax.bar(np.arange(N + 1), p, color="#4C72B0", label=f"{int(full.sum())} sets, total rate {total:.3f}")
@@ -96,7 +100,8 @@ def _render(rc) -> None:
     ax.set_title(f"{rc.exp.name}: measurements obtained rate")
     ax.legend(loc="upper left")
     ax.grid(alpha=0.3, axis="y")
-    rc.figure("figure_4_9_obtained_rate", fig, "Measurements obtained rate P(n) (cf. thesis Fig. 4.9)")
+    fig.tight_layout()
+    rc.figure("ranges_obtained_rate", fig, "Measurements obtained rate P(n) (cf. thesis Fig. 4.9)")
 
 
 def _bin(iv: np.ndarray) -> float:
@@ -111,4 +116,4 @@ def _bin(iv: np.ndarray) -> float:
 
 
 SECTION = ReportSection(name="hardware", title="Hardware statistics (thesis 4.3)", render=_render,
-                        applies=_applies, order=10)
+                        applies=_applies, order=40)

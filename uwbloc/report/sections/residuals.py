@@ -18,7 +18,7 @@ import json
 
 import numpy as np
 
-from uwbloc.report.base import ReportSection
+from uwbloc.report.base import ReportSection, read_parquet
 
 MAX_POINTS = 20_000  # per anchor and figure (evenly subsampled; the table uses every range)
 
@@ -33,10 +33,8 @@ def _sub(idx: np.ndarray) -> np.ndarray:
 
 def _render(rc) -> None:
     import matplotlib.pyplot as plt
-    import pyarrow.parquet as pq
-
     d = rc.exp.stage_dir("score")
-    tab = pq.read_table(d / "range_residuals.parquet").to_pydict()
+    tab = read_parquet(d / "range_residuals.parquet").to_pydict()
     summary = json.loads((d / "summary.json").read_text()).get("range_residuals", {})
     rows = []
     for link, s in summary.items():
@@ -85,9 +83,10 @@ def _render(rc) -> None:
         axs[-1, 0].set_xlabel(xlabel)
         if len(tags) > 1:
             axs[0, 0].legend(loc="upper right", markerscale=6, ncol=len(tags), fontsize=8)
-        fig.tight_layout()
+        fh = 1.9 * len(nodes) + 0.8  # fixed margins (tight_layout: one more draw of every panel)
+        fig.subplots_adjust(left=0.09, right=0.99, bottom=0.5 / fh, top=1 - 0.15 / fh, hspace=0.12)
         rc.figure(name, fig, caption)
 
 
 SECTION = ReportSection(name="residuals", title="Range residuals per anchor", render=_render,
-                        applies=_applies, order=72)
+                        applies=_applies, order=20)

@@ -1,7 +1,9 @@
-"""Report section "scores": thesis Table 7.2 (+ median, p95, velocity RMSE, PCRLB ratio),
-Table 7.1 (anchor errors of self-localization), Figures 7.1 (simulated trajectory and
-nodes), 7.2 (each estimator against the truth, equal aspect), 7.3 (error histograms with a
-normality check) and the error over time. Everything is read from ``artifacts/score/``.
+"""Report section "position errors in detail" (the thesis' view, after the headline of
+``headline.py``): Table 7.2 (+ median, p95, velocity RMSE, PCRLB ratio, exclusions), the
+evaluation windows, Table 7.1 (anchor errors of self-localization), Figures 7.1 (simulated
+trajectory and nodes), 7.2 (each estimator against the truth, equal aspect) and 7.3 (error
+histograms with a normality check). Everything is read from ``artifacts/score/``; files are
+named by what they show (``position_errors.md``, ``estimates_vs_truth.png``, ...).
 """
 
 from __future__ import annotations
@@ -11,7 +13,7 @@ import math
 
 import numpy as np
 
-from uwbloc.report.base import ReportSection
+from uwbloc.report.base import ReportSection, read_parquet
 
 PALETTE = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf", "#7f7f7f"]
 # the thesis' own numbers (7.2.2, real hall experiment in Freiburg: not among the datasets here)
@@ -30,8 +32,6 @@ def _decimate(n: int) -> np.ndarray:
 
 
 def _load(rc):
-    import pyarrow.parquet as pq
-
     d = rc.exp.stage_dir("score")
     if not (d / "scores.json").exists():
         return None
@@ -42,15 +42,21 @@ def _load(rc):
     def has(name: str) -> bool:
         return name in listed and (d / name).exists()
 
-    err = pq.read_table(d / "errors.parquet").to_pydict() if has("errors.parquet") else None
-    truth = pq.read_table(d / "truth_track.parquet").to_pydict() if has("truth_track.parquet") else None
-    anchors = pq.read_table(d / "anchor_errors.parquet").to_pylist() if has("anchor_errors.parquet") else []
+    err = read_parquet(d / "errors.parquet").to_pydict() if has("errors.parquet") else None
+    truth = read_parquet(d / "truth_track.parquet").to_pydict() if has("truth_track.parquet") else None
+    anchors = read_parquet(d / "anchor_errors.parquet").to_pylist() if has("anchor_errors.parquet") else []
     windows = json.loads((d / "windows.json").read_text()) if has("windows.json") else {}
     return scores, summary, err, truth, anchors, windows
 
 
+_COLS: dict[tuple[int, str], np.ndarray] = {}
+
+
 def _arr(d: dict, k: str, m=None) -> np.ndarray:
-    a = np.array([np.nan if v is None else v for v in d[k]], dtype=float)
+    key = (id(d[k]), k)  # each column converted once per render (the lists live as long as the render)
+    a = _COLS.get(key)
+    if a is None:
+        a = _COLS[key] = np.array([np.nan if v is None else v for v in d[k]], dtype=float)
     return a if m is None else a[m]
 
 
@@ -60,6 +66,7 @@ def _render(rc) -> None:
         rc.text("No scores yet (run `uwbloc score`).")
         return
     scores, summary, err, truth, anchors, windows = loaded
+    _COLS.clear()
     import matplotlib.pyplot as plt
 
     order = ["ekf-normal", "ekf-separated", "ekf-robust", "rts", "batch", "batch-selfcal", "selfloc"]
@@ -98,7 +105,7 @@ def _render(rc) -> None:
         if has_bound:
             row += [v.get("pcrlb_rmse_m"), v.get("ratio")]
         rows.append(row)
-    rc.table("table_7_2", "Table 7.2: position errors of the estimators (RMSE Eq. 7.3, velocity RMSE Eq. 7.4)",
+    rc.table("position_errors", "Position errors of the estimators in detail (thesis Table 7.2; RMSE Eq. 7.3, velocity RMSE Eq. 7.4)",
              header, rows, fmts, note="excluded = estimates outside the truth's span or inside a truth gap. "
              + THESIS_7_2)
 
@@ -116,12 +123,15 @@ def _render(rc) -> None:
         nodes = list(dict.fromkeys(a["node"] for a in anchors))
         algs = list(dict.fromkeys(a["algorithm"] for a in anchors))
         by = {(a["algorithm"], a["node"]): a["error_m"] for a in anchors}
-        rc.table("table_7_1", "Table 7.1: errors of the estimated anchor positions (m)",
+        rc.table("anchor_position_errors", "Errors of the estimated anchor positions (m) (thesis Table 7.1)",
                  ["Estimator"] + [f"node {n}" for n in nodes],
                  [[g] + [by.get((g, n)) for n in nodes] for g in algs], [None] + [".4f"] * len(nodes))
 
     if err is None or truth is None:
         return
+    draw = rc.thesis_figures
+    if not draw:
+        rc.thesis_figures_note("Figures 7.1-7.3 (trajectory, each estimator over the truth, error histograms)")
     alg = np.array(err["algorithm"], dtype=object)
     tag = np.array(err["tag"], dtype=object)
     keyarr = np.array([f"{a}/{g}" for a, g in zip(alg, tag)], dtype=object)
@@ -137,7 +147,7 @@ def _render(rc) -> None:
                 ax.annotate(aid, (x, y), textcoords="offset points", xytext=(5, 5), fontsize=8, color="#c0392b")
 
     # Figure 7.1: simulated trajectory and nodes
-    if "simulation" in rc.exp.data:
+    if "simulation" in rc.exp.data and draw:
         fig, ax = plt.subplots(figsize=(6.4, 5.6))
         for g in dict.fromkeys(ttag):
             m = ttag == g
@@ -149,90 +159,97 @@ def _render(rc) -> None:
         ax.set_ylabel("y (m)")
         ax.grid(alpha=0.3)
         ax.legend(loc="best", fontsize=8)
-        rc.figure("figure_7_1", fig, "Figure 7.1: simulated trajectory (random walk, blue dots) and anchor nodes (red diamonds)")
+        fig.tight_layout()
+        rc.figure("simulated_trajectory", fig, "Simulated trajectory (random walk, blue dots) and anchor nodes (red diamonds) (thesis Fig. 7.1)")
 
-    # Figure 7.2: each estimator against the truth, equal aspect
+    # Figure 7.2: each estimator against the truth, equal aspect; the truth drawn over the
+    # estimates (thin, dark) so that neither hides the other at a 150 m scale
     n = len(keys)
     ncol = min(3, n)
     nrow = math.ceil(n / ncol)
-    fig, axs = plt.subplots(nrow, ncol, figsize=(4.6 * ncol, 4.3 * nrow), squeeze=False)
-    decimated = False
-    for i, k in enumerate(keys):
-        ax = axs[i // ncol][i % ncol]
-        m = keyarr == k
-        g = k.split("/", 1)[1] if "/" in k else k
-        mt = ttag == g
-        it = _decimate(int(mt.sum()))
-        ax.plot(_arr(truth, "x", mt)[it], _arr(truth, "y", mt)[it], "-", color="0.35", lw=1.0, label="truth")
-        ie = _decimate(int(m.sum()))
-        decimated |= len(ie) < int(m.sum())
-        ax.plot(_arr(err, "x", m)[ie], _arr(err, "y", m)[ie], "+", ms=3.5, color=colors[k], alpha=0.8,
-                label="estimate", rasterized=len(ie) > 3000)
-        draw_anchors(ax)
-        r = scores[k].get("rmse_m")
-        ax.set_title(f"{k}: RMSE {r:.3f} m" if r is not None else k, fontsize=10)
-        ax.set_aspect("equal", adjustable="datalim")
-        ax.set_xlabel("x (m)")
-        ax.set_ylabel("y (m)")
-        ax.grid(alpha=0.3)
-        if i == 0:
-            ax.legend(loc="best", fontsize=7)
-    for j in range(n, nrow * ncol):
-        axs[j // ncol][j % ncol].axis("off")
-    fig.tight_layout()
-    rc.figure("figure_7_2", fig, "Figure 7.2: estimates of each estimator (+) against the ground truth (line)"
-              + (f"; series decimated to {MAX_POINTS} points" if decimated else ""))
+    fw, fh = 4.2 * ncol, 3.9 * nrow
+    if draw:
+        fig, axs = plt.subplots(nrow, ncol, figsize=(fw, fh), squeeze=False)
+        decimated = False
+        for i, k in enumerate(keys):
+            ax = axs[i // ncol][i % ncol]
+            m = keyarr == k
+            g = k.split("/", 1)[1] if "/" in k else k
+            mt = ttag == g
+            it = _decimate(int(mt.sum()))
+            ie = _decimate(int(m.sum()))
+            decimated |= len(ie) < int(m.sum())
+            ax.plot(_arr(err, "x", m)[ie], _arr(err, "y", m)[ie], ".", ms=2.0, color=colors[k], alpha=0.7,
+                    label="estimate", rasterized=len(ie) > 3000, zorder=2)
+            ax.plot(_arr(truth, "x", mt)[it], _arr(truth, "y", mt)[it], "-", color="k", lw=0.6, label="truth", zorder=3)
+            draw_anchors(ax)
+            r = scores[k].get("rmse_m")
+            ax.set_title(f"{k}: RMSE {r:.3f} m" if r is not None else k, fontsize=9)
+            ax.set_aspect("equal", adjustable="datalim")
+            ax.tick_params(labelsize=7)
+            ax.grid(alpha=0.3)
+            if i == 0:
+                ax.legend(loc="best", fontsize=7)
+        for j in range(n, nrow * ncol):
+            axs[j // ncol][j % ncol].axis("off")
+        # fixed margins instead of tight_layout (a full extra draw of every panel)
+        fig.subplots_adjust(left=0.6 / fw, right=1 - 0.15 / fw, bottom=0.35 / fh, top=1 - 0.35 / fh, wspace=0.25,
+                            hspace=0.3)
+        rc.figure("estimates_vs_truth", fig, "Estimates of each estimator (dots) against the ground truth (black line), "
+                  "x and y in metres (thesis Fig. 7.2)" + (f"; series decimated to {MAX_POINTS} points" if decimated else ""))
 
-    # Figure 7.3: error histograms with a normality check (signed per-axis errors)
-    from uwbloc.core.metrics import normality
-
+    # Figure 7.3: error histograms (signed per-axis errors) with the normal density of the same
+    # mean and std; the normality test's p-values are the score stage's (scores.json
+    # "normality", when it writes them): the report does not compute statistics (and
+    # scipy.stats alone costs seconds to import)
     comps = ["ex", "ey"] + (["ez"] if dims == 3 else [])
-    fig, axs = plt.subplots(nrow, ncol, figsize=(4.6 * ncol, 3.4 * nrow), squeeze=False)
+    fh = 3.1 * nrow
+    fig, axs = plt.subplots(nrow, ncol, figsize=(fw, fh), squeeze=False) if draw else (None, None)
     norm_rows = []
+    have_p = False
     for i, k in enumerate(keys):
-        ax = axs[i // ncol][i % ncol]
+        ax = axs[i // ncol][i % ncol] if draw else None
         m = (keyarr == k) & ok
+        given = scores[k].get("normality") if isinstance(scores[k].get("normality"), dict) else {}
         for c, col in zip(comps, ("#1f77b4", "#d62728", "#2ca02c")):
             x = _arr(err, c, m)
             x = x[np.isfinite(x)]
             if len(x) < 2:
                 continue
-            st = normality(x)
-            norm_rows.append([k, c[1], st["n"], st["mean"], st["std"], st["test"], st["p_value"]])
-            ax.hist(x, bins=40, density=True, alpha=0.45, color=col, label=f"{c[1]} (p={st['p_value']:.2g})")
-            if st["std"] and st["std"] > 0:
-                g = np.linspace(x.min(), x.max(), 200)
-                ax.plot(g, np.exp(-0.5 * ((g - st["mean"]) / st["std"]) ** 2) / (st["std"] * math.sqrt(2 * math.pi)),
-                        color=col, lw=1.2)
-        ax.set_title(k, fontsize=10)
-        ax.set_xlabel("signed error (m)")
-        ax.set_ylabel("density (1/m)")
+            mu, sd = float(np.mean(x)), float(np.std(x, ddof=1))
+            st = given.get(c) or given.get(c[1]) or {}
+            p = st.get("p_value")
+            have_p |= p is not None
+            norm_rows.append([k, c[1], len(x), mu, sd, st.get("test") or "", p])
+            if not draw:
+                continue
+            h, edges = np.histogram(x, bins=40, density=True)
+            ax.stairs(h, edges, fill=True, alpha=0.4, color=col,
+                      label=c[1] + (f" (p={p:.2g})" if p is not None else ""))
+            if sd > 0:
+                gx = np.linspace(x.min(), x.max(), 120)
+                ax.plot(gx, np.exp(-0.5 * ((gx - mu) / sd) ** 2) / (sd * math.sqrt(2 * math.pi)), color=col, lw=1.0)
+        if not draw:
+            continue
+        ax.set_title(k, fontsize=9)
+        ax.tick_params(labelsize=7)
         ax.legend(fontsize=7)
         ax.grid(alpha=0.3)
-    for j in range(n, nrow * ncol):
-        axs[j // ncol][j % ncol].axis("off")
-    fig.tight_layout()
-    rc.figure("figure_7_3", fig, "Figure 7.3: normalised histograms of the per-axis position errors with the fitted "
-              "normal density (line); p = normality test p-value")
+    if draw:
+        for j in range(n, nrow * ncol):
+            axs[j // ncol][j % ncol].axis("off")
+        fig.subplots_adjust(left=0.55 / fw, right=1 - 0.15 / fw, bottom=0.35 / fh, top=1 - 0.3 / fh, wspace=0.25,
+                            hspace=0.35)
+        rc.figure("error_histograms", fig, "Normalised histograms of the signed per-axis position errors (m; density in "
+                  "1/m) with the normal density of the same mean and std (line)"
+                  + ("; p = normality test p-value" if have_p else "") + " (thesis Fig. 7.3)")
     if norm_rows:
-        rc.table("normality", "Normality check of the per-axis position errors", ["Estimator", "axis", "n", "mean (m)",
+        rc.table("normality", "Mean and spread of the per-axis position errors", ["Estimator", "axis", "n", "mean (m)",
                  "std (m)", "test", "p-value"], norm_rows, [None, None, "d", ".4f", ".4f", None, ".3g"],
-                 note="p-value < 0.05: the errors are unlikely to be normal (outliers, bias, or correlation).")
-
-    # error over time
-    fig, ax = plt.subplots(figsize=(9.0, 3.6))
-    for k in keys:
-        m = (keyarr == k) & ok
-        t = _arr(err, "t", m)
-        e = _arr(err, "error_m", m)
-        ie = _decimate(len(t))
-        ax.plot(t[ie], e[ie], "-", lw=0.8, color=colors[k], label=k, rasterized=len(ie) > 3000)
-    ax.set_xlabel("time (s, UWB clock)")
-    ax.set_ylabel("position error (m)")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, ncol=min(4, len(keys)))
-    fig.tight_layout()
-    rc.figure("error_over_time", fig, "Position error of each estimator over time")
+                 note=("p-value < 0.05: the errors are unlikely to be normal (outliers, bias, or correlation)."
+                       if have_p else "No normality test p-values: the score stage does not write them "
+                       "(scores.json \"normality\")."))
 
 
-SECTION = ReportSection(name="scores", title="Scores against ground truth", render=_render, applies=_applies, order=70)
+SECTION = ReportSection(name="scores", title="Position errors in detail (thesis 7.2)", render=_render, applies=_applies,
+                        order=70)

@@ -5,14 +5,13 @@
   (``artifacts/localize/anchors.parquet``, rows of algorithm ``selfloc``), and which anchors
   were given as known (the transform into the global frame);
 - the cost per iteration of the joint solve (initialisation subset, full problem);
-- Figure 7.6: the solution from the first m = 4, 5, 6, 8, 12, 20 consecutive sets of the
-  first tag (m = 1..3 are under-determined with 5 anchors, thesis Eq. 6.9);
-- Figure 7.7: the same numbers of points taken 1 of every 20 sets (thesis 7.2: distant
-  points give good anchors with only m = 4).
+- Figures 7.6 / 7.7 (the solution from the first m = 4, 5, 6, 8, 12, 20 sets, and from m
+  sets taken 1 of every 20), drawn from ``artifacts/localize/selfloc_subsets.parquet`` when
+  the localize stage writes it (columns: ``series`` "growing" | "subsampled", ``m``, ``kind``
+  "anchor" | "point", ``id``, ``x``, ``y``, ``truth_x``, ``truth_y``, ``status``).
 
-The figures re-solve the small problems with the core (``uwbloc.core.estimators.selfloc``)
-on the calibrated ranges of ``artifacts/apply/ranges.parquet``, with the same options as
-the localize stage.
+The report reads artifacts only: it does not re-run the solver (it did up to issue 12,
+re-solving 12 small problems at every report run).
 """
 
 from __future__ import annotations
@@ -21,7 +20,7 @@ import json
 
 import numpy as np
 
-from uwbloc.report.base import ReportSection
+from uwbloc.report.base import ReportSection, read_parquet
 
 GROWING_M = (4, 5, 6, 8, 12, 20)
 SUBSAMPLE_M = (4, 5, 6, 8, 12, 20)
@@ -39,8 +38,6 @@ def _applies(exp) -> bool:
 
 
 def _render(rc) -> None:
-    import pyarrow.parquet as pq
-
     exp = rc.exp
     summ = rc.stage.read_summary("localize")
     ests = {k: v for k, v in summ.get("estimates", {}).items() if k.startswith("selfloc/")}
@@ -48,7 +45,7 @@ def _render(rc) -> None:
         return
     first = next(iter(ests.values()))
     known = (first.get("selfloc_known_anchors") or "").split(",")
-    an = pq.read_table(rc.stage.input_path("localize", "anchors.parquet")).to_pydict()
+    an = read_parquet(rc.stage.input_path("localize", "anchors.parquet")).to_pydict()
     cfg = {an["node"][i]: (an["x"][i], an["y"][i]) for i, a in enumerate(an["algorithm"]) if a == "config"}
     rows = []
     for i, a in enumerate(an["algorithm"]):
@@ -72,6 +69,9 @@ def _render(rc) -> None:
              note=(f"Anchors not given: max error {max(unk):.3f} m, RMS {float(np.sqrt(np.mean(np.square(unk)))):.3f} m. "
                    "Thesis Table 7.1 (5 nodes, all used for the transform): 0.18, 0.40, 0.14, 0.25, 0.35 m.")
              if unk else None)
+    if not rc.thesis_figures:
+        rc.thesis_figures_note("The cost per iteration and Figures 7.6 / 7.7")
+        return
     _cost_figure(rc, first.get("selfloc_cost_history") or "")
     _figures(rc, known)
 
@@ -103,74 +103,60 @@ def _cost_figure(rc, hist: str) -> None:
                                                for ph, v in phases) + ".")
 
 
-def _problem_from(inp, rows, heights):
-    from uwbloc.core.estimators.selfloc import Problem
-
-    D = inp.d[rows]
-    S = inp.sigma[rows]
-    ok = np.isfinite(D) & (D > 0) & np.isfinite(S) & (S > 0)
-    k, j = np.nonzero(ok)
-    az = inp.anchors[:, 2] if heights else None
-    pz = np.full(len(rows), inp.tag_height) if heights else None
-    return Problem(inp.n_anchors, len(rows), j, k, D[k, j], inp.dimension, S[k, j], az, pz)
+SUBSETS = "selfloc_subsets.parquet"
 
 
 def _figures(rc, known_ids) -> None:
+    """Figures 7.6 / 7.7 from the subset solutions the localize stage wrote, if it did."""
     import matplotlib.pyplot as plt
 
-    from uwbloc.core.estimators import selfloc as sl
-    from uwbloc.io import parquet
-    from uwbloc.pipeline.localize import build_inputs
-
-    exp = rc.exp
-    tab = parquet.read_table(rc.stage.input_path("apply", "ranges.parquet"))
-    per = build_inputs(exp, tab)
-    if not per:
+    d = rc.exp.stage_dir("localize")
+    try:
+        listed = set(json.loads((d / "summary.json").read_text())["provenance"]["outputs"])
+    except (OSError, ValueError, KeyError):
+        listed = set()
+    if SUBSETS not in listed or not (d / SUBSETS).exists():
+        rc.text(f"(Figures 7.6 and 7.7, the solution from m = {', '.join(map(str, GROWING_M))} tag points, need "
+                f"`artifacts/localize/{SUBSETS}`, which this localize stage does not write.)")
         return
-    inp = per[0][0]
-    prm = dict(exp.section("localize").data.get("selfloc", {}) or {})
-    opt, _, _ = sl.options_from_params(prm)
-    opt.n_starts = max(opt.n_starts, 8)
-    dim = inp.dimension
-    heights = dim == 2 and inp.tag_height is not None and np.isfinite(inp.anchors[:, 2]).all()
-    ids = list(inp.anchor_ids)
-    kn = [ids.index(a) for a in known_ids if a in ids]
-    A = inp.anchors
-    nvalid = np.sum(np.isfinite(inp.d) & (inp.d > 0), axis=1)
-    good = np.flatnonzero(nvalid >= dim + 1)
-    from uwbloc.pipeline.localize import truth_positions
-
-    truth = truth_positions(exp, inp.t_set, dim)
-    for name, ms, every, title in (
-            ("selfloc_growing_m", GROWING_M, 1, "Figure 7.6: self-localization from the first m tag points"),
-            ("selfloc_subsampled", SUBSAMPLE_M, SUBSAMPLE_EVERY,
+    tab = read_parquet(d / SUBSETS).to_pydict()
+    series = np.array(tab["series"], dtype=object)
+    ms = np.array(tab["m"], dtype=int)
+    kind = np.array(tab["kind"], dtype=object)
+    x = np.array([np.nan if v is None else v for v in tab["x"]], float)
+    y = np.array([np.nan if v is None else v for v in tab["y"]], float)
+    tx = np.array([np.nan if v is None else v for v in tab.get("truth_x", [None] * len(x))], float)
+    ty = np.array([np.nan if v is None else v for v in tab.get("truth_y", [None] * len(x))], float)
+    status = np.array(tab.get("status", ["ok"] * len(x)), dtype=object)
+    A = [(a.x, a.y) for a in rc.exp.anchors if a.x is not None and a.y is not None]
+    for name, key, title in (
+            ("selfloc_growing_m", "growing", "Figure 7.6: self-localization from the first m tag points"),
+            ("selfloc_subsampled", "subsampled",
              f"Figure 7.7: self-localization from m tag points, 1 of every {SUBSAMPLE_EVERY}")):
-        fig, axes = plt.subplots(2, 3, figsize=(11, 7.2))
-        for ax, m in zip(axes.ravel(), ms):
-            rows = good[::every][:m]
-            ax.plot(A[:, 0], A[:, 1], "rD", ms=7, label="anchors (config)")
-            msg = ""
-            if len(rows) == m:
-                prob = _problem_from(inp, rows, heights)
-                try:
-                    sol = sl.solve(prob, opt, known={j: A[j, :dim] for j in kn})
-                    ax.plot(sol.anchors[:, 0], sol.anchors[:, 1], "b^", ms=7, mfc="none", label="anchors (estimated)")
-                    ax.plot(sol.points[:, 0], sol.points[:, 1], "b+", ms=6, label="tag points (estimated)")
-                    err = np.linalg.norm(sol.anchors - A[:, :dim], axis=1)
-                    unk = [e for j, e in enumerate(err) if j not in kn]
-                    msg = f"max anchor error {max(unk) if unk else max(err):.2f} m"
-                except sl.SelfLocError as e:
-                    msg = "under-determined" if "under-determined" in str(e) else str(e)[:40]
-                if truth is not None:
-                    tp = truth[rows]
-                    ax.plot(tp[:, 0], tp[:, 1], "r+", ms=6, label="tag points (truth)")
-            else:
-                msg = "not enough sets"
-            ax.set_title(f"m = {m}: {msg}", fontsize=9)
+        mvals = sorted(set(ms[series == key].tolist()))
+        if not mvals:
+            continue
+        ncol = min(3, len(mvals))
+        nrow = -(-len(mvals) // ncol)
+        fig, axes = plt.subplots(nrow, ncol, figsize=(3.7 * ncol, 3.6 * nrow), squeeze=False)
+        for ax, m in zip(axes.ravel(), mvals):
+            sel = (series == key) & (ms == m)
+            if A:
+                ax.plot([a[0] for a in A], [a[1] for a in A], "rD", ms=7, label="anchors (config)")
+            an = sel & (kind == "anchor")
+            pt = sel & (kind == "point")
+            ax.plot(x[an], y[an], "b^", ms=7, mfc="none", label="anchors (estimated)")
+            ax.plot(x[pt], y[pt], "b+", ms=6, label="tag points (estimated)")
+            if np.isfinite(tx[pt]).any():
+                ax.plot(tx[pt], ty[pt], "r+", ms=6, label="tag points (truth)")
+            st = next((str(v) for v in status[sel] if v and v != "ok"), "")
+            ax.set_title(f"m = {m}" + (f": {st[:40]}" if st else ""), fontsize=9)
             ax.set_aspect("equal", adjustable="datalim")
             ax.grid(True, lw=0.3)
+        for ax in axes.ravel()[len(mvals):]:
+            ax.axis("off")
         axes.ravel()[0].legend(fontsize=7, loc="best")
-        fig.suptitle(f"{title} ({exp.name}, tag {inp.tag}; known anchors {', '.join(known_ids)})", fontsize=10)
+        fig.suptitle(f"{title} ({rc.exp.name}; known anchors {', '.join(known_ids)})", fontsize=10)
         fig.tight_layout()
         rc.figure(name, fig, title)
 

@@ -70,4 +70,4 @@ def _render(rc) -> None:
 
 
 SECTION = ReportSection(name="simulation", title="Simulation set-up (thesis 7.1)", render=_render,
-                        applies=_applies, order=5)
+                        applies=_applies, order=45)

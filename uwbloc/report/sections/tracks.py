@@ -19,10 +19,10 @@ import json
 
 import numpy as np
 
-from uwbloc.report.base import ReportSection
+from uwbloc.report.base import ReportSection, read_parquet
 
-FIGS = (("ekf-normal", "figure_7_4", "Figure 7.4: EKF in normal form (6.1) over the ground truth"),
-        ("ekf-separated", "figure_7_5", "Figure 7.5: EKF in separated form (6.2) over the ground truth"))
+FIGS = (("ekf-normal", "ekf_normal_track_and_detail", "Figure 7.4: EKF in normal form (6.1) over the ground truth"),
+        ("ekf-separated", "ekf_separated_track_and_detail", "Figure 7.5: EKF in separated form (6.2) over the ground truth"))
 DETAIL_S = 20.0
 
 
@@ -100,7 +100,8 @@ def _figures(rc, traj: dict, truth) -> None:
                 a_.set_ylabel("y (m)")
                 a_.grid(alpha=0.3)
             ax.legend(loc="best", fontsize=7)
-        fig.tight_layout()
+        fh = 4.6 * len(tags)  # fixed margins: tight_layout would draw every panel once more
+        fig.subplots_adjust(left=0.08, right=0.98, bottom=0.5 / fh, top=1 - 0.35 / fh, wspace=0.25, hspace=0.3)
         rc.figure(fig_name, fig, caption + ("" if truth is not None else " (no ground truth available)"))
 
 
@@ -129,16 +130,16 @@ def _tuning_table(rc, tun: dict) -> None:
 
 
 def _render(rc) -> None:
-    import pyarrow.parquet as pq
-
     exp = rc.exp
     d = exp.stage_dir("localize")
-    traj = pq.read_table(d / "trajectory.parquet").to_pydict()
+    traj = read_parquet(d / "trajectory.parquet").to_pydict()
     summary = json.loads((d / "summary.json").read_text())
-    truth = _truth(exp)
-    _figures(rc, traj, truth)
+    if rc.thesis_figures:
+        _figures(rc, traj, _truth(exp))
+    else:
+        rc.thesis_figures_note("Figures 7.4 and 7.5 (EKF tracks with a detail and 2-sigma ellipses)")
     if (d / "tuning.parquet").exists():
-        _tuning_table(rc, pq.read_table(d / "tuning.parquet").to_pydict())
+        _tuning_table(rc, read_parquet(d / "tuning.parquet").to_pydict())
     # PCRLB ratios (simulated experiments, after scoring)
     sp = exp.stage_dir("score") / "scores.json"
     if "simulation" in exp.data and sp.exists():

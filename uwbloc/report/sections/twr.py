@@ -216,11 +216,12 @@ def _render(rc) -> None:
         ax.set_ylabel("distance error (mm)")
         ax.axhline(0.0, color="0.6", lw=0.8)
         ax.grid(axis="y", alpha=0.3)
+        fig.tight_layout()
         rc.figure("twr_methods", fig, "Distance error per TWR method on the same exchanges "
                                       "(box: quartiles, whiskers: 2.5-97.5 %)")
 
 
 SECTION = ReportSection(name="twr", title="Two-way ranging from timestamps", render=_render,
-                        applies=_applies, order=15)
+                        applies=_applies, order=50)
 
 __all__ = ["SECTION", "method_rows", "true_distances"]
