@@ -17,7 +17,7 @@ UWBLOC_STAMP := $(VENV)/.installed
 RULES  ?= $(DATA)/.rules.mk
 
 .DEFAULT_GOAL := all
-.PHONY: all test bench fuzz venv clean rules
+.PHONY: all test bench fuzz venv clean rules readme browser
 
 venv: $(UWBLOC_STAMP)
 
@@ -48,15 +48,24 @@ $(RULES): $(wildcard $(DATA)/*/experiment.toml) $(UWBLOC_STAMP) $(IMPORT_STAMP) 
 
 rules: $(RULES)
 
-ifeq ($(filter clean venv test bench fuzz rules,$(MAKECMDGOALS)),)
+ifeq ($(filter clean venv test bench fuzz rules browser,$(MAKECMDGOALS)),)
 include $(RULES)
 endif
 
 all: $(ALL_STAGES)
 	$(UWBLOC) report-index $(DATA) --out $(REPORTS)
-	@if [ -d "$(DATASETS)" ]; then $(UWBLOC) results-table $(DATA) --readme README.md; fi
+	@if [ -d "$(DATASETS)" ]; then $(UWBLOC) results-table $(DATA) --out $(REPORTS)/results.md; fi
 
-test: $(UWBLOC_STAMP)
+# tracked files are left alone by `make all` (the table goes to $(REPORTS)/results.md);
+# `make readme` copies it into the results block of docs/results.md (linked from README.md)
+readme: all
+	$(UWBLOC) results-table $(DATA) --readme docs/results.md
+
+# headless Chromium + chromedriver for the report page test (apt, when missing)
+browser:
+	@tools/install-browser.sh
+
+test: $(UWBLOC_STAMP) browser
 	$(VENV)/bin/python -m pytest -q
 
 bench: $(UWBLOC_STAMP)

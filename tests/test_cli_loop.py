@@ -157,3 +157,54 @@ def test_progress_on_a_terminal_and_none_when_piped(sims, tmp_path):
     assert "localize: " in text and "━" in text  # the bar, naming the running stage
     p = run_cli("run", d2 / "loc", "--until", "localize", "-q")
     assert p.stdout == ""
+
+
+# --- generated results, the README's routes -------------------------------------------------
+
+from conftest import ROOT  # noqa: E402
+
+
+def test_results_table_to_its_own_file(tmp_path):
+    p = tmp_path / "data" / "real-x" / "artifacts" / "score"
+    p.mkdir(parents=True)
+    (p / "scores.json").write_text(json.dumps({"rts/T1": {"rmse_m": 0.123, "median_m": 0.1, "p95_m": 0.2,
+                                                          "max_m": 0.3, "n": 7}}))
+    out = tmp_path / "reports" / "results.md"
+    run_cli("results-table", tmp_path / "data", "--out", out)
+    text = out.read_text()
+    assert text.startswith("# Results on the public recordings") and "| real-x | whole run | rts | 0.123 |" in text
+
+
+def test_make_all_writes_no_tracked_file(tmp_path):
+    """`make all`'s own recipe (printed by make -n, the stage rules left out) writes the
+    index and the results table under REPORTS, never README.md; `make readme` is the
+    explicit way to refresh the tracked copy (docs/results.md)."""
+    stamps = {}
+    for name in ("UWBLOC_STAMP", "IMPORT_STAMP", "CODE_STAMP", "RULES"):  # newer than everything: nothing remade
+        f = tmp_path / name
+        f.write_text("")
+        stamps[name] = str(f)
+    args = ["make", "-n", "-C", str(ROOT), "ALL_STAGES="] + [f"{k}={v}" for k, v in stamps.items()]
+    p = subprocess.run(args + ["all", f"DATASETS={ROOT}"], capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr
+    assert "results-table" in p.stdout and "--out reports/results.md" in p.stdout
+    assert "README" not in p.stdout and "--readme" not in p.stdout
+    p = subprocess.run(args + ["readme", f"DATASETS={ROOT}"], capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr
+    assert "--readme docs/results.md" in p.stdout
+
+
+def test_readme_has_one_csv_demo_route_and_it_gives_the_committed_config(tmp_path):
+    import tomllib
+
+    readme = (ROOT / "README.md").read_text()
+    cmds = re.findall(r"(?m)^uwbloc import csv .*$", readme)
+    assert len(cmds) == 1, cmds
+    args = cmds[0].split("#")[0].split()[3:]
+    assert args[0] == "examples/csv-demo" and "--set" not in args  # the mapping lives in import.toml
+    run_cli("import", "csv", ROOT / args[0], tmp_path / "demo")
+    mine = tomllib.loads((tmp_path / "demo" / "experiment.toml").read_text())
+    committed = tomllib.loads((ROOT / "data" / "csv-demo" / "experiment.toml").read_text())
+    for sec in ("apply", "anchors", "tags", "timing"):
+        assert mine.get(sec) == committed.get(sec), sec  # same sigma, anchors, tags: one route, one result
+    assert mine["apply"]["sigma_m"] == 0.05
