@@ -89,39 +89,63 @@ def loc():
     return sim.simulate_localization(sim.SimParams(seed=11))
 
 
-def test_walk_follows_thesis_setup(loc):
-    p, w = loc.params, loc.walk
-    assert w.pos.shape == (1000, 2) and np.allclose(np.diff(w.t), 0.5)
-    assert np.allclose(w.pos[0], [0, 0]) and np.allclose(w.vel[0], [1, 1])
+@pytest.fixture(scope="module")
+def loc_dwna():
+    return sim.simulate_localization(sim.SimParams(seed=11, motion_model="dwna", accel_sigma_mps2=0.1))
+
+
+def test_walk_follows_thesis_setup(loc, loc_dwna):
+    for s in (loc, loc_dwna):
+        w = s.walk
+        assert w.pos.shape == (1000, 2) and np.allclose(np.diff(w.t), 0.5)
+        assert np.allclose(w.pos[0], [0, 0]) and np.allclose(w.vel[0], [1, 1])
+        c = np.array(list(s.anchors.values()))
+        assert c.shape == (4, 3) and np.all(c[:, 2] == 0.0)      # thesis 7.1: planar corners
+        side = c[:, :2].max(axis=0) - c[:, :2].min(axis=0)
+        assert np.allclose(side, 150.0)
+        assert (w.pos >= c[:, :2].min(axis=0)).all() and (w.pos <= c[:, :2].max(axis=0)).all()
+        assert np.linalg.norm(w.pos[:, None] - c[None, :, :2], axis=2).min() >= 2.0
+        assert s.d_true.min() >= 2.0
     # DWNA recursion holds exactly
+    w, p = loc_dwna.walk, loc_dwna.params
     assert np.allclose(w.vel[1:], w.vel[:-1] + w.acc * 0.5)
     assert np.allclose(w.pos[1:], w.pos[:-1] + w.vel[:-1] * 0.5 + 0.125 * w.acc)
     assert abs(w.acc.std() - p.accel_sigma_mps2) < 0.01
-    c = np.array(list(loc.anchors.values()))
-    side = c.max(axis=0) - c.min(axis=0)
-    assert np.allclose(side, 150.0) and len(c) == 4
-    assert (w.pos >= c.min(axis=0)).all() and (w.pos <= c.max(axis=0)).all()
-    assert np.linalg.norm(w.pos[:, None] - c[None], axis=2).min() >= 2.0
-    assert loc.d_true.min() >= 2.0
+    # CWNA: on its grid the velocity increments are N(0, q h) and the position follows
+    # p_i+1 = p_i + h v_i + w_p with cov(w_p, w_v) = q h^2 / 2 (whitened: unit variance)
+    w, p = loc.walk, loc.params
+    h = np.diff(w.t_grid)[:, None]
+    q = p.accel_sigma_mps2 ** 2
+    dv = np.diff(w.vel_grid, axis=0)
+    wp = np.diff(w.pos_grid, axis=0) - h * w.vel_grid[:-1]
+    assert abs(np.std(dv / np.sqrt(q * h)) - 1.0) < 0.03
+    e = wp - dv * h / 2.0                       # independent of dv, variance q h^3 / 12
+    assert abs(np.std(e / np.sqrt(q * h ** 3 / 12.0)) - 1.0) < 0.03
+    assert abs(np.corrcoef(e.ravel(), dv.ravel())[0, 1]) < 0.03
 
 
-def test_ranges_are_taken_at_their_slot_times(loc):
-    p = loc.params
-    n = len(p.nodes)
-    assert np.allclose(loc.t_package[:, None] - loc.t_meas, (n - np.arange(1, n + 1) + 1) * p.slot_s)
-    c = np.array([loc.anchors[k] for k in p.nodes])
-    xy = sim.position_at(loc.walk, loc.t_meas)
-    assert np.allclose(loc.d_true, np.linalg.norm(xy - c[None], axis=2))
-    # position_at is exact at the points and consistent with the velocity between them
-    assert np.allclose(sim.position_at(loc.walk, loc.walk.t), loc.walk.pos)
-    mid = loc.walk.t[:-1] + 0.25
-    v_mid = loc.walk.vel[:-1] + 0.25 * loc.walk.acc
+def test_ranges_are_taken_at_their_slot_times(loc, loc_dwna):
+    for s in (loc, loc_dwna):
+        p = s.params
+        n = len(p.nodes)
+        assert np.allclose(s.t_package[:, None] - s.t_meas, (n - np.arange(1, n + 1) + 1) * p.slot_s)
+        c = np.array([s.anchors[k] for k in p.nodes])
+        xyz = sim.position3_at(s.walk, s.t_meas)
+        assert np.allclose(s.d_true, np.linalg.norm(xyz - c[None], axis=2))
+        # the first node's range differs from the package-time distance by about speed * 120 ms
+        d_pkg = np.linalg.norm(s.walk.pos[:, None] - c[None, :, :2], axis=2)
+        assert np.abs(s.d_true[:, 0] - d_pkg[:, 0]).max() > 0.05
+    # cwna: every range time (after the first package time) is a point of the exact grid
+    tm = loc.t_meas[loc.t_meas > loc.walk.t[0]]
+    assert np.isin(np.round(tm, 9), np.round(loc.walk.t_grid, 9)).all()
+    # position_at is exact at the points and consistent with the velocity between them (dwna)
+    w = loc_dwna.walk
+    assert np.allclose(sim.position_at(w, w.t), w.pos)
+    mid = w.t[:-1] + 0.25
+    v_mid = w.vel[:-1] + 0.25 * w.acc
     h = 1e-4
-    fd = (sim.position_at(loc.walk, mid + h) - sim.position_at(loc.walk, mid - h)) / (2 * h)
+    fd = (sim.position_at(w, mid + h) - sim.position_at(w, mid - h)) / (2 * h)
     assert np.allclose(fd, v_mid, atol=1e-6)
-    # the first node's range differs from the package-time distance by about speed * 120 ms
-    d_pkg = np.linalg.norm(loc.walk.pos[:, None] - c[None], axis=2)
-    assert np.abs(loc.d_true[:, 0] - d_pkg[:, 0]).max() > 0.05
 
 
 def test_noise_bias_and_missing_statistics(loc):

@@ -87,6 +87,27 @@ TABLE_4_4_AFTER = (0.025, 0.035, 0.025, 0.035, 0.380, 0.500)
 CALIBRATION_DISTANCES_M = (3.0, 4.0, 5.0, 6.0, 8.0)
 
 
+TIMINGS = ("sets", "per-range")
+BOUNDARIES = ("condition", "reflect")
+# anchor heights when the set-up has heights (more than the thesis' 4 planar corners)
+ANCHOR_Z_BAND_M = (0.5, 3.0)
+
+
+def node_ids(n: int) -> tuple[str, ...]:
+    """The anchor ids of an n-anchor set-up: 0x1 .. 0x<n> (hex, as the thesis numbers its nodes)."""
+    return tuple(f"0x{i:x}" for i in range(1, n + 1))
+
+
+def default_sigmas(nodes) -> dict[str, float]:
+    """Table 5.4 per node; nodes beyond 0x5 take the row of ``(i - 1) mod 5`` (0x6 as 0x1, ...)."""
+    return {n: TABLE_5_4_SIGMA_M[THESIS_NODES[i % 5]] for i, n in enumerate(nodes)}
+
+
+def default_calib(nodes) -> dict[str, tuple[float, float]]:
+    """Table 5.3 per node, cycled like :func:`default_sigmas` beyond 0x5."""
+    return {n: TABLE_5_3[THESIS_NODES[i % 5]] for i, n in enumerate(nodes)}
+
+
 @dataclass(frozen=True)
 class SimParams:
     """Every parameter of a simulated experiment (recorded in ``[simulation]``)."""
@@ -111,6 +132,20 @@ class SimParams:
     nlos_scale_m: float = 1.0
     nlos_shape: float = 2.0
     max_tries: int = 200_000
+    # timing: "sets" (thesis 6.2: one package per set, ranges one slot apart) or "per-range"
+    # (no sets: the tag polls the anchors round-robin, one range every range_interval_s, each
+    # range its own record stamped with its own measurement time)
+    timing: str = "sets"
+    range_interval_s: float = 0.05
+    # geometry: 2 (planar, or with heights when tag_height_m is set) or 3 (the tag also walks in z)
+    dimension: int = 2
+    tag_height_m: float | None = None   # 2D with heights: the tag's known, constant height
+    z_band_m: tuple[float, float] = (0.8, 1.8)   # 3D: the tag's z walk is reflected into this band
+    accel_sigma_z_mps2: float = 0.02    # 3D: the z walk's white-noise acceleration (sqrt PSD, cwna)
+    # "condition": walks drawn until one fits the square (thesis-sized areas); "reflect": the
+    # walk is folded into the room (reflected at walls min_anchor_distance_m inside the anchors)
+    boundary: str = "condition"
+    max_speed_mps: float | None = None  # condition the walk on its top speed (None = no limit)
     # calibration mode
     calibration_distances_m: tuple[float, ...] = CALIBRATION_DISTANCES_M
     samples_per_node: int = 500
@@ -122,8 +157,38 @@ class SimParams:
             raise ValueError("dt_s, area_m must be > 0; accel_sigma_mps2, slot_s >= 0")
         if self.motion_model not in MOTION_MODELS:
             raise ValueError(f"motion_model must be one of {MOTION_MODELS}")
-        if self.slot_s * len(self.nodes) >= self.dt_s:
+        if self.timing not in TIMINGS:
+            raise ValueError(f"timing must be one of {TIMINGS}")
+        if self.boundary not in BOUNDARIES:
+            raise ValueError(f"boundary must be one of {BOUNDARIES}")
+        if self.timing == "sets" and self.slot_s * len(self.nodes) >= self.dt_s:
             raise ValueError("the slots of one set must fit in one sampling interval (N * slot < dt)")
+        if self.timing == "per-range":
+            ms = self.range_interval_s * 1000.0
+            if not (self.range_interval_s > 0 and abs(ms - round(ms)) < 1e-9):
+                raise ValueError("range_interval_s must be > 0 and a whole number of milliseconds "
+                                 "(the log stamps times in ms)")
+            if self.range_interval_s * len(self.nodes) > (self.n_points - 1) * self.dt_s:
+                raise ValueError("the run is shorter than one polling round (more points or a shorter interval)")
+        if len(self.nodes) < 3:
+            raise ValueError("at least 3 anchors")
+        if self.dimension not in (2, 3):
+            raise ValueError("dimension must be 2 or 3")
+        if self.dimension == 3 and self.tag_height_m is not None:
+            raise ValueError("tag_height_m is for 2D with heights; in 3D the tag walks in z (z_band_m)")
+        if self.dimension == 3:
+            lo, hi = self.z_band_m
+            if not (hi > lo) or self.accel_sigma_z_mps2 < 0:
+                raise ValueError("z_band_m must be (low, high) with high > low; accel_sigma_z_mps2 >= 0")
+            if self.motion_model != "cwna":
+                raise ValueError("3D walks use the cwna motion model")
+        if self.boundary == "reflect":
+            if self.motion_model != "cwna":
+                raise ValueError("boundary 'reflect' folds the cwna walk on its grid: use motion_model cwna")
+            if self.area_m <= 2 * self.min_anchor_distance_m:
+                raise ValueError("the room must be wider than twice min_anchor_distance_m")
+        if self.max_speed_mps is not None and not self.max_speed_mps > float(np.hypot(*self.x0[2:4])):
+            raise ValueError("max_speed_mps must exceed the initial speed")
         if not (0.0 <= self.nlos_rate <= 1.0) or self.nlos_scale_m < 0 or self.nlos_shape <= 0:
             raise ValueError("nlos_rate must be in [0, 1], nlos_scale_m >= 0, nlos_shape > 0")
         if isinstance(self.missing, str):
@@ -137,6 +202,15 @@ class SimParams:
             if self.bias and n not in self.calib:
                 raise ValueError(f"no calibration (a1, a2) for node {n!r} (use bias=False)")
 
+    @property
+    def has_heights(self) -> bool:
+        """Anchors at different heights (ANCHOR_Z_BAND_M) when the geometry has heights: 3D, or
+        2D with a known tag height; the thesis' planar set-up otherwise (every z = 0)."""
+        return self.dimension == 3 or self.tag_height_m is not None
+
+    def duration_s(self) -> float:
+        return (self.n_points - 1) * self.dt_s
+
 
 @dataclass
 class Walk:
@@ -149,19 +223,30 @@ class Walk:
     t_grid: np.ndarray | None = None
     pos_grid: np.ndarray | None = None
     vel_grid: np.ndarray | None = None
+    # the tag's height: None = planar (z = 0); a number = constant (2D with heights); or the
+    # 3D z walk on the grid (z_grid, vz_grid) and at the points (z, vz)
+    z: np.ndarray | None = None
+    vz: np.ndarray | None = None
+    z_grid: np.ndarray | None = None
+    vz_grid: np.ndarray | None = None
+    tag_height: float | None = None
+    reflections: int = 0           # wall reflections of the horizontal walk (boundary "reflect")
 
 
 @dataclass
 class LocalizationSim:
     params: SimParams
     walk: Walk
-    anchors: dict[str, tuple[float, float]]
-    t_package: np.ndarray          # (n,)
+    anchors: dict[str, tuple[float, ...]]   # id -> (x, y, z)
+    t_package: np.ndarray          # (n,) package time of each set (per-range: each round's last range)
     t_meas: np.ndarray             # (n, N) measurement time of each range
     d_true: np.ndarray             # (n, N) true distance at t_meas (m)
     d_meas: np.ndarray             # (n, N) measured distance (m), NaN = missing
     nlos: np.ndarray               # (n, N) bool: NLOS excess added
-    n_valid_hist: np.ndarray       # (N + 1,) sets with 0..N valid ranges
+    n_valid_hist: np.ndarray       # (N + 1,) sets (per-range: polling rounds) with 0..N valid ranges
+    truth_t: np.ndarray | None = None     # truth sample times (sets: package times; per-range: every range time)
+    truth_pos: np.ndarray | None = None   # (m, 3)
+    truth_vel: np.ndarray | None = None   # (m, 3)
 
 
 @dataclass
@@ -180,7 +265,8 @@ class CalibrationSim:
 
 
 def _streams(seed: int) -> dict[str, np.random.Generator]:
-    names = ("walk", "noise", "missing", "nlos")
+    # spawn(k) children depend only on their index: adding "z" last leaves the other four unchanged
+    names = ("walk", "noise", "missing", "nlos", "z")
     return {n: np.random.default_rng(s) for n, s in zip(names, np.random.SeedSequence(int(seed)).spawn(len(names)))}
 
 
@@ -197,79 +283,194 @@ def random_walks(rng: np.random.Generator, n_walks: int, n: int, dt: float, x0, 
     return pos, vel, acc
 
 
-def square_anchors(pos: np.ndarray, area: float, min_dist: float) -> np.ndarray | None:
-    """Corners (ll, lr, ur, ul) of the whole-metre square of side ``area`` centred on the
-    walk's bounding box, or None when the walk leaves it or comes within ``min_dist`` of a corner."""
+def perimeter_anchors(lo: np.ndarray, hi: np.ndarray, n: int, heights: bool) -> np.ndarray:
+    """(n, 3): n anchors evenly spaced along the perimeter of the rectangle [lo, hi],
+    counter-clockwise from the lower-left corner (n = 4: the corners ll, lr, ur, ul; n = 8:
+    corners and wall midpoints, alternating). Heights: z = 0, or (``heights``) n distinct
+    heights evenly spaced over :data:`ANCHOR_Z_BAND_M`, assigned in the golden-ratio order
+    so that neighbours differ (n = 8: 0.5, 2.29, 1.21, 3.0, 1.93, 0.86, 2.64, 1.57 m), in cm."""
+    w, h = float(hi[0] - lo[0]), float(hi[1] - lo[1])
+    per = 2 * (w + h)
+    out = np.zeros((n, 3))
+    for i in range(n):
+        s = per * i / n
+        if s < w:
+            xy = (lo[0] + s, lo[1])
+        elif s < w + h:
+            xy = (hi[0], lo[1] + (s - w))
+        elif s < 2 * w + h:
+            xy = (hi[0] - (s - w - h), hi[1])
+        else:
+            xy = (lo[0], hi[1] - (s - 2 * w - h))
+        out[i, :2] = xy
+    if heights and n > 1:
+        frac = np.mod(np.arange(n) * (np.sqrt(5.0) - 1.0) / 2.0, 1.0)
+        rank = np.argsort(np.argsort(frac))
+        zlo, zhi = ANCHOR_Z_BAND_M
+        out[:, 2] = np.round(zlo + (zhi - zlo) * rank / (n - 1), 2)
+    return out
+
+
+def square_anchors(pos: np.ndarray, area: float, min_dist: float, n: int = 4, heights: bool = False,
+                   z: np.ndarray | float = 0.0) -> np.ndarray | None:
+    """The anchors (:func:`perimeter_anchors`, (n, 3); n = 4: the corners ll, lr, ur, ul) of
+    the whole-metre square of side ``area`` centred on the walk's bounding box, or None when the
+    walk leaves it or comes within ``min_dist`` (3D, with the tag height ``z``) of an anchor."""
     lo = np.floor((pos.min(axis=0) + pos.max(axis=0)) / 2.0 - area / 2.0)
     hi = lo + area
     if (pos < lo).any() or (pos > hi).any():
         return None
-    corners = np.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]])
-    d = np.linalg.norm(pos[:, None, :] - corners[None, :, :], axis=2)
+    anchors = perimeter_anchors(lo, hi, n, heights)
+    p3 = np.column_stack([pos, np.broadcast_to(np.asarray(z, float), (len(pos),))])
+    d = np.linalg.norm(p3[:, None, :] - anchors[None, :, :], axis=2)
     if d.min() < min_dist:
         return None
-    return corners
+    return anchors
 
 
-def cwna_walks(rng: np.random.Generator, n_walks: int, t_grid: np.ndarray, x0, q: float):
-    """``n_walks`` continuous-WNA walks sampled exactly on ``t_grid``: pos, vel (n_walks, G, 2)."""
+def cwna_walks(rng: np.random.Generator, n_walks: int, t_grid: np.ndarray, x0, q: float, axes: int = 2):
+    """``n_walks`` continuous-WNA walks sampled exactly on ``t_grid``: pos, vel (n_walks, G, axes)."""
     x0 = np.asarray(x0, float)
     h = np.diff(t_grid)
-    z = rng.normal(0.0, 1.0, size=(n_walks, len(h), 2, 2))
+    z = rng.normal(0.0, 1.0, size=(n_walks, len(h), axes, 2))
     sq = np.sqrt(q)
     # Cholesky of q [[h^3/3, h^2/2], [h^2/2, h]] = L L^T: L = sqrt(q) [[sqrt(h^3/3), 0], [sqrt(3h)/2, sqrt(h)/2]]
     wp = sq * np.sqrt(h ** 3 / 3.0)[None, :, None] * z[..., 0]
     wv = sq * (np.sqrt(3.0 * h) / 2.0)[None, :, None] * z[..., 0] + sq * (np.sqrt(h) / 2.0)[None, :, None] * z[..., 1]
-    vel = np.empty((n_walks, len(t_grid), 2))
-    vel[:, 0] = x0[2:4]
-    vel[:, 1:] = x0[2:4] + np.cumsum(wv, axis=1)
-    pos = np.empty((n_walks, len(t_grid), 2))
-    pos[:, 0] = x0[0:2]
-    pos[:, 1:] = x0[0:2] + np.cumsum(h[None, :, None] * vel[:, :-1] + wp, axis=1)
+    p0, v0 = x0[0:axes], x0[axes:2 * axes]
+    vel = np.empty((n_walks, len(t_grid), axes))
+    vel[:, 0] = v0
+    vel[:, 1:] = v0 + np.cumsum(wv, axis=1)
+    pos = np.empty((n_walks, len(t_grid), axes))
+    pos[:, 0] = p0
+    pos[:, 1:] = p0 + np.cumsum(h[None, :, None] * vel[:, :-1] + wp, axis=1)
     return pos, vel
 
 
+def reflect(pos: np.ndarray, vel: np.ndarray, lo, hi) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Fold a walk into [lo, hi] per axis (reflection at the walls: the position mirrored, the
+    velocity's sign flipped on every odd fold): (pos, vel, number of folds per sample).
+
+    Folding a sample path is the reflected process on the sample times (exact on the grid;
+    between grid points the walk is interpolated by the cubic Hermite of the folded samples)."""
+    lo = np.asarray(lo, float)
+    hi = np.asarray(hi, float)
+    L = hi - lo
+    u = np.mod(pos - lo, 2.0 * L)
+    odd = u > L
+    p = lo + np.where(odd, 2.0 * L - u, u)
+    v = np.where(odd, -vel, vel)
+    folds = np.floor((pos - lo) / L).astype(np.int64)
+    return p, v, folds
+
+
 def walk_grid(p: SimParams) -> tuple[np.ndarray, np.ndarray]:
-    """(t_grid, index of each package time in it): every slot's measurement time and every
-    package time, from the first package time on (earlier slots: constant velocity backwards)."""
+    """(t_grid, index of each package time in it): every range's measurement time and every
+    point time, from the first point time on (sets: earlier slots lie before it, and are
+    reached by constant velocity backwards)."""
     t = p.t0_s + p.dt_s * np.arange(p.n_points)
+    tm = range_times(p)
+    g = np.unique(np.round(np.concatenate([t, tm[tm > t[0]].ravel()]), 9))
+    return g, np.searchsorted(g, np.round(t, 9))
+
+
+def range_times(p: SimParams) -> np.ndarray:
+    """(rows, N) measurement time of every range. sets: row j = set j, node k (1-based) at
+    ``t_package - (N - k + 1) * slot``; per-range: row r = polling round r, node k (0-based)
+    at ``t0 + (r N + k) * range_interval`` (whole rounds within the run's duration)."""
     n_nodes = len(p.nodes)
+    if p.timing == "per-range":
+        n_rounds = max(1, int(np.floor(p.duration_s() / (n_nodes * p.range_interval_s) + 1e-9)))
+        i = np.arange(n_rounds * n_nodes).reshape(n_rounds, n_nodes)
+        return np.round(p.t0_s + i * p.range_interval_s, 9)
+    t = p.t0_s + p.dt_s * np.arange(p.n_points)
     k = np.arange(1, n_nodes + 1)
-    slots = (t[:, None] - (n_nodes - k + 1)[None, :] * p.slot_s).ravel()
-    g = np.unique(np.concatenate([t, slots[slots > t[0]]]))
-    return g, np.searchsorted(g, t)
+    return t[:, None] - (n_nodes - k + 1)[None, :] * p.slot_s
 
 
-def conditioned_walk(p: SimParams, rng: np.random.Generator, batch: int = 256) -> tuple[Walk, np.ndarray]:
-    """The first walk drawn from ``rng`` that fits the square (see module doc)."""
+def _room(p: SimParams) -> tuple[np.ndarray, np.ndarray]:
+    """boundary "reflect": the whole-metre room of side area_m centred on the start point."""
+    lo = np.floor(np.asarray(p.x0[0:2], float) - p.area_m / 2.0)
+    return lo, lo + p.area_m
+
+
+def _z_walk(p: SimParams, rng: np.random.Generator, g: np.ndarray):
+    """3D: the tag's z on the grid, a cwna walk (accel_sigma_z) from the band's middle at rest,
+    reflected into z_band_m."""
+    lo, hi = p.z_band_m
+    z0 = 0.5 * (lo + hi)
+    zp, zv = cwna_walks(rng, 1, g, (z0, 0.0), p.accel_sigma_z_mps2 ** 2, axes=1)
+    zr, vr, _ = reflect(zp[0, :, 0], zv[0, :, 0], lo, hi)
+    return zr, vr
+
+
+def conditioned_walk(p: SimParams, rng: np.random.Generator, batch: int = 256,
+                     z_rng: np.random.Generator | None = None) -> tuple[Walk, np.ndarray]:
+    """The first walk drawn from ``rng`` that meets the conditions (see module doc); its anchors (N, 3)."""
     tried = 0
     t = p.t0_s + p.dt_s * np.arange(p.n_points)
+    n_nodes = len(p.nodes)
+    heights = p.has_heights
+    zg = vzg = None
     if p.motion_model == "cwna":
         g, at = walk_grid(p)
         batch = max(8, min(batch, int(2e7 // (len(g) * 8))))
+        if p.dimension == 3:
+            zg, vzg = _z_walk(p, z_rng if z_rng is not None else np.random.default_rng(0), g)
+    z_const = 0.0 if p.tag_height_m is None else float(p.tag_height_m)
+    if p.boundary == "reflect":
+        lo, hi = _room(p)
+        anchors = perimeter_anchors(lo, hi, n_nodes, heights)
+        m = p.min_anchor_distance_m
+        if not ((np.asarray(p.x0[0:2]) > lo + m).all() and (np.asarray(p.x0[0:2]) < hi - m).all()):
+            raise ValueError("the start point must lie inside the room, min_anchor_distance_m from its walls")
     while tried < p.max_tries:
         if p.motion_model == "cwna":
             pos_g, vel_g = cwna_walks(rng, batch, g, p.x0, p.accel_sigma_mps2 ** 2)
-            pos, vel, acc = pos_g[:, at], vel_g[:, at], None
         else:
-            pos, vel, acc = random_walks(rng, batch, p.n_points, p.dt_s, p.x0, p.accel_sigma_mps2)
-        ext = pos.max(axis=1) - pos.min(axis=1)
-        for i in np.flatnonzero((ext <= p.area_m).all(axis=1)):
-            corners = square_anchors(pos[i], p.area_m, p.min_anchor_distance_m)
-            if corners is not None:
-                w = Walk(t, pos[i].copy(), vel[i].copy(), None if acc is None else acc[i].copy(),
-                         tries=tried + int(i) + 1)
-                if p.motion_model == "cwna":
-                    w.t_grid, w.pos_grid, w.vel_grid = g, pos_g[i].copy(), vel_g[i].copy()
-                return w, corners
+            pos_g, vel_g, acc_b = random_walks(rng, batch, p.n_points, p.dt_s, p.x0, p.accel_sigma_mps2)
+        ok = np.ones(batch, bool)
+        if p.max_speed_mps is not None:
+            sp2 = (vel_g ** 2).sum(axis=2)
+            if vzg is not None:
+                sp2 = sp2 + vzg[None, :] ** 2
+            ok &= sp2.max(axis=1) <= p.max_speed_mps ** 2
+        if p.boundary == "condition":
+            ext = pos_g.max(axis=1) - pos_g.min(axis=1)
+            ok &= (ext <= p.area_m).all(axis=1)
+        for i in np.flatnonzero(ok):
+            refl = 0
+            if p.boundary == "reflect":
+                pg, vg, folds = reflect(pos_g[i], vel_g[i], lo + m, hi - m)
+                refl = int(np.abs(np.diff(folds, axis=0)).sum())
+                corners = anchors
+            else:
+                pg, vg = pos_g[i], vel_g[i]
+                zz = zg if zg is not None else z_const
+                corners = square_anchors(pg, p.area_m, p.min_anchor_distance_m, n_nodes, heights, zz)
+                if corners is None:
+                    continue
+            if p.motion_model == "cwna":
+                w = Walk(t, pg[at].copy(), vg[at].copy(), None, tries=tried + int(i) + 1,
+                         t_grid=g, pos_grid=pg.copy(), vel_grid=vg.copy(), reflections=refl)
+                if zg is not None:
+                    w.z_grid, w.vz_grid, w.z, w.vz = zg, vzg, zg[at], vzg[at]
+            else:
+                w = Walk(t, pg.copy(), vg.copy(), acc_b[i].copy(), tries=tried + int(i) + 1)
+            w.tag_height = p.tag_height_m
+            return w, corners
         tried += batch
-    raise ValueError(f"no random walk of {p.n_points} points with accel_sigma={p.accel_sigma_mps2} m/s^2 stayed "
-                     f"inside a {p.area_m} m square in {tried} tries: fewer points, a larger area or another "
-                     f"accel sigma")
+    what = (f"stayed inside a {p.area_m} m square" if p.boundary == "condition" else "stayed in the room")
+    if p.max_speed_mps is not None:
+        what += f" below {p.max_speed_mps} m/s"
+    raise ValueError(f"no random walk of {p.n_points} points with accel_sigma={p.accel_sigma_mps2} m/s^2 {what} "
+                     f"in {tried} tries: fewer points, a larger area, another accel sigma"
+                     + (" or --boundary reflect (small rooms)" if p.boundary == "condition" else "")
+                     + (" or a higher max speed" if p.max_speed_mps is not None else ""))
 
 
 def position_at(walk: Walk, tq: np.ndarray) -> np.ndarray:
-    """Exact position of the walk at times ``tq`` (any shape).
+    """Exact horizontal position (x, y) of the walk at times ``tq`` (any shape).
 
     dwna: on the piecewise-constant-acceleration path; cwna: at the walk's grid points
     (exact), between them the cubic Hermite of the two ends' positions and velocities (the
@@ -287,6 +488,37 @@ def position_at(walk: Walk, tq: np.ndarray) -> np.ndarray:
     a = np.where((flat < t[0])[:, None] | (j == len(t) - 1)[:, None], 0.0, a)
     out = walk.pos[j] + walk.vel[j] * tau[:, None] + 0.5 * a * (tau * tau)[:, None]
     return out.reshape(tq.shape + (2,))
+
+
+def position3_at(walk: Walk, tq: np.ndarray) -> np.ndarray:
+    """(x, y, z) at ``tq``: :func:`position_at` plus the tag's height (0 planar, the constant
+    tag height, or the 3D z walk on its grid, Hermite in between)."""
+    tq = np.asarray(tq, float)
+    xy = position_at(walk, tq)
+    if walk.z_grid is not None:
+        z = hermite_at(walk.t_grid, walk.z_grid[:, None], walk.vz_grid[:, None], tq.ravel())[:, 0].reshape(tq.shape)
+    else:
+        z = np.full(tq.shape, 0.0 if walk.tag_height is None else float(walk.tag_height))
+    return np.concatenate([xy, z[..., None]], axis=-1)
+
+
+def velocity3_at_grid(walk: Walk, tq: np.ndarray) -> np.ndarray:
+    """(vx, vy, vz) at times ``tq`` that are points or grid times of the walk (truth rows)."""
+    tq = np.asarray(tq, float)
+    if walk.t_grid is not None:
+        i = np.searchsorted(walk.t_grid, np.round(tq, 9) - 1e-9)
+        i = np.clip(i, 0, len(walk.t_grid) - 1)
+        if not np.allclose(walk.t_grid[i], tq, atol=1e-6):
+            raise ValueError("velocity requested off the walk's grid")
+        v = walk.vel_grid[i]
+        vz = walk.vz_grid[i] if walk.vz_grid is not None else np.zeros(len(tq))
+    else:
+        i = np.searchsorted(walk.t, np.round(tq, 9) - 1e-9)
+        if not np.allclose(walk.t[np.clip(i, 0, len(walk.t) - 1)], tq, atol=1e-6):
+            raise ValueError("velocity requested off the walk's points")
+        v = walk.vel[i]
+        vz = np.zeros(len(tq))
+    return np.column_stack([v, vz])
 
 
 def hermite_at(t: np.ndarray, pos: np.ndarray, vel: np.ndarray, tq: np.ndarray) -> np.ndarray:
@@ -373,24 +605,36 @@ def _measure(p: SimParams, d_true: np.ndarray, nodes: tuple[str, ...], streams, 
 
 
 def simulate_localization(p: SimParams) -> LocalizationSim:
-    """A 2D localization experiment (thesis 7.1); deterministic in ``p``."""
+    """A localization experiment (thesis 7.1 by default; see the module doc for the options);
+    deterministic in ``p``."""
     p.validate()
     s = _streams(p.seed)
-    walk, corners = conditioned_walk(p, s["walk"])
     nodes = tuple(p.nodes)
-    if len(nodes) != 4:
-        raise ValueError("the thesis 7.1 set-up has 4 anchors (one per corner)")
-    anchors = {n: (float(c[0]), float(c[1])) for n, c in zip(nodes, corners)}
-    n_nodes = len(nodes)
-    k = np.arange(1, n_nodes + 1)
-    t_pkg = walk.t.copy()
-    t_meas = t_pkg[:, None] - (n_nodes - k + 1)[None, :] * p.slot_s
-    xy = position_at(walk, t_meas)                          # (n, N, 2)
-    d_true = np.linalg.norm(xy - corners[None, :, :], axis=2)
+    walk, anchors3 = conditioned_walk(p, s["walk"], z_rng=s["z"])
+    anchors = {n: tuple(float(v) for v in c) for n, c in zip(nodes, anchors3)}
+    t_meas = range_times(p)
+    xyz = position3_at(walk, t_meas)                        # (rows, N, 3)
+    d_true = np.linalg.norm(xyz - anchors3[None, :, :], axis=2)
     d_meas, nlos = _measure(p, d_true, nodes, s, p.missing)
     n_valid = np.isfinite(d_meas).sum(axis=1)
-    hist = np.bincount(n_valid, minlength=n_nodes + 1)
-    return LocalizationSim(p, walk, anchors, t_pkg, t_meas, d_true, d_meas, nlos, hist)
+    hist = np.bincount(n_valid, minlength=len(nodes) + 1)
+    if p.timing == "per-range":
+        t_pkg = t_meas[:, -1].copy()
+        truth_t = walk.t_grid if walk.t_grid is not None else np.unique(np.concatenate([walk.t, t_meas.ravel()]))
+        truth_t = truth_t[truth_t <= t_meas[-1, -1] + 1e-9]
+    else:
+        t_pkg = walk.t.copy()
+        truth_t = walk.t.copy()
+    if walk.t_grid is not None:
+        truth_pos = position3_at(walk, truth_t)
+        truth_vel = velocity3_at_grid(walk, truth_t)
+    else:   # dwna: exact anywhere
+        truth_pos = position3_at(walk, truth_t)
+        j = np.clip(np.searchsorted(walk.t, truth_t, side="right") - 1, 0, len(walk.t) - 1)
+        acc = np.vstack([walk.acc, np.zeros((1, 2))])[j]
+        truth_vel = np.column_stack([walk.vel[j] + acc * (truth_t - walk.t[j])[:, None], np.zeros(len(truth_t))])
+    return LocalizationSim(p, walk, anchors, t_pkg, t_meas, d_true, d_meas, nlos, hist,
+                           truth_t, truth_pos, truth_vel)
 
 
 def simulate_calibration(p: SimParams, nodes: tuple[str, ...] = THESIS_NODES,
@@ -439,6 +683,16 @@ def describe(p: SimParams) -> dict[str, Any]:
         "nlos_scale_m": float(p.nlos_scale_m),
         "nlos_shape": float(p.nlos_shape),
     }
+    d.update({"timing": p.timing, "dimension": int(p.dimension), "boundary": p.boundary})
+    if p.timing == "per-range":
+        d["range_interval_s"] = float(p.range_interval_s)
+    if p.max_speed_mps is not None:
+        d["max_speed_mps"] = float(p.max_speed_mps)
+    if p.tag_height_m is not None:
+        d["tag_height_m"] = float(p.tag_height_m)
+    if p.dimension == 3:
+        d["z_band_m"] = [float(v) for v in p.z_band_m]
+        d["accel_sigma_z_mps2"] = float(p.accel_sigma_z_mps2)
     if p.missing == "table4.4":
         d["missing_p_after"] = [float(v) for v in TABLE_4_4_AFTER]
     if p.bias:

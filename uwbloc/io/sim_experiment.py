@@ -38,16 +38,35 @@ class SimOptions:
     bias: bool = True
     nlos_rate: float = 0.0
     nlos_scale_m: float = 1.0
+    nlos_shape: float = 2.0                # Lomax tail index (2: infinite variance; lower = heavier)
     calibration_ref: str | None = None
     accel_sigma_mps2: float | None = None   # None = the motion model's default (simulate.DEFAULT_ACCEL)
     motion_model: str = "cwna"
+    timing: str = "sets"                   # "sets" or "per-range" (one range per record, no sets)
+    range_interval_s: float = 0.05         # per-range: one range every this many seconds, round-robin
+    anchors: int = 4
+    dimension: int = 2
+    tag_height_m: float | None = None      # 2D with heights
+    area_m: float = 150.0
+    boundary: str = "condition"            # "condition" or "reflect"
+    max_speed_mps: float | None = None
+    accel_sigma_z_mps2: float | None = None  # 3D: None = simulate.SimParams default
 
     def params(self) -> sim.SimParams:
         missing: str | float = "table4.4" if self.missing_rate is None else float(self.missing_rate)
         acc = sim.DEFAULT_ACCEL.get(self.motion_model, 0.1) if self.accel_sigma_mps2 is None else self.accel_sigma_mps2
+        nodes = sim.node_ids(int(self.anchors))
+        extra = {} if self.accel_sigma_z_mps2 is None else {"accel_sigma_z_mps2": float(self.accel_sigma_z_mps2)}
         return sim.SimParams(seed=int(self.seed), n_points=int(self.points), missing=missing, bias=bool(self.bias),
                              nlos_rate=float(self.nlos_rate), nlos_scale_m=float(self.nlos_scale_m),
-                             accel_sigma_mps2=float(acc), motion_model=self.motion_model)
+                             nlos_shape=float(self.nlos_shape),
+                             accel_sigma_mps2=float(acc), motion_model=self.motion_model,
+                             nodes=nodes, sigma_m={**sim.TABLE_5_4_SIGMA_M, **sim.default_sigmas(nodes)},
+                             calib={**sim.TABLE_5_3, **sim.default_calib(nodes)},
+                             timing=self.timing, range_interval_s=float(self.range_interval_s),
+                             dimension=int(self.dimension), tag_height_m=self.tag_height_m,
+                             area_m=float(self.area_m), boundary=self.boundary, max_speed_mps=self.max_speed_mps,
+                             **extra)
 
     def args(self) -> list[str]:
         """The command-line arguments (after OUT_DIR) that reproduce these options."""
@@ -62,10 +81,30 @@ class SimOptions:
             a.append("--no-bias")
         if self.nlos_rate:
             a += ["--nlos-rate", _num(self.nlos_rate), "--nlos-scale", _num(self.nlos_scale_m)]
+            if self.nlos_shape != 2.0:
+                a += ["--nlos-shape", _num(self.nlos_shape)]
         if self.motion_model != "cwna":
             a += ["--motion-model", self.motion_model]
         if self.accel_sigma_mps2 is not None:
             a += ["--accel-sigma", _num(self.accel_sigma_mps2)]
+        if self.timing != "sets":
+            a += ["--timing", self.timing]
+            if self.range_interval_s != 0.05:
+                a += ["--range-interval", _num(self.range_interval_s)]
+        if self.anchors != 4:
+            a += ["--anchors", str(int(self.anchors))]
+        if self.dimension != 2:
+            a += ["--dimension", str(int(self.dimension))]
+        if self.accel_sigma_z_mps2 is not None:
+            a += ["--z-accel-sigma", _num(self.accel_sigma_z_mps2)]
+        if self.tag_height_m is not None:
+            a += ["--tag-height", _num(self.tag_height_m)]
+        if self.area_m != 150.0:
+            a += ["--area", _num(self.area_m)]
+        if self.boundary != "condition":
+            a += ["--boundary", self.boundary]
+        if self.max_speed_mps is not None:
+            a += ["--max-speed", _num(self.max_speed_mps)]
         if self.calibration_ref is not None:
             a += ["--calibration-ref", self.calibration_ref]
         return a
@@ -76,11 +115,19 @@ def _num(v: float) -> str:
 
 
 LOCALIZE_ALGORITHMS = ["ekf-normal", "ekf-separated", "ekf-robust", "rts", "batch", "batch-selfcal", "selfloc"]
+# estimators that need simultaneous ranges (sets): left out of per-range experiments
+SET_ONLY_ALGORITHMS = ("selfloc",)
+
+
+def _is_thesis_setup(opts: SimOptions) -> bool:
+    return (opts.calibration or (opts.anchors == 4 and opts.dimension == 2 and opts.tag_height_m is None
+                                 and opts.boundary == "condition" and opts.timing == "sets"))
 
 
 def _preamble(name: str, opts: SimOptions) -> str:
     cmd = " ".join(["uwbloc simulate", f"<folder>/{name}"] + opts.args())
-    return ("# Simulated experiment (thesis 7.1), made by `uwbloc simulate`; see docs/simulation.md.\n"
+    what = "thesis 7.1" if _is_thesis_setup(opts) else "scenario"
+    return (f"# Simulated experiment ({what}), made by `uwbloc simulate`; see docs/simulation.md.\n"
             f"# Regenerate (byte-identical) with:  {cmd}\n"
             "# Do not edit by hand: the [simulation] table describes how the files were made.\n")
 
@@ -99,36 +146,63 @@ def _localization_files(name: str, opts: SimOptions) -> dict[str, bytes]:
     tag = p.tag
     log = bytearray(header(tag, nodes))
     mm = sim.to_mm(s.d_meas)
-    for j, t in enumerate(s.t_package):
-        log += format_d_record(float(t), tag, j + 1, nodes, mm[j])
-    n = len(s.t_package)
-    pos3 = np.hstack([s.walk.pos, np.zeros((n, 1))])
-    vel3 = np.hstack([s.walk.vel, np.zeros((n, 1))])
-    truth = format_truth_csv(Truth(t=s.t_package, pos=pos3, vel=vel3))
+    if p.timing == "per-range":
+        # no sets: every range is its own D record (one node, n_slots = 1) stamped with its own
+        # measurement time (stamp: t_node = t_package for a one-range set), in poll order
+        seq = 0
+        for r in range(s.t_meas.shape[0]):
+            for k, node in enumerate(nodes):
+                seq += 1
+                log += format_d_record(float(s.t_meas[r, k]), tag, seq, [node], [mm[r][k]])
+    else:
+        for j, t in enumerate(s.t_package):
+            log += format_d_record(float(t), tag, j + 1, nodes, mm[j])
+    truth = format_truth_csv(Truth(t=s.truth_t, pos=s.truth_pos, vel=s.truth_vel))
 
     obtained = float(np.isfinite(s.d_meas).mean())
-    desc = (f"simulated random walk (thesis 7.1): {n} points every {p.dt_s} s in a {p.area_m:g} m square, "
-            f"{len(nodes)} corner anchors, Table 5.4 noise"
+    n_anchor = len(nodes)
+    thesis = _is_thesis_setup(opts)
+    geo = ("3D (the tag walks in z, reflected into "
+           f"{p.z_band_m[0]:g}-{p.z_band_m[1]:g} m)" if p.dimension == 3
+           else f"2D, tag at a known height of {p.tag_height_m:g} m" if p.tag_height_m is not None else "2D")
+    where = (f"{n_anchor} corner anchors" if thesis else
+             f"{n_anchor} anchors around the walls" + (" at heights 0.5-3 m" if p.has_heights else ""))
+    room = (f"a {p.area_m:g} m square" if p.boundary == "condition"
+            else f"a {p.area_m:g} m room (reflected at walls {p.min_anchor_distance_m:g} m inside the anchors)")
+    timing = (f"{p.n_points} sets every {p.dt_s:g} s" if p.timing == "sets"
+              else f"one range per record every {p.range_interval_s:g} s (round-robin, no sets)")
+    desc = (("simulated random walk (thesis 7.1): " if thesis else "simulated random walk: ")
+            + (f"{timing} in {room}" if p.timing == "sets" else f"{p.duration_s():g} s, {timing}, in {room}")
+            + f", {where}, {geo}, Table 5.4 noise"
             + (", Table 5.3 bias" if p.bias else "")
-            + (f", {p.nlos_rate:.0%} NLOS outliers (scale {p.nlos_scale_m:g} m)" if p.nlos_rate else "")
+            + (f", {p.nlos_rate:.0%} NLOS outliers (scale {p.nlos_scale_m:g} m"
+               + (f", Lomax({p.nlos_shape:g}) tail)" if p.nlos_shape != 2.0 else ")") if p.nlos_rate else "")
             + f"; {obtained:.3f} of ranges obtained; seed {p.seed}")
     parts = [_preamble(name, opts),
-             toml_writer.table("experiment", {"name": name, "kind": "localization", "description": desc, "dimension": 2})]
+             toml_writer.table("experiment", {"name": name, "kind": "localization", "description": desc,
+                                              "dimension": int(p.dimension)})]
     for aid in nodes:
-        x, y = s.anchors[aid]
-        parts.append(toml_writer.table("anchors", {"id": aid, "x": x, "y": y, "z": 0.0}, array=True))
-    parts.append(toml_writer.table("tags", {"id": tag}, array=True))
+        x, y, z = s.anchors[aid]
+        parts.append(toml_writer.table("anchors", {"id": aid, "x": x, "y": y, "z": z}, array=True))
+    tag_tab = {"id": tag}
+    if p.tag_height_m is not None:
+        tag_tab["height"] = float(p.tag_height_m)
+    parts.append(toml_writer.table("tags", tag_tab, array=True))
     parts.append(toml_writer.table("raw", {"file": f"raw/{tag}.log", "format": "uwbloc-serial"}, array=True))
     parts.append(toml_writer.table("timing", {"slot_s": p.slot_s}))
     parts.append(toml_writer.table("ground_truth", {"file": "truth.csv", "format": "uwbloc-truth", "clock_offset_s": 0.0}))
     if opts.calibration_ref is not None:
         parts.append(toml_writer.table("apply", {"calibration": opts.calibration_ref}))
-    # the thesis' three estimators (chapter 6) and ours, so Table 7.2 is regenerated whole
-    parts.append(toml_writer.table("localize", {"algorithms": LOCALIZE_ALGORITHMS}))
+    # the thesis' three estimators (chapter 6) and ours, so Table 7.2 is regenerated whole; with
+    # one range per record there are no sets for self-localization (it needs >= 3 ranges at once)
+    algs = [a for a in LOCALIZE_ALGORITHMS if not (p.timing == "per-range" and a in SET_ONLY_ALGORITHMS)]
+    parts.append(toml_writer.table("localize", {"algorithms": algs}))
     simtab = sim.describe(p)
     simtab.update({"kind": "localization", "walk_tries": int(s.walk.tries),
                    "sets_with_n_valid": [int(v) for v in s.n_valid_hist],
                    "nlos_ranges": int(s.nlos.sum()), "args": opts.args()})
+    if p.boundary == "reflect":
+        simtab["wall_reflections"] = int(s.walk.reflections)
     parts.append(toml_writer.table("simulation", simtab))
     toml = "\n".join(parts).encode("ascii")
     return {"experiment.toml": toml, f"raw/{tag}.log": bytes(log), "truth.csv": truth}
@@ -163,7 +237,8 @@ def _calibration_files(name: str, opts: SimOptions) -> dict[str, bytes]:
         parts.append(toml_writer.table("raw", r, array=True))
     parts.append(toml_writer.table("timing", {"slot_s": p.slot_s}))
     simtab = sim.describe(c.params)
-    for k in ("n_points", "x0", "accel_sigma_mps2", "area_m", "min_anchor_distance_m", "motion_model"):
+    for k in ("n_points", "x0", "accel_sigma_mps2", "area_m", "min_anchor_distance_m", "motion_model", "timing",
+              "dimension", "boundary"):
         simtab.pop(k, None)
     if opts.missing_rate is None:
         simtab["missing"] = 0.0
