@@ -15,7 +15,7 @@ Files (docs/scale.md):
 - ``truth/<tag>.csv``: per tag ``t,x,y,z,vx,vy,vz`` at its package times.
 - ``experiment.toml`` (written last: a folder whose generation was killed has none, so it
   is not an experiment): anchors, tags, one ``[[raw]]`` per file, ``[timing]``,
-  ``[localize] algorithms = ["ekf-separated"]``, ``[ground_truth]`` when there is a single
+  ``[localize] algorithms = ["ekf-separated"], noise = "off"``, ``[ground_truth]`` when there is a single
   tag (the score stage takes one truth per experiment), and ``[simulation]`` with every
   parameter, the counts and the arguments that regenerate the folder byte for byte.
 
@@ -299,7 +299,9 @@ def _config(name: str, opts: BuildingOptions, p: bs.BuildingParams, tags: list[s
     if len(tags) == 1:
         parts.append(toml_writer.table("ground_truth", {"file": f"truth/{tags[0]}.csv", "format": "uwbloc-truth",
                                                         "clock_offset_s": 0.0}))
-    parts.append(toml_writer.table("localize", {"algorithms": ["ekf-separated"]}))
+    # noise = "off": the filter's configured noise. The stage's default noise identification
+    # ("auto") does not converge on these days today (range sigmas driven to 0, no estimate)
+    parts.append(toml_writer.table("localize", {"algorithms": ["ekf-separated"], "noise": "off"}))
     simtab = bs.describe(p)
     simtab.update({"kind": SIM_KIND, "truth": "truth/{tag}.csv", "rotate_minutes": int(opts.rotate_minutes),
                    "sets": int(counts["sets"]), "ranges": int(counts["ranges"]),
