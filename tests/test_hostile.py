@@ -365,3 +365,77 @@ def test_ingest_summary_rejected_by_reason_lists_the_bounds(tmp_path, cli):
     assert s["lines_total"] == s["lines_accepted"] + s["lines_rejected"] + s["lines_skipped"] == len(rows)
     q = pq.read_table(d / "artifacts" / "ingest" / "quarantine.parquet").to_pydict()
     assert q["raw"][1] == rows[3]
+
+
+# ----------------------------------------------------------------------------- streaming ingest
+
+def _serial_mixed(n=60):
+    import random
+
+    from uwbloc.io.serial_writer import format_d_record, format_t_record, header
+
+    rng = random.Random(3)
+    nodes = fuzz.SERIAL_NODES
+    out = [header("T1", nodes)]
+    for i in range(n):
+        if i % 3 == 2:   # a T-record set of 5 exchanges (must never be split between parts)
+            for j, nd in enumerate(nodes):
+                out.append(format_t_record(1.0 + i + 0.01 * j, "T1", i, j + 1, 5, nd, "ds",
+                                           fuzz._ts6(rng, rng.uniform(1, 30))))
+        else:
+            out.append(format_d_record(1.0 + i, "T1", i, nodes, [rng.randint(500, 9000) for _ in nodes]))
+        if i % 7 == 0:
+            out.append(b"D,garbage\n")
+    return b"".join(out)
+
+
+def test_serial_parts_equal_the_whole(tmp_path):
+    from uwbloc.io.formats.uwbloc_serial import parse
+
+    p = tmp_path / "log.txt"
+    p.write_bytes(_serial_mixed())
+    whole = parse(p, fuzz.SERIAL_NODES)
+    for seg in (1, 4, 7, 50):
+        part = parse(p, fuzz.SERIAL_NODES, segment_lines=seg)
+        assert part.columns == {} and part.parts is not None
+        parts = list(part.iter_columns())
+        assert len(parts) > 1
+        for k, v in whole.columns.items():
+            a = [x for c in parts for x in (c[k].to_pylist() if hasattr(c[k], "to_pylist") else c[k].tolist())]
+            b = v.to_pylist() if hasattr(v, "to_pylist") else v.tolist()
+            assert len(a) == len(b) and all((x == y) or (x != x and y != y) for x, y in zip(a, b)), (seg, k)
+        assert part.quarantine == whole.quarantine and part.lines_accepted == whole.lines_accepted
+
+
+def test_streamed_ingest_writes_the_same_artifacts(tmp_path, monkeypatch):
+    """The ingest stage with the columns in parts (as for a big log) writes the same tables
+    and the same MCAP messages as with the columns at once."""
+    from uwbloc.io import mcap_io
+    from uwbloc.io.formats import uwbloc_serial
+    from uwbloc.pipeline.base import load_stages, run_stage
+
+    load_stages()
+    roots = []
+    for name in ("whole", "parts"):
+        d = tmp_path / name
+        d.mkdir()
+        (d / "experiment.toml").write_text(fuzz.experiment_toml("serial-mixed"))
+        (d / "raw.log").write_bytes(_serial_mixed(400))
+        roots.append(d)
+    run_stage(roots[0], "ingest", quiet=True)
+    monkeypatch.setattr(uwbloc_serial, "STREAM_MIN_BYTES", 0)
+    monkeypatch.setattr(uwbloc_serial, "SEGMENT_LINES", 16)
+    r = run_stage(roots[1], "ingest", quiet=True)
+    assert r.summary["lines_total"] > 16 * 10
+    a, b = (pq.read_table(x / "artifacts" / "ingest" / "ranges.parquet") for x in roots)
+    assert pq.ParquetFile(roots[1] / "artifacts" / "ingest" / "ranges.parquet").metadata.num_rows == a.num_rows
+    assert a.replace_schema_metadata(None).to_pylist() == b.replace_schema_metadata(None).to_pylist()
+    for f in ("quarantine.parquet", "twr.parquet"):
+        x, y = (pq.read_table(r / "artifacts" / "ingest" / f).replace_schema_metadata(None) for r in roots)
+        assert x.equals(y), f
+    ma, mb = (list(mcap_io.read_messages(x / "artifacts" / "ingest" / "ingest.mcap")) for x in roots)
+    assert ma == mb and len(ma) > 100
+    sa, sb = (json.loads((x / "artifacts" / "ingest" / "summary.json").read_text()) for x in roots)
+    sa.pop("provenance"), sb.pop("provenance")
+    assert sa["files"][0].pop("source") == sb["files"][0].pop("source")
+    assert sa == sb

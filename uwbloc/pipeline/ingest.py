@@ -113,62 +113,172 @@ def _const_dict(value: str, n: int) -> pa.DictionaryArray:
     return pa.DictionaryArray.from_arrays(pa.array(np.zeros(n, np.int8)), pa.array([value], pa.string()))
 
 
+class _RangesWriter:
+    """ranges.parquet written as it comes (atomically, same metadata as ``ctx.write_table``):
+    parts are buffered up to a row group and flushed, so a big log never sits in memory as
+    one table. Output of a log that fits one buffer is byte-identical to a whole-table write."""
+
+    ROW_GROUP = 1 << 20
+
+    def __init__(self, ctx: StageContext):
+        from uwbloc.io.parquet import PROVENANCE_KEY, SCHEMA_KEY
+        from uwbloc.schemas import SCHEMA_VERSION
+        from uwbloc.schemas.columns import annotate
+
+        self.path = ctx.path("ranges.parquet")
+        schema = annotate(RANGES, "ranges")
+        meta = dict(schema.metadata or {})
+        meta[SCHEMA_KEY] = json.dumps({"name": "ranges", "version": SCHEMA_VERSION}).encode()
+        meta[PROVENANCE_KEY] = json.dumps(dict(ctx.provenance, table="ranges"), sort_keys=True, default=str).encode()
+        self.schema = schema.with_metadata(meta)
+        self.buf: list[pa.Table] = []
+        self.rows = 0
+        self.writer = None
+
+    def __enter__(self):
+        from uwbloc.io.atomic import atomic_path
+
+        self._ctx = atomic_path(self.path)
+        self.tmp = self._ctx.__enter__()
+        return self
+
+    def add(self, t: pa.Table) -> None:
+        self.buf.append(t)
+        self.rows += t.num_rows
+        if self.rows >= self.ROW_GROUP:
+            self._flush()
+
+    def _flush(self) -> None:
+        import pyarrow.parquet as pq
+
+        if self.writer is None:
+            self.writer = pq.ParquetWriter(self.tmp, self.schema, compression="zstd")
+        if self.buf:
+            t = pa.concat_tables(self.buf).select(self.schema.names).cast(self.schema)
+            self.buf, self.rows = [], 0
+            self.writer.write_table(t)
+
+    def __exit__(self, et, ev, tb):
+        try:
+            if et is None:
+                self._flush()
+                self.writer.close()
+            elif self.writer is not None:
+                self.writer.close()
+        finally:
+            self._ctx.__exit__(et, ev, tb)
+
+
+class _Stats:
+    """Per-node counts, tags and valid ranges, accumulated part by part."""
+
+    def __init__(self):
+        self.by_node: dict[str, list[int]] = {}
+        self.tags: set[str] = set()
+        self.valid = 0
+        self.rows = 0
+
+    def add(self, t: pa.Table) -> int:
+        if not t.num_rows:
+            return 0
+        g = pa.table({"node": pc.cast(t.column("node"), pa.string()), "valid": t.column("valid")}) \
+            .group_by("node").aggregate([("valid", "count"), ("valid", "sum")])
+        for nd, cnt, val in zip(g.column("node").to_pylist(), g.column("valid_count").to_pylist(),
+                                g.column("valid_sum").to_pylist()):
+            e = self.by_node.setdefault(nd, [0, 0])
+            e[0] += int(cnt)
+            e[1] += int(val or 0)
+        self.tags.update(pc.unique(pc.cast(t.column("tag"), pa.string())).to_pylist())
+        v = int(pc.sum(t.column("valid")).as_py() or 0)
+        self.valid += v
+        self.rows += t.num_rows
+        return v
+
+
 def _run(ctx: StageContext) -> dict:
     exp = ctx.exp
-    tables, qrows, qtimes, twr_tables, per_file = [], [], [], [], []
+    qrows, qtimes, twr_tables, per_file = [], [], [], []
     set_base = 0
-    for raw in exp.raw:
-        where = f"{exp.config_path}: raw[{raw.index}] ({raw.file.name}): "
-        reader = get_range_reader(raw.format, where)
-        check_input_file(raw.file, f"raw[{raw.index}].file", exp.config_path)
-        parsed = reader(raw, exp)
-        parsed.check_accounting()
-        src = _source(raw, exp)
-        cols = dict(parsed.columns)
-        # the shared validity rule once more, on whatever the reader returned: no valid
-        # range is NaN, infinite, negative or above max_distance_m (docs/ingest.md)
-        invalidated = _enforce_rule(cols, ingest_options(exp, raw)["max_distance_m"])
-        n = len(cols["set_index"])
-        si = np.asarray(cols["set_index"], dtype=np.int64) + set_base
-        cols["set_index"] = si
-        cols["source"] = _const_dict(src, n)
-        t = to_table(cols, RANGES)
-        del cols
-        tables.append(t)
-        n_sets = int(np.unique(si).size) if n else 0
-        if "twr" in parsed.extras:
-            from uwbloc.schemas.twr import TWR_EXCHANGES
+    stats = _Stats()
+    with _RangesWriter(ctx) as rw, ctx.recording("ingest") as rec:
+        mc = _McapSets(ctx, rec)
+        for raw in exp.raw:
+            where = f"{exp.config_path}: raw[{raw.index}] ({raw.file.name}): "
+            reader = get_range_reader(raw.format, where)
+            check_input_file(raw.file, f"raw[{raw.index}].file", exp.config_path)
+            parsed = reader(raw, exp)
+            parsed.check_accounting()
+            src = _source(raw, exp)
+            max_d = ingest_options(exp, raw)["max_distance_m"]
+            # quarantined lines (sorted) get the time of the last set before them in this file
+            qlines = [q[0] for q in parsed.quarantine]
+            qt = [0.0] * len(qlines)
+            qk = 0
+            last_t = 0.0
+            n = n_sets = n_valid = invalidated = 0
+            top = set_base
+            for cols in parsed.iter_columns():
+                cols = dict(cols)
+                # the shared validity rule once more, on whatever the reader returned: no valid
+                # range is NaN, infinite, negative or above max_distance_m (docs/ingest.md)
+                invalidated += _enforce_rule(cols, max_d)
+                m = len(cols["set_index"])
+                si = np.asarray(cols["set_index"], dtype=np.int64) + set_base
+                cols["set_index"] = si
+                cols["source"] = _const_dict(src, m)
+                t = to_table(cols, RANGES)
+                del cols
+                if m:
+                    n_sets += int(np.unique(si).size)
+                    top = max(top, int(si.max()) + 1)
+                    lines_np = t.column("line").to_numpy()
+                    tp_np = t.column("t_package").to_numpy()
+                    if np.any(np.diff(lines_np) < 0):
+                        o = np.argsort(lines_np, kind="stable")
+                        lines_np, tp_np = lines_np[o], tp_np[o]
+                    hi = int(lines_np[-1])
+                    while qk < len(qlines) and qlines[qk] <= hi:
+                        k = int(np.searchsorted(lines_np, qlines[qk])) - 1
+                        qt[qk] = float(tp_np[k]) if k >= 0 else last_t
+                        qk += 1
+                    last_t = float(tp_np[-1])
+                    del lines_np, tp_np
+                n += m
+                n_valid += stats.add(t)
+                mc.write_sets(t)
+                rw.add(t)
+                del t
+            while qk < len(qlines):
+                qt[qk] = last_t if n else 0.0
+                qk += 1
+            if "twr" in parsed.extras:
+                from uwbloc.schemas.twr import TWR_EXCHANGES
 
-            tc = dict(parsed.extras["twr"])
-            tc["set_index"] = np.asarray(tc["set_index"], np.int64) + set_base
-            tc["source"] = _const_dict(src, len(tc["set_index"]))
-            twr_tables.append(to_table(tc, TWR_EXCHANGES))
-        set_base = int(si.max()) + 1 if n else set_base
-        lines_np = t.column("line").to_numpy()
-        tp_np = t.column("t_package").to_numpy()
-        if n and np.any(np.diff(lines_np) < 0):
-            o = np.argsort(lines_np, kind="stable")
-            lines_np, tp_np = lines_np[o], tp_np[o]
-        for (line, rawb, reason, detail) in parsed.quarantine:
-            qrows.append((src, line, rawb, reason, detail))
-            k = int(np.searchsorted(lines_np, line)) - 1 if n else -1
-            qtimes.append(float(tp_np[k]) if k >= 0 else 0.0)
-        valid = np.asarray(t.column("valid").to_numpy(zero_copy_only=False))
-        rej = Counter(q[2] for q in parsed.quarantine)
-        per_file.append({
-            "source": src, "format": raw.format, "lines_total": parsed.lines_total,
-            "lines_accepted": parsed.lines_accepted, "lines_rejected": len(parsed.quarantine),
-            "rejected_by_reason": dict(sorted(rej.items())), "lines_skipped": sum(parsed.skipped.values()),
-            "lines_skipped_by_kind": dict(sorted(parsed.skipped.items())), "sets": n_sets,
-            "ranges": n, "ranges_valid": int(valid.sum()), "ranges_invalidated_by_rule": invalidated,
-            "outside_experiment": _outside(raw, exp),
-            **({"fast_path_lines": parsed.extras["fast_path_lines"]} if "fast_path_lines" in parsed.extras else {}),
-        })
-        if parsed.lines_total and not parsed.lines_accepted:
-            ctx.warn(f"{src}: no line accepted ({len(parsed.quarantine)} rejected; see quarantine.parquet)")
+                tc = dict(parsed.extras["twr"])
+                tc["set_index"] = np.asarray(tc["set_index"], np.int64) + set_base
+                tc["source"] = _const_dict(src, len(tc["set_index"]))
+                twr_tables.append(to_table(tc, TWR_EXCHANGES))
+            set_base = top
+            for (line, rawb, reason, detail), t_q in zip(parsed.quarantine, qt):
+                qrows.append((src, line, rawb, reason, detail))
+                qtimes.append(t_q)
+            rej = Counter(q[2] for q in parsed.quarantine)
+            per_file.append({
+                "source": src, "format": raw.format, "lines_total": parsed.lines_total,
+                "lines_accepted": parsed.lines_accepted, "lines_rejected": len(parsed.quarantine),
+                "rejected_by_reason": dict(sorted(rej.items())), "lines_skipped": sum(parsed.skipped.values()),
+                "lines_skipped_by_kind": dict(sorted(parsed.skipped.items())), "sets": n_sets,
+                "ranges": n, "ranges_valid": n_valid, "ranges_invalidated_by_rule": invalidated,
+                "outside_experiment": _outside(raw, exp),
+                **({"fast_path_lines": parsed.extras["fast_path_lines"]} if "fast_path_lines" in parsed.extras else {}),
+            })
+            if parsed.lines_total and not parsed.lines_accepted:
+                ctx.warn(f"{src}: no line accepted ({len(parsed.quarantine)} rejected; see quarantine.parquet)")
+            del parsed
+        if rw.writer is None and not rw.buf:
+            rw.add(RANGES.empty_table())
+        mc.write_quarantine(qrows, qtimes)
 
-    ranges = pa.concat_tables(tables) if tables else to_table({}, RANGES)
-    ctx.write_table("ranges", ranges, RANGES, "ranges")
     qcols = {
         "source": [q[0] for q in qrows], "line": np.array([q[1] for q in qrows], np.int64),
         "raw": [q[2] for q in qrows], "reason": [q[3] for q in qrows], "detail": [q[4] for q in qrows],
@@ -178,23 +288,15 @@ def _run(ctx: StageContext) -> dict:
         from uwbloc.schemas.twr import TWR_EXCHANGES
 
         ctx.write_table("twr", pa.concat_tables(twr_tables), TWR_EXCHANGES, "twr")
-    _write_mcap(ctx, ranges, qrows, qtimes)
 
     rej = Counter(q[3] for q in qrows)
     skipped: Counter = Counter()
     for f in per_file:
         skipped.update(f["lines_skipped_by_kind"])
-    valid_col = ranges.column("valid").to_numpy(zero_copy_only=False) if ranges.num_rows else np.zeros(0, bool)
-    by_node: dict[str, dict[str, int]] = {}
-    if ranges.num_rows:
-        g = pa.table({"node": pc.cast(ranges.column("node"), pa.string()), "valid": ranges.column("valid")}) \
-            .group_by("node").aggregate([("valid", "count"), ("valid", "sum")])
-        for nd, cnt, val in zip(g.column("node").to_pylist(), g.column("valid_count").to_pylist(),
-                                g.column("valid_sum").to_pylist()):
-            by_node[nd] = {"ranges": int(cnt), "valid": int(val or 0)}
+    by_node = {k: {"ranges": v[0], "valid": v[1]} for k, v in stats.by_node.items()}
     order = {a: i for i, a in enumerate(exp.anchor_ids())}
     nodes = sorted(by_node, key=lambda x: (order.get(x, 1 << 30), x))
-    tags = sorted(pc.unique(pc.cast(ranges.column("tag"), pa.string())).to_pylist()) if ranges.num_rows else []
+    tags = sorted(stats.tags)
     no_ranges = [t.id for t in exp.tags if t.id not in set(tags)] if "tags" in exp.data else []
     if no_ranges:
         ctx.warn(f"[[tags]] without any range in the raw logs: {', '.join(no_ranges)}")
@@ -210,8 +312,8 @@ def _run(ctx: StageContext) -> dict:
         "lines_skipped": sum(f["lines_skipped"] for f in per_file),
         "lines_skipped_by_kind": dict(sorted(skipped.items())),
         "sets": sum(f["sets"] for f in per_file),
-        "ranges": int(ranges.num_rows),
-        "ranges_valid": int(valid_col.sum()),
+        "ranges": stats.rows,
+        "ranges_valid": stats.valid,
         "nodes": nodes,
         "ranges_by_node": {k: by_node[k] for k in nodes},
         "tags": tags,
@@ -220,51 +322,59 @@ def _run(ctx: StageContext) -> dict:
     }
 
 
-def _write_mcap(ctx: StageContext, ranges: pa.Table, qrows: list, qtimes: list[float]) -> None:
-    """ingest.mcap: a RangeSet per set (pre-encoded JSON, the bulk of the file) and a Log per
-    rejected line at ``qtimes`` (the time of the last set before it in its file)."""
-    n = ranges.num_rows
-    with ctx.recording("ingest") as rec:
-        if n:
-            si = ranges.column("set_index").to_numpy()
-            bounds = np.flatnonzero(np.diff(si)) + 1
-            starts = np.concatenate([[0], bounds]).astype(np.int64)
-            ends = np.concatenate([bounds, [n]]).astype(np.int64)
-            # readers bound times (|t| < 9.2e9 s, docs/ingest.md); the clip only keeps the cast safe
-            t_pk = np.nan_to_num(ranges.column("t_package").to_numpy()[starts], nan=0.0)
-            t_ns = np.round(np.clip(t_pk, 0.0, _rules.MAX_ABS_TIME_S) * 1e9).astype(np.int64)
-            sec_l, nsec_l = (t_ns // 1_000_000_000).tolist(), (t_ns % 1_000_000_000).tolist()
-            t_l = t_ns.tolist()
-            si_l = si[starts].tolist()
-            line_l = ranges.column("line").to_numpy()[starts].tolist()
-            tag_l = pc.take(pc.cast(ranges.column("tag"), pa.string()), pa.array(starts)).to_pylist()
-            nodes = pc.cast(ranges.column("node"), pa.string()).to_pylist()
-            dist = ranges.column("distance_m").to_numpy(zero_copy_only=False).tolist()
-            valid = ranges.column("valid").to_numpy(zero_copy_only=False).tolist()
-            enc = json.dumps
-            topics: dict[str, tuple[str, str]] = {}
-            node_lists: dict[tuple, str] = {}
-            for j, (s, e) in ctx.progress(enumerate(zip(starts.tolist(), ends.tolist())), total=len(starts),
-                                          description="ingest.mcap"):
-                tag = tag_l[j]
-                tp = topics.get(tag)
-                if tp is None:
-                    tp = topics[tag] = (f"/ranges/{tag}", enc(tag))
-                key = tuple(nodes[s:e])
-                nl = node_lists.get(key)
-                if nl is None:
-                    nl = node_lists[key] = ",".join(enc(x) for x in key)
-                d = ",".join("null" if x != x or x in (_INF, -_INF) else repr(x) for x in dist[s:e])
-                v = ",".join("true" if x else "false" for x in valid[s:e])
-                msg = (f'{{"timestamp":{{"sec":{sec_l[j]},"nsec":{nsec_l[j]}}},"set_index":{si_l[j]},'
-                       f'"tag":{tp[1]},"nodes":[{nl}],"distance_m":[{d}],"valid":[{v}],"line":{line_l[j]}}}')
-                rec.write(tp[0], "uwbloc.RangeSet", t_l[j], msg.encode())
+class _McapSets:
+    """ingest.mcap: a RangeSet per set (pre-encoded JSON, the bulk of the file), written part
+    by part, then a Log per rejected line at the time of the last set before it in its file."""
+
+    def __init__(self, ctx: StageContext, rec):
+        self.ctx, self.rec = ctx, rec
+        self.topics: dict[str, tuple[str, str]] = {}
+        self.node_lists: dict[tuple, str] = {}
+
+    def write_sets(self, ranges: pa.Table) -> None:
+        n = ranges.num_rows
+        if not n:
+            return
+        rec, enc = self.rec, json.dumps
+        topics, node_lists = self.topics, self.node_lists
+        si = ranges.column("set_index").to_numpy()
+        bounds = np.flatnonzero(np.diff(si)) + 1
+        starts = np.concatenate([[0], bounds]).astype(np.int64)
+        ends = np.concatenate([bounds, [n]]).astype(np.int64)
+        # readers bound times (|t| < 9.2e9 s, docs/ingest.md); the clip only keeps the cast safe
+        t_pk = np.nan_to_num(ranges.column("t_package").to_numpy()[starts], nan=0.0)
+        t_ns = np.round(np.clip(t_pk, 0.0, _rules.MAX_ABS_TIME_S) * 1e9).astype(np.int64)
+        sec_l, nsec_l = (t_ns // 1_000_000_000).tolist(), (t_ns % 1_000_000_000).tolist()
+        t_l = t_ns.tolist()
+        si_l = si[starts].tolist()
+        line_l = ranges.column("line").to_numpy()[starts].tolist()
+        tag_l = pc.take(pc.cast(ranges.column("tag"), pa.string()), pa.array(starts)).to_pylist()
+        nodes = pc.cast(ranges.column("node"), pa.string()).to_pylist()
+        dist = ranges.column("distance_m").to_numpy(zero_copy_only=False).tolist()
+        valid = ranges.column("valid").to_numpy(zero_copy_only=False).tolist()
+        for j, (s, e) in self.ctx.progress(enumerate(zip(starts.tolist(), ends.tolist())), total=len(starts),
+                                           description="ingest.mcap"):
+            tag = tag_l[j]
+            tp = topics.get(tag)
+            if tp is None:
+                tp = topics[tag] = (f"/ranges/{tag}", enc(tag))
+            key = tuple(nodes[s:e])
+            nl = node_lists.get(key)
+            if nl is None:
+                nl = node_lists[key] = ",".join(enc(x) for x in key)
+            d = ",".join("null" if x != x or x in (_INF, -_INF) else repr(x) for x in dist[s:e])
+            v = ",".join("true" if x else "false" for x in valid[s:e])
+            msg = (f'{{"timestamp":{{"sec":{sec_l[j]},"nsec":{nsec_l[j]}}},"set_index":{si_l[j]},'
+                   f'"tag":{tp[1]},"nodes":[{nl}],"distance_m":[{d}],"valid":[{v}],"line":{line_l[j]}}}')
+            rec.write(tp[0], "uwbloc.RangeSet", t_l[j], msg.encode())
+
+    def write_quarantine(self, qrows: list, qtimes: list[float]) -> None:
         for (sname, ln, rawb, reason, detail), qt in zip(qrows, qtimes):
             t = to_ns(min(max(qt, 0.0), _rules.MAX_ABS_TIME_S) if qt == qt else 0.0)
             text = f"{reason}: {detail or ''} | raw={rawb[:200]!r}"
-            rec.write("/quarantine", "foxglove.Log", t,
-                      {"timestamp": time_msg(t), "level": 3, "message": text, "name": "ingest",
-                       "file": sname, "line": int(ln)})
+            self.rec.write("/quarantine", "foxglove.Log", t,
+                           {"timestamp": time_msg(t), "level": 3, "message": text, "name": "ingest",
+                            "file": sname, "line": int(ln)})
 
 
 _INF = float("inf")

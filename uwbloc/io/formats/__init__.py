@@ -38,6 +38,17 @@ class ParsedLog:
     lines_accepted: int
     skipped: dict[str, int] = field(default_factory=dict)
     extras: dict[str, Any] = field(default_factory=dict)
+    # a reader of a big file may give its columns in parts instead (an iterator of column
+    # dicts, sets never split, set_index continuing): then ``columns`` is empty
+    parts: Any = None
+
+    def iter_columns(self):
+        """The columns, in one or more parts (consumes :attr:`parts`)."""
+        if self.parts is None:
+            yield self.columns
+            return
+        parts, self.parts = self.parts, None
+        yield from parts
 
     def check_accounting(self) -> None:
         n = self.lines_accepted + len(self.quarantine) + sum(self.skipped.values())

@@ -379,6 +379,50 @@ def assemble(b: LineBatch, accepted: np.ndarray, node_names: list[str], tag_name
     return cols
 
 
+def assemble_parts(b: LineBatch, accepted: np.ndarray, node_names: list[str], tag_names: list[str],
+                   t_rows: dict | None, segment_lines: int):
+    """:func:`assemble` in parts of about ``segment_lines`` lines, cut at set boundaries (a
+    T-record set is never split), as a generator of column dicts whose ``set_index``
+    continues across parts. Ingest writes each part and drops it, so its memory is one
+    part's columns, not the file's (issue 17: the ingest stage within 3x the file size).
+    ``b`` is kept (read only) until the generator is exhausted."""
+    n = len(b.line)
+    acc = np.flatnonzero(accepted)
+    kind = b.kind[acc]
+    new = np.ones(len(acc), bool)
+    if len(acc) > 1:
+        tg, sq = b.tag[acc], b.seq[acc]
+        new[1:] = ~((kind[1:] == KIND_T) & (kind[:-1] == KIND_T) & (tg[1:] == tg[:-1]) & (sq[1:] == sq[:-1]))
+        del tg, sq
+    set_starts = acc[new]                     # line indices where a set begins
+    del kind, new
+    targets = np.arange(segment_lines, n, segment_lines)
+    k = np.searchsorted(set_starts, targets)
+    cuts = np.unique(set_starts[k[k < len(set_starts)]]) if len(set_starts) else np.zeros(0, np.int64)
+    bounds = [0] + [int(c) for c in cuts if 0 < c < n] + [n]
+    row_start = np.zeros(n + 1, np.int64)
+    np.cumsum(b.nrows, out=row_start[1:])
+    set_base = 0
+
+    def gen():
+        nonlocal set_base
+        for i0, i1 in zip(bounds[:-1], bounds[1:]):
+            r0, r1 = int(row_start[i0]), int(row_start[i1])
+            sub = LineBatch(b.line[i0:i1], b.offset[i0:i1], b.length[i0:i1], b.kind[i0:i1], b.t[i0:i1],
+                            b.tag[i0:i1], b.seq[i0:i1], b.nrows[i0:i1], b.node[r0:r1], b.mm[r0:r1])
+            rows = None
+            if t_rows:
+                rows = {i - i0: t_rows[i] for i in range(i0, i1) if i in t_rows}
+            cols = assemble(sub, accepted[i0:i1], node_names, tag_names, rows)
+            si = cols["set_index"].astype(np.int64)
+            n_sets = int(si[-1]) + 1 if len(si) else 0
+            si += set_base
+            cols["set_index"] = si
+            set_base += n_sets
+            yield cols
+    return gen()
+
+
 def _repeat(x: np.ndarray, rep) -> np.ndarray:
     """np.repeat; for a scalar count via a broadcast copy (several times faster)."""
     if isinstance(rep, int):

@@ -39,6 +39,8 @@ VERSION = 1
 HEADER_PREFIX = b"#uwbloc-serial"
 DEFAULT_CHUNK = 1 << 20
 JIT_MIN_BYTES = 8 << 20   # engine "auto": the compiled kernel for files from this size on
+STREAM_MIN_BYTES = 32 << 20   # read(): from this size on the columns come in parts (ingest memory)
+SEGMENT_LINES = 1 << 18       # lines per part
 DEFAULT_MAX_DISTANCE_M = 500.0
 
 _ID = rb"[A-Za-z0-9_.\-]+"
@@ -514,11 +516,12 @@ def cr_len(buf, ends, idx):
 
 def parse(path: str | Path, anchors: list[str], tags: list[str] | None = None,
           max_distance_m: float = DEFAULT_MAX_DISTANCE_M, twr=None, fast: bool = True,
-          chunk_bytes: int = DEFAULT_CHUNK, engine: str = "auto") -> ParsedLog:
+          chunk_bytes: int = DEFAULT_CHUNK, engine: str = "auto", segment_lines: int | None = None) -> ParsedLog:
     """Parse one uwbloc-serial file.
 
     ``twr``: a ``TwrOptions`` or a callable returning one (called only when the file has
-    T records); default: the ``[twr]`` defaults.
+    T records); default: the ``[twr]`` defaults. ``segment_lines``: give the columns in
+    parts of about that many lines (``ParsedLog.parts``) instead of all at once.
     """
     path = Path(path)
     if engine == "auto":
@@ -569,7 +572,7 @@ def parse(path: str | Path, anchors: list[str], tags: list[str] | None = None,
             fh.seek(off)
             return fh.read(length)
 
-        return _finish(ch, lines_total, anchors, tags, max_distance_m, twr, read_line)
+        return _finish(ch, lines_total, anchors, tags, max_distance_m, twr, read_line, segment_lines)
 
 
 def _trim_heap() -> None:
@@ -590,7 +593,8 @@ def _trim_heap() -> None:
 _MALLOC_TRIM = None
 
 
-def _finish(ch: _Chunker, lines_total: int, anchors, tags, max_distance_m, twr, read_line) -> ParsedLog:
+def _finish(ch: _Chunker, lines_total: int, anchors, tags, max_distance_m, twr, read_line,
+            segment_lines: int | None = None) -> ParsedLog:
     _trim_heap()
     b = R.merge_sorted(ch.batches, ch.exact_batches)
     ch.batches = ch.exact_batches = []
@@ -621,9 +625,14 @@ def _finish(ch: _Chunker, lines_total: int, anchors, tags, max_distance_m, twr, 
         # set_index of each exchange, as in the ranges table
         twr_cols["set_index"] = _set_index_of_lines(b, accepted, acc_t)
         extras["twr"] = twr_cols
+    n_acc = int(accepted.sum())
+    if segment_lines is not None and len(b.line) > segment_lines:
+        parts = R.assemble_parts(b, accepted, ch.nodes.values, ch.tags.values, t_rows, segment_lines)
+        return ParsedLog(columns={}, quarantine=quarantine, lines_total=lines_total, lines_accepted=n_acc,
+                         skipped=dict(sorted(ch.skipped.items())), extras=extras, parts=parts)
     cols = R.assemble(b, accepted, ch.nodes.values, ch.tags.values, t_rows)   # consumes b
     return ParsedLog(columns=cols, quarantine=quarantine, lines_total=lines_total,
-                     lines_accepted=int(accepted.sum()), skipped=dict(sorted(ch.skipped.items())), extras=extras)
+                     lines_accepted=n_acc, skipped=dict(sorted(ch.skipped.items())), extras=extras)
 
 
 def _set_index_of_lines(b: R.LineBatch, accepted: np.ndarray, which: list[int]) -> np.ndarray:
@@ -691,4 +700,6 @@ def read(raw, exp) -> ParsedLog:
 
         return twr_options(exp)
 
-    return parse(raw.file, exp.anchor_ids(), o["tags"], o["max_distance_m"], twr=twr, fast=o["fast"])
+    seg = SEGMENT_LINES if raw.file.stat().st_size >= STREAM_MIN_BYTES else None
+    return parse(raw.file, exp.anchor_ids(), o["tags"], o["max_distance_m"], twr=twr, fast=o["fast"],
+                 segment_lines=seg)
