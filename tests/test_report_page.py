@@ -72,7 +72,7 @@ def test_page_loads_with_every_image_and_the_score_table_on_the_first_screen(pag
             return [s.id, r.top, r.bottom, window.innerHeight, t.rows.length, t.innerText];""")
         sec_id, top, bottom, height, nrows, text = box
         assert sec_id == "scores"
-        assert height >= 700 and 0 <= top and bottom <= height, box
+        assert height >= 600 and 0 <= top and bottom <= height, box  # 1280 x 800 window: ~660 px of page
         assert nrows == 1 + 4  # header + one row per estimator
         assert "RMSE" in text and "PCRLB" in text and "★" in text
         # the thesis sections come after it

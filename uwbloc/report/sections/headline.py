@@ -1,6 +1,7 @@
 """Report section "Scores" (first on the page): the answer.
 
-Everything is read from ``artifacts/score/`` (``scores.json``, ``errors.parquet``):
+Everything is read from ``artifacts/score/`` (``scores.json``, ``errors.parquet``); without
+scores (no ground truth) the section shows the estimated tracks (``tracks``) instead:
 
 - the headline table: one row per estimator (and tag) with RMSE, median, p95, max, n, the
   PCRLB and RMSE / PCRLB where the score stage has a bound (simulated runs), the best RMSE
@@ -31,7 +32,8 @@ MAX_PANELS = 12  # small multiples beyond this: the best ones (the table has all
 
 
 def _applies(exp) -> bool:
-    return exp.kind == "localization" and (exp.stage_dir("score") / "scores.json").exists()
+    return exp.kind == "localization" and ((exp.stage_dir("score") / "scores.json").exists()
+                                           or (exp.stage_dir("localize") / "trajectory.parquet").exists())
 
 
 def ordered_keys(scores: dict) -> list[str]:
@@ -78,6 +80,9 @@ def load_errors(exp) -> dict | None:
 def _render(rc) -> None:
     exp = rc.exp
     d = exp.stage_dir("score")
+    if exp.ground_truth is None or not (d / "scores.json").exists():  # (a score/ left from an older config: ignored)
+        _tracks_without_truth(rc)
+        return
     try:
         scores = json.loads((d / "scores.json").read_text())
     except (OSError, ValueError):
@@ -242,6 +247,38 @@ def _track(rc, err, keys, rmse) -> None:
     rc.figure("track_view", fig, f"Track: the truth (black line) and the estimates of {best}, the lowest RMSE, "
               f"coloured by their error; inset: {2 * half:.2f} m around its largest error, with {worst} "
               "(highest RMSE) for comparison" + ("" if len(i) == len(mb) else f"; {len(i)} of {len(mb)} points"))
+
+
+def _tracks_without_truth(rc) -> None:
+    """No scores (no ground truth, or not scored yet): the estimated tracks are the answer."""
+    import matplotlib.pyplot as plt
+
+    p = rc.exp.stage_dir("localize") / "trajectory.parquet"
+    t = read_parquet(p, ["algorithm", "tag", "x", "y"])
+    key = np.array([f"{a}/{g}" for a, g in zip(t["algorithm"].to_pylist(), t["tag"].to_pylist())], dtype=object)
+    x = np.asarray(t["x"].to_numpy(zero_copy_only=False), float)
+    y = np.asarray(t["y"].to_numpy(zero_copy_only=False), float)
+    keys = ordered_keys({k: {} for k in dict.fromkeys(key.tolist())})
+    rc.text("No scores: " + ("the experiment has no `[ground_truth]`." if rc.exp.ground_truth is None
+                             else "run `uwbloc score` (or `uwbloc run`) to score against the ground truth.")
+            + f" {len(keys)} estimated tracks below.")
+    if not keys:
+        return
+    cols = colours(keys)
+    fig, ax = plt.subplots(figsize=(8.6, 6.2))
+    for k in keys:
+        i = _dec(np.flatnonzero(key == k))
+        ax.plot(x[i], y[i], "-", lw=0.8, color=cols[k], label=k)
+    anchors = [(a.id, a.x, a.y) for a in rc.exp.anchors if a.x is not None and a.y is not None]
+    if anchors:
+        ax.plot([a[1] for a in anchors], [a[2] for a in anchors], "D", color="#c0392b", ms=6, label="anchors")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="upper center", ncol=min(4, len(keys) + 1), framealpha=0.85)
+    fig.subplots_adjust(left=0.08, right=0.98, bottom=0.08, top=0.98)
+    rc.figure("tracks", fig, "Estimated tracks of every estimator (no ground truth to score against)")
 
 
 SECTION = ReportSection(name="headline", title="Scores", render=_render, applies=_applies, order=1)

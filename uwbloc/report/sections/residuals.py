@@ -24,7 +24,8 @@ MAX_POINTS = 20_000  # per anchor and figure (evenly subsampled; the table uses 
 
 
 def _applies(exp) -> bool:
-    return (exp.kind == "localization" and (exp.stage_dir("score") / "range_residuals.parquet").exists())
+    return (exp.kind == "localization" and exp.ground_truth is not None
+            and (exp.stage_dir("score") / "range_residuals.parquet").exists())
 
 
 def _sub(idx: np.ndarray) -> np.ndarray:
