@@ -86,6 +86,16 @@ def figure_bytes(fig, fmt: str) -> bytes:
 FORMATS = ("png", "pdf", "tex")  # [report] formats: PNG figures always; PDF figures, LaTeX tables on request
 
 
+def subplots(nrows: int = 1, ncols: int = 1, *, figsize=None, **kw):
+    """``pyplot.subplots`` without pyplot: a bare ``matplotlib.figure.Figure`` (saved through
+    the Agg canvas by ``savefig``). Importing pyplot costs 0.3-0.6 s, a tenth of a report;
+    these figures need no window manager and no global state."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize)
+    return fig, fig.subplots(nrows, ncols, **kw)
+
+
 def read_parquet(path, columns: Sequence[str] | None = None):
     """A Parquet file as a pyarrow Table, through ``ParquetFile`` rather than
     ``pq.read_table``: the latter imports ``pyarrow.dataset`` (0.4-0.6 s), a quarter of a
@@ -143,8 +153,6 @@ class ReportContext:
         """Write ``figures/<name>.png`` (and ``.pdf`` when asked for; deterministic bytes) and
         add it to the page. ``name`` says what the figure shows (``error_cdf``), not where
         the thesis has it; an id from the data in it goes through ``safe_name``."""
-        import matplotlib.pyplot as plt
-
         from uwbloc.io import atomic
 
         out = {}
@@ -152,7 +160,10 @@ class ReportContext:
             if fmt == "png" or fmt in self.formats:
                 out[fmt] = f"figures/{name}.{fmt}"
                 atomic.write_bytes(self.stage.path(out[fmt]), figure_bytes(fig, fmt))
-        plt.close(fig)
+        if getattr(fig.canvas, "manager", None) is not None:  # a pyplot figure: release it
+            import matplotlib.pyplot as plt
+
+            plt.close(fig)
         self.blocks.append(Block("figure", self.section.name, {"name": name, "caption": caption,
                                                                "png": out["png"], "pdf": out.get("pdf")}))
 

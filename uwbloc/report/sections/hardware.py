@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from uwbloc.core import hwstats
-from uwbloc.report.base import ReportSection
+from uwbloc.report.base import ReportSection, subplots
 
 
 def _applies(exp) -> bool:
@@ -39,8 +39,6 @@ def streams(ranges):
 
 
 def _render(rc) -> None:
-    import matplotlib.pyplot as plt
-
     ranges = rc.read_table("ingest", "ranges")
     s = streams(ranges)
     if s is None:
@@ -78,7 +76,7 @@ def _render(rc) -> None:
         return
     if iv.size:
         edges, frac = hwstats.interval_histogram(iv, bin_s=_bin(iv))
-        fig, ax = plt.subplots(figsize=(6, 3.5))
+        fig, ax = subplots(figsize=(6, 3.5))
         ax.bar(edges[:-1], frac, width=np.diff(edges), align="edge", color="#4C72B0", edgecolor="white",
                label=f"{iv.size} intervals")
         ax.axvline(st.mean_s, color="#C44E52", ls="--", label=f"mean {st.mean_s:.3f} s")
@@ -91,7 +89,7 @@ def _render(rc) -> None:
         fig.tight_layout()
         rc.figure("sampling_intervals_histogram", fig, "Normalised histogram of the sampling intervals (cf. thesis Fig. 4.8)")
 
-    fig, ax = plt.subplots(figsize=(6, 3.5))
+    fig, ax = subplots(figsize=(6, 3.5))
     ax.bar(np.arange(N + 1), p, color="#4C72B0", label=f"{int(full.sum())} sets, total rate {total:.3f}")
     ax.set_xticks(np.arange(N + 1))
     ax.set_xlabel(f"number n of valid distances in a set (of N = {N})")

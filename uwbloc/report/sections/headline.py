@@ -22,7 +22,7 @@ import json
 
 import numpy as np
 
-from uwbloc.report.base import ReportSection, read_parquet
+from uwbloc.report.base import ReportSection, read_parquet, subplots
 
 PALETTE = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf", "#7f7f7f"]
 ORDER = ["ekf-normal", "ekf-separated", "ekf-robust", "ekf-separated-robust", "rts", "batch", "batch-selfcal",
@@ -130,9 +130,7 @@ def _render(rc) -> None:
 
 
 def _cdf(rc, err, keys, cols, rmse) -> None:
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(8.0, 3.6))
+    fig, ax = subplots(figsize=(8.0, 3.6))
     hi = 0.0
     for k in keys:
         e = err["error_m"][(err["key"] == k) & err["ok"]]
@@ -157,8 +155,6 @@ def _cdf(rc, err, keys, cols, rmse) -> None:
 
 
 def _over_time(rc, err, keys, cols, rmse) -> None:
-    import matplotlib.pyplot as plt
-
     shown = keys
     if len(keys) > MAX_PANELS:
         shown = sorted(keys, key=lambda k: (rmse.get(k) is None, rmse.get(k) or 0.0))[:MAX_PANELS]
@@ -167,7 +163,7 @@ def _over_time(rc, err, keys, cols, rmse) -> None:
     allerr = err["error_m"][err["ok"] & np.isin(err["key"], shown)]
     allerr = allerr[np.isfinite(allerr)]
     top = float(np.percentile(allerr, 99.5)) * 1.1 if len(allerr) else 1.0
-    fig, axs = plt.subplots(n, 1, figsize=(9.0, 0.55 + 0.95 * n), sharex=True, sharey=True, squeeze=False)
+    fig, axs = subplots(n, 1, figsize=(9.0, 0.55 + 0.95 * n), sharex=True, sharey=True, squeeze=False)
     clipped = False
     for ax, k in zip(axs[:, 0], shown):
         m = np.flatnonzero((err["key"] == k) & err["ok"])
@@ -190,7 +186,6 @@ def _over_time(rc, err, keys, cols, rmse) -> None:
 
 
 def _track(rc, err, keys, rmse) -> None:
-    import matplotlib.pyplot as plt
     from mpl_toolkits.axes_grid1.inset_locator import mark_inset
 
     ranked = sorted((k for k in keys if rmse.get(k) is not None), key=lambda k: rmse[k])
@@ -203,7 +198,7 @@ def _track(rc, err, keys, rmse) -> None:
         return
     tx, ty = err["truth_x"][mb], err["truth_y"][mb]
     ex, ey, ee = err["x"][mb], err["y"][mb], err["error_m"][mb]
-    fig, ax = plt.subplots(figsize=(8.6, 6.2))
+    fig, ax = subplots(figsize=(8.6, 6.2))
     i = _dec(np.arange(len(mb)))
     ax.plot(tx[i], ty[i], "-", color="0.15", lw=0.8, label=f"truth ({tag})", zorder=2)
     vmax = float(np.percentile(ee, 99)) if len(ee) else 1.0
@@ -251,7 +246,6 @@ def _track(rc, err, keys, rmse) -> None:
 
 def _tracks_without_truth(rc) -> None:
     """No scores (no ground truth, or not scored yet): the estimated tracks are the answer."""
-    import matplotlib.pyplot as plt
 
     p = rc.exp.stage_dir("localize") / "trajectory.parquet"
     t = read_parquet(p, ["algorithm", "tag", "x", "y"])
@@ -265,7 +259,7 @@ def _tracks_without_truth(rc) -> None:
     if not keys:
         return
     cols = colours(keys)
-    fig, ax = plt.subplots(figsize=(8.6, 6.2))
+    fig, ax = subplots(figsize=(8.6, 6.2))
     for k in keys:
         i = _dec(np.flatnonzero(key == k))
         ax.plot(x[i], y[i], "-", lw=0.8, color=cols[k], label=k)

@@ -18,7 +18,7 @@ import json
 
 import numpy as np
 
-from uwbloc.report.base import ReportSection, read_parquet
+from uwbloc.report.base import ReportSection, read_parquet, subplots
 
 MAX_POINTS = 20_000  # per anchor and figure (evenly subsampled; the table uses every range)
 
@@ -33,7 +33,6 @@ def _sub(idx: np.ndarray) -> np.ndarray:
 
 
 def _render(rc) -> None:
-    import matplotlib.pyplot as plt
     d = rc.exp.stage_dir("score")
     tab = read_parquet(d / "range_residuals.parquet").to_pydict()
     summary = json.loads((d / "summary.json").read_text()).get("range_residuals", {})
@@ -62,13 +61,15 @@ def _render(rc) -> None:
     t0 = float(np.min(t[ok]))
     lim = np.nanpercentile(np.abs(r[ok & valid]), 99.5) if np.any(ok & valid) else 1.0
     lim = float(max(min(lim * 1.3, 5.0), 0.05))
-    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    import matplotlib
+
+    colors = matplotlib.rcParams["axes.prop_cycle"].by_key()["color"]
     for name, xs, xlabel, caption in (
             ("range_residuals_time", t - t0, "time since first scored range (s)",
              "Range residual against the true distance over time, per anchor (grey: rejected by trim)"),
             ("range_residuals_distance", td, "true distance (m)",
              "Range residual against the true distance, per anchor (grey: rejected by trim)")):
-        fig, axs = plt.subplots(len(nodes), 1, figsize=(10, 1.9 * len(nodes) + 0.8), sharex=True, squeeze=False)
+        fig, axs = subplots(len(nodes), 1, figsize=(10, 1.9 * len(nodes) + 0.8), sharex=True, squeeze=False)
         for i, k in enumerate(nodes):
             ax = axs[i, 0]
             bad = _sub(np.nonzero(ok & (node == k) & ~valid)[0])

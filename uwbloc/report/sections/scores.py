@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from uwbloc.report.base import ReportSection, read_parquet
+from uwbloc.report.base import ReportSection, read_parquet, subplots
 
 PALETTE = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf", "#7f7f7f"]
 # the thesis' own numbers (7.2.2, real hall experiment in Freiburg: not among the datasets here)
@@ -67,7 +67,6 @@ def _render(rc) -> None:
         return
     scores, summary, err, truth, anchors, windows = loaded
     _COLS.clear()
-    import matplotlib.pyplot as plt
 
     order = ["ekf-normal", "ekf-separated", "ekf-robust", "rts", "batch", "batch-selfcal", "selfloc"]
     keys = sorted(scores, key=lambda k: (order.index(k.split("/")[0]) if k.split("/")[0] in order else len(order), k))
@@ -148,7 +147,7 @@ def _render(rc) -> None:
 
     # Figure 7.1: simulated trajectory and nodes
     if "simulation" in rc.exp.data and draw:
-        fig, ax = plt.subplots(figsize=(6.4, 5.6))
+        fig, ax = subplots(figsize=(6.4, 5.6))
         for g in dict.fromkeys(ttag):
             m = ttag == g
             ax.plot(_arr(truth, "x", m), _arr(truth, "y", m), ".", ms=2.5, color="#1f77b4",
@@ -169,7 +168,7 @@ def _render(rc) -> None:
     nrow = math.ceil(n / ncol)
     fw, fh = 4.2 * ncol, 3.9 * nrow
     if draw:
-        fig, axs = plt.subplots(nrow, ncol, figsize=(fw, fh), squeeze=False)
+        fig, axs = subplots(nrow, ncol, figsize=(fw, fh), squeeze=False)
         decimated = False
         for i, k in enumerate(keys):
             ax = axs[i // ncol][i % ncol]
@@ -204,7 +203,7 @@ def _render(rc) -> None:
     # scipy.stats alone costs seconds to import)
     comps = ["ex", "ey"] + (["ez"] if dims == 3 else [])
     fh = 3.1 * nrow
-    fig, axs = plt.subplots(nrow, ncol, figsize=(fw, fh), squeeze=False) if draw else (None, None)
+    fig, axs = subplots(nrow, ncol, figsize=(fw, fh), squeeze=False) if draw else (None, None)
     norm_rows = []
     have_p = False
     for i, k in enumerate(keys):
