@@ -90,6 +90,29 @@ def print_summary(stage: str, exp: Path, result) -> None:
         console.print(f"[yellow]warning[/yellow] {w}")
 
 
+def stage_status(text: str, quiet: bool):
+    """A spinner with the elapsed time while a stage runs, on a terminal only (not with -q,
+    not when stdout is piped); a stage's own progress bars nest inside it."""
+    from contextlib import nullcontext
+
+    if quiet or not out.is_terminal:
+        return nullcontext()
+    from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+    class _Status:
+        def __enter__(self):
+            self.p = Progress(SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(), console=out,
+                              transient=True)
+            self.p.__enter__()
+            self.p.add_task(text, total=None)
+            return self
+
+        def __exit__(self, *exc):
+            return self.p.__exit__(*exc)
+
+    return _Status()
+
+
 def _stage_command(stage_name: str, help_text: str):
     def cmd(experiments: ExperimentsArg, force: ForceOpt = False, set_: SetOpt = None, quiet: QuietOpt = False):
         from uwbloc.pipeline.base import load_stages, run_stage
@@ -97,7 +120,8 @@ def _stage_command(stage_name: str, help_text: str):
         load_stages()
         overrides = parse_overrides(set_)
         for exp in expand_experiments(experiments):
-            r = run_stage(exp, stage_name, force=force, quiet=quiet, overrides=overrides)
+            with stage_status(f"{stage_name}: {exp}", quiet):
+                r = run_stage(exp, stage_name, force=force, quiet=quiet or not out.is_terminal, overrides=overrides)
             if not quiet:
                 print_summary(stage_name, exp, r)
 
