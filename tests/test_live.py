@@ -201,13 +201,13 @@ async def _ws_poses(port: int, topic: str, n: int, timeout: float = 600.0) -> li
 
 
 def test_websocket_client_receives_live_poses_from_the_cli(tmp_path):
-    """The real thing: `uwbloc emulate` on a pty at 10x real speed, `uwbloc live PORT` with a
+    """The real thing: `uwbloc emulate` on a pty at 20x real speed, `uwbloc live PORT` with a
     Foxglove server on a free loopback port, a websockets client subscribing to the pose
     channel: it receives poses near the emulator's walk."""
     exp = make_experiment(tmp_path / "exp")
     link = tmp_path / "tty"
     env = dict(os.environ, MPLBACKEND="Agg")
-    emu = subprocess.Popen([sys.executable, "-m", "uwbloc", "emulate", str(link), "--sets", "600", "--speed", "10",
+    emu = subprocess.Popen([sys.executable, "-m", "uwbloc", "emulate", str(link), "--sets", "300", "--speed", "20",
                             "--seed", "2"], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     for _ in range(600):
         if link.is_symlink():
@@ -244,7 +244,10 @@ def test_websocket_client_receives_live_poses_from_the_cli(tmp_path):
                 if p.poll() is None:
                     p.kill()
     s = json.loads((tmp_path / "s.json").read_text())
-    assert s["poses"] > 0 and s["lines_rejected"] == 0
+    # live was stopped while the emulator was still printing: at most the one line it was
+    # in the middle of, ended by the stop and rejected by itself
+    assert s["poses"] > 0 and s["lines_rejected"] <= 1, s["rejected_by_reason"]
+    assert s["lines_total"] == s["lines_accepted"] + s["lines_rejected"] + s["lines_skipped"]
     assert s["latency_ms"]["n"] == s["lines_accepted"]
 
 
