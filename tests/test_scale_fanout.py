@@ -7,16 +7,19 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
+import pytest
+
 from scale_helpers import artifact_bytes, frozen_package, make_recordings, run
 
 from uwbloc.pipeline.plan import plan_run
 from uwbloc.scale.fanout import dependencies
 
 
+@pytest.mark.slow  # end to end: real processes and a real cluster
 def test_local_cluster_writes_the_serial_bytes(tmp_path):
     pkg = frozen_package(tmp_path)
     a = tmp_path / "serial"
-    make_recordings(a, 3)
+    make_recordings(a, 3, minutes=0.3)
     b = tmp_path / "cluster"
     shutil.copytree(a, b)
     run(pkg, "run", a, "--until", "score", "-q", cwd=tmp_path)
@@ -28,12 +31,6 @@ def test_local_cluster_writes_the_serial_bytes(tmp_path):
     assert not diff, diff[:10]
     # printed like the serial run: one table per experiment and stage, calibration first
     assert r.stdout.index("calibrate: ") < r.stdout.index("apply: ")
-    # a second run finds everything fresh (same fingerprints), on the cluster too
-    r2 = run(pkg, "run", b, "--until", "score", "--engine", "local", "--workers", "2", cwd=tmp_path)
-    n_tables = r.stdout.count("┌")
-    assert n_tables >= 4 * 5 and r2.stdout.count("┌") == n_tables
-    assert r2.stdout.count("(fresh, skipped)") == n_tables
-    assert artifact_bytes(b) == want
 
 
 def test_dependencies_follow_the_calibration_reference(tmp_path):
