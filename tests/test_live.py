@@ -177,7 +177,7 @@ def test_noise_identification_runs_when_the_estimators_have_it(tmp_path):
         assert n["status"] == "unavailable" and n["sigma_m"] == [0.1] * 5
 
 
-async def _ws_poses(port: int, topic: str, n: int, timeout: float = 600.0) -> list[dict]:
+async def _ws_poses(port: int, topic: str, n: int, timeout: float = 600.0, subscribed=None) -> list[dict]:
     from websockets.asyncio.client import connect
 
     out = []
@@ -191,6 +191,8 @@ async def _ws_poses(port: int, topic: str, n: int, timeout: float = 600.0) -> li
                 if d["op"] == "advertise":
                     chans.update({c["topic"]: c["id"] for c in d["channels"]})
         await ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 1, "channelId": chans[topic]}]}))
+        if subscribed is not None:
+            subscribed.set()
         while len(out) < n:
             m = await asyncio.wait_for(ws.recv(), max(0.1, deadline - time.monotonic()))
             if isinstance(m, bytes) and m[0] == 1:
@@ -201,21 +203,17 @@ async def _ws_poses(port: int, topic: str, n: int, timeout: float = 600.0) -> li
 
 
 def test_websocket_client_receives_live_poses_from_the_cli(tmp_path):
-    """The real thing: `uwbloc emulate` on a pty at 20x real speed, `uwbloc live PORT` with a
-    Foxglove server on a free loopback port, a websockets client subscribing to the pose
-    channel: it receives poses near the emulator's walk."""
+    """The real thing: `uwbloc live PORT` with a Foxglove server on a free loopback port (the
+    configured tag's channels are advertised before any data), a websockets client
+    subscribing to a pose channel, then `uwbloc emulate` on a pty at 20x real speed: the
+    client receives poses near the emulator's walk."""
     exp = make_experiment(tmp_path / "exp")
     link = tmp_path / "tty"
     env = dict(os.environ, MPLBACKEND="Agg")
-    emu = subprocess.Popen([sys.executable, "-m", "uwbloc", "emulate", str(link), "--sets", "300", "--speed", "20",
-                            "--seed", "2"], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    for _ in range(600):
-        if link.is_symlink():
-            break
-        time.sleep(0.05)
     live = subprocess.Popen([sys.executable, "-m", "uwbloc", "live", str(link), "-e", str(exp), "--port", "0",
                              "--summary", str(tmp_path / "s.json")], cwd=ROOT, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    emu = None
     try:
         port = None
         t_end = time.monotonic() + 600
@@ -227,7 +225,24 @@ def test_websocket_client_receives_live_poses_from_the_cli(tmp_path):
             elif not line and live.poll() is not None:
                 break
         assert port, live.communicate()
-        poses = asyncio.run(_ws_poses(port, "/live/ekf-separated-robust/T1/pose", 30))
+        subscribed = threading.Event()
+        box: dict = {}
+
+        def client():
+            try:
+                box["poses"] = asyncio.run(_ws_poses(port, "/live/ekf-separated-robust/T1/pose", 30,
+                                                     subscribed=subscribed))
+            except BaseException as e:  # noqa: BLE001 - reported by the assertion below
+                box["error"] = e
+
+        th = threading.Thread(target=client, daemon=True)
+        th.start()
+        assert subscribed.wait(600), box
+        emu = subprocess.Popen([sys.executable, "-m", "uwbloc", "emulate", str(link), "--sets", "300", "--speed",
+                                "20", "--seed", "2"], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        th.join(900)
+        assert "poses" in box, box
+        poses = box["poses"]
         from uwbloc.live.emulator import walk
 
         xy = np.array([[p["pose"]["position"]["x"], p["pose"]["position"]["y"]] for p in poses])
@@ -241,7 +256,7 @@ def test_websocket_client_receives_live_poses_from_the_cli(tmp_path):
             live.communicate(timeout=600)
         finally:
             for p in (live, emu):
-                if p.poll() is None:
+                if p is not None and p.poll() is None:
                     p.kill()
     s = json.loads((tmp_path / "s.json").read_text())
     # live was stopped while the emulator was still printing: at most the one line it was

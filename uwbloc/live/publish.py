@@ -53,6 +53,11 @@ class Publisher:
             ch = self._channels[topic] = self._fg.Channel(topic, schema=sch, message_encoding="json", context=self.ctx)
         return ch
 
+    def advertise(self, topic: str, schema_name: str) -> None:
+        """Create a channel before its first message (clients can subscribe at once)."""
+        if self.server is not None:
+            self._channel(topic, schema_name)
+
     def publish(self, topic: str, schema_name: str, t_ns: int, msg: dict[str, Any] | bytes) -> None:
         data = msg if isinstance(msg, bytes) else encode(msg)
         if self.server is not None:

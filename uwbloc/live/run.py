@@ -128,6 +128,11 @@ class LiveRunner:
         self._nodelists: dict[tuple, str] = {}
         self._anchor_list = ",".join(json.dumps(a) for a in cfg.anchor_ids)
         self.warm_up()
+        for tag in cfg.tags or []:   # the configured tags' channels exist before the first line
+            self.pub.advertise(f"/live/ranges/{tag}", "uwbloc.RangeSet")
+            for a in self.algorithms:
+                self.pub.advertise(f"/live/{a}/{tag}/pose", "foxglove.PoseInFrame")
+                self.pub.advertise(f"/live/{a}/{tag}/innovation", "uwbloc.Innovation")
         self.publish_anchors()
 
     def warm_up(self) -> None:
