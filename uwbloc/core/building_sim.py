@@ -178,8 +178,6 @@ class _TagStreams:
 
 def blocks(p: BuildingParams) -> Iterator[Block]:
     """The day, one :class:`Block` at a time (memory: one block)."""
-    from scipy.signal import lfilter
-
     p.validate()
     T, N, A = p.n_tags, p.n_polled, p.n_anchors
     anchors = anchor_grid(p)
@@ -209,9 +207,8 @@ def blocks(p: BuildingParams) -> Iterator[Block]:
         eps = np.stack([s.motion.standard_normal((M, 2))[:m] for s in streams])       # (T, m, 2)
         v = np.empty((T, m, 2))
         v[:, 0] = vel
-        if m > 1:
-            zi = (phi * vel)[:, None, :]                                              # y[0] = phi*v_prev + c*x[0]
-            v[:, 1:] = lfilter([c], [1.0, -phi], eps[:, :m - 1], axis=1, zi=zi)[0]
+        for i in range(1, m):       # the AR(1) recursion, vectorised over tags and axes
+            v[:, i] = phi * v[:, i - 1] + c * eps[:, i - 1]
         v_next = phi * v[:, -1] + c * eps[:, m - 1]                                   # velocity at the next block
         acc = np.empty((T, m, 2))
         acc[:, :-1] = (v[:, 1:] - v[:, :-1]) / dt

@@ -165,17 +165,32 @@ def format_block_lines(block: bs.Block, tags: list[str], anchors: list[str]) -> 
     return _concat(pc.binary_join_element_wise(body, pa.scalar("*"), cs_str, pa.scalar("\n"), ""))
 
 
-def format_truth_rows(t_ms: np.ndarray, pos: np.ndarray, vel: np.ndarray) -> bytes:
-    """``t,x,y,z,vx,vy,vz`` rows (uwbloc-truth, 6 decimals, z = vz = 0) for one tag."""
+def _truth_lines(t_ms: np.ndarray, pos: np.ndarray, vel: np.ndarray):
     import pyarrow as pa
     import pyarrow.compute as pc
 
-    if len(t_ms) == 0:
-        return b""
     zero = pa.scalar("0.000000")
     rows = pc.binary_join_element_wise(_time_ms(t_ms, 6), _fixed(pos[:, 0], 6), _fixed(pos[:, 1], 6), zero,
                                        _fixed(vel[:, 0], 6), _fixed(vel[:, 1], 6), zero, ",")
-    return _concat(pc.binary_join_element_wise(rows, pa.scalar("\n"), ""))
+    return pc.binary_join_element_wise(rows, pa.scalar("\n"), "")
+
+
+def format_truth_rows(t_ms: np.ndarray, pos: np.ndarray, vel: np.ndarray) -> bytes:
+    """``t,x,y,z,vx,vy,vz`` rows (uwbloc-truth, 6 decimals, z = vz = 0) for one tag."""
+    if len(t_ms) == 0:
+        return b""
+    return _concat(_truth_lines(t_ms, pos, vel))
+
+
+def truth_rows_per_tag(block: bs.Block) -> list[bytes]:
+    """:func:`format_truth_rows` of every tag of a block, formatted in one pass."""
+    T, m = block.truth_t_ms.shape
+    if m == 0:
+        return [b""] * T
+    lines = _truth_lines(block.truth_t_ms.ravel(), block.truth_pos.reshape(-1, 2), block.truth_vel.reshape(-1, 2))
+    offs, _ = _values(lines)
+    data = lines.buffers()[2].to_pybytes()
+    return [data[int(offs[k * m]): int(offs[(k + 1) * m])] for k in range(T)]
 
 
 TRUTH_HEADER = b"t,x,y,z,vx,vy,vz\n"
@@ -239,9 +254,9 @@ def write_building(out_dir: str | Path, opts: BuildingOptions,
                 cur = [name, tmp, f, 2]
             cur[2].write(format_block_lines(blk, tags, anchors))
             cur[3] += len(blk.t_ms)
-            for k, t in enumerate(tags):
+            for t, rows in zip(tags, truth_rows_per_tag(blk)):
                 with open(truth_tmp[t], "ab") as tf:
-                    tf.write(format_truth_rows(blk.truth_t_ms[k], blk.truth_pos[k], blk.truth_vel[k]))
+                    tf.write(rows)
             ok = blk.mm >= 0
             sets += len(blk.t_ms)
             ranges += blk.mm.size
