@@ -208,3 +208,14 @@ def test_readme_has_one_csv_demo_route_and_it_gives_the_committed_config(tmp_pat
     for sec in ("apply", "anchors", "tags", "timing"):
         assert mine.get(sec) == committed.get(sec), sec  # same sigma, anchors, tags: one route, one result
     assert mine["apply"]["sigma_m"] == 0.05
+
+
+def test_index_cards_clip_descriptions_at_a_word_boundary():
+    from uwbloc.cli.commands.report_index import clip_words
+
+    text = "simulated random walk (thesis 7.1): 1000 points every 0.5 s in a 150 m square, 4 corner anchors"
+    assert clip_words(text, 200) == text
+    c = clip_words(text, 40)
+    assert len(c) <= 40 and c.endswith("…") and text.startswith(c[:-1])
+    assert text[len(c) - 1] in " ,;:.-"  # the text goes on with a space or punctuation: not cut mid-word
+    assert clip_words("x" * 100, 10) == "x" * 9 + "…"  # one long word: cut, marked
