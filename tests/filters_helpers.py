@@ -14,7 +14,7 @@ def sim_input(seed: int, **kw) -> tuple[EstimatorInput, simulate.LocalizationSim
     p = simulate.SimParams(seed=seed, bias=False, **kw)
     s = simulate.simulate_localization(p)
     nodes = list(p.nodes)
-    A = np.array([[*s.anchors[n], 0.0] for n in nodes])
+    A = np.array([(list(s.anchors[n]) + [0.0, 0.0])[:3] for n in nodes])   # (x, y) or (x, y, z)
     n = len(s.t_package)
     sig = np.tile([p.sigma_m[x] for x in nodes], (n, 1))
     tn = np.where(np.isfinite(s.d_meas), s.t_meas, np.nan)
@@ -32,8 +32,8 @@ def seeds_figures(algs: dict[str, dict], n_seeds: int = 20, form: str = "normal"
     for seed in range(n_seeds):
         inp, s = sim_input(seed, **simkw)
         acc = s.params.accel_sigma_mps2
-        truth_at = pcrlb.dwna_truth_interpolator(s.walk.t, s.walk.pos, s.walk.vel)
-        sim = {"accel_sigma_mps2": acc, "sigma_m": dict(s.params.sigma_m)}
+        sim = simulate.describe(s.params)   # the simulation's own process model (cwna by default)
+        truth_at = pcrlb.truth_interpolator(sim, s.walk.t, s.walk.pos, s.walk.vel)
         B = pcrlb.bound_for_input(inp, truth_at, sim, {"init_vel_sigma": 1.0}, form)
         tr = np.trace(B, axis1=1, axis2=2)
         bnd.append(tr[np.isfinite(tr)])

@@ -536,7 +536,8 @@ def test_result_contract(alg):
 
 def test_registry_and_no_usable_range():
     assert {"batch", "batch-selfcal"} <= set(api.ALGORITHMS)
-    assert BATCH.common_params == SELFCAL.common_params == ("accel_sigma", "q_factor", "r_factor")
+    assert api.info("batch").params == api.info("batch-selfcal").params == ("accel_sigma", "q_factor", "r_factor")
+    assert api.info("batch").bound == "smoother"
     run, inp = contract_input()
     inp.d[:] = np.nan
     res = BATCH(inp, {})

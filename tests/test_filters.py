@@ -12,7 +12,8 @@ from filterpy.kalman import ExtendedKalmanFilter
 
 from filters_helpers import seeds_figures, sim_input
 from uwbloc.core.estimators import api, synthetic, tuning
-from uwbloc.core.estimators.motion import process_noise, transition
+from uwbloc.core.estimators.motion import MODELS, process_noise, transition
+from uwbloc.core.estimators.params import DEFAULTS
 from uwbloc.core.estimators.ranging import multilaterate, vertical_offsets
 
 N_SEEDS = 20
@@ -37,7 +38,7 @@ def filterpy_track(inp: api.EstimatorInput, accel_sigma: float, init_pos_sigma=1
         t_prev = inp.t_set[k]
         if dt > 0:
             f.F = transition(dt, D)
-            f.Q = process_noise(dt, D, accel_sigma)
+            f.Q = process_noise(dt, D, accel_sigma, MODELS[DEFAULTS.motion_model])  # the filters' default model
             f.predict()
         ok = np.isfinite(inp.d[k])
         if ok.any():
@@ -208,9 +209,12 @@ def test_2d_with_known_heights_and_3d():
 
 def test_multilateration_initialisation_without_prior():
     inp, s = sim_input(4)
+    k = int(np.nonzero(np.isfinite(inp.d).sum(axis=1) >= 3)[0][0])
+    inp.d[:k] = np.nan      # the first set with ranges fixes a position alone: the thesis' start
     res = api.get_algorithm("ekf-separated")(inp, {"accel_sigma": 0.1})
     assert res.extras["init"] == "multilateration"
     k0 = res.extras["init_set_row"]
+    assert k0 >= k
     assert np.all(res.status[:k0][np.isfinite(inp.d[:k0])] == api.NOT_PROCESSED)
     assert res.set_row[0] == k0
     A = inp.anchors

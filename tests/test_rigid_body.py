@@ -45,7 +45,7 @@ def test_rigid_rts_beats_per_tag_filter_on_known_truth():
     inputs, truth, _ = _scene()
     prm = {"accel_sigma": 0.5, "lever_arms": {f"t{j}": list(LEVERS[j]) for j in range(3)}}
     fn = api.get_algorithm("rigid-rts")
-    assert getattr(fn, "multi_tag", False)
+    assert api.info("rigid-rts").multi_tag
     res = fn(inputs, prm)
     ekf = api.get_algorithm("rigid-ekf")(inputs, prm)
     per_tag = [api.get_algorithm("ekf-normal")(inp, {"accel_sigma": 0.5}) for inp in inputs]

@@ -179,8 +179,8 @@ def _inputs(seed=3, m=150, sigma=0.04):
 def test_estimator_api_multi_tag():
     A, inps, paths = _inputs()
     fn = api.get_algorithm("selfloc")
-    assert getattr(fn, "multi_tag", False)
-    res = fn(inps, {"known_anchors": ["a0", "a1", "a3"], "q_factor": 1.0})   # filter keys are ignored
+    assert api.info("selfloc").multi_tag and api.info("selfloc").params == ()
+    res = fn(inps, {"known_anchors": ["a0", "a1", "a3"]})
     assert [r.tag for r in res] == ["T0", "T1"]
     for r, inp, P in zip(res, inps, paths):
         r.validate(inp)
@@ -218,7 +218,10 @@ def test_estimator_api_multi_tag():
 
 def test_cli_end_to_end_on_a_simulated_experiment(cli, tmp_path):
     exp = tmp_path / "sim-selfloc"
-    cli("simulate", exp, "--seed", "5", "--points", "200", "--no-bias")
+    # the thesis' dwna walk of seed 5 (the walk this test always used): calibration-free
+    # self-localization of a 150 m square from 200 points does not converge on every walk
+    # (3-4 seeds in 8 end tens of metres off, cwna or dwna alike: see the closing note of issue 11)
+    cli("simulate", exp, "--seed", "5", "--points", "200", "--no-bias", "--motion-model", "dwna")
     cfg = exp / "experiment.toml"
     text = cfg.read_text()
     default = 'algorithms = ["ekf-normal", "ekf-separated", "ekf-robust", "rts", "batch", "batch-selfcal", "selfloc"]'

@@ -17,7 +17,7 @@ ground truth (optional; read by the generic truth reader ``csv``)
   ``truth_time_unit``, ``truth_length_unit``, ``truth_delimiter``, ``clock_offset_s``
   (seconds or "estimate"; default 0)
 experiment
-  ``name``, ``dimension`` (2), ``sigma_m`` (uncalibrated range sigma, 0.1),
+  ``name``, ``dimension`` (2), ``sigma_m`` (a fixed range sigma; default: identified by localize),
   ``calibration`` (a calibration experiment folder, as seen from OUT), ``slot_s`` (0).
 
 docs/import.md walks through examples/csv-demo/.
@@ -165,7 +165,8 @@ def run(src: Path, out: Path, opts: dict[str, Any]) -> list[Path]:
                      "stage take the truth at z = 0 against anchors with heights; give truth_z or tag_height")
         _check_truth(gt, out, anchors, t_span, o)
         doc.table("ground_truth", gt)
-    ap = {"sigma_m": float(o.get("sigma_m", 0.1)), "min_valid_m": 0.0}
+    # sigma_m only when the user gives one: otherwise the localize stage identifies it from the ranges
+    ap = {**({"sigma_m": float(o["sigma_m"])} if "sigma_m" in o else {}), "min_valid_m": 0.0}
     if "calibration" in o:
         ap["calibration"] = str(o["calibration"])
     doc.table("apply", ap)

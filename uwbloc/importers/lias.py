@@ -344,10 +344,10 @@ def write_dynamic(src: Path, out: Path, run: str, opts: dict[str, Any]) -> Path:
                   comments={"min_valid_m": "the room is 7 x 6 m: ranges from ~1 m are in use"})
     else:
         doc.comment("\nUncalibrated pass-through (the reference figure for what calibration buys).")
-        doc.table("apply", {"sigma_m": 0.05, "min_valid_m": 0.0})
-    doc.comment("\nEstimator options (the same for every LIAS run; chosen on the fast run, checked on mid,\n"
-                "docs/datasets.md): the static poses' range sigma (~0.01-0.03 m) is 3-5x too small for the\n"
-                "moving trolley, hence r_factor = 25 (NIS per dof ~0.8). rigid-ekf / rigid-rts track the body\n"
+        doc.table("apply", {"min_valid_m": 0.0})
+    doc.comment("\nEstimators: the range sigma and the process noise are identified from this run by the\n"
+                "localize stage (no factor chosen on a recording: the static poses' sigma, ~0.01-0.03 m,\n"
+                "keeps its shape and the run fixes its level). rigid-ekf / rigid-rts track the body\n"
                 "(x, y, yaw) from all 24 ranges; the per-tag filters are reported beside them, and the batch\n"
                 "smoothers per tag (batch-selfcal also fits a range offset and scale per anchor and tag:\n"
                 "docs/batch.md).")
@@ -355,8 +355,7 @@ def write_dynamic(src: Path, out: Path, run: str, opts: dict[str, Any]) -> Path:
     known = selfloc_known_anchors(opts) if cal else []
     if known:
         algorithms.append("selfloc")
-    doc.table("localize", {"algorithms": algorithms, "r_factor": 25.0, "q_factors": [1.0], "r_factors": [1.0]},
-              comments={"q_factors": "no tuning grid (not used)"})
+    doc.table("localize", {"algorithms": algorithms})
     if known:
         doc.comment("\nSelf-localization (issue 6, docs/selfloc.md): only these anchors' positions are used; the\n"
                     "others are estimated from the ranges (their configured positions only score them:\n"

@@ -66,7 +66,7 @@ def run(src: Path, out: Path, opts: dict[str, Any]) -> list[Path]:
         raise UwblocError(f"{inp}: {len(anchors)} anchors in the range2 records; localization needs at least 3")
     var = _variance(inp)
     slot = _spacing(inp)
-    sigma = float(opts.get("sigma_m", math.sqrt(var) if var else 0.1))
+    sigma = opts.get("sigma_m")   # a user's fixed sigma; by default the localize stage identifies it
     name = str(opts.get("name", out.name))
     doc = TomlDoc(f"Imported by `uwbloc import librsf` from {inp.name} (libRSF text records), referenced in place.\n"
                   "Anchors: positions carried by the range2 records. Ground truth: point2 records (same clock).")
@@ -82,8 +82,13 @@ def run(src: Path, out: Path, opts: dict[str, Any]) -> list[Path]:
               comments={"slot_s": "median spacing of the range2 records (one polling round = one set)"})
     if gt is not None:
         doc.table("ground_truth", {"file": ref(gt, out), "format": "librsf-gt", "clock_offset_s": 0.0})
-    doc.table("apply", {"sigma_m": round(sigma, 4), "min_valid_m": 0.0},
-              comments={"sigma_m": "sqrt of the records' median variance", "min_valid_m": "a 2.4 m square: short ranges are normal"})
+    app = {"sigma_m": float(sigma)} if sigma is not None else {}
+    doc.table("apply", {**app, "min_valid_m": 0.0},
+              comments={"min_valid_m": "a 2.4 m square: short ranges are normal",
+                        **({"sigma_m": "given to the importer"} if sigma is not None else {})})
+    if var:
+        doc.comment(f"\n(the records' own median range sigma is {math.sqrt(var):.4f} m; the localize stage identifies\n"
+                    "the sigma of each anchor from the ranges and reports it beside this)")
     return [finish(out, doc)]
 
 

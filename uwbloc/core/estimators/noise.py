@@ -63,6 +63,8 @@ from uwbloc.core.estimators.params import FilterParams, variant
 from uwbloc.core.estimators.ranging import vertical_offsets
 
 TRIM_K = 3.0
+METHOD = ("ML: Brent/Newton on the robust innovation log-likelihood (Q), robust EM on the RTS residuals (R), "
+          "alternated; R inflated by (1 + rho) / (1 - rho) where the innovations are not white")
 HUBER_K = 3.0
 
 
@@ -91,8 +93,10 @@ class NoiseEstimate:
     converged: bool
     loglik: float
     identified: tuple[str, ...]   # which of "sigma", "accel" were identified
-    method: str = "ML: Brent on the robust innovation log-likelihood (Q) alternated with robust EM (R)"
+    method: str = ""
     history: list[dict[str, Any]] = field(default_factory=list)
+    rho: np.ndarray | None = None        # (N,) lag-one autocorrelation of the innovations at the white fit
+    inflation: np.ndarray | None = None  # (N,) the variance inflation applied for colored errors (1 = none)
 
     def apply(self, inp: EstimatorInput) -> EstimatorInput:
         """A copy of ``inp`` with each anchor's sigma scaled by its identified ``s_j``."""
@@ -112,7 +116,9 @@ class NoiseEstimate:
                 "accel_sigma_continuous": f(self.accel_sigma_continuous), "log_likelihood": f(self.loglik),
                 "anchors": {a: {"sigma_m": f(self.sigma_m[j]), "sigma_se_m": f(self.sigma_se_m[j]),
                                 "scale": f(self.scale[j]), "n_ranges": int(self.n_ranges[j]),
-                                "outlier_fraction": f(self.outlier_fraction[j])}
+                                "outlier_fraction": f(self.outlier_fraction[j]),
+                                "innovation_autocorrelation": None if self.rho is None else f(self.rho[j]),
+                                "colored_inflation": None if self.inflation is None else f(self.inflation[j])}
                             for j, a in enumerate(self.anchor_ids) if self.n_ranges[j] > 0}}
 
 
@@ -162,6 +168,44 @@ class _Problem:
         u = o.innovation[ok] / np.sqrt(o.s[ok])
         return float(-0.5 * np.sum(2.0 * losses.rho(u, "huber", HUBER_K) + np.log(o.s[ok]) + losses.LOG2PI))
 
+    def _scales(self, s, j, z, inlier):
+        N = self.inp.n_anchors
+        s_new = s.copy()
+        n = np.zeros(N, np.int64)
+        out_frac = np.full(N, np.nan)
+        p_out = 1.0 - math.erf(TRIM_K / math.sqrt(2.0))
+        for a in range(N):
+            m = j == a
+            n[a] = int(m.sum())
+            mi = m & inlier
+            if n[a] < 10 or mi.sum() < 5:
+                continue
+            s_new[a] = math.sqrt(max(float(np.mean(z[mi])), 1e-12 * s[a] ** 2))
+            out_frac[a] = max(0.0, 1.0 - mi.sum() / n[a] - p_out)
+        return s_new, n, out_frac
+
+    def whiteness(self, s: np.ndarray, accel: float) -> tuple[np.ndarray, np.ndarray]:
+        """Lag-one autocorrelation of each anchor's normalised innovations (consecutive ranges
+        of the same anchor, clipped at 3) and their count: ~N(0, 1/n) when the model holds."""
+        fp = filter_pass(self.inp, self.p.replace(accel_sigma=float(accel)), "separated", smooth=False,
+                         init=self.init, epochs=self._epochs(s))
+        o = fp.out
+        ok = np.isfinite(o.s) & (o.s > 0) & np.isfinite(o.innovation)
+        if fp.in_init is not None:
+            ok &= ~fp.in_init
+        N = self.inp.n_anchors
+        rho = np.full(N, np.nan)
+        cnt = np.zeros(N, np.int64)
+        for a in range(N):
+            idx = np.nonzero(ok & (fp.r_anchor == a))[0]
+            if len(idx) < 20:
+                continue
+            u = np.clip(o.innovation[idx] / np.sqrt(o.s[idx]), -TRIM_K, TRIM_K)
+            u = u - u.mean()
+            rho[a] = float(np.sum(u[:-1] * u[1:]) / np.sum(u * u))
+            cnt[a] = len(idx)
+        return rho, cnt
+
     def em_sigma(self, s: np.ndarray, accel: float):
         """One robust EM step for the per-anchor scales: -> (s_new, n, outlier fraction)."""
         fp = filter_pass(self.inp, self.p.replace(accel_sigma=float(accel)), "separated", smooth=True, init=self.init,
@@ -185,25 +229,33 @@ class _Problem:
         var_now = (sig0 * s[j]) ** 2
         resid_var = np.maximum(var_now - c, 0.05 * var_now)
         inlier = e ** 2 <= TRIM_K ** 2 * resid_var
-        beta = _truncated_factor(TRIM_K)
-        N = self.inp.n_anchors
-        s_new = s.copy()
-        n = np.zeros(N, np.int64)
-        out_frac = np.full(N, np.nan)
-        p_out = 1.0 - math.erf(TRIM_K / math.sqrt(2.0))
-        for a in range(N):
-            m = j == a
-            n[a] = int(m.sum())
-            if n[a] < 10:
-                continue
-            mi = m & inlier
-            if mi.sum() < 5:
-                continue
-            # E[e^2 | inlier] = beta (sigma^2 - c): undo the truncation, add the smoothed variance back
-            s2 = np.mean((e[mi] ** 2 / beta + c[mi]) / sig0[mi] ** 2)
-            s_new[a] = math.sqrt(max(s2, 1e-12))
-            out_frac[a] = max(0.0, 1.0 - mi.sum() / n[a] - p_out)
-        return s_new, n, out_frac
+        # E[e^2 | inlier] = beta (sigma^2 - c): undo the truncation, add the smoothed variance back
+        return self._scales(s, j, (e ** 2 / _truncated_factor(TRIM_K) + c) / sig0 ** 2, inlier)
+
+
+def _colored(inp: EstimatorInput, s: np.ndarray, rho: np.ndarray, cnt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The scales for colored range errors: -> (new scales, variance inflation per anchor).
+
+    Where an anchor's innovations are not white (lag-one autocorrelation above its one-sided
+    0.1 % threshold 3.09 / sqrt(n)), a filter that models its errors as white needs the
+    variance an AR(1) error of that correlation has for an average: (1 + rho) / (1 - rho)
+    times the white variance. The excess, sigma_j^2 ((1 + rho_j) / (1 - rho_j) - 1), is a
+    property of the environment and the motion (multipath), which the anchors share, and one
+    lag-one correlation estimates it poorly per anchor: it is pooled (averaged) over the
+    anchors that show it and added to each of their white variances. White data (every
+    rho within its threshold) are left as they are."""
+    N = len(s)
+    hit = np.isfinite(rho) & (cnt > 0) & (rho > 3.09 / np.sqrt(np.maximum(cnt, 1)))
+    if not hit.any():
+        return s, np.ones(N)
+    m = np.array([np.nanmedian(inp.sigma[:, j][np.isfinite(inp.d[:, j])]) if np.isfinite(inp.d[:, j]).any()
+                  else np.nan for j in range(N)])
+    white = (s * m) ** 2
+    r = np.clip(np.nan_to_num(rho), 0.0, 0.95)
+    excess = float(np.mean((white * ((1.0 + r) / (1.0 - r) - 1.0))[hit]))
+    new = s.copy()
+    new[hit] = np.sqrt(white[hit] + excess) / m[hit]
+    return new, np.where(hit, (new / s) ** 2, 1.0)
 
 
 def _brent(f, x0: float, span: float, xatol: float) -> tuple[float, float]:
@@ -233,7 +285,7 @@ def _parabola(f, x: float, h: float = 0.1, step: bool = True) -> tuple[float, fl
 
 def identify_noise(inp: EstimatorInput, params: dict[str, Any] | FilterParams | None = None, *,
                    sigma: bool = True, accel: bool = True, max_iters: int = 30, tol: float = 0.003,
-                   max_ranges: int = 60_000) -> NoiseEstimate | None:
+                   max_ranges: int = 60_000, colored: bool = True) -> NoiseEstimate | None:
     """Identify the per-anchor range sigma (``sigma``) and/or the acceleration std
     (``accel``) of one tag's input; None when the filter cannot be started. ``params``: the
     filter parameters (their ``accel_sigma`` is the start, or the fixed value with
@@ -246,6 +298,7 @@ def identify_noise(inp: EstimatorInput, params: dict[str, Any] | FilterParams | 
                                          "init_lookahead_s": base.init_lookahead_s})
     work = _first_ranges(inp, int(max_ranges))
     prob = _Problem(work, p)
+    step = prob.em_sigma
     N = work.n_anchors
     s = np.ones(N)
     a = float(base.accel_sigma)
@@ -266,7 +319,7 @@ def identify_noise(inp: EstimatorInput, params: dict[str, Any] | FilterParams | 
             else:        # near it: one parabolic (Newton) step in log(accel) from three evaluations
                 a, ll, curv = _parabola(lambda v: prob.loglik(s, v), a)
         if sigma:
-            s, n, out_frac = prob.em_sigma(s, a)
+            s, n, out_frac = step(s, a)
         hist.append({"iteration": it, "accel_sigma": a, "scale": [float(v) for v in s]})
         ds = float(np.max(np.abs(np.log(s / s_old)))) if sigma else 0.0
         da = abs(math.log(a / a_old)) if accel else 0.0
@@ -280,7 +333,14 @@ def identify_noise(inp: EstimatorInput, params: dict[str, Any] | FilterParams | 
         if it == 1 and sigma:  # the first sigma step changes the scale a lot: restart from it
             prob.start(s, a)
     if not sigma:
-        _, n, out_frac = prob.em_sigma(s, a)
+        _, n, out_frac = step(s, a)
+    # colored range errors (multipath changes slowly with the pose): see _colored()
+    rho, cnt = prob.whiteness(s, a)
+    vif = np.ones(N)
+    if sigma and colored:
+        s, vif = _colored(work, s, rho, cnt)
+        if np.any(vif > 1.0) and accel:   # the process noise again, under the inflated R
+            a, _ = _brent(lambda v: prob.loglik(s, v), a, math.log(30.0), 0.02)
     # the accel's standard error from the curvature of l in log(accel)
     if accel:
         a, ll, curv = _parabola(lambda v: prob.loglik(s, v), a, step=False)
@@ -301,4 +361,5 @@ def identify_noise(inp: EstimatorInput, params: dict[str, Any] | FilterParams | 
                          sigma_se_m=np.where(n > 0, se, np.nan), n_ranges=n, outlier_fraction=out_frac,
                          accel_sigma=a, accel_se=a_se, accel_sigma_continuous=a_cont, motion_model=base.motion_model,
                          iterations=it, converged=converged, loglik=ll,
-                         identified=tuple(k for k, on in (("sigma", sigma), ("accel", accel)) if on), history=hist)
+                         identified=tuple(k for k, on in (("sigma", sigma), ("accel", accel)) if on), history=hist,
+                         method=METHOD, rho=rho, inflation=vif)

@@ -41,7 +41,7 @@ from uwbloc.core.estimators.api import GATED, MISSING, NO_ANCHOR, NOT_PROCESSED,
     EstimatorResult, register_algorithm
 
 DEFAULTS = {"accel_sigma": FILTER_DEFAULTS.accel_sigma, "yaw_accel_sigma": 1.0, "gate_prob": 0.9999, "warmup": 20,
-            "init_vel_sigma": 1.0, "r_factor": 1.0, "q_factor": 1.0}
+            "init_vel_sigma": 1.0, "r_factor": 1.0, "q_factor": 1.0, "motion_model": FILTER_DEFAULTS.motion_model}
 
 
 def _F(dt: float) -> np.ndarray:
@@ -50,9 +50,10 @@ def _F(dt: float) -> np.ndarray:
     return F
 
 
-def _Q(dt: float, qa: float, qy: float) -> np.ndarray:
+def _Q(dt: float, qa: float, qy: float, model: str = "continuous") -> np.ndarray:
+    """Q(dt) of (x, y, yaw) and their rates: the family's WNA models (motion.py)."""
     Q = np.zeros((6, 6))
-    a, b, c = dt ** 4 / 4, dt ** 3 / 2, dt ** 2
+    a, b, c = (dt ** 3 / 3, dt ** 2 / 2, dt) if model == "continuous" else (dt ** 4 / 4, dt ** 3 / 2, dt ** 2)
     for i, q in ((0, qa), (1, qa), (2, qy)):
         Q[i, i] = a * q
         Q[i, i + 3] = Q[i + 3, i] = b * q
@@ -197,7 +198,7 @@ def _run(inputs: list[EstimatorInput], params: dict[str, Any], smooth: bool, nam
         if dt > 0:
             F = _F(dt)
             x = F @ x
-            P = F @ P @ F.T + _Q(dt, qa, qy)
+            P = F @ P @ F.T + _Q(dt, qa, qy, p["motion_model"])
         t_prev = uniq_t[e]
         h, H = _h(x, lev, A, dz)
         v = d - h
@@ -235,7 +236,7 @@ def _run(inputs: list[EstimatorInput], params: dict[str, Any], smooth: bool, nam
             if nxt is not None:
                 dt = float(uniq_t[nxt] - uniq_t[e])
                 F = _F(dt)
-                Pp = F @ Ps_f[e] @ F.T + _Q(dt, qa, qy) if dt > 0 else Ps_f[e]
+                Pp = F @ Ps_f[e] @ F.T + _Q(dt, qa, qy, p["motion_model"]) if dt > 0 else Ps_f[e]
                 try:
                     C = Ps_f[e] @ F.T @ np.linalg.inv(Pp)
                 except np.linalg.LinAlgError:

@@ -17,7 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from uwbloc.core.estimators.api import EstimatorInput
-from uwbloc.core.estimators.motion import process_noise, transition
+from uwbloc.core.estimators.motion import MODELS, process_noise, transition
+from uwbloc.core.estimators.params import DEFAULTS
 
 
 @dataclass
@@ -44,9 +45,11 @@ THESIS_ANCHORS = np.array([[0.0, 0.0, 0.0], [150.0, 0.0, 0.0], [150.0, 150.0, 0.
 
 def generate(seed: int, n_sets: int = 1000, dt: float = 0.5, anchors: np.ndarray | None = None,
              sigma: float | np.ndarray = 0.1, accel_sigma: float = 0.5, p_missing: float = 0.1,
-             nlos_rate: float = 0.0, nlos_scale: float = 1.0, slot_s: float = 0.0, model: int = 0,
+             nlos_rate: float = 0.0, nlos_scale: float = 1.0, slot_s: float = 0.0, model: int | None = None,
              x0: tuple[float, ...] = (75.0, 75.0, 1.0, 1.0), dim: int = 2, tag_height: float | None = None,
              prior_sigma: tuple[float, float] | None = (1.0, 1.0)) -> SynthRun:
+    if model is None:  # the filters' default process model
+        model = MODELS[DEFAULTS.motion_model]
     rng = np.random.default_rng(seed)
     A = THESIS_ANCHORS.copy() if anchors is None else np.asarray(anchors, float)
     N = A.shape[0]

@@ -1,0 +1,268 @@
+"""Self-tuning defaults (issue 11): the noise comes from the data, each estimator is held to
+the Cramer-Rao bound of its own kind on the default path, robust variants never hurt,
+initialisation from any stream, and the parameter record / loss module behind them.
+
+Simulated data: uwbloc.core.simulate (continuous WNA walk, Table 5.4 noise, no bias). The
+estimators are given the apply stage's fallback sigma (0.10 m, 3-4x the truth) and no
+accel_sigma: what a new user without a calibration runs.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+import pytest
+
+from uwbloc.core import simulate
+from uwbloc.core.estimators import api, kernels, losses, pcrlb
+from uwbloc.core.estimators.api import EstimatorInput
+from uwbloc.core.estimators.noise import identify_noise
+from uwbloc.core.estimators.params import COMMON, DEFAULTS, OVERRIDES, FilterParams, variant
+
+FALLBACK_SIGMA = 0.10
+
+
+def _sim(seed: int, **kw):
+    p = simulate.SimParams(seed=seed, bias=False, **kw)
+    s = simulate.simulate_localization(p)
+    nodes = list(p.nodes)
+    A = np.array([(list(s.anchors[n]) + [0.0, 0.0])[:3] for n in nodes])   # (x, y) or (x, y, z)
+    n = len(s.t_package)
+    tn = np.where(np.isfinite(s.d_meas), s.t_meas, np.nan)
+    inp = EstimatorInput(tag="T1", t_set=s.t_package.copy(), t_node=tn, d=s.d_meas.copy(),
+                         sigma=np.full((n, len(nodes)), FALLBACK_SIGMA), anchors=A,
+                         anchor_known=np.ones(len(nodes), bool), anchor_ids=nodes, dimension=2, slot_s=p.slot_s,
+                         set_index=np.arange(n))
+    sim = simulate.describe(p)
+    truth_at = pcrlb.truth_interpolator(sim, s.walk.t, s.walk.pos, s.walk.vel)
+    return inp, s, sim, truth_at
+
+
+def _default_path(inp):
+    """What the localize stage does per tag with no settings: identify, then run."""
+    ne = identify_noise(inp, {})
+    assert ne is not None and ne.converged
+    return ne, ne.apply(inp)
+
+
+def _pooled(rows):
+    """sqrt(sum e^2 / sum bound) over the sets with a bound, pooled over seeds."""
+    e = np.concatenate([r[0] for r in rows])
+    b = np.concatenate([r[1] for r in rows])
+    return float(np.sqrt(e.mean() / b.mean()))
+
+
+# ----------------------------------------------------------------- parameters and losses
+def test_every_algorithm_default_comes_from_the_parameter_record():
+    api.load_algorithms()
+    for name, over in OVERRIDES.items():
+        assert variant(name, {}) == FilterParams(**{**{k: getattr(DEFAULTS, k) for k in over}, **over})
+    from uwbloc.core.estimators import batch, rigid_body
+
+    for k in COMMON:
+        assert batch.BATCH_DEFAULTS[k] == getattr(DEFAULTS, k)
+    assert rigid_body.DEFAULTS["accel_sigma"] == DEFAULTS.accel_sigma
+    # a filter run with no parameters reports exactly the record's values
+    inp, *_ = _sim(3, n_points=60)
+    for name in OVERRIDES:
+        res = api.get_algorithm(name)(inp, {})
+        assert res.params == variant(name, {}).as_dict()
+    with pytest.raises(ValueError, match="unknown filter parameter"):
+        api.get_algorithm("ekf-normal")(inp, {"acel_sigma": 1.0})
+    # the registry says what each estimator takes and which bound it is held to
+    assert api.info("rts").bound == "smoother" and api.info("batch").bound == "smoother"
+    assert api.info("ekf-separated").bound == "filter-separated" and api.info("selfloc").multi_tag
+
+
+@pytest.mark.parametrize("loss", sorted(losses.CODES))
+def test_numba_weights_equal_the_loss_module_and_psi_over_r(loss):
+    r = np.linspace(-12, 12, 2401)
+    c = losses.constant(loss)
+    w_np = losses.weight(r, loss)
+    w_nb = np.array([kernels.weight_nb(float(x), losses.code(loss), c) for x in r])
+    np.testing.assert_allclose(w_nb, w_np, rtol=0, atol=1e-12)
+    # w = rho'(r) / r, from the loss itself (central differences)
+    h = 1e-5
+    d = (losses.rho(r + h, loss) - losses.rho(r - h, loss)) / (2 * h)
+    nz = np.abs(r) > 1e-3
+    np.testing.assert_allclose(d[nz] / r[nz], w_np[nz], atol=2e-5)
+    assert losses.rho(np.array([0.0]), loss)[0] == 0.0
+
+
+# -------------------------------------------------------------------- identification
+def test_noise_identified_from_the_data_within_10_percent():
+    for seed in (11, 12, 13):
+        inp, s, *_ = _sim(seed)
+        ne, _ = _default_path(inp)
+        true = np.array([s.params.sigma_m[a] for a in inp.anchor_ids])
+        ratio = ne.sigma_m / true
+        print(f"seed {seed}: sigma/true {np.round(ratio, 3)}, accel {ne.accel_sigma:.4f} "
+              f"(simulated {s.params.accel_sigma_mps2}), {ne.iterations} iterations")
+        assert np.all(np.abs(ratio - 1) < 0.10), ratio
+        assert abs(ne.accel_sigma / s.params.accel_sigma_mps2 - 1) < 0.15
+        # the reported uncertainty is a real standard error: identified - true within 5 of them
+        assert np.all(np.abs(ne.sigma_m - true) < 5 * ne.sigma_se_m)
+        assert 0 < ne.accel_se < 0.1 * ne.accel_sigma
+        summ = ne.summary()
+        json.dumps(summ)
+        assert summ["identified"] == ["sigma", "accel"] and summ["method"].startswith("ML")
+
+
+def test_identification_keeps_a_calibration_shape_and_fixes_its_level():
+    """A sigma model that grows with distance (a calibration's shape) at half the true level
+    overall: the identified per-anchor scale brings it to the data's level."""
+    inp, s, *_ = _sim(21)
+    true = np.array([s.params.sigma_m[a] for a in inp.anchor_ids])
+    d = np.nan_to_num(inp.d, nan=50.0)
+    shape = 0.5 + d / np.nanmean(inp.d)                   # mean ~1.5, varying by range
+    inp.sigma = 0.5 * true[None, :] * shape / 1.5
+    ne = identify_noise(inp, {})
+    eff = np.array([np.sqrt(np.nanmean((inp.sigma[:, j] * ne.scale[j]) ** 2)) for j in range(4)])
+    print("scale", np.round(ne.scale, 3), "effective sigma / true", np.round(eff / true, 3))
+    assert np.all(ne.scale > 1.5)                        # it was too small
+    assert np.all(np.abs(eff / true - 1) < 0.2)
+
+
+def test_identification_is_robust_to_nlos():
+    inp, s, *_ = _sim(31, nlos_rate=0.1)
+    ne, _ = _default_path(inp)
+    true = np.array([s.params.sigma_m[a] for a in inp.anchor_ids])
+    print("NLOS 10 %: sigma/true", np.round(ne.sigma_m / true, 3), "outlier fraction", np.round(ne.outlier_fraction, 3))
+    assert np.all(ne.sigma_m / true < 1.3)               # the plain EM estimate is several times the truth
+    assert np.all(ne.outlier_fraction > 0.03)
+
+
+# ------------------------------------------------------- the bound of each estimator's kind
+def test_default_path_reaches_each_estimators_own_bound():
+    """4 seeds pooled (the bench runs 10 through the CLI): filters against the causal PCRLB,
+    smoothers against the fixed-interval bound, both along the simulation's true process."""
+    algs = {"ekf-separated": "filter", "rts": "smoother", "batch": "smoother", "batch-selfcal": "smoother"}
+    rows = {a: [] for a in algs}
+    for seed in (41, 42, 43, 44):
+        inp, s, sim, truth_at = _sim(seed)
+        ne, inp2 = _default_path(inp)
+        B = pcrlb.kind_bounds(inp2, truth_at, sim, {"init_vel_sigma": DEFAULTS.init_vel_sigma})
+        for alg, kind in algs.items():
+            prm = {"accel_sigma": ne.accel_sigma_continuous if alg.startswith("batch") else ne.accel_sigma}
+            res = api.get_algorithm(alg)(inp2, prm)
+            tr = np.trace(B[kind], axis1=1, axis2=2)[res.set_row]
+            ok = np.isfinite(tr)
+            e2 = np.sum((res.pos[:, :2] - truth_at(res.t)) ** 2, axis=1)
+            rows[alg].append((e2[ok], tr[ok]))
+    ratios = {a: _pooled(r) for a, r in rows.items()}
+    print("RMSE / own bound:", {a: round(v, 3) for a, v in ratios.items()})
+    assert 0.9 < ratios["ekf-separated"] <= 1.05
+    assert 0.9 < ratios["rts"] <= 1.05
+    assert 0.9 < ratios["batch"] <= 1.05
+    assert ratios["batch-selfcal"] <= 1.10
+    # the smoothing bound is the tighter one, as it must be
+    inp, s, sim, truth_at = _sim(41)
+    B = pcrlb.kind_bounds(inp, truth_at, sim, {"init_vel_sigma": 1.0})
+    ok = np.isfinite(np.trace(B["filter"], axis1=1, axis2=2))
+    assert np.all(np.trace(B["smoother"], axis1=1, axis2=2)[ok] <= np.trace(B["filter"], axis1=1, axis2=2)[ok] + 1e-15)
+
+
+def test_robust_variants_never_hurt_and_help_under_nlos():
+    pairs = (("ekf-robust", "ekf-normal", dict(slot_s=0.0)), ("ekf-separated-robust", "ekf-separated", {}))
+    for robust, plain, kw in pairs:
+        clean_r, clean_p, nlos_r, nlos_p, bound = [], [], [], [], []
+        for seed in (51, 52, 53, 54):
+            for nl, acc_r, acc_p in ((0.0, clean_r, clean_p), (0.1, nlos_r, nlos_p)):
+                inp, s, sim, truth_at = _sim(seed, nlos_rate=nl, **kw)
+                ne, inp2 = _default_path(inp)
+                if nl == 0.0:
+                    B = pcrlb.kind_bounds(inp2, truth_at, sim, {"init_vel_sigma": 1.0})["filter"]
+                    bound.append(np.trace(B, axis1=1, axis2=2))
+                for alg, acc in ((robust, acc_r), (plain, acc_p)):
+                    res = api.get_algorithm(alg)(inp2, {"accel_sigma": ne.accel_sigma})
+                    acc.append(np.sum((res.pos[:, :2] - truth_at(res.t)) ** 2, axis=1))
+        rm = lambda v: float(np.sqrt(np.mean(np.concatenate(v))))  # noqa: E731
+        b = float(np.sqrt(np.nanmean(np.concatenate(bound))))
+        print(f"{robust}: clean {rm(clean_r) / rm(clean_p):.3f}x {plain}; NLOS {rm(nlos_r) / b:.2f}x clean bound "
+              f"({plain} {rm(nlos_p) / b:.1f}x)")
+        assert rm(clean_r) <= 1.02 * rm(clean_p)
+        assert rm(nlos_r) < 0.2 * rm(nlos_p)
+        if robust == "ekf-robust":
+            assert rm(nlos_r) <= 1.5 * b
+
+
+# ----------------------------------------------------------------- initialisation
+def _one_range_per_set(inp: EstimatorInput) -> EstimatorInput:
+    """Every range its own set at its own time (individually stamped ranges)."""
+    ks, js = np.nonzero(np.isfinite(inp.d))
+    t = inp.t_node[ks, js]
+    o = np.argsort(t, kind="stable")
+    ks, js, t = ks[o], js[o], t[o]
+    m, N = len(ks), inp.n_anchors
+    d = np.full((m, N), np.nan)
+    tn = np.full((m, N), np.nan)
+    sg = np.full((m, N), np.nan)
+    d[np.arange(m), js] = inp.d[ks, js]
+    tn[np.arange(m), js] = t
+    sg[np.arange(m), js] = inp.sigma[ks, js]
+    return EstimatorInput(tag=inp.tag, t_set=t.copy(), t_node=tn, d=d, sigma=sg, anchors=inp.anchors,
+                          anchor_known=inp.anchor_known, anchor_ids=inp.anchor_ids, dimension=inp.dimension,
+                          slot_s=0.0, set_index=np.arange(m))
+
+
+def test_every_estimator_starts_within_2_s_from_one_range_per_set_and_in_bounded_time():
+    inp, s, sim, truth_at = _sim(61, n_points=300)
+    one = _one_range_per_set(inp)
+    assert np.all(np.isfinite(one.d).sum(axis=1) == 1)
+    t0 = float(np.nanmin(one.t_node))
+    ne, one2 = _default_path(one)
+    times = {}
+    for alg in ("ekf-normal", "ekf-separated", "ekf-robust", "ekf-separated-robust", "rts", "batch"):
+        tic = time.perf_counter()
+        res = api.get_algorithm(alg)(one2, {"accel_sigma": ne.accel_sigma})
+        times[alg] = time.perf_counter() - tic
+        assert len(res.t), alg
+        assert res.t[0] - t0 <= 2.0, (alg, res.t[0] - t0)
+        if "init" in res.extras:
+            assert res.extras["init"].startswith("window") and res.extras["init_tries"] <= DEFAULTS.init_max_tries
+        err = np.sqrt(np.mean(np.sum((res.pos[:, :2] - truth_at(res.t)) ** 2, axis=1)))
+        assert err < 0.3, (alg, err)
+    print("one range per set:", {a: round(v, 2) for a, v in times.items()})
+
+
+def test_initialisation_gives_up_in_bounded_attempts():
+    """A stream that never fixes a position (only 2 anchors) ends after init_max_tries, with
+    no estimate, instead of retrying at every set."""
+    inp, *_ = _sim(62, n_points=400)
+    inp.d[:, 2:] = np.nan
+    res = api.get_algorithm("ekf-separated")(inp, {"init_max_tries": 7})
+    assert len(res.t) == 0 and res.extras == {"initialised": False}
+
+
+# ----------------------------------------------------------------- the CLI default path
+def test_cli_default_path_identifies_checks_and_scores_against_own_bound(cli, tmp_path):
+    exp = tmp_path / "sim"
+    cli("simulate", exp, "--seed", "71", "--no-bias", "--points", "500")
+    cli("run", exp, "--until", "score")
+    loc = json.loads((exp / "artifacts/localize/summary.json").read_text())
+    nz = loc["noise"]["T1"]
+    assert nz["identified"] == ["sigma", "accel"] and nz["converged"]
+    simtab = __import__("tomllib").loads((exp / "experiment.toml").read_text())["simulation"]
+    for a, v in nz["anchors"].items():
+        assert abs(v["sigma_m"] / simtab["sigma_m"][a] - 1) < 0.15, (a, v)
+    assert loc["estimates"]["ekf-separated/T1"]["nis_consistent"] is True
+    sc = json.loads((exp / "artifacts/score/scores.json").read_text())
+    assert sc["ekf-separated/T1"]["pcrlb_kind"] == "filter"
+    assert sc["rts/T1"]["pcrlb_kind"] == "smoother" and sc["batch/T1"]["pcrlb_kind"] == "smoother"
+    assert "pcrlb_kind" not in sc["selfloc/T1"]
+    for k in ("ekf-separated/T1", "rts/T1", "batch/T1"):
+        print(k, round(sc[k]["ratio"], 3))
+        assert 0.85 < sc[k]["ratio"] < 1.15    # one seed of 500 sets: the bench pools 10
+    assert loc["tuning"] == {}                 # tuning is off: the grid does not run
+
+
+def test_cli_warns_when_the_written_noise_is_off(cli, tmp_path):
+    exp = tmp_path / "sim"
+    cli("simulate", exp, "--seed", "72", "--no-bias", "--points", "300")
+    cli("run", exp, "--until", "apply")
+    cli("localize", exp, "--set", "r_factor=9", "-a", "ekf-separated")
+    loc = json.loads((exp / "artifacts/localize/summary.json").read_text())
+    assert "sigma" not in loc["noise"]["T1"]["identified"]     # r_factor written: R is the user's
+    assert any("ekf-separated/T1: NIS per dof" in w and "over-stated" in w for w in loc.get("warnings", []))
