@@ -170,7 +170,7 @@ class Experiment:
             df = df.filter(pl.col("tag").cast(pl.Utf8) == tag)
         return df
 
-    def export_ros2(self, out: str | Path | None = None, path_updates: int = 50) -> dict:
+    def export_ros2(self, out: str | Path | None = None, path_updates: int = 10) -> dict:
         """The ROS 2 MCAP of :mod:`uwbloc.io.ros2_export` (default artifacts/export/ros2.mcap)."""
         from uwbloc.io.ros2_export import export_ros2
 

@@ -2,7 +2,7 @@
 
 ``rosbags`` (pure Python, no ROS install) serializes the standard messages to CDR and
 writes rosbag2 storage (``metadata.yaml`` + one ``.mcap`` with the ``ros2`` profile, the
-``ros2msg`` schemas and ``cdr`` messages). We keep the single ``.mcap`` file: ``rosbags``'
+``ros2msg`` schemas and ``cdr`` messages, zstd-compressed chunks). We keep the single ``.mcap`` file: ``rosbags``'
 reader, ``evo_ape bag2``, ``ros2 bag info/play`` and Foxglove open it directly.
 
 Times: a float time in seconds becomes the integer nanoseconds ``round(t * 1e9)`` (the
@@ -109,9 +109,13 @@ class Ros2McapWriter:
 
     def __enter__(self) -> "Ros2McapWriter":
         from rosbags.rosbag2 import StoragePlugin, Writer
+        from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
 
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._writer = Writer(self._tmp, version=9, storage_plugin=StoragePlugin.MCAP)
+        # zstd chunks (MCAP's own compression, read by every MCAP reader): the growing paths
+        # repeat poses, a Hanyang run's file shrinks from 130 MB
+        self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
         self._writer.open()
         return self
 

@@ -37,7 +37,7 @@ from uwbloc.errors import StageInputError
 from uwbloc.io import atomic
 from uwbloc.io import ros2
 
-DEFAULT_PATH_UPDATES = 50
+DEFAULT_PATH_UPDATES = 10  # a Path carries every pose so far: CDR-serializing it dominates the export time
 
 
 def _np(tab, name: str) -> np.ndarray:

@@ -18,7 +18,7 @@ def ros2(experiments: ExperimentsArg,
          output: Annotated[Optional[Path], typer.Option(
              "--out", help="the .mcap to write (one experiment only; default EXP/artifacts/export/ros2.mcap)")] = None,
          path_updates: Annotated[int, typer.Option(
-             "--path-updates", min=1, help="times each growing nav_msgs/Path is published")] = 50,
+             "--path-updates", min=1, help="times each growing nav_msgs/Path is published")] = 10,
          quiet: QuietOpt = False):
     """ROS 2 MCAP (PoseStamped + Path, CDR): estimates, truth, anchors; evo_ape reads it."""
     from uwbloc.errors import UwblocError
