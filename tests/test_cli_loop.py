@@ -206,8 +206,7 @@ def test_readme_has_one_csv_demo_route_and_it_gives_the_committed_config(tmp_pat
     mine = tomllib.loads((tmp_path / "demo" / "experiment.toml").read_text())
     committed = tomllib.loads((ROOT / "data" / "csv-demo" / "experiment.toml").read_text())
     for sec in ("apply", "anchors", "tags", "timing"):
-        assert mine.get(sec) == committed.get(sec), sec  # same sigma, anchors, tags: one route, one result
-    assert mine["apply"]["sigma_m"] == 0.05
+        assert mine.get(sec) == committed.get(sec), sec  # same noise options, anchors, tags: one route, one result
 
 
 def test_index_cards_clip_descriptions_at_a_word_boundary():
