@@ -122,8 +122,9 @@ class ReportContext:
 
     def thesis_figures_note(self, which: str) -> None:
         """Say on the page which thesis figures were left out and how to get them."""
-        self.text(f"*({which}: not drawn by default; `uwbloc report {self.exp.root} --force --set thesis_figures=true` "
-                  "draws them, or `[report] thesis_figures = true`.)*")
+        # no path in the text: the page's bytes must not depend on how the folder was named
+        self.text(f"*({which}: not drawn by default; `uwbloc report EXPERIMENT --force --set thesis_figures=true` "
+                  "draws them, or `[report] thesis_figures = true` in experiment.toml.)*")
 
     def read_table(self, stage: str, name: str, columns: Sequence[str] | None = None):
         """``artifacts/<stage>/<name>.parquet`` (a clear error naming the stage when missing)."""
