@@ -228,3 +228,22 @@ def test_foxglove_view(scored):
         assert [ns for _, ns, _ in paths] == sorted(ns for _, ns, _ in paths)
     tp = by_topic["/view/truth/T1/pose"]
     assert len(tp) == len(truth) and tp[0][2]["pose"]["position"]["x"] == truth[0]["x"]
+
+
+def test_direct_cdr_equals_rosbags_serialization():
+    """The export packs PoseStamped and Path itself (speed); the bytes are rosbags' own."""
+    from uwbloc.io import ros2
+
+    ts = ros2.typestore()
+    rng = np.random.default_rng(0)
+    for frame in ("world", "map", "", "a_long_frame_name", "x"):
+        for ns in (0, 5, -1_500_000_001, 1_700_000_000_123_456_789):
+            p, q = rng.normal(size=3), rng.normal(size=4)
+            assert ros2.pose_stamped_cdr(ns, p, q, frame) == ts.serialize_cdr(
+                ros2.pose_stamped(ns, *p, q, frame), ros2.POSE_STAMPED), (frame, ns)
+        for n in (0, 1, 2, 5):
+            st = [int(x) for x in rng.integers(-10 ** 10, 10 ** 18, n)]
+            P, Q = rng.normal(size=(n, 3)), rng.normal(size=(n, 4))
+            want = ts.serialize_cdr(ros2.path_msg(7, [ros2.pose_stamped(s, *p, q, frame) for s, p, q in zip(st, P, Q)],
+                                                  frame), ros2.PATH)
+            assert ros2.path_cdr(7, st, P, Q, frame) == want, (frame, n)

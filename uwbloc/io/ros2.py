@@ -17,6 +17,7 @@ import math
 import os
 import re
 import shutil
+import struct
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -131,6 +132,19 @@ class Ros2McapWriter:
         self._writer.write(conn, max(0, int(log_time_ns)), typestore().serialize_cdr(msg, msgtype))
         self.counts[topic] += 1
 
+    def write_raw(self, topic: str, msgtype: str, log_time_ns: int, data: bytes) -> None:
+        """Write an already CDR-serialized message (see :func:`pose_stamped_cdr`)."""
+        conn = self._conns.get(topic)
+        if conn is None:
+            conn = self._writer.add_connection(topic, msgtype, typestore=typestore())
+            self._conns[topic] = conn
+            self.counts[topic] = 0
+            self.types[topic] = msgtype
+        elif self.types[topic] != msgtype:
+            raise ValueError(f"topic {topic}: {msgtype} after {self.types[topic]}")
+        self._writer.write(conn, max(0, int(log_time_ns)), data)
+        self.counts[topic] += 1
+
     def __exit__(self, exc_type, exc, tb) -> None:
         try:
             self._writer.close()
@@ -176,6 +190,47 @@ def path_msg(ns: int, poses: list, frame_id: str = "world"):
     return typestore().types[PATH](header=header(ns, frame_id), poses=poses)
 
 
+# --- direct CDR encoding of PoseStamped / Path -----------------------------------------
+# rosbags serializes one message in ~0.5 ms (a generic, per-field walk); an export writes a
+# pose per estimate and re-sends growing Paths, so these two fixed layouts are packed here
+# with struct instead (little-endian CDR: 4-byte encapsulation header, then each field at
+# its natural alignment counted from the end of that header). tests/test_ros2.py checks the
+# bytes equal rosbags' own serialization, and every read-back goes through rosbags.
+
+_ENCAP = b"\x00\x01\x00\x00"
+_STAMP_LEN = struct.Struct("<iII")
+_POSE = struct.Struct("<7d")
+
+
+def _stamped_body(offset: int, ns: int, frame: bytes, p, q) -> bytes:
+    """One PoseStamped's bytes starting at ``offset`` (4-aligned) of a CDR body."""
+    sec, nsec = divmod(int(ns), 1_000_000_000)
+    end = offset + 12 + len(frame) + 1
+    pad = (-end) % 8
+    return (_STAMP_LEN.pack(sec, nsec, len(frame) + 1) + frame + b"\x00" + b"\x00" * pad
+            + _POSE.pack(float(p[0]), float(p[1]), float(p[2]), float(q[0]), float(q[1]), float(q[2]), float(q[3])))
+
+
+def pose_stamped_cdr(ns: int, p, q, frame_id: str = "world") -> bytes:
+    """geometry_msgs/msg/PoseStamped as CDR bytes (= ``typestore().serialize_cdr``)."""
+    return _ENCAP + _stamped_body(0, ns, frame_id.encode(), p, q)
+
+
+def path_cdr(ns: int, stamps_ns, pos, quat, frame_id: str = "world") -> bytes:
+    """nav_msgs/msg/Path with one PoseStamped per (stamp, position, quaternion), as CDR."""
+    frame = frame_id.encode()
+    parts = [_STAMP_LEN.pack(*divmod(int(ns), 1_000_000_000), len(frame) + 1), frame, b"\x00"]
+    off = 12 + len(frame) + 1
+    pad = (-off) % 4
+    parts.append(b"\x00" * pad + struct.pack("<I", len(stamps_ns)))
+    off += pad + 4
+    for t, p, q in zip(stamps_ns, pos, quat):
+        b = _stamped_body(off, t, frame, p, q)
+        parts.append(b)
+        off += len(b)  # every element ends 8-aligned, the next starts 4-aligned: fine
+    return _ENCAP + b"".join(parts)
+
+
 def path_update_indices(n: int, updates: int) -> list[int]:
     """Indices i (0-based, inclusive end) after which a growing ``nav_msgs/Path`` is
     published: ``updates`` evenly spaced ones, always including the last pose. A Path
@@ -191,16 +246,12 @@ def write_track(w: Ros2McapWriter, prefix: str, t: np.ndarray, pos: np.ndarray, 
                 path_updates: int, frame_id: str = "world") -> None:
     """``prefix``/pose (one PoseStamped per sample) and ``prefix``/path (a growing
     nav_msgs/Path, ``path_updates`` times; the last one holds the whole track)."""
-    msgs = []
-    for ti, p, q in zip(t, pos, quat):
-        ns = to_ns(ti)
-        m = pose_stamped(ns, p[0], p[1], p[2], q, frame_id)
-        msgs.append((ns, m))
-    upd = set(path_update_indices(len(msgs), path_updates))
-    for i, (ns, m) in enumerate(msgs):
-        w.write(f"{prefix}/pose", POSE_STAMPED, ns, m)
+    ns_l = [to_ns(ti) for ti in t]
+    upd = set(path_update_indices(len(ns_l), path_updates))
+    for i, ns in enumerate(ns_l):
+        w.write_raw(f"{prefix}/pose", POSE_STAMPED, ns, pose_stamped_cdr(ns, pos[i], quat[i], frame_id))
         if i in upd:
-            w.write(f"{prefix}/path", PATH, ns, path_msg(ns, [mm for _, mm in msgs[:i + 1]], frame_id))
+            w.write_raw(f"{prefix}/path", PATH, ns, path_cdr(ns, ns_l[:i + 1], pos[:i + 1], quat[:i + 1], frame_id))
 
 
 # --- reading ---------------------------------------------------------------------------

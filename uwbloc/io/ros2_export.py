@@ -91,7 +91,7 @@ def export_ros2(exp_root: str | Path, out: str | Path | None = None, path_update
             z = 0.0 if z is None or not np.isfinite(z) else z
             topic = f"/uwbloc/anchors/{ros2.topic_token(src)}/{ros2.topic_token(node)}"
             ns = ros2.to_ns(t_first)
-            w.write(topic, ros2.POSE_STAMPED, ns, ros2.pose_stamped(ns, x, y, z, frame_id=frame_id))
+            w.write_raw(topic, ros2.POSE_STAMPED, ns, ros2.pose_stamped_cdr(ns, (x, y, z), (0.0, 0.0, 0.0, 1.0), frame_id))
             topics[topic] = {"kind": "anchor", "source": src, "node": node}
 
         # estimates
@@ -125,8 +125,7 @@ def export_ros2(exp_root: str | Path, out: str | Path | None = None, path_update
                 q = ros2.yaw_quaternions(ros2.heading(et[idx], rp))
                 for ti, p, qq in zip(et[idx], rp, q):
                     ns = ros2.to_ns(ti)
-                    w.write(f"{prefix}/reference", ros2.POSE_STAMPED, ns,
-                            ros2.pose_stamped(ns, p[0], p[1], p[2], qq, frame_id))
+                    w.write_raw(f"{prefix}/reference", ros2.POSE_STAMPED, ns, ros2.pose_stamped_cdr(ns, p, qq, frame_id))
                 if len(idx) == 0:
                     continue
                 topics[f"{prefix}/reference"] = {"kind": "reference", "algorithm": a, "tag": g}
