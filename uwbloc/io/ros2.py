@@ -1,8 +1,9 @@
 """ROS 2 messages in MCAP (ros2 profile, CDR) through ``rosbags``: writing poses and paths.
 
-``rosbags`` (pure Python, no ROS install) serializes the standard messages to CDR and
-writes rosbag2 storage (``metadata.yaml`` + one ``.mcap`` with the ``ros2`` profile, the
-``ros2msg`` schemas and ``cdr`` messages, zstd-compressed chunks). We keep the single ``.mcap`` file: ``rosbags``'
+``rosbags`` (pure Python, no ROS install) provides the message definitions and writes
+rosbag2 storage (``metadata.yaml`` + one ``.mcap`` with the ``ros2`` profile, the
+``ros2msg`` schemas and ``cdr`` messages, zstd-compressed chunks); the two message types an
+export writes in bulk (PoseStamped, Path) are packed here (:func:`pose_stamped_cdr`). We keep the single ``.mcap`` file: ``rosbags``'
 reader, ``evo_ape bag2``, ``ros2 bag info/play`` and Foxglove open it directly.
 
 Times: a float time in seconds becomes the integer nanoseconds ``round(t * 1e9)`` (the
