@@ -91,6 +91,7 @@ class _State:
     t: float = 0.0
     run: int = 0
     resets: int = 0
+    args: tuple | None = None                  # (x, kernel arguments with the gate, without)
     pool: dict = field(default_factory=dict)   # anchor column -> (t_node, d, sigma) before init
 
 
@@ -287,18 +288,25 @@ class OnlineFilter:
             x, P = st.x, st.P
             if self._update is None:
                 self._entry_points(x, P, D, gate, loss, loss_c, irls, sigma_a, model)
-            # earliest range first: the largest offset before t_set (stable for ties)
-            order = sorted(range(len(cols)), key=lambda i: -off[i])
+            args = st.args
+            if args is None or args[0] is not x:   # the kernels' arguments, built once per state
+                base = (x, P, idx, dd, var, self.anchors, self.dz, D, gate, loss, loss_c, irls)
+                args = st.args = (x, base + (True, *outs), base + (False, *outs))
+            upd, pred = self._update, self._predict
+            o_status, o_innov = outs[0], outs[1]
+            # earliest range first: the largest offset before t_set (poll order already is)
+            order = range(len(cols)) if all(off[i] >= off[i + 1] for i in range(len(off) - 1)) \
+                else sorted(range(len(cols)), key=lambda i: -off[i])
             for i in order:
                 j = cols[i]
                 tn = t_set - off[i]
                 dt = tn - st.t
                 if dt > 0:
-                    self._predict(x, P, dt, D, sigma_a, model)
+                    pred(x, P, dt, D, sigma_a, model)
                     st.t = tn
-                use_gate = True
+                a_up = args[1]
                 if gate_reset > 0 and st.run >= gate_reset:
-                    use_gate = False
+                    a_up = args[2]
                     st.resets += 1
                     st.run = 0
                     for a in range(D):
@@ -307,17 +315,16 @@ class OnlineFilter:
                 idx[0] = j
                 dd[0] = dist[i]
                 var[0] = var_j[j]
-                nv, nd, _, nf = self._update(x, P, idx, dd, var, self.anchors, self.dz, D, gate, loss, loss_c, irls,
-                                             use_gate, *outs)
+                nv, nd, _, nf = upd(*a_up)
                 st.run = st.run + 1 if nf < 1 else 0
-                innov[j] = float(outs[1][0])
-                code = int(outs[0][0])
+                innov[j] = o_innov.item(0)
+                code = o_status.item(0)
                 status[j] = _STATUS.get(code, "not_processed")
                 if code == 2 or code == 3:
                     n_rej += 1
                 if nd > 0:
                     nis_sum += nv
-                    dof += int(nd)
+                    dof += nd
         # report: the state predicted to the set's time (mean and covariance)
         dt = t_set - st.t
         if dt > 0:
