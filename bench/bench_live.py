@@ -53,7 +53,7 @@ def _experiment(folder: Path, tags: int) -> Path:
     return folder
 
 
-async def _client(port: int, topics: list[str], stop: threading.Event, got: list):
+async def _client(port: int, topics: list[str], stop: threading.Event, got: list, ready: threading.Event):
     import struct
 
     from websockets.asyncio.client import connect
@@ -75,6 +75,8 @@ async def _client(port: int, topics: list[str], stop: threading.Event, got: list
                         await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
                             {"id": i + 1 + len(subscribed), "channelId": chans[t]} for i, t in enumerate(new)]}))
                         subscribed.update(new)
+                        if subscribed >= set(topics):
+                            ready.set()
             elif m[0] == 1:
                 struct.unpack_from("<IQ", m, 1)
                 got.append(1)
@@ -102,18 +104,21 @@ def bench_latency(tmp: Path) -> list[dict]:
     t0 = time.perf_counter()
     r.run(FileSource(log), threading.Event())
     file_rate = r.lines / (time.perf_counter() - t0)
+    load_before = os.getloadavg()[0]
     pub.close()
 
     link = tmp / "ttyLIVE"
-    emu = _popen("emulate", link, "--tags", TAGS, "--rate-hz", RATE_HZ, "--lines", n_lines, "--speed", 1, "--seed", 2)
-    _wait_link(link, emu)
     pub = Publisher(0)
-    runner = LiveRunner(cfg, pub, identify_after_s=SECONDS / 2)
+    runner = LiveRunner(cfg, pub, identify_after_s=SECONDS / 2)   # advertises the tags' channels
     stop = threading.Event()
     got: list = []
+    ready = threading.Event()
     topics = [f"/live/ekf-separated-robust/T{i + 1}/pose" for i in range(0, TAGS, 10)]
-    cl = threading.Thread(target=lambda: asyncio.run(_client(pub.port, topics, stop, got)), daemon=True)
+    cl = threading.Thread(target=lambda: asyncio.run(_client(pub.port, topics, stop, got, ready)), daemon=True)
     cl.start()
+    ready.wait(120)
+    emu = _popen("emulate", link, "--tags", TAGS, "--rate-hz", RATE_HZ, "--lines", n_lines, "--speed", 1, "--seed", 2)
+    _wait_link(link, emu)
     src = SerialSource(str(link))
     done = threading.Event()
 
@@ -132,10 +137,13 @@ def bench_latency(tmp: Path) -> list[dict]:
         {"name": f"live latency p99, {TAGS} tags x {RATE_HZ:g} Hz ({SECONDS} s on a pty, 2 online filters, WebSocket)",
          "value": lat["p99"], "unit": "ms", "target": "<= 50 ms", "met": lat["p99"] is not None and lat["p99"] <= 50.0,
          "p50_ms": lat["p50"], "max_ms": lat["max"], "lines": s["lines_accepted"], "poses": s["poses"],
-         "client_messages": len(got), "noise_identification": s["noise_identification"].get("status")},
+         "client_messages": len(got), "client_expected": len(topics) * int(RATE_HZ * SECONDS),
+         "noise_identification": s["noise_identification"].get("status"),
+         "load_average_1min": os.getloadavg()[0]},
         {"name": "live throughput, same lines from a file as fast as possible", "value": file_rate, "unit": "lines/s",
          "baseline": TAGS * RATE_HZ, "ratio": file_rate / (TAGS * RATE_HZ),
-         "target": f">= 1 (the {TAGS * RATE_HZ:g} lines/s of the latency run)", "met": file_rate >= TAGS * RATE_HZ},
+         "target": f">= 1 (the {TAGS * RATE_HZ:g} lines/s of the latency run)", "met": file_rate >= TAGS * RATE_HZ,
+         "load_average_1min": load_before},
     ]
 
 
@@ -199,7 +207,8 @@ def bench_capture(tmp: Path) -> list[dict]:
     return [
         {"name": f"capture, {CAPTURE_LINES:,} lines with 10 unplugs (pty, full speed): lines lost", "value": lost,
          "unit": "lines", "target": "0 lost, 10 gaps recorded", "met": lost == 0 and gaps == 10 and s["lines_rejected"] == 0,
-         "gaps_recorded": gaps, "seconds_until_emulator_done": t_run, "seconds_with_final_parse": t_all},
+         "gaps_recorded": gaps, "seconds_until_emulator_done": t_run, "seconds_with_final_parse": t_all,
+         "load_average_1min": os.getloadavg()[0]},
         {"name": "capture throughput (lines/s) vs a bare pyserial reader (counts only)", "value": rate,
          "unit": "lines/s", "baseline": base_rate, "ratio": rate / base_rate,
          "target": "keeps up with the port (the emulator is the bottleneck of both)"},
