@@ -369,7 +369,7 @@ def test_ingest_summary_rejected_by_reason_lists_the_bounds(tmp_path, cli):
 
 # ----------------------------------------------------------------------------- streaming ingest
 
-def _serial_mixed(n=60):
+def _serial_mixed(n=60, dup_every=5):
     import random
 
     from uwbloc.io.serial_writer import format_d_record, format_t_record, header
@@ -386,6 +386,10 @@ def _serial_mixed(n=60):
             out.append(format_d_record(1.0 + i, "T1", i, nodes, [rng.randint(500, 9000) for _ in nodes]))
         if i % 7 == 0:
             out.append(b"D,garbage\n")
+        if i % dup_every == 0:
+            out.append(out[-1])                      # a duplicated line (also across segment ends)
+        if i % 11 == 0:
+            out.append(format_d_record(0.5, "T1", i, nodes, [1000] * 5))   # time going backwards
     return b"".join(out)
 
 
@@ -395,11 +399,17 @@ def test_serial_parts_equal_the_whole(tmp_path):
     p = tmp_path / "log.txt"
     p.write_bytes(_serial_mixed())
     whole = parse(p, fuzz.SERIAL_NODES)
-    for seg in (1, 4, 7, 50):
-        part = parse(p, fuzz.SERIAL_NODES, segment_lines=seg)
+    for seg, chunk in ((1, 97), (4, 256), (7, 1000), (50, 97), (3, 1 << 20)):
+        part = parse(p, fuzz.SERIAL_NODES, segment_lines=seg, chunk_bytes=chunk)
         assert part.columns == {} and part.parts is not None
         parts = list(part.iter_columns())
-        assert len(parts) > 1
+        assert len(parts) >= (2 if chunk > 5000 or seg > 10 else 10), (seg, chunk, len(parts))
+        for k, v in whole.extras["twr"].items():
+            a = v.to_pylist() if hasattr(v, "to_pylist") else np.asarray(v).tolist()
+            b = part.extras["twr"][k]
+            b = b.to_pylist() if hasattr(b, "to_pylist") else np.asarray(b).tolist()
+            assert a == b or all((x == y) or (x != x and y != y) for x, y in zip(a, b)), (seg, k)
+        assert part.lines_total == whole.lines_total and part.skipped == whole.skipped
         for k, v in whole.columns.items():
             a = [x for c in parts for x in (c[k].to_pylist() if hasattr(c[k], "to_pylist") else c[k].tolist())]
             b = v.to_pylist() if hasattr(v, "to_pylist") else v.tolist()

@@ -475,9 +475,35 @@ def check_log(log, data: bytes, max_distance_m: float = MAX_DISTANCE_M) -> list[
     return probs
 
 
+def _check_stream(path: Path, exp, whole) -> list[str]:
+    """The serial reader's streaming mode (big logs: segments of lines, state carried across)
+    must give what the whole-file mode gives; tiny segments and chunks put boundaries
+    everywhere."""
+    from uwbloc.io.formats.uwbloc_serial import parse
+
+    try:
+        from uwbloc.pipeline.ingest import ingest_options
+
+        o = ingest_options(exp, exp.raw[0])
+        s = parse(path, exp.anchor_ids(), o["tags"], o["max_distance_m"], segment_lines=3, chunk_bytes=61)
+        parts = list(s.iter_columns())
+    except Exception as e:  # noqa: BLE001
+        return [f"stream: {type(e).__name__}: {e}"[:200]]
+    if (s.lines_total, s.lines_accepted, s.skipped) != (whole.lines_total, whole.lines_accepted, whole.skipped):
+        return ["stream: counts differ from the whole-file read"]
+    if [(q[0], bytes(q[1]), q[2]) for q in s.quarantine] != [(q[0], bytes(q[1]), q[2]) for q in whole.quarantine]:
+        return ["stream: quarantine differs from the whole-file read"]
+    for key in ("set_index", "line", "distance_m", "valid", "slot", "n_slots", "t_package"):
+        a = np.concatenate([np.asarray(c[key]) for c in parts]) if parts else np.zeros(0)
+        b = np.asarray(whole.columns[key])
+        if a.shape != b.shape or not np.array_equal(a.astype(np.float64), b.astype(np.float64), equal_nan=True):
+            return [f"stream: column {key} differs from the whole-file read"]
+    return []
+
+
 def _classify(probs: list[str], tally: Tally) -> None:
     for p in probs:
-        if p.startswith("accounting"):
+        if p.startswith(("accounting", "stream")):
             tally.accounting_mismatches += 1
         elif p.startswith("quarantine"):
             tally.quarantine_mismatches += 1
@@ -525,6 +551,8 @@ def run(n_logs: int, folder: Path, seed0: int = 0, ingest_every: int = 0, format
             continue
         tally.reasons.update(q[2] for q in log.quarantine)
         probs = check_log(log, data)
+        if raw.format == "uwbloc-serial" and k % 2 == 0:
+            probs += _check_stream(path, exp, log)
         if probs:
             _classify(probs, tally)
             tally.failures.append({"seed": seed, "format": fmt, "mutations": applied, "problems": probs[:3]})

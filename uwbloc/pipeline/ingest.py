@@ -207,12 +207,12 @@ def _run(ctx: StageContext) -> dict:
             reader = get_range_reader(raw.format, where)
             check_input_file(raw.file, f"raw[{raw.index}].file", exp.config_path)
             parsed = reader(raw, exp)
-            parsed.check_accounting()
             src = _source(raw, exp)
             max_d = ingest_options(exp, raw)["max_distance_m"]
-            # quarantined lines (sorted) get the time of the last set before them in this file
-            qlines = [q[0] for q in parsed.quarantine]
-            qt = [0.0] * len(qlines)
+            # quarantined lines (sorted) get the time of the last set before them in this file;
+            # a streaming reader's quarantine grows as its parts are consumed
+            Q = parsed.quarantine
+            qt: list[float] = []
             qk = 0
             last_t = 0.0
             n = n_sets = n_valid = invalidated = 0
@@ -237,9 +237,9 @@ def _run(ctx: StageContext) -> dict:
                         o = np.argsort(lines_np, kind="stable")
                         lines_np, tp_np = lines_np[o], tp_np[o]
                     hi = int(lines_np[-1])
-                    while qk < len(qlines) and qlines[qk] <= hi:
-                        k = int(np.searchsorted(lines_np, qlines[qk])) - 1
-                        qt[qk] = float(tp_np[k]) if k >= 0 else last_t
+                    while qk < len(Q) and Q[qk][0] <= hi:
+                        k = int(np.searchsorted(lines_np, Q[qk][0])) - 1
+                        qt.append(float(tp_np[k]) if k >= 0 else last_t)
                         qk += 1
                     last_t = float(tp_np[-1])
                     del lines_np, tp_np
@@ -248,8 +248,9 @@ def _run(ctx: StageContext) -> dict:
                 mc.write_sets(t)
                 rw.add(t)
                 del t
-            while qk < len(qlines):
-                qt[qk] = last_t if n else 0.0
+            parsed.check_accounting()   # after the parts: a streaming reader's counts are final now
+            while qk < len(Q):
+                qt.append(last_t if n else 0.0)
                 qk += 1
             if "twr" in parsed.extras:
                 from uwbloc.schemas.twr import TWR_EXCHANGES

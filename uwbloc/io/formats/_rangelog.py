@@ -188,12 +188,16 @@ class CheckOptions:
 
 
 def contextual_checks(b: LineBatch, opts: CheckOptions, node_names: list[str], tag_names: list[str],
-                      read_line) -> tuple[np.ndarray, np.ndarray]:
+                      read_line, state: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Line-level checks that need the experiment or neighbouring lines.
 
     Returns ``(reason_code per line (int8, -1 = accepted), detail per line or None)``.
     Codes index :data:`CONTEXT_REASONS`. ``read_line(offset, length) -> bytes`` re-reads
     a line for the exact duplicate comparison.
+
+    ``state`` (streaming, one segment of a file after another): ``{"cand": (t, seq, tag code,
+    length, kind, offset) of the previous segment's last duplicate candidate or None,
+    "tmax": latest accepted time so far}``; read, not updated (see :func:`segment_state`).
     """
     n = len(b.line)
     reason = np.full(n, -1, np.int8)
@@ -229,6 +233,12 @@ def contextual_checks(b: LineBatch, opts: CheckOptions, node_names: list[str], t
 
     # duplicates: byte-identical to the previous candidate data line
     cand = np.flatnonzero(reason < 0)
+    prev = state.get("cand") if state else None
+    if prev is not None and len(cand):
+        q = int(cand[0])
+        if (b.t[q], b.seq[q], b.tag[q], b.length[q], b.kind[q]) == prev[:5] and \
+                read_line(int(prev[5]), int(prev[3])) == read_line(int(b.offset[q]), int(b.length[q])):
+            reason[q] = 3
     if len(cand) > 1:
         c0, c1 = cand[:-1], cand[1:]
         same = ((b.t[c0] == b.t[c1]) & (b.seq[c0] == b.seq[c1]) & (b.tag[c0] == b.tag[c1])
@@ -239,14 +249,39 @@ def contextual_checks(b: LineBatch, opts: CheckOptions, node_names: list[str], t
                 reason[q] = 3
     # time going backwards: before the latest time of the earlier candidate lines
     cand = np.flatnonzero(reason < 0)
-    if len(cand) > 1:
+    t0 = state["tmax"] if state else -np.inf
+    if len(cand) > 1 or (len(cand) and t0 > -np.inf):
         tc = b.t[cand]
-        prev_max = np.maximum.accumulate(tc)[:-1]
-        back = np.zeros(len(cand), bool)
-        back[1:] = tc[1:] < prev_max
+        prev_max = np.maximum.accumulate(np.concatenate([[t0], tc]))[:-1]
+        back = tc < prev_max
         reason[cand[back]] = 4
     detail = np.full(n, None, object)
     return reason, detail
+
+
+def segment_state(b: LineBatch, code: np.ndarray, cut: int, state: dict) -> dict:
+    """The checks' state after lines ``[0, cut)`` of a checked segment (for the next one)."""
+    out = dict(state)
+    c = code[:cut]
+    dupc = np.flatnonzero((c < 0) | (c == 3) | (c == 4))   # passed the per-line checks
+    if len(dupc):
+        i = int(dupc[-1])
+        out["cand"] = (b.t[i], b.seq[i], b.tag[i], b.length[i], b.kind[i], int(b.offset[i]))
+    nondup = (c < 0) | (c == 4)
+    if nondup.any():
+        out["tmax"] = max(float(state["tmax"]), float(b.t[:cut][nondup].max()))
+    return out
+
+
+def slice_batch(b: LineBatch, i0: int, i1: int, copy: bool = False) -> LineBatch:
+    """Lines ``[i0, i1)`` of a batch (views, or copies), T records re-keyed."""
+    row_start = np.zeros(len(b.line) + 1, np.int64)
+    np.cumsum(b.nrows, out=row_start[1:])
+    r0, r1 = int(row_start[i0]), int(row_start[i1])
+    f = (lambda a: a.copy()) if copy else (lambda a: a)
+    return LineBatch(f(b.line[i0:i1]), f(b.offset[i0:i1]), f(b.length[i0:i1]), f(b.kind[i0:i1]), f(b.t[i0:i1]),
+                     f(b.tag[i0:i1]), f(b.seq[i0:i1]), f(b.nrows[i0:i1]), f(b.node[r0:r1]), f(b.mm[r0:r1]),
+                     {k - i0: v for k, v in b.t_records.items() if i0 <= k < i1})
 
 
 CONTEXT_REASONS = (UNKNOWN_TAG, UNKNOWN_NODE, ABSURD, DUPLICATE_LINE, TIME_BACKWARDS, _rules.TIME_OUT_OF_RANGE)
@@ -377,50 +412,6 @@ def assemble(b: LineBatch, accepted: np.ndarray, node_names: list[str], tag_name
         "line": line,
     }
     return cols
-
-
-def assemble_parts(b: LineBatch, accepted: np.ndarray, node_names: list[str], tag_names: list[str],
-                   t_rows: dict | None, segment_lines: int):
-    """:func:`assemble` in parts of about ``segment_lines`` lines, cut at set boundaries (a
-    T-record set is never split), as a generator of column dicts whose ``set_index``
-    continues across parts. Ingest writes each part and drops it, so its memory is one
-    part's columns, not the file's (issue 17: the ingest stage within 3x the file size).
-    ``b`` is kept (read only) until the generator is exhausted."""
-    n = len(b.line)
-    acc = np.flatnonzero(accepted)
-    kind = b.kind[acc]
-    new = np.ones(len(acc), bool)
-    if len(acc) > 1:
-        tg, sq = b.tag[acc], b.seq[acc]
-        new[1:] = ~((kind[1:] == KIND_T) & (kind[:-1] == KIND_T) & (tg[1:] == tg[:-1]) & (sq[1:] == sq[:-1]))
-        del tg, sq
-    set_starts = acc[new]                     # line indices where a set begins
-    del kind, new
-    targets = np.arange(segment_lines, n, segment_lines)
-    k = np.searchsorted(set_starts, targets)
-    cuts = np.unique(set_starts[k[k < len(set_starts)]]) if len(set_starts) else np.zeros(0, np.int64)
-    bounds = [0] + [int(c) for c in cuts if 0 < c < n] + [n]
-    row_start = np.zeros(n + 1, np.int64)
-    np.cumsum(b.nrows, out=row_start[1:])
-    set_base = 0
-
-    def gen():
-        nonlocal set_base
-        for i0, i1 in zip(bounds[:-1], bounds[1:]):
-            r0, r1 = int(row_start[i0]), int(row_start[i1])
-            sub = LineBatch(b.line[i0:i1], b.offset[i0:i1], b.length[i0:i1], b.kind[i0:i1], b.t[i0:i1],
-                            b.tag[i0:i1], b.seq[i0:i1], b.nrows[i0:i1], b.node[r0:r1], b.mm[r0:r1])
-            rows = None
-            if t_rows:
-                rows = {i - i0: t_rows[i] for i in range(i0, i1) if i in t_rows}
-            cols = assemble(sub, accepted[i0:i1], node_names, tag_names, rows)
-            si = cols["set_index"].astype(np.int64)
-            n_sets = int(si[-1]) + 1 if len(si) else 0
-            si += set_base
-            cols["set_index"] = si
-            set_base += n_sets
-            yield cols
-    return gen()
 
 
 def _repeat(x: np.ndarray, rep) -> np.ndarray:
