@@ -5,7 +5,8 @@
    WebSocket server on loopback with a websockets client subscribed to poses, MCAP off).
    Latency = from the read that brought a line's end to its last message handed to the
    server. Target: p99 <= 50 ms. Same run, baseline: the runner's throughput on the same
-   lines from a file as fast as it goes, against the 1 000 lines/s the latency run needs.
+   lines from a file as fast as it goes (wall clock, and CPU time per line, which the
+   other sessions' load inflates far less), against the 1 000 lines/s the latency run needs.
 2. **Capture**: 1 M lines with 10 unplugs at full speed (`--speed 0`: the pty's flow
    control paces the emulator): lines lost (target 0) and lines/s; baseline in the same run:
    a bare pyserial reader that only counts lines (no files, no parsing), 200 k lines.
@@ -101,9 +102,10 @@ def bench_latency(tmp: Path) -> list[dict]:
     r = LiveRunner(cfg, pub, identify_after_s=None)
     r.run(FileSource(log), threading.Event(), max_lines=2000)       # numba kernels loaded, filters started
     r = LiveRunner(cfg, pub, identify_after_s=None, keep_latency=False)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     r.run(FileSource(log), threading.Event())
     file_rate = r.lines / (time.perf_counter() - t0)
+    cpu_us = (time.process_time() - c0) / r.lines * 1e6   # CPU time: what a shared machine's load does not inflate much
     load_before = os.getloadavg()[0]
     pub.close()
 
@@ -143,7 +145,8 @@ def bench_latency(tmp: Path) -> list[dict]:
         {"name": "live throughput, same lines from a file as fast as possible", "value": file_rate, "unit": "lines/s",
          "baseline": TAGS * RATE_HZ, "ratio": file_rate / (TAGS * RATE_HZ),
          "target": f">= 1 (the {TAGS * RATE_HZ:g} lines/s of the latency run)", "met": file_rate >= TAGS * RATE_HZ,
-         "load_average_1min": load_before},
+         "load_average_1min": load_before, "cpu_us_per_line": cpu_us,
+         "lines_per_cpu_second": 1e6 / cpu_us},
     ]
 
 
