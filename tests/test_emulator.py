@@ -157,3 +157,17 @@ def test_emulator_real_speed_paces_lines(tmp_path):
     th.join(5)
     assert b"".join(got).count(b"\nD,") == 5
     assert took >= 0.4 - 0.02   # 5 lines 0.1 s apart: the last one 0.4 s after the first
+
+
+def test_t1_expiry_puts_late_nodes_back_to_sleep():
+    """With a node RTC T1 shorter than the tag's way through the poll list, the late nodes
+    have gone back to sleep: they never answer; the exact P(n) refuses such timing."""
+    p = replace(PRESETS["thesis-after"], t1_s=0.05 + 2 * 0.030 + 1e-6, p_link=1.0, p_storm=0.0, p_no_wake=0.0)
+    assert p.t1_can_expire()
+    with pytest.raises(ValueError):
+        expected_obtained_rate(p)
+    d = draw_sets(p, 500, np.random.default_rng(0))
+    # all links perfect: node k (0-based) is blinked at wake 50 ms + k x 30 ms: nodes 0-2 before
+    # T1 (the third at 110 ms < T1), nodes 3-4 after it, asleep
+    assert d.obtained[:, :3].all() and not d.obtained[:, 3:].any()
+    assert not PRESETS["thesis-after"].t1_can_expire() and not PRESETS["thesis-before"].t1_can_expire()
