@@ -20,8 +20,8 @@ NEW_SHIPPED = ("sim-oneshot", "sim-3d8", "sim-heavy-nlos")
 
 # the options of a small sim-oneshot-like experiment (fast, per-range, 8 anchors, 2D with heights)
 ONESHOT = dict(seed=5, points=81, bias=False, accel_sigma_mps2=0.3, timing="per-range", anchors=8,
-               tag_height_m=1.2, area_m=24.0, boundary="reflect", max_speed_mps=2.2)
-THREE_D = dict(seed=6, points=121, bias=False, anchors=8, dimension=3, area_m=30.0, boundary="reflect",
+               tag_height_m=1.2, area_m=24.0, boundary="soft", max_speed_mps=2.2)
+THREE_D = dict(seed=6, points=121, bias=False, anchors=8, dimension=3, area_m=30.0, boundary="soft",
                max_speed_mps=2.0)
 
 
@@ -170,10 +170,10 @@ def test_reflected_walk_is_the_folded_free_walk():
     assert np.allclose(vel, [[1, 1], [1, -1], [1, 1], [1, -1]]) and folds[:, 1].tolist() == [0, 1, 2, -1]
     # fast motion in a small room: the speed condition finds a walk in few tries, and a walk
     # that cannot meet it fails with a message that says what to change
-    s = sim.simulate_localization(SimOptions(**ONESHOT).params())
+    s = sim.simulate_localization(SimOptions(**{**ONESHOT, "boundary": "reflect"}).params())
     assert s.walk.tries < 2000 and s.walk.reflections >= 1
     assert np.linalg.norm(s.walk.vel_grid, axis=1).max() <= 2.2
-    with pytest.raises(ValueError, match="stayed inside a 24.0 m square.*--boundary reflect"):
+    with pytest.raises(ValueError, match="stayed inside a 24.0 m square.*--boundary soft / reflect"):
         sim.simulate_localization(sim.SimParams(seed=1, area_m=24.0, accel_sigma_mps2=0.3, n_points=241,
                                                 max_tries=2048))
     with pytest.raises(ValueError, match="higher max speed"):
@@ -181,17 +181,46 @@ def test_reflected_walk_is_the_folded_free_walk():
                                                 max_speed_mps=1.5, max_tries=1024))
 
 
+def test_soft_walls_turn_the_walk_smoothly():
+    """Soft walls: outside the free box a spring k (box - p) turns the walk; the walk stays
+    min_anchor_distance_m inside the anchors, its velocity has no jumps (reflect: a reversal)."""
+    kw = {**ONESHOT, "points": 121}
+    soft = sim.simulate_localization(SimOptions(**kw).params())
+    refl = sim.simulate_localization(SimOptions(**{**kw, "boundary": "reflect"}).params())
+    p = soft.params
+    lo, hi = sim._room(p)
+    m, band, k = p.min_anchor_distance_m, p.wall_band_m, sim.wall_spring(p)
+    assert k == pytest.approx((2.2 / 3.0) ** 2)
+    g = soft.walk.pos_grid
+    assert (g >= lo + m).all() and (g <= hi - m).all() and soft.d_true.min() >= m
+    assert soft.walk.reflections >= 1                                  # it did reach the band
+    assert ((g < lo + m + band) | (g > hi - m - band)).any()
+    # the acceleration per 50 ms step: white noise + the spring (<= k * band deep in the band)
+    h = np.diff(soft.walk.t_grid)[:, None]
+    a_soft = np.abs(np.diff(soft.walk.vel_grid, axis=0)) / h
+    a_refl = np.abs(np.diff(refl.walk.vel_grid, axis=0)) / h
+    q = p.accel_sigma_mps2 ** 2
+    white = 5 * np.sqrt(q / h)                                         # 5 sigma of the noise alone
+    assert (a_soft <= white + k * band).all() and soft.walk.max_wall_accel <= k * band
+    assert (a_refl > white + 2 * 1.0 / 0.05).any()                     # a reversal of >= 1 m/s in one step
+    # the recorded table says so
+    cfg = tomllib.loads(experiment_files("exp", SimOptions(**kw))["experiment.toml"].decode())["simulation"]
+    assert cfg["boundary"] == "soft" and cfg["wall_band_m"] == 3.0 and cfg["wall_turns"] == soft.walk.reflections
+    assert cfg["wall_spring_per_s2"] == pytest.approx(k)
+
+
 def test_bad_scenario_options_are_refused(cli, tmp_path):
     for kw, msg in [({"timing": "per-range", "range_interval_s": 0.0125}, "whole number of milliseconds"),
                     ({"dimension": 3, "tag_height_m": 1.0}, "tag_height_m is for 2D"),
                     ({"boundary": "reflect", "motion_model": "dwna"}, "use motion_model cwna"),
                     ({"boundary": "reflect", "area_m": 3.0}, "wider than twice"),
+                    ({"boundary": "soft", "area_m": 9.0}, r"wider than 2 \* \(min_anchor_distance_m \+ wall_band_m\)"),
                     ({"max_speed_mps": 1.0}, "exceed the initial speed"),
                     ({"nodes": ("a", "b")}, "at least 3 anchors")]:
         with pytest.raises(ValueError, match=msg):
             sim.SimParams(**kw).validate()
     for args, msg in [(["--timing", "burst"], "expected sets or per-range"),
-                      (["--boundary", "soft"], "expected condition or reflect"),
+                      (["--boundary", "bouncy"], "expected condition, soft or reflect"),
                       (["--dimension", "3", "--tag-height", "1"], "tag_height_m is for 2D")]:
         p = cli("simulate", tmp_path / "bad", "--seed", "1", *args, check=False)
         assert p.returncode != 0 and msg in p.stderr and "Traceback" not in p.stderr, p.stderr

@@ -88,7 +88,7 @@ CALIBRATION_DISTANCES_M = (3.0, 4.0, 5.0, 6.0, 8.0)
 
 
 TIMINGS = ("sets", "per-range")
-BOUNDARIES = ("condition", "reflect")
+BOUNDARIES = ("condition", "reflect", "soft")
 # anchor heights when the set-up has heights (more than the thesis' 4 planar corners)
 ANCHOR_Z_BAND_M = (0.5, 3.0)
 
@@ -143,8 +143,10 @@ class SimParams:
     z_band_m: tuple[float, float] = (0.8, 1.8)   # 3D: the tag's z walk is reflected into this band
     accel_sigma_z_mps2: float = 0.02    # 3D: the z walk's white-noise acceleration (sqrt PSD, cwna)
     # "condition": walks drawn until one fits the square (thesis-sized areas); "reflect": the
-    # walk is folded into the room (reflected at walls min_anchor_distance_m inside the anchors)
+    # walk is folded into the room (reflected at walls min_anchor_distance_m inside the anchors);
+    # "soft": a spring turns the walk within wall_band_m of those walls (smooth turns)
     boundary: str = "condition"
+    wall_band_m: float = 3.0
     max_speed_mps: float | None = None  # condition the walk on its top speed (None = no limit)
     # calibration mode
     calibration_distances_m: tuple[float, ...] = CALIBRATION_DISTANCES_M
@@ -182,11 +184,14 @@ class SimParams:
                 raise ValueError("z_band_m must be (low, high) with high > low; accel_sigma_z_mps2 >= 0")
             if self.motion_model != "cwna":
                 raise ValueError("3D walks use the cwna motion model")
-        if self.boundary == "reflect":
+        if self.boundary in ("reflect", "soft"):
             if self.motion_model != "cwna":
-                raise ValueError("boundary 'reflect' folds the cwna walk on its grid: use motion_model cwna")
+                raise ValueError(f"boundary {self.boundary!r} works on the cwna walk's grid: use motion_model cwna")
             if self.area_m <= 2 * self.min_anchor_distance_m:
                 raise ValueError("the room must be wider than twice min_anchor_distance_m")
+            if self.boundary == "soft" and not (self.wall_band_m > 0
+                                                and self.area_m > 2 * (self.min_anchor_distance_m + self.wall_band_m)):
+                raise ValueError("boundary 'soft': the room must be wider than 2 * (min_anchor_distance_m + wall_band_m)")
         if self.max_speed_mps is not None and not self.max_speed_mps > float(np.hypot(*self.x0[2:4])):
             raise ValueError("max_speed_mps must exceed the initial speed")
         if not (0.0 <= self.nlos_rate <= 1.0) or self.nlos_scale_m < 0 or self.nlos_shape <= 0:
@@ -230,7 +235,8 @@ class Walk:
     z_grid: np.ndarray | None = None
     vz_grid: np.ndarray | None = None
     tag_height: float | None = None
-    reflections: int = 0           # wall reflections of the horizontal walk (boundary "reflect")
+    reflections: int = 0           # wall reflections (boundary "reflect") or wall turns ("soft")
+    max_wall_accel: float = 0.0    # "soft": the largest acceleration the walls applied (m/s^2)
 
 
 @dataclass
@@ -364,6 +370,44 @@ def reflect(pos: np.ndarray, vel: np.ndarray, lo, hi) -> tuple[np.ndarray, np.nd
     return p, v, folds
 
 
+def wall_spring(p: SimParams) -> float:
+    """boundary "soft": the spring constant k (1/s^2) of the walls: a tag entering the band at
+    the reference speed (max_speed_mps, else 2 m/s) turns within the band, k = (v / band)^2,
+    peak acceleration v^2 / band."""
+    v = p.max_speed_mps if p.max_speed_mps is not None else 2.0
+    return (v / p.wall_band_m) ** 2
+
+
+def soft_wall_walks(rng: np.random.Generator, n_walks: int, t_grid: np.ndarray, x0, q: float,
+                    lo_free, hi_free, k: float):
+    """``n_walks`` cwna walks on ``t_grid`` whose acceleration also holds a wall spring: outside
+    the free box [lo_free, hi_free] (per axis) a = k * (box - p), pushing the walk back: a smooth
+    turn where "reflect" reverses the velocity at once. The white-noise part is the cwna's
+    exact increment per step; the spring is added per step as a constant acceleration
+    (``v += f h``, ``p += f h^2 / 2``, grid steps of at most a slot or a range interval).
+    -> pos, vel (n_walks, G, 2), the spring's acceleration (n_walks, G - 1, 2)."""
+    x0 = np.asarray(x0, float)
+    h = np.diff(t_grid)
+    z = rng.normal(0.0, 1.0, size=(n_walks, len(h), 2, 2))
+    sq = np.sqrt(q)
+    wp = sq * np.sqrt(h ** 3 / 3.0)[None, :, None] * z[..., 0]
+    wv = sq * (np.sqrt(3.0 * h) / 2.0)[None, :, None] * z[..., 0] + sq * (np.sqrt(h) / 2.0)[None, :, None] * z[..., 1]
+    lo_free = np.asarray(lo_free, float)
+    hi_free = np.asarray(hi_free, float)
+    pos = np.empty((n_walks, len(t_grid), 2))
+    vel = np.empty((n_walks, len(t_grid), 2))
+    f_all = np.empty((n_walks, len(h), 2))
+    p_ = np.broadcast_to(x0[0:2], (n_walks, 2)).copy()
+    v_ = np.broadcast_to(x0[2:4], (n_walks, 2)).copy()
+    pos[:, 0], vel[:, 0] = p_, v_
+    for i, hi_ in enumerate(h):
+        f = k * (np.clip(p_, lo_free, hi_free) - p_)
+        p_ = p_ + hi_ * v_ + 0.5 * hi_ * hi_ * f + wp[:, i]
+        v_ = v_ + hi_ * f + wv[:, i]
+        pos[:, i + 1], vel[:, i + 1], f_all[:, i] = p_, v_, f
+    return pos, vel, f_all
+
+
 def walk_grid(p: SimParams) -> tuple[np.ndarray, np.ndarray]:
     """(t_grid, index of each package time in it): every range's measurement time and every
     point time, from the first point time on (sets: earlier slots lie before it, and are
@@ -418,14 +462,18 @@ def conditioned_walk(p: SimParams, rng: np.random.Generator, batch: int = 256,
         if p.dimension == 3:
             zg, vzg = _z_walk(p, z_rng if z_rng is not None else np.random.default_rng(0), g)
     z_const = 0.0 if p.tag_height_m is None else float(p.tag_height_m)
-    if p.boundary == "reflect":
+    if p.boundary in ("reflect", "soft"):
         lo, hi = _room(p)
         anchors = perimeter_anchors(lo, hi, n_nodes, heights)
         m = p.min_anchor_distance_m
         if not ((np.asarray(p.x0[0:2]) > lo + m).all() and (np.asarray(p.x0[0:2]) < hi - m).all()):
             raise ValueError("the start point must lie inside the room, min_anchor_distance_m from its walls")
     while tried < p.max_tries:
-        if p.motion_model == "cwna":
+        if p.boundary == "soft":
+            band = p.wall_band_m
+            pos_g, vel_g, f_g = soft_wall_walks(rng, batch, g, p.x0, p.accel_sigma_mps2 ** 2,
+                                                lo + m + band, hi - m - band, wall_spring(p))
+        elif p.motion_model == "cwna":
             pos_g, vel_g = cwna_walks(rng, batch, g, p.x0, p.accel_sigma_mps2 ** 2)
         else:
             pos_g, vel_g, acc_b = random_walks(rng, batch, p.n_points, p.dt_s, p.x0, p.accel_sigma_mps2)
@@ -438,11 +486,18 @@ def conditioned_walk(p: SimParams, rng: np.random.Generator, batch: int = 256,
         if p.boundary == "condition":
             ext = pos_g.max(axis=1) - pos_g.min(axis=1)
             ok &= (ext <= p.area_m).all(axis=1)
+        elif p.boundary == "soft":   # the walls' spring must keep the walk min_anchor_distance_m inside
+            ok &= ((pos_g >= lo + m) & (pos_g <= hi - m)).all(axis=(1, 2))
         for i in np.flatnonzero(ok):
             refl = 0
             if p.boundary == "reflect":
                 pg, vg, folds = reflect(pos_g[i], vel_g[i], lo + m, hi - m)
                 refl = int(np.abs(np.diff(folds, axis=0)).sum())
+                corners = anchors
+            elif p.boundary == "soft":
+                pg, vg = pos_g[i], vel_g[i]
+                inband = np.abs(f_g[i]) > 0
+                refl = int((inband[1:] & ~inband[:-1]).sum() + inband[0].sum())
                 corners = anchors
             else:
                 pg, vg = pos_g[i], vel_g[i]
@@ -453,6 +508,8 @@ def conditioned_walk(p: SimParams, rng: np.random.Generator, batch: int = 256,
             if p.motion_model == "cwna":
                 w = Walk(t, pg[at].copy(), vg[at].copy(), None, tries=tried + int(i) + 1,
                          t_grid=g, pos_grid=pg.copy(), vel_grid=vg.copy(), reflections=refl)
+                if p.boundary == "soft":
+                    w.max_wall_accel = float(np.linalg.norm(f_g[i], axis=1).max())
                 if zg is not None:
                     w.z_grid, w.vz_grid, w.z, w.vz = zg, vzg, zg[at], vzg[at]
             else:
@@ -460,12 +517,15 @@ def conditioned_walk(p: SimParams, rng: np.random.Generator, batch: int = 256,
             w.tag_height = p.tag_height_m
             return w, corners
         tried += batch
-    what = (f"stayed inside a {p.area_m} m square" if p.boundary == "condition" else "stayed in the room")
+    what = (f"stayed inside a {p.area_m} m square" if p.boundary == "condition" else
+            "stayed in the room" if p.boundary == "reflect" else
+            f"was kept {p.min_anchor_distance_m} m inside the room's walls by their spring (wall_band_m "
+            f"{p.wall_band_m}): a wider room or band, a lower accel sigma or a higher max speed (firmer walls)")
     if p.max_speed_mps is not None:
         what += f" below {p.max_speed_mps} m/s"
     raise ValueError(f"no random walk of {p.n_points} points with accel_sigma={p.accel_sigma_mps2} m/s^2 {what} "
                      f"in {tried} tries: fewer points, a larger area, another accel sigma"
-                     + (" or --boundary reflect (small rooms)" if p.boundary == "condition" else "")
+                     + (" or --boundary soft / reflect (small rooms)" if p.boundary == "condition" else "")
                      + (" or a higher max speed" if p.max_speed_mps is not None else ""))
 
 
@@ -688,6 +748,9 @@ def describe(p: SimParams) -> dict[str, Any]:
         d["range_interval_s"] = float(p.range_interval_s)
     if p.max_speed_mps is not None:
         d["max_speed_mps"] = float(p.max_speed_mps)
+    if p.boundary == "soft":
+        d["wall_band_m"] = float(p.wall_band_m)
+        d["wall_spring_per_s2"] = float(wall_spring(p))
     if p.tag_height_m is not None:
         d["tag_height_m"] = float(p.tag_height_m)
     if p.dimension == 3:

@@ -48,7 +48,7 @@ class SimOptions:
     dimension: int = 2
     tag_height_m: float | None = None      # 2D with heights
     area_m: float = 150.0
-    boundary: str = "condition"            # "condition" or "reflect"
+    boundary: str = "condition"            # "condition", "reflect" or "soft"
     max_speed_mps: float | None = None
     accel_sigma_z_mps2: float | None = None  # 3D: None = simulate.SimParams default
 
@@ -168,7 +168,10 @@ def _localization_files(name: str, opts: SimOptions) -> dict[str, bytes]:
     where = (f"{n_anchor} corner anchors" if thesis else
              f"{n_anchor} anchors around the walls" + (" at heights 0.5-3 m" if p.has_heights else ""))
     room = (f"a {p.area_m:g} m square" if p.boundary == "condition"
-            else f"a {p.area_m:g} m room (reflected at walls {p.min_anchor_distance_m:g} m inside the anchors)")
+            else f"a {p.area_m:g} m room (reflected at walls {p.min_anchor_distance_m:g} m inside the anchors)"
+            if p.boundary == "reflect" else
+            f"a {p.area_m:g} m room (turned by soft walls within {p.wall_band_m:g} m of a line "
+            f"{p.min_anchor_distance_m:g} m inside the anchors)")
     timing = (f"{p.n_points} sets every {p.dt_s:g} s" if p.timing == "sets"
               else f"one range per record every {p.range_interval_s:g} s (round-robin, no sets)")
     desc = (("simulated random walk (thesis 7.1): " if thesis else "simulated random walk: ")
@@ -203,6 +206,9 @@ def _localization_files(name: str, opts: SimOptions) -> dict[str, bytes]:
                    "nlos_ranges": int(s.nlos.sum()), "args": opts.args()})
     if p.boundary == "reflect":
         simtab["wall_reflections"] = int(s.walk.reflections)
+    elif p.boundary == "soft":
+        simtab["wall_turns"] = int(s.walk.reflections)
+        simtab["max_wall_accel_mps2"] = round(float(s.walk.max_wall_accel), 6)
     parts.append(toml_writer.table("simulation", simtab))
     toml = "\n".join(parts).encode("ascii")
     return {"experiment.toml": toml, f"raw/{tag}.log": bytes(log), "truth.csv": truth}

@@ -32,7 +32,7 @@ def simulate(
     z_accel_sigma: Annotated[Optional[float], typer.Option("--z-accel-sigma", min=0.0, help="3D: the z walk's white-noise acceleration (sqrt of the PSD, default 0.02)")] = None,
     tag_height: Annotated[Optional[float], typer.Option("--tag-height", help="2D with heights: the tag's known constant height (m); the anchors are then at heights 0.5-3 m")] = None,
     area: Annotated[float, typer.Option("--area", min=1.0, help="side of the square area / room (m)")] = 150.0,
-    boundary: Annotated[str, typer.Option("--boundary", help="condition (walks drawn until one fits the square; thesis-sized areas) or reflect (the walk reflected at the walls of the room; small rooms, fast motion)")] = "condition",
+    boundary: Annotated[str, typer.Option("--boundary", help="condition (walks drawn until one fits the square; thesis-sized areas), soft (a spring in a 3 m band along the walls turns the walk smoothly; small rooms, fast motion) or reflect (the walk reflected at the walls)")] = "condition",
     max_speed: Annotated[Optional[float], typer.Option("--max-speed", min=0.0, help="condition the walk on its top speed (m/s)")] = None,
 ):
     """Write a complete simulated experiment: experiment.toml, raw/*.log, truth.csv."""
@@ -42,8 +42,8 @@ def simulate(
         raise UwblocError(f"simulate: --motion-model {motion_model!r}: expected cwna or dwna")
     if timing not in ("sets", "per-range"):
         raise UwblocError(f"simulate: --timing {timing!r}: expected sets or per-range")
-    if boundary not in ("condition", "reflect"):
-        raise UwblocError(f"simulate: --boundary {boundary!r}: expected condition or reflect")
+    if boundary not in ("condition", "reflect", "soft"):
+        raise UwblocError(f"simulate: --boundary {boundary!r}: expected condition, soft or reflect")
     if calibration and calibration_ref is not None:
         raise UwblocError("--calibration-ref applies to localization experiments, not with --calibration")
     opts = SimOptions(seed=seed, calibration=calibration, points=points, missing_rate=missing_rate, bias=bias,
