@@ -114,12 +114,14 @@ def test_import_calibrate_and_apply_real_hanyang(datasets, tmp_path, cli):
     # the whole chain on both dynamic runs. Regression bounds = what was measured (README
     # results, docs/localization.md) plus a small margin, all inside the issue's goals
     # (<= 0.45 m on the authors' window, <= 0.55 m over the run) and far below the authors'
-    # own figures on their window (LOS LS 1.04 m, NLOS ESKF 0.94 m). Measured with
-    # batch-selfcal: LOS 0.317 (window) / 0.334 (run), NLOS 0.366 / 0.361.
+    # own figures on their window (LOS LS 1.04 m, NLOS ESKF 0.94 m). Regression pins, moved
+    # in issue 11 when the noise became identified from each run instead of the 0.1 m sigma
+    # floor chosen on these two runs: batch-selfcal measured LOS 0.369 (window) / 0.369
+    # (run), NLOS 0.421 / 0.398 (before: 0.317 / 0.334 and 0.366 / 0.361).
     cli("import", "hanyang", h / "Dynamic_measurements" / "NLOS" / "Trajectory_A" / "Case_1", tmp_path / "real-hanyang-nlos")
     cli("run", tmp_path / "real-hanyang-los", tmp_path / "real-hanyang-nlos")
     published = {"los": 1.04, "nlos": 0.94}
-    bounds = {"los": (0.35, 0.37), "nlos": (0.40, 0.40)}  # (authors' window, whole run)
+    bounds = {"los": (0.39, 0.39), "nlos": (0.44, 0.42)}  # (authors' window, whole run)
     for c in ("los", "nlos"):
         sd = tmp_path / f"real-hanyang-{c}" / "artifacts"
         scores = json.loads((sd / "score" / "scores.json").read_text())
