@@ -54,3 +54,19 @@ def test_engine_errors_are_clear(tmp_path):
     assert r.returncode == 2 and "--address needs --engine dask" in r.stderr
     r = run(pkg, "run", folders[0], "--engine", "spark", cwd=tmp_path, check=False)
     assert r.returncode == 2 and "expected one of serial, local, dask" in r.stderr
+
+
+def test_a_task_says_what_is_wrong_on_its_worker(tmp_path):
+    """The checks a worker makes before running a step (called here directly, as Dask would)."""
+    from uwbloc.scale.fanout import run_step
+
+    folders = make_recordings(tmp_path / "w", 1, minutes=0.1, calibration=False)
+    out = run_step(str(tmp_path / "elsewhere"), ["ingest"], True)
+    assert "must be on storage every worker mounts at the same path" in out["error"]
+    out = run_step(str(folders[0]), ["ingest"], True, False, None, "0" * 64)
+    assert "runs other uwbloc source than the client" in out["error"]
+    out = run_step(str(folders[0]), ["ingest"], True, False, None, None, {"error": "cal: ingest failed"})
+    assert "a prerequisite failed: cal: ingest failed" in out["error"]
+    assert not (folders[0] / "artifacts" / "ingest").exists()      # none of these ran a stage
+    out = run_step(str(folders[0]), ["ingest", "stamp"], True)
+    assert [r["stage"] for r in out["results"]] == ["ingest", "stamp"] and not any(r["skipped"] for r in out["results"])

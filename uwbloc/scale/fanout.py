@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import os
 import socket
+import uuid
 from collections.abc import Iterator
 from dataclasses import asdict
 from pathlib import Path
@@ -125,13 +126,14 @@ def execute_on(client, steps: list[Step], force: bool = False, quiet: bool = Tru
     """:func:`uwbloc.pipeline.plan.execute` with one Dask task per step; results in step order."""
     deps = dependencies(steps, overrides)
     code = code_hash()
+    run_id = uuid.uuid4().hex           # task keys unique per run (a shared scheduler serves many clients)
     futures: dict[Path, object] = {}
-    for step in steps:                  # the plan puts dependencies first
+    for i, step in enumerate(steps):    # the plan puts dependencies first
         root = Path(step.root).resolve()
         after = [futures[d] for d in deps[root] if d in futures]
         futures[root] = client.submit(run_step, str(root), list(step.stages), bool(step.named), force,
                                       overrides, code, *after,
-                                      key=f"uwbloc-run-{root.name}-{abs(hash(str(root))):x}", pure=False)
+                                      key=f"uwbloc-run-{i}-{root.name}-{run_id}", pure=False)
     try:
         for step in steps:
             out = futures[Path(step.root).resolve()].result()

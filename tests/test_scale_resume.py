@@ -1,0 +1,114 @@
+"""Resume after SIGKILL (issue 13): a run of several recordings is killed with SIGKILL at
+random points, five times, and restarted each time; the final artifacts are an uninterrupted
+run's bytes, no temporary is left, and no unit completed before a kill is computed again.
+
+A unit is one (experiment, stage): complete when its ``summary.json`` exists (the runner
+writes it last, atomically, after every output). "Not computed again" is checked on the
+files themselves: a recomputed stage writes its outputs and summary under new temporary
+names and renames them, which gives them new inodes, so every completed unit's files must
+keep their inode and bytes through all later runs (the runner only touches a fresh
+summary's mtime).
+
+The kill points are random (seeded) but always inside a run: the killer waits until a
+random number of units, more than already complete, exist, then a random extra delay (< 0.2 s), then
+kills the whole process group (the run and, with ``--engine local``, its Dask workers).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scale_helpers import artifact_bytes, env_for, frozen_package, make_recordings, run, uwbloc_cmd
+
+KILLS = 5
+
+
+def _units(folder: Path) -> dict[str, list[tuple[str, int, bytes]]]:
+    """Completed units: {stage dir: [(file, inode, bytes)] for summary.json and the outputs it lists}."""
+    import json
+
+    out = {}
+    for s in sorted(folder.glob("*/artifacts/*/summary.json")):
+        d = s.parent
+        names = ["summary.json"] + sorted(json.loads(s.read_text())["provenance"]["outputs"])
+        out[d.relative_to(folder).as_posix()] = [(n, (d / n).stat().st_ino, (d / n).read_bytes()) for n in names]
+    return out
+
+
+def _unchanged(before: dict, folder: Path) -> list[str]:
+    bad = []
+    for unit, files in before.items():
+        d = folder / unit
+        for name, ino, data in files:
+            p = d / name
+            if not p.exists() or p.stat().st_ino != ino or p.read_bytes() != data:
+                bad.append(f"{unit}/{name}")
+    return bad
+
+
+def _run_and_kill(pkg: Path, folder: Path, cwd: Path, args: list[str], at_units: int, delay_s: float) -> bool:
+    """Start ``uwbloc run``; SIGKILL its process group once ``at_units`` units exist plus
+    ``delay_s``. Returns True if it was killed (False: it finished first)."""
+    p = subprocess.Popen(uwbloc_cmd("run", folder, *args), cwd=cwd, env=env_for(pkg), stdout=subprocess.DEVNULL,
+                         stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        while p.poll() is None and len(list(folder.glob("*/artifacts/*/summary.json"))) < at_units:
+            time.sleep(0.02)
+        if p.poll() is None:
+            time.sleep(delay_s)
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+            return True
+        err = p.stderr.read().decode() if p.stderr else ""
+        assert p.returncode == 0, err
+        return False
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+        if p.stderr:
+            p.stderr.close()
+
+
+@pytest.mark.slow  # end to end: real processes and a real cluster
+@pytest.mark.parametrize("engine", ["serial", "local"])
+def test_sigkill_five_times_then_the_same_bytes(tmp_path, engine):
+    pkg = frozen_package(tmp_path)
+    ref = tmp_path / "ref"
+    make_recordings(ref, 3, minutes=0.3)
+    work = tmp_path / "work"
+    shutil.copytree(ref, work)
+    args = ["--until", "score", "-q"] + (["--engine", "local", "--workers", "2"] if engine == "local" else [])
+    run(pkg, "run", ref, "--until", "score", "-q", cwd=tmp_path)         # the uninterrupted (serial) run
+    want = artifact_bytes(ref)
+    total = len(list(ref.glob("*/artifacts/*/summary.json")))
+    assert total >= 4 * 5
+    rng = np.random.default_rng(13 if engine == "serial" else 31)
+    # five kill points: unit counts spread at random over the run, at most total - 2 (so that a
+    # localize stage, seconds long, is still to come when the kill is due)
+    targets = sorted(int(x) for x in rng.choice(np.arange(1, total - 1), KILLS, replace=False))
+    killed = 0
+    for target in targets:
+        before = _units(work)
+        target = max(target, len(before) + 1)                # strictly more than already complete
+        if target > total - 2:
+            break
+        killed += _run_and_kill(pkg, work, tmp_path, args, target, float(rng.uniform(0.0, 0.2)))
+        assert not _unchanged(before, work), _unchanged(before, work)
+    assert killed == KILLS                                    # every kill landed inside a run
+    before = _units(work)
+    assert len(before) < total                                # work was left for the final run
+    run(pkg, "run", work, *args, cwd=tmp_path)
+    assert not _unchanged(before, work), _unchanged(before, work)
+    assert not [p for p in work.rglob("*.tmp-*")]
+    got = artifact_bytes(work)
+    assert sorted(got) == sorted(want)
+    assert [k for k in want if got[k] != want[k]] == []
