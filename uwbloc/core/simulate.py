@@ -15,18 +15,30 @@ Localization (:func:`simulate_localization`):
   ``a_j ~ N(0, accel_sigma^2)`` held on ``[t_j, t_j + dt)``, so ``v_{j+1} = v_j + a_j dt``,
   ``p_{j+1} = p_j + v_j dt + a_j dt^2 / 2`` (accel_sigma 0.1). Either way x0 = (0, 0, 1, 1),
   dt = 0.5 s, 1000 points (speeds stay near walking pace).
-- Area: 4 anchors at the corners of a 150 m x 150 m square. A free random walk starting at
-  1.4 m/s drifts ~700 m in 500 s, so the walk is *conditioned* on staying inside: walks are
-  drawn from the seeded generator until one fits in the square (placed on the walk's
-  bounding-box centre, corners rounded to whole metres) with every point >= 2 m from every
-  anchor (thesis 7.1: the 2 m non-linear range, Ch. 5). Each accepted walk is an exact
-  sample of the model; ``tries`` records how many were drawn (~1 in 230 is accepted with the
-  defaults).
+- Area (``boundary``): ``"condition"`` (default, thesis 7.1): 4 anchors at the corners of a
+  150 m x 150 m square. A free random walk starting at 1.4 m/s drifts ~700 m in 500 s, so the
+  walk is *conditioned* on staying inside: walks are drawn from the seeded generator until
+  one fits in the square (placed on the walk's bounding-box centre, corners rounded to whole
+  metres) with every point >= 2 m from every anchor (thesis 7.1: the 2 m non-linear range,
+  Ch. 5). Each accepted walk is an exact sample of the model; ``tries`` records how many
+  were drawn (~1 in 440 is accepted with the cwna defaults). Small rooms (no free walk stays
+  inside): ``"soft"`` fixes the room on the start point and adds a wall spring
+  ``k (box - p)`` within ``wall_band_m`` of a line ``min_anchor_distance_m`` inside the
+  anchors (smooth turns; :func:`soft_wall_walks`), ``"reflect"`` folds the free walk into that
+  box (:func:`reflect`: instantaneous reversals). ``max_speed_mps`` conditions any of them on
+  the top speed.
+- Anchors: ``len(nodes)`` evenly spaced along the perimeter (:func:`perimeter_anchors`: 4 =
+  the corners, 8 = corners and wall midpoints), at z = 0, or at distinct heights in
+  0.5-3 m when the geometry has heights: ``dimension = 3`` (the tag's z is its own small
+  cwna walk reflected into ``z_band_m``) or 2D with a known ``tag_height_m``.
 - Timing: set j's package (host receive) time is ``t0 + j*dt``; the range to the k-th polled
   node (1-based, N nodes) is *measured* at ``t_package - (N - k + 1) * slot`` (thesis 6.2),
   and the true distance is taken at that instant (exact: a grid point of the cwna walk, or
   on the dwna's piecewise-quadratic path; before the first point the walk is extended
   backwards at constant velocity).
+  ``timing = "per-range"``: no sets; the tag polls the anchors round-robin, range i to node
+  ``i mod N`` at ``t0 + i * range_interval_s``, each its own record (rows of the arrays =
+  polling rounds); the truth is given at every range time.
 - Ranges: ``d_meas = bias(d_true) + N(0, sigma_i^2) [+ NLOS excess]``, sigma_i = Table 5.4 (the
   row means of Table 5.2). Bias (optional): the inverse of the Table 5.3 fit, which was made
   as ``d_true = a1 * d_meas + a2``, so ``d_meas = (d_true - a2) / a1``. NLOS (optional): with
