@@ -78,6 +78,9 @@ def run() -> list[dict]:
         s = _best(uw + [stage, "-q", str(exp)], env)
         out.append({"name": f"fresh re-run, nothing to do: uwbloc {stage} sim-default", "value": s, "unit": "s",
                     "baseline": numpy_s, "target": "<= 0.5 s", "met": s <= 0.5})
+    noop = _best(uw + ["run", "-q", str(data / "sim-calibration"), str(exp)], env, repeat=3)
+    out.append({"name": "fresh run, nothing to do: uwbloc run sim-calibration sim-default (11 stages)", "value": noop,
+                "unit": "s", "baseline": numpy_s, "target": "(issue: 7.4 s before)", "met": None})
     rep = _best(uw + ["report", "-q", "--force", str(exp)], env, repeat=3)
     out.append({"name": "report stage alone, sim-default (7 estimators, PNG)", "value": rep, "unit": "s",
                 "target": "<= 3 s", "met": rep <= 3.0})

@@ -218,3 +218,26 @@ def test_index_cards_clip_descriptions_at_a_word_boundary():
     assert len(c) <= 40 and c.endswith("…") and text.startswith(c[:-1])
     assert text[len(c) - 1] in " ,;:.-"  # the text goes on with a space or punctuation: not cut mid-word
     assert clip_words("x" * 100, 10) == "x" * 9 + "…"  # one long word: cut, marked
+
+
+def test_loading_only_a_stages_modules_gives_the_same_fingerprint(sims):
+    """A stage command imports its stage and the upstream ones only; the fingerprint (what
+    decides freshness, for the CLI as for make) must be the one a full load gives."""
+    code = ("import sys, json\nfrom uwbloc.config import load_experiment\n"
+            "from uwbloc.pipeline import base\n"
+            "if sys.argv[1] == 'all':\n    base.load_stages()\nelse:\n"
+            "    from uwbloc.cli.app import load_stage_modules\n    load_stage_modules(sys.argv[2])\n"
+            "exp = load_experiment(sys.argv[3])\nst = base.REGISTRY[sys.argv[2]]\n"
+            "try:\n    fp = base.fingerprint(st, exp, base.stage_params(st, exp))[0]\n"
+            "except Exception as e:\n    fp = type(e).__name__ + ': ' + str(e)\n"
+            "print(json.dumps([fp, sorted(base.REGISTRY)]))\n")
+    for stage in ("ingest", "trim", "apply", "localize", "report"):
+        out = {}
+        for mode in ("all", "some"):
+            p = subprocess.run([sys.executable, "-c", code, mode, stage, str(sims / "loc")], capture_output=True,
+                               text=True, timeout=600)
+            assert p.returncode == 0, p.stderr
+            out[mode] = json.loads(p.stdout.strip().splitlines()[-1])
+        assert out["some"][0] == out["all"][0], (stage, out)
+        if stage == "ingest":
+            assert out["some"][1] == ["ingest"]  # nothing else imported for a fresh ingest

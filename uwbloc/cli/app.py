@@ -90,6 +90,34 @@ def print_summary(stage: str, exp: Path, result) -> None:
         console.print(f"[yellow]warning[/yellow] {w}")
 
 
+def load_stage_modules(name: str) -> None:
+    """Import the module of stage ``name`` and, transitively, those of its upstream stages
+    (each stage lives in ``uwbloc/pipeline/<name>.py``), not every stage module: a fresh
+    ``uwbloc ingest`` need not import what localize and report import. The fingerprint
+    sees the same registry entries (the stage and its upstream), so it is the one a full
+    load gives; a stage whose module is not named after it falls back to loading all."""
+    import importlib
+
+    from uwbloc.pipeline.base import REGISTRY, load_stages
+
+    todo, seen = [name], set()
+    while todo:
+        n = todo.pop()
+        if n in seen:
+            continue
+        seen.add(n)
+        if n not in REGISTRY:
+            try:
+                importlib.import_module(f"uwbloc.pipeline.{n.replace('-', '_')}")
+            except ModuleNotFoundError:
+                load_stages()
+                return
+        if n not in REGISTRY:
+            load_stages()
+            return
+        todo += list(REGISTRY[n].upstream)
+
+
 def stage_status(text: str, quiet: bool):
     """A spinner with the elapsed time while a stage runs, on a terminal only (not with -q,
     not when stdout is piped); a stage's own progress bars nest inside it."""
@@ -115,9 +143,9 @@ def stage_status(text: str, quiet: bool):
 
 def _stage_command(stage_name: str, help_text: str):
     def cmd(experiments: ExperimentsArg, force: ForceOpt = False, set_: SetOpt = None, quiet: QuietOpt = False):
-        from uwbloc.pipeline.base import load_stages, run_stage
+        from uwbloc.pipeline.base import run_stage
 
-        load_stages()
+        load_stage_modules(stage_name)
         overrides = parse_overrides(set_)
         for exp in expand_experiments(experiments):
             with stage_status(f"{stage_name}: {exp}", quiet):

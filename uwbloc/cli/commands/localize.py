@@ -16,9 +16,10 @@ def localize(experiments: ExperimentsArg, force: ForceOpt = False, set_: SetOpt 
                  "--algorithm", "-a", help="run this algorithm (repeatable; overrides [localize] algorithms): "
                                            "ekf-normal, ekf-separated, ekf-robust, ekf-separated-robust, rts, ...")] = None):
     """Run the localization estimators (EKF normal/separated/robust, RTS, ...) per tag."""
-    from uwbloc.pipeline.base import load_stages, run_stage
+    from uwbloc.cli.app import load_stage_modules
+    from uwbloc.pipeline.base import run_stage
 
-    load_stages()
+    load_stage_modules("localize")
     overrides = parse_overrides(set_)
     if algorithm:
         overrides["algorithms"] = list(dict.fromkeys(algorithm))
