@@ -18,9 +18,9 @@ Initialisation (:func:`initial_state`), from any stream, in bounded time:
    >= D + 1 valid ranges is fitted alone (multilateration, the thesis' start); otherwise the
    ranges of the window ``[t, t + init_window_s]`` are fitted with a constant-velocity model
    (position and velocity at the window's last range; each range at its own time), which
-   starts one-range-per-set logs, individually stamped ranges and fast motion alike. A fit
-   must pass the chi-square test of its residuals (``init_gate_prob``); after a failed
-   attempt the scan moves on by one set (single-set fits) or half a window;
+   starts one-range-per-set logs, individually stamped ranges and fast motion alike (a set
+   whose own fit fails is tried as a window too). A fit must pass the chi-square test of its
+   residuals (``init_gate_prob``); after a failed attempt the scan moves on by half a window;
 3. when every attempt failed the test, the attempt with the smallest residual per degree of
    freedom starts the filter (``extras["init"] = "relaxed"``) rather than no estimate at all.
 
@@ -254,29 +254,29 @@ def initial_state(inp: EstimatorInput, p: FilterParams | dict, dz: np.ndarray) -
     i = 0
     while i < len(rows) and tries < max(int(p.init_max_tries), 1):
         k = int(rows[i])
-        tries += 1
-        if nvalid[k] >= D + 1:
-            cands, mask, t, kk = (*_single_set(inp, p, dz, k, valid, rs), k)
-            kind = "set"
-        else:
-            # the window opens at set k's earliest range
-            t_a = float(np.min(range_time(inp, np.full(int(nvalid[k]), k), np.nonzero(valid[k])[0])))
-            cands, mask, t, kk = _window(inp, p, dz, valid, t_a, rs)
-            kind = "window"
-        passed = [c for c in cands if c[3] <= 0 or p.init_gate_prob <= 0 or c[2] <= chi2_ppf(p.init_gate_prob, c[3])]
-        if passed:
-            x0, P0, *_ = _pick_hypothesis(inp, p, dz, passed, kk, float(inp.t_set[kk]))
-            return Init(x0, P0, kk, mask, t, kind, tries)
-        if cands:
-            score = cands[0][2] / max(cands[0][3], 1)
-            if best is None or score < best[0]:
-                best = (score, cands, mask, t, kk, kind)
-        # move on: one set after a single-set attempt, half a window after a window attempt
-        if kind == "set":
-            i += 1
-        else:
-            t_next = float(inp.t_set[k]) + 0.5 * p.init_window_s
-            i = max(i + 1, int(np.searchsorted(inp.t_set[rows], t_next, side="left")))
+        # a set that fixes a position alone (the thesis' start), then, if it cannot or its fit
+        # fails the test (e.g. fast motion across its slots), the window opening at its
+        # earliest range
+        attempts = ("set", "window") if nvalid[k] >= D + 1 else ("window",)
+        for kind in attempts:
+            tries += 1
+            if kind == "set":
+                cands, mask, t, kk = (*_single_set(inp, p, dz, k, valid, rs), k)
+            else:
+                t_a = float(np.min(range_time(inp, np.full(int(nvalid[k]), k), np.nonzero(valid[k])[0])))
+                cands, mask, t, kk = _window(inp, p, dz, valid, t_a, rs)
+            passed = [c for c in cands
+                      if c[3] <= 0 or p.init_gate_prob <= 0 or c[2] <= chi2_ppf(p.init_gate_prob, c[3])]
+            if passed:
+                x0, P0, *_ = _pick_hypothesis(inp, p, dz, passed, kk, float(inp.t_set[kk]))
+                return Init(x0, P0, kk, mask, t, kind, tries)
+            if cands:
+                score = cands[0][2] / max(cands[0][3], 1)
+                if best is None or score < best[0]:
+                    best = (score, cands, mask, t, kk, kind)
+        # move on: half a window
+        t_next = float(inp.t_set[k]) + 0.5 * p.init_window_s
+        i = max(i + 1, int(np.searchsorted(inp.t_set[rows], t_next, side="left")))
     if best is None:
         return None
     _, cands, mask, t, kk, kind = best

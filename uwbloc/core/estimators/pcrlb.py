@@ -193,18 +193,27 @@ def kind_bounds(inp, truth_at, sim: dict, fparams: dict) -> dict[str, np.ndarray
     model = CONTINUOUS if sim.get("motion_model") == "cwna" else PIECEWISE
     acc = float(sim.get("accel_sigma_mps2", fparams.get("accel_sigma", 0.5)))
     out = {"filter": np.full((n, D, D), np.nan), "smoother": np.full((n, D, D), np.nan)}
-    cand = np.nonzero(valid.sum(axis=1) >= D + 1)[0]
-    if not len(cand):
-        return out
-    k0 = int(cand[0])
-    js0 = np.nonzero(valid[k0])[0]
     tn = np.where(np.isfinite(inp.t_node), inp.t_node, inp.t_set[:, None])
-    t_init = float(np.mean(tn[k0, js0]))
+    cand = np.nonzero(valid.sum(axis=1) >= D + 1)[0]
+    if len(cand):   # J_0 from the first set that fixes a position alone
+        k0 = int(cand[0])
+        ks0, js0 = np.full(int(valid[k0].sum()), k0), np.nonzero(valid[k0])[0]
+    else:           # no such set (one range per set): the ranges of the first second
+        ks_all, js_all = np.nonzero(valid)
+        if not len(ks_all):
+            return out
+        t_all = tn[ks_all, js_all]
+        first = t_all <= t_all.min() + float(fparams.get("init_window_s", 1.0))
+        if len(np.unique(js_all[first])) < D + 1:
+            return out
+        ks0, js0 = ks_all[first], js_all[first]
+        k0 = int(ks0.max())
+    t_init = float(np.mean(tn[ks0, js0]))
     p = truth_at(np.array([t_init]))[0]
     h = predicted_ranges(p[None, :D], A[js0], dz[js0], D)[0]
     H = (p[None, :D] - A[js0, :D]) / np.maximum(h, 1e-9)[:, None]
     J0 = np.zeros((S, S))
-    J0[:D, :D] = H.T @ (H / sigma[k0, js0][:, None] ** 2)
+    J0[:D, :D] = H.T @ (H / sigma[ks0, js0][:, None] ** 2)
     J0[D:, D:] = np.eye(D) / float(fparams.get("init_vel_sigma", 1.0)) ** 2
     P0 = np.linalg.inv(J0)
     pres = valid.copy()
