@@ -1,0 +1,151 @@
+"""The import graph (issue 16): no upward imports between the layers and no import circles,
+read from the source (every import, module-level or in a function).
+
+Layers: ``core`` (pure: imports only core and uwbloc.errors) < ``io`` / ``schemas`` (never
+pipeline, report, cli) < ``pipeline`` < ``cli``; ``report`` reads artifacts (never pipeline,
+cli or the estimators). ``KNOWN`` lists the ties that still break these rules, each to be
+removed as it is fixed: the test fails on any tie not listed *and* on a listed one that is
+gone, so the list can only shrink.
+"""
+
+from __future__ import annotations
+
+import ast
+import sys
+from pathlib import Path
+
+PKG = Path(__file__).resolve().parent.parent / "uwbloc"
+
+KNOWN_UPWARD = {
+    # io readers take their [ingest] options from the ingest stage module
+    ("uwbloc.io.formats.hanyang", "uwbloc.pipeline.ingest"),
+    ("uwbloc.io.formats.lias", "uwbloc.pipeline.ingest"),
+    ("uwbloc.io.formats.librsf", "uwbloc.pipeline.ingest"),
+    ("uwbloc.io.formats.long_csv", "uwbloc.pipeline.ingest"),
+    ("uwbloc.io.formats.table43_csv", "uwbloc.pipeline.ingest"),
+    ("uwbloc.io.formats.uwbloc_serial", "uwbloc.pipeline.ingest"),
+    ("uwbloc.io.formats.uwbloc_serial", "uwbloc.pipeline.twr_options"),
+    # report sections that reuse the calibrate stage's helpers
+    ("uwbloc.report.sections.calibration", "uwbloc.pipeline.calibrate"),
+    ("uwbloc.report.sections.twr", "uwbloc.pipeline.calibrate"),
+    ("uwbloc.report.sections.twr", "uwbloc.pipeline.twr_options"),
+}
+KNOWN_CYCLES = {
+    frozenset({"uwbloc.config", "uwbloc.pipeline.base"}),
+    frozenset({"uwbloc.pipeline.calibrate", "uwbloc.pipeline.twr_delays"}),
+}
+
+
+def _modules() -> dict[str, Path]:
+    mods = {}
+    for p in PKG.rglob("*.py"):
+        parts = p.relative_to(PKG.parent).with_suffix("").parts
+        name = ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+        mods[name] = p
+    return mods
+
+
+def import_graph() -> dict[str, set[str]]:
+    mods = _modules()
+    graph: dict[str, set[str]] = {}
+    for m, p in mods.items():
+        deps: set[str] = set()
+        pkg = m if p.name == "__init__.py" else m.rsplit(".", 1)[0]
+        for node in ast.walk(ast.parse(p.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.Import):
+                deps |= {a.name for a in node.names if a.name.startswith("uwbloc")}
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    up = pkg.split(".")
+                    up = up[: len(up) - (node.level - 1)]
+                    base = ".".join(up + ([base] if base else []))
+                if base.startswith("uwbloc"):
+                    for a in node.names:
+                        full = f"{base}.{a.name}"
+                        deps.add(full if full in mods else base)
+        graph[m] = {d for d in deps if d in mods and d != m}
+    return graph
+
+
+def _layer(m: str) -> str:
+    parts = m.split(".")
+    return parts[1] if len(parts) > 1 else ""
+
+
+def upward(graph: dict[str, set[str]]) -> set[tuple[str, str]]:
+    bad = set()
+    for m, deps in graph.items():
+        lm = _layer(m)
+        for d in deps:
+            ld = _layer(d)
+            if lm == "core" and ld not in ("core", "errors"):
+                bad.add((m, d))
+            elif lm in ("io", "schemas") and ld in ("pipeline", "report", "cli", "importers"):
+                bad.add((m, d))
+            elif lm == "report" and (ld in ("pipeline", "cli") or d.startswith("uwbloc.core.estimators")):
+                bad.add((m, d))
+            elif lm == "pipeline" and ld == "cli":
+                bad.add((m, d))
+    return bad
+
+
+def cycles(graph: dict[str, set[str]]) -> set[frozenset[str]]:
+    """Strongly connected components of more than one module (Tarjan)."""
+    sys.setrecursionlimit(max(sys.getrecursionlimit(), 10_000))
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on: set[str] = set()
+    out: set[frozenset[str]] = set()
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = set()
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.add(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.add(frozenset(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def test_the_checker_finds_an_upward_import_and_a_circle():
+    g = {"uwbloc.core.a": {"uwbloc.io.b"}, "uwbloc.io.b": {"uwbloc.core.a"}, "uwbloc.report.c": {"uwbloc.pipeline.d"},
+         "uwbloc.pipeline.d": set()}
+    assert upward(g) == {("uwbloc.core.a", "uwbloc.io.b"), ("uwbloc.report.c", "uwbloc.pipeline.d")}
+    assert cycles(g) == {frozenset({"uwbloc.core.a", "uwbloc.io.b"})}
+
+
+def test_no_new_upward_imports_and_no_new_circles():
+    g = import_graph()
+    assert len(g) > 50
+    up = upward(g)
+    assert up - KNOWN_UPWARD == set(), f"new upward imports: {sorted(up - KNOWN_UPWARD)}"
+    assert KNOWN_UPWARD - up == set(), f"fixed (remove from KNOWN_UPWARD): {sorted(KNOWN_UPWARD - up)}"
+    cyc = cycles(g)
+    assert cyc - KNOWN_CYCLES == set(), f"new import circles: {[sorted(c) for c in cyc - KNOWN_CYCLES]}"
+    assert KNOWN_CYCLES - cyc == set(), f"fixed (remove from KNOWN_CYCLES): {[sorted(c) for c in KNOWN_CYCLES - cyc]}"
+
+
+def test_the_estimator_family_has_no_circle_and_core_stays_pure():
+    g = import_graph()
+    est = {m for m in g if m.startswith("uwbloc.core")}
+    assert not any(c & est for c in cycles(g))
+    assert not {(m, d) for m, d in upward(g) if m in est}
