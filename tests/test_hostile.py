@@ -110,7 +110,8 @@ def _experiment(folder: Path, fmt: str, tag: str, anchors: list[str]) -> Path:
     cfg += ["[[raw]]", f"file = {_toml_str(raw)}", f"format = {_toml_str(fmt)}", raw_opts]
     cfg += ["[timing]", "slot_s = 0.0", "", "[ground_truth]", 'file = "truth.csv"', 'format = "uwbloc-truth"',
             "clock_offset_s = 0.0", "", "[apply]", "min_valid_m = 0.0", "",
-            "[localize]", 'algorithms = ["ekf-normal", "rts"]', ""]
+            "[localize]", 'algorithms = ["ekf-normal", "rts"]', 'tune = "rmse"', "q_factors = [0.5, 1.0]",
+            "r_factors = [1.0]", ""]   # tuning: the report writes a table named after the tag
     (folder / "experiment.toml").write_text("\n".join(cfg))
     return folder
 
@@ -148,6 +149,8 @@ def test_traversal_ids_never_leave_the_artifacts(tmp_path, fmt):
     ing = json.loads((root / "artifacts" / "ingest" / "summary.json").read_text())
     assert ing["tags"] == [tag] and ing["lines_rejected"] == 0
     assert (root / "artifacts" / "report" / "index.html").exists()
+    tables = [p.name for p in (root / "artifacts" / "report" / "tables").iterdir()]
+    assert any(n.startswith("tuning_") for n in tables), tables   # the id reached a file name, made safe
 
 
 # ----------------------------------------------------------------------------- configs

@@ -19,6 +19,7 @@ import json
 
 import numpy as np
 
+from uwbloc.io.safe_names import safe_name
 from uwbloc.report.base import ReportSection, read_parquet
 
 FIGS = (("ekf-normal", "ekf_normal_track_and_detail", "Figure 7.4: EKF in normal form (6.1) over the ground truth"),
@@ -123,7 +124,7 @@ def _tuning_table(rc, tun: dict) -> None:
                 v, best = val.get((q, r), (None, False))
                 row.append("–" if v is None else format(v, fmt) + (" *" if best else ""))
             rows.append(row)
-        rc.table(f"tuning_{g}", f"Tuning ({g}): {label} of the normal-form EKF per Q factor (rows) and R factor "
+        rc.table(f"tuning_{safe_name(g)}", f"Tuning ({g}): {label} of the normal-form EKF per Q factor (rows) and R factor "
                  f"(columns); * = best by the {crit} criterion", ["Q factor"] + [f"R x{r:g}" for r in rs], rows,
                  note="Q = q_factor * Q(accel_sigma), R = r_factor * diag(sigma^2); the whole grid runs in one "
                       "batched call (uwbloc.core.estimators.tuning).")
