@@ -32,6 +32,11 @@ less than ``tol`` (relative) or ``max_iters``:
    consistent for Gaussian noise and an NLOS excess does not inflate sigma. The fraction
    left out, minus the Gaussian 0.27 %, is reported as the anchor's outlier fraction.
 
+Colored errors: where an anchor's innovations are not white (lag-one autocorrelation above
+3.09 / sqrt(n)), its variance is inflated by the AR(1) factor (1 + rho) / (1 - rho), the excess
+pooled over the anchors that show it (:func:`_colored`), and the process noise identified
+again; on white data nothing changes.
+
 The forward filter is the robust separated-form EKF (Hampel loss, as ``ekf-separated-robust``)
 and it is started once (the filters' initialisation, retried without the residual test
 when the input sigma is far too small for the test to pass). The identified ``accel_sigma``
@@ -43,9 +48,9 @@ standard deviation from n_j residuals) and, for accel_sigma, the curvature of th
 log-likelihood in log(accel): ``se = accel / sqrt(-d2 l / d(log accel)^2)``.
 
 Cost: one filter pass per likelihood evaluation (~1 us per range, numba) plus one RTS pass
-per EM step; ``max_ranges`` (default 60 000) bounds the identification to the first that
+per EM step; ``max_ranges`` (default 20 000) bounds the identification to the first that
 many valid ranges of a long recording (the noise of a stationary setup does not need more:
-the standard error of a sigma from 15 000 ranges an anchor is 0.6 %).
+the standard error of a sigma from 2 500 ranges an anchor is 1.4 %).
 """
 
 from __future__ import annotations
@@ -285,7 +290,7 @@ def _parabola(f, x: float, h: float = 0.1, step: bool = True) -> tuple[float, fl
 
 def identify_noise(inp: EstimatorInput, params: dict[str, Any] | FilterParams | None = None, *,
                    sigma: bool = True, accel: bool = True, max_iters: int = 30, tol: float = 0.003,
-                   max_ranges: int = 60_000, colored: bool = True) -> NoiseEstimate | None:
+                   max_ranges: int = 20_000, colored: bool = True) -> NoiseEstimate | None:
     """Identify the per-anchor range sigma (``sigma``) and/or the acceleration std
     (``accel``) of one tag's input; None when the filter cannot be started. ``params``: the
     filter parameters (their ``accel_sigma`` is the start, or the fixed value with
