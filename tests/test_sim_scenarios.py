@@ -105,6 +105,17 @@ def test_ingest_and_stamp_give_each_range_its_true_time(cli, tmp_path):
     assert np.array_equal(valid, np.isfinite(s.d_meas.ravel()))
     got = np.array(st["distance_m"], dtype=float)[valid]
     assert np.allclose(got, np.rint(s.d_meas.ravel()[valid] * 1000) / 1000, atol=1e-9)
+    # --timing rounds: the same data grouped as one set per polling round; the slot rule with
+    # slot = the range interval gives every range the same time and distance
+    rounds = SimOptions(**{**ONESHOT, "points": 41, "timing": "rounds"})
+    write_experiment(tmp_path / "rounds", rounds)
+    cli("run", tmp_path / "rounds", "--until", "stamp", "--quiet")
+    sr = pq.read_table(tmp_path / "rounds" / "artifacts" / "stamp" / "ranges.parquet").to_pydict()
+    assert set(sr["n_slots"]) == {8} and len(set(sr["set_index"])) == n // 8
+    assert sr["node"] == st["node"] and sr["valid"] == st["valid"]
+    assert np.allclose(sr["t_node"], st["t_node"], atol=1e-9)
+    assert np.array_equal(np.array(sr["distance_m"], float)[valid], np.array(st["distance_m"], float)[valid])
+    assert (tmp_path / "rounds" / "truth.csv").read_bytes() == (tmp_path / "exp" / "truth.csv").read_bytes()
 
 
 # --- geometry: heights, 3D, the room, the speed -----------------------------------------------
@@ -219,7 +230,7 @@ def test_bad_scenario_options_are_refused(cli, tmp_path):
                     ({"nodes": ("a", "b")}, "at least 3 anchors")]:
         with pytest.raises(ValueError, match=msg):
             sim.SimParams(**kw).validate()
-    for args, msg in [(["--timing", "burst"], "expected sets or per-range"),
+    for args, msg in [(["--timing", "burst"], "expected sets, per-range or rounds"),
                       (["--boundary", "bouncy"], "expected condition, soft or reflect"),
                       (["--dimension", "3", "--tag-height", "1"], "tag_height_m is for 2D")]:
         p = cli("simulate", tmp_path / "bad", "--seed", "1", *args, check=False)

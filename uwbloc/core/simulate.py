@@ -38,7 +38,10 @@ Localization (:func:`simulate_localization`):
   backwards at constant velocity).
   ``timing = "per-range"``: no sets; the tag polls the anchors round-robin, range i to node
   ``i mod N`` at ``t0 + i * range_interval_s``, each its own record (rows of the arrays =
-  polling rounds); the truth is given at every range time.
+  polling rounds); the truth is given at every range time. ``"rounds"``: the same polling
+  (same walk, ranges and noise for a seed) written as one set per round, package time one
+  interval after its last range, so the thesis 6.2 rule with ``slot = range_interval_s``
+  gives each range its true time (the per-range data grouped in sets, for comparisons).
 - Ranges: ``d_meas = bias(d_true) + N(0, sigma_i^2) [+ NLOS excess]``, sigma_i = Table 5.4 (the
   row means of Table 5.2). Bias (optional): the inverse of the Table 5.3 fit, which was made
   as ``d_true = a1 * d_meas + a2``, so ``d_meas = (d_true - a2) / a1``. NLOS (optional): with
@@ -99,7 +102,8 @@ TABLE_4_4_AFTER = (0.025, 0.035, 0.025, 0.035, 0.380, 0.500)
 CALIBRATION_DISTANCES_M = (3.0, 4.0, 5.0, 6.0, 8.0)
 
 
-TIMINGS = ("sets", "per-range")
+TIMINGS = ("sets", "per-range", "rounds")
+ROUND_TIMINGS = ("per-range", "rounds")   # the round-robin polling grid
 BOUNDARIES = ("condition", "reflect", "soft")
 # anchor heights when the set-up has heights (more than the thesis' 4 planar corners)
 ANCHOR_Z_BAND_M = (0.5, 3.0)
@@ -177,7 +181,7 @@ class SimParams:
             raise ValueError(f"boundary must be one of {BOUNDARIES}")
         if self.timing == "sets" and self.slot_s * len(self.nodes) >= self.dt_s:
             raise ValueError("the slots of one set must fit in one sampling interval (N * slot < dt)")
-        if self.timing == "per-range":
+        if self.timing in ROUND_TIMINGS:
             ms = self.range_interval_s * 1000.0
             if not (self.range_interval_s > 0 and abs(ms - round(ms)) < 1e-9):
                 raise ValueError("range_interval_s must be > 0 and a whole number of milliseconds "
@@ -435,7 +439,7 @@ def range_times(p: SimParams) -> np.ndarray:
     ``t_package - (N - k + 1) * slot``; per-range: row r = polling round r, node k (0-based)
     at ``t0 + (r N + k) * range_interval`` (whole rounds within the run's duration)."""
     n_nodes = len(p.nodes)
-    if p.timing == "per-range":
+    if p.timing in ROUND_TIMINGS:
         n_rounds = max(1, int(np.floor(p.duration_s() / (n_nodes * p.range_interval_s) + 1e-9)))
         i = np.arange(n_rounds * n_nodes).reshape(n_rounds, n_nodes)
         return np.round(p.t0_s + i * p.range_interval_s, 9)
@@ -690,8 +694,8 @@ def simulate_localization(p: SimParams) -> LocalizationSim:
     d_meas, nlos = _measure(p, d_true, nodes, s, p.missing)
     n_valid = np.isfinite(d_meas).sum(axis=1)
     hist = np.bincount(n_valid, minlength=len(nodes) + 1)
-    if p.timing == "per-range":
-        t_pkg = t_meas[:, -1].copy()
+    if p.timing in ROUND_TIMINGS:
+        t_pkg = t_meas[:, -1] + (p.range_interval_s if p.timing == "rounds" else 0.0)
         truth_t = walk.t_grid if walk.t_grid is not None else np.unique(np.concatenate([walk.t, t_meas.ravel()]))
         truth_t = truth_t[truth_t <= t_meas[-1, -1] + 1e-9]
     else:
@@ -756,7 +760,7 @@ def describe(p: SimParams) -> dict[str, Any]:
         "nlos_shape": float(p.nlos_shape),
     }
     d.update({"timing": p.timing, "dimension": int(p.dimension), "boundary": p.boundary})
-    if p.timing == "per-range":
+    if p.timing in ROUND_TIMINGS:
         d["range_interval_s"] = float(p.range_interval_s)
     if p.max_speed_mps is not None:
         d["max_speed_mps"] = float(p.max_speed_mps)

@@ -42,7 +42,7 @@ class SimOptions:
     calibration_ref: str | None = None
     accel_sigma_mps2: float | None = None   # None = the motion model's default (simulate.DEFAULT_ACCEL)
     motion_model: str = "cwna"
-    timing: str = "sets"                   # "sets" or "per-range" (one range per record, no sets)
+    timing: str = "sets"                   # "sets", "per-range" (one range per record, no sets) or "rounds"
     range_interval_s: float = 0.05         # per-range: one range every this many seconds, round-robin
     anchors: int = 4
     dimension: int = 2
@@ -154,7 +154,7 @@ def _localization_files(name: str, opts: SimOptions) -> dict[str, bytes]:
             for k, node in enumerate(nodes):
                 seq += 1
                 log += format_d_record(float(s.t_meas[r, k]), tag, seq, [node], [mm[r][k]])
-    else:
+    else:   # sets; rounds: t_package one interval after the round's last range (slot_s = interval)
         for j, t in enumerate(s.t_package):
             log += format_d_record(float(t), tag, j + 1, nodes, mm[j])
     truth = format_truth_csv(Truth(t=s.truth_t, pos=s.truth_pos, vel=s.truth_vel))
@@ -172,8 +172,10 @@ def _localization_files(name: str, opts: SimOptions) -> dict[str, bytes]:
             if p.boundary == "reflect" else
             f"a {p.area_m:g} m room (turned by soft walls within {p.wall_band_m:g} m of a line "
             f"{p.min_anchor_distance_m:g} m inside the anchors)")
-    timing = (f"{p.n_points} sets every {p.dt_s:g} s" if p.timing == "sets"
-              else f"one range per record every {p.range_interval_s:g} s (round-robin, no sets)")
+    timing = (f"{p.n_points} sets every {p.dt_s:g} s" if p.timing == "sets" else
+              f"one set per polling round of {len(nodes)} ranges {p.range_interval_s:g} s apart (the slot)"
+              if p.timing == "rounds" else
+              f"one range per record every {p.range_interval_s:g} s (round-robin, no sets)")
     desc = (("simulated random walk (thesis 7.1): " if thesis else "simulated random walk: ")
             + (f"{timing} in {room}" if p.timing == "sets" else f"{p.duration_s():g} s, {timing}, in {room}")
             + f", {where}, {geo}, Table 5.4 noise"
@@ -192,13 +194,15 @@ def _localization_files(name: str, opts: SimOptions) -> dict[str, bytes]:
         tag_tab["height"] = float(p.tag_height_m)
     parts.append(toml_writer.table("tags", tag_tab, array=True))
     parts.append(toml_writer.table("raw", {"file": f"raw/{tag}.log", "format": "uwbloc-serial"}, array=True))
-    parts.append(toml_writer.table("timing", {"slot_s": p.slot_s}))
+    slot = p.range_interval_s if p.timing == "rounds" else p.slot_s
+    parts.append(toml_writer.table("timing", {"slot_s": slot}))
     parts.append(toml_writer.table("ground_truth", {"file": "truth.csv", "format": "uwbloc-truth", "clock_offset_s": 0.0}))
     if opts.calibration_ref is not None:
         parts.append(toml_writer.table("apply", {"calibration": opts.calibration_ref}))
     # the thesis' three estimators (chapter 6) and ours, so Table 7.2 is regenerated whole; with
     # one range per record there are no sets for self-localization (it needs >= 3 ranges at once)
-    algs = [a for a in LOCALIZE_ALGORITHMS if not (p.timing == "per-range" and a in SET_ONLY_ALGORITHMS)]
+    # ("rounds" keeps the per-range list, so the two renderings of the same data compare like for like)
+    algs = [a for a in LOCALIZE_ALGORITHMS if not (p.timing != "sets" and a in SET_ONLY_ALGORITHMS)]
     parts.append(toml_writer.table("localize", {"algorithms": algs}))
     simtab = sim.describe(p)
     simtab.update({"kind": "localization", "walk_tries": int(s.walk.tries),

@@ -25,8 +25,8 @@ def simulate(
     calibration_ref: Annotated[Optional[str], typer.Option("--calibration-ref", help="written as [apply] calibration = PATH (relative to OUT_DIR)")] = None,
     accel_sigma: Annotated[Optional[float], typer.Option("--accel-sigma", min=0.0, help="white-noise acceleration per axis: sqrt of the PSD for cwna ((m/s^2)/sqrt(Hz), default 0.07), the std for dwna (m/s^2, default 0.1)")] = None,
     motion_model: Annotated[str, typer.Option("--motion-model", help="cwna (continuous white-noise acceleration, default) or dwna (the thesis' piecewise-constant random walk)")] = "cwna",
-    timing: Annotated[str, typer.Option("--timing", help="sets (one D record per measurement set, thesis 6.2) or per-range (no sets: one range per record, round-robin, each stamped with its own measurement time)")] = "sets",
-    range_interval: Annotated[float, typer.Option("--range-interval", min=0.001, help="per-range: seconds between consecutive ranges (whole ms)")] = 0.05,
+    timing: Annotated[str, typer.Option("--timing", help="sets (one D record per measurement set, thesis 6.2), per-range (no sets: one range per record, round-robin, each stamped with its own measurement time) or rounds (the same polling grouped as one set per round, slot = the range interval)")] = "sets",
+    range_interval: Annotated[float, typer.Option("--range-interval", min=0.001, help="per-range, rounds: seconds between consecutive ranges (whole ms)")] = 0.05,
     anchors: Annotated[int, typer.Option("--anchors", min=3, max=64, help="anchors evenly spaced around the walls (4 = the corners, 8 = corners and wall midpoints)")] = 4,
     dimension: Annotated[int, typer.Option("--dimension", min=2, max=3, help="2, or 3: the tag also walks in z (reflected into 0.8-1.8 m) and the anchors are at heights 0.5-3 m")] = 2,
     z_accel_sigma: Annotated[Optional[float], typer.Option("--z-accel-sigma", min=0.0, help="3D: the z walk's white-noise acceleration (sqrt of the PSD, default 0.02)")] = None,
@@ -40,8 +40,8 @@ def simulate(
 
     if motion_model not in ("cwna", "dwna"):
         raise UwblocError(f"simulate: --motion-model {motion_model!r}: expected cwna or dwna")
-    if timing not in ("sets", "per-range"):
-        raise UwblocError(f"simulate: --timing {timing!r}: expected sets or per-range")
+    if timing not in ("sets", "per-range", "rounds"):
+        raise UwblocError(f"simulate: --timing {timing!r}: expected sets, per-range or rounds")
     if boundary not in ("condition", "reflect", "soft"):
         raise UwblocError(f"simulate: --boundary {boundary!r}: expected condition, soft or reflect")
     if calibration and calibration_ref is not None:
