@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from uwbloc.live.online import ALGORITHMS, OnlineFilter, SetBuffer, identify
+from uwbloc.live.online import ALGORITHMS, OnlineFilter, SetBuffer
 from uwbloc.live.setup import LiveConfig
 
 
@@ -298,13 +298,11 @@ class LiveRunner:
     def _identify(self, tag: str, buf: SetBuffer) -> None:
         try:
             # in a separate process: the identification runs for seconds and would hold the
-            # GIL against the line loop (latency); "spawn": no fork of a threaded process
-            import multiprocessing as mp
-            from concurrent.futures import ProcessPoolExecutor
+            # GIL against the line loop (latency)
+            from uwbloc.live._identify import run_in_child
 
-            with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn")) as ex:
-                res = ex.submit(identify, buf, tag, self.cfg.anchors, self.sigma, self.cfg.dimension,
-                                self.cfg.tag_height.get(tag), self.cfg.slot_s, self.params).result()
+            res = run_in_child(buf, tag, self.cfg.anchors, self.sigma, self.cfg.dimension,
+                               self.cfg.tag_height.get(tag), self.cfg.slot_s, self.params)
         except Exception as e:  # noqa: BLE001 - the live run goes on with the configured values; reported
             self.noise.update({"status": "failed", "error": f"{type(e).__name__}: {e}"})
             return
