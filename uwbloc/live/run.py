@@ -14,7 +14,7 @@ anchors on ``/live/anchors`` (foxglove.SceneUpdate) at the start and every 2 s.
 
 Noise identification: once a tag has ``identify_after_s`` of data, the offline path's
 identification (``uwbloc.core.estimators.noise.identify_noise``, when the estimators have
-it) runs in a background thread on that tag's sets so far, and the filters switch to its
+it) runs in a child process on a copy of that tag's sets so far, and the filters switch to its
 per-anchor range sigmas and acceleration sigma; without it the configured values stay
 (``[apply] sigma_m``, the filters' ``accel_sigma``). The summary says which happened.
 
