@@ -38,7 +38,7 @@ def main() -> None:
             rows.append(f"{t_ms},{j},robot-1,{node},{'' if not np.isfinite(d) else int(round(d * 1000.0))}")
     rows.insert(len(rows) // 2, "corrupted,line,##,,")   # bad input: quarantined with its line number
     (HERE / "ranges.csv").write_text("\n".join(rows) + "\n")
-    anchors = ["name,x_cm,y_cm"] + [f"{n},{x * 100:.1f},{y * 100:.1f}" for n, (x, y) in sim.anchors.items()]
+    anchors = ["name,x_cm,y_cm"] + [f"{n},{a[0] * 100:.1f},{a[1] * 100:.1f}" for n, a in sim.anchors.items()]
     (HERE / "anchors.csv").write_text("\n".join(anchors) + "\n")
     t = np.arange(sim.walk.t[0], sim.walk.t[-1], 0.1)
     from uwbloc.core.simulate import position_at
