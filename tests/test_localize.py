@@ -51,10 +51,18 @@ def test_localize_cli_outputs(sim, cli):
     ex = np.array(traj["x"])[m] - np.interp(t[m], truth[:, 0], truth[:, 1])
     ey = np.array(traj["y"])[m] - np.interp(t[m], truth[:, 0], truth[:, 2])
     assert np.sqrt(np.mean(ex**2 + ey**2)) < 0.2
-    # PCRLB and tuning tables for the simulated experiment
-    assert 0 < summary["pcrlb_rmse_m"]["normal/T1"] < 0.1
+    # the bound of each estimator kind for the simulated experiment; the noise identified
+    assert 0 < summary["pcrlb_rmse_m"]["smoother/T1"] < summary["pcrlb_rmse_m"]["filter/T1"] < 0.1
+    assert summary["noise"]["T1"]["identified"] == ["sigma", "accel"]
+    assert summary["estimates"]["rts/T1"]["bound"] == "smoother"
+    # tuning is off by default: the grid does not run (an empty table); asked for, it runs and applies
+    assert pq.read_table(art / "tuning.parquet").num_rows == 0 and summary["tuning"] == {}
+    cli("localize", sim, "--algorithm", "ekf-normal", "--set", 'tune="rmse"', "-q")
     tun = pq.read_table(art / "tuning.parquet").to_pydict()
     assert len(tun["q_factor"]) == 25 and sum(tun["best"]) == 1 and set(tun["criterion"]) == {"rmse"}
+    s2 = json.loads((art / "summary.json").read_text())
+    assert s2["tuning"]["T1"]["applied"] is True
+    cli("localize", sim, "--algorithm", "ekf-normal", "--algorithm", "rts", "-q")  # back to the defaults
     # MCAP: poses per estimate, one path, anchors, innovations
     topics = Counter()
     schemas = {}
