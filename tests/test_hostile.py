@@ -96,6 +96,9 @@ def _experiment(folder: Path, fmt: str, tag: str, anchors: list[str]) -> Path:
             rows.append(f"2022-08-15 9:{42 + int(s // 60)}:{s % 60:06.3f}," + ",".join(vals))
         (folder / "uwb.csv").write_text("\n".join(rows) + "\n")
         raw = "uwb.csv"
+        from uwbloc.io.formats.lias import parse_wallclock
+
+        _truth(folder / "truth.csv", t + parse_wallclock("2022-08-15 9:42:24"), x, y)   # the log's clock
         tag_cols = [tag, "tB", "tC"]
         raw_opts = (f"tag_columns = {json.dumps(tag_cols)}\nanchor_columns = {json.dumps(anchors)}\n"
                     f"use_tags = {json.dumps([tag])}\n")
