@@ -138,22 +138,23 @@ def test_progress_on_a_terminal_and_none_when_piped(sims, tmp_path):
     import pty
 
     d2 = _fresh(sims, tmp_path / "tty")
-    pid, fd = pty.fork()
-    if pid == 0:  # child: stdout is the pseudo-terminal
-        os.environ["COLUMNS"] = "120"
-        os.execv(sys.executable, [sys.executable, "-m", "uwbloc", "run", str(d2 / "loc"), "--until", "localize"])
+    master, slave = pty.openpty()  # stdout is a pseudo-terminal (no fork of this multi-threaded process)
+    proc = subprocess.Popen([sys.executable, "-m", "uwbloc", "run", str(d2 / "loc"), "--until", "localize"],
+                            stdin=subprocess.DEVNULL, stdout=slave, stderr=slave, env=dict(os.environ, COLUMNS="120"))
+    os.close(slave)
     chunks = []
     while True:
         try:
-            b = os.read(fd, 65536)
-        except OSError:
+            b = os.read(master, 65536)
+        except OSError:  # EIO: the child closed the terminal
             break
         if not b:
             break
         chunks.append(b)
-    _, status = os.waitpid(pid, 0)
+    os.close(master)
+    rc = proc.wait()
     text = b"".join(chunks).decode("utf-8", "replace")
-    assert os.waitstatus_to_exitcode(status) == 0, text[-2000:]
+    assert rc == 0, text[-2000:]
     assert "localize: " in text and "━" in text  # the bar, naming the running stage
     p = run_cli("run", d2 / "loc", "--until", "localize", "-q")
     assert p.stdout == ""
