@@ -40,6 +40,7 @@ import pyarrow as pa
 
 from uwbloc.config import Experiment
 from uwbloc.errors import ConfigError, StageInputError, UwblocError
+from uwbloc.io.safe_names import safe_name
 from uwbloc.pipeline.base import Stage, StageContext, register
 
 STAGE = "score"
@@ -313,7 +314,7 @@ def _run(ctx: StageContext) -> dict:
         if dims == 2:
             est_p[:, 2] = 0.0
             ref_p[:, 2] = 0.0
-        safe = f"{tr['algorithm']}_{tr['tag']}".replace("/", "-")
+        safe = safe_name(f"{tr['algorithm']}_{tr['tag']}")   # ids from the data never become paths
         write_tum(ctx.path(f"tum/{safe}_est.tum"), a.t[ok], est_p)
         write_tum(ctx.path(f"tum/{safe}_ref.tum"), a.t[ok], ref_p, a.quat[ok] if a.quat is not None else None)
         tum_files.append(safe)

@@ -100,6 +100,10 @@ def tune_grid(inp: EstimatorInput, params: dict, q_factors=DEFAULT_Q_FACTORS, r_
     rmse = np.where(out[:, 1] > 0, np.sqrt(out[:, 0] / np.maximum(out[:, 1], 1)), np.nan) if has_truth else np.full(len(qf), np.nan)
     nis = np.where(out[:, 4] > 0, out[:, 3] / np.maximum(out[:, 4], 1), np.nan)
     ll = out[:, 2]
+    crit_vals = {"rmse": rmse, "loglik": ll, "nis": nis}[criterion]
+    if not np.any(np.isfinite(crit_vals)):
+        raise ValueError(f"tuning criterion {criterion!r}: no grid point has a value (for rmse: the ground truth "
+                         "does not overlap the ranges' times)")
     if criterion == "rmse":
         best = int(np.nanargmin(rmse))
     elif criterion == "loglik":
