@@ -171,10 +171,12 @@ def test_experiment_pages_show_every_estimator_with_figures(runs):
         for key, v in scores.items():
             row = next(line for line in t72.splitlines() if line.startswith(f"| {key} |"))
             assert f"{v['rmse_m']:.4f}" in row  # the table shows the scored numbers
-            if key.startswith(("selfloc/", "batch/", "batch-selfcal/")):  # batch solutions: no filter bound applies
+            if key.startswith("selfloc/"):  # self-localization: no bound of its kind
                 assert "pcrlb_rmse_m" not in v
-            else:
-                assert "pcrlb_rmse_m" in v and v["ratio"] == pytest.approx(v["rmse_m"] / v["pcrlb_rmse_m"])
+            else:   # the bound of the estimator's own kind, over the sets both cover
+                kind = "smoother" if key.startswith(("batch/", "batch-selfcal/", "rts/")) else "filter"
+                assert v["pcrlb_kind"] == kind
+                assert "pcrlb_rmse_m" in v and v["ratio"] == pytest.approx(v["rmse_bound_sets_m"] / v["pcrlb_rmse_m"])
         if everything:
             assert "\\begin{tabular}" in (rep / "tables" / "position_errors.tex").read_text()
         assert (rep / "index.md").read_text().count("![") >= 4

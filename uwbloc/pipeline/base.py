@@ -335,6 +335,7 @@ def experiment_lock(exp: Experiment, quiet: bool = False) -> Iterator[None]:
             yield
         finally:
             del _HELD[key]
+            os.ftruncate(fd, 0)   # the pid only while held: artifacts stay byte-identical between runs
     finally:
         os.close(fd)   # closing the descriptor releases the flock
 
