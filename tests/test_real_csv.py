@@ -16,8 +16,8 @@ DEMO = ROOT / "examples" / "csv-demo"
 FLAGS = ["--set", "time=stamp_ms", "--set", "time_unit=ms", "--set", "tag=device", "--set", "anchor=beacon",
          "--set", "range=dist_mm", "--set", 'range_unit="mm"', "--set", "set_column=cycle",
          "--set", "anchors=anchors.csv", "--set", "anchor_unit=cm",
-         "--set", "truth=truth.csv", "--set", "truth_time=time_s", "--set", "truth_x=pos_x", "--set", "truth_y=pos_y",
-         "--set", "sigma_m=0.05"]
+         "--set", "truth=truth.csv", "--set", "truth_time=time_s", "--set", "truth_x=pos_x", "--set", "truth_y=pos_y"]
+# no sigma_m: like import.toml, the range noise is left to the localize stage to identify
 
 
 @pytest.fixture(scope="module")
