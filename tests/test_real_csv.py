@@ -39,7 +39,8 @@ def test_command_line_and_import_toml_agree(demo, tmp_path):
             r["file"] = Path(r["file"]).name
         cfg["ground_truth"]["file"] = Path(cfg["ground_truth"]["file"]).name
     assert a == b
-    assert [(x["id"], x["x"], x["y"]) for x in a["anchors"]][0] == ("B1", 3.0, 7.0)   # cm -> m
+    name, x_cm, y_cm = (DEMO / "anchors.csv").read_text().splitlines()[1].split(",")
+    assert [(x["id"], x["x"], x["y"]) for x in a["anchors"]][0] == (name, float(x_cm) / 100, float(y_cm) / 100)  # cm -> m
     assert [t["id"] for t in a["tags"]] == ["robot-1"]   # the corrupted row's field is not a tag
 
 
