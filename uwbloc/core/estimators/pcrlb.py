@@ -134,13 +134,7 @@ def bound_for_input(inp, truth_at, sim: dict, fparams: dict, form: str) -> np.nd
     k0 = int(cand[0])
     js = np.nonzero(valid[k0])[0]
     t_init = float(inp.t_set[k0]) if form == "normal" else float(np.mean(inp.t_node[k0, js]))
-    p = truth_at(np.array([t_init]))[0]
-    h = predicted_ranges(p[None, :D], A[js], dz[js], D)[0]
-    H = (p[None, :D] - A[js, :D]) / np.maximum(h, 1e-9)[:, None]
-    J0 = np.zeros((S, S))
-    J0[:D, :D] = H.T @ (H / sigma[k0, js][:, None] ** 2)
-    J0[D:, D:] = np.eye(D) / float(fparams.get("init_vel_sigma", 1.0)) ** 2
-    P0 = np.linalg.inv(J0)
+    P0 = _initial_covariance(truth_at, t_init, np.full(len(js), k0), js, sigma, A, dz, D, fparams)
     pres = valid.copy()
     pres[: k0 + 1] = False
     acc = float(sim.get("accel_sigma_mps2", fparams.get("accel_sigma", 0.5)))
@@ -209,13 +203,7 @@ def kind_bounds(inp, truth_at, sim: dict, fparams: dict) -> dict[str, np.ndarray
         ks0, js0 = ks_all[first], js_all[first]
         k0 = int(ks0.max())
     t_init = float(np.mean(tn[ks0, js0]))
-    p = truth_at(np.array([t_init]))[0]
-    h = predicted_ranges(p[None, :D], A[js0], dz[js0], D)[0]
-    H = (p[None, :D] - A[js0, :D]) / np.maximum(h, 1e-9)[:, None]
-    J0 = np.zeros((S, S))
-    J0[:D, :D] = H.T @ (H / sigma[ks0, js0][:, None] ** 2)
-    J0[D:, D:] = np.eye(D) / float(fparams.get("init_vel_sigma", 1.0)) ** 2
-    P0 = np.linalg.inv(J0)
+    P0 = _initial_covariance(truth_at, t_init, ks0, js0, sigma, A, dz, D, fparams)
     pres = valid.copy()
     pres[: k0 + 1] = False
     ks, js = np.nonzero(pres)
@@ -276,6 +264,18 @@ def truth_interpolator(sim: dict, t: np.ndarray, pos: np.ndarray, vel: np.ndarra
         vel = np.asarray(vel, float)
         return lambda tq: hermite_at(t, pos, vel, np.asarray(tq, float))
     return dwna_truth_interpolator(t, pos, vel)
+
+
+def _initial_covariance(truth_at, t_init, ks, js, sigma, A, dz, D, fparams) -> np.ndarray:
+    """P_0 = J_0^-1: the information of ranges (ks, js) about the position at the truth at
+    t_init, plus the velocity prior N(0, init_vel_sigma^2) (the filters' initialisation)."""
+    p = truth_at(np.array([t_init]))[0]
+    h = predicted_ranges(p[None, :D], A[js], dz[js], D)[0]
+    H = (p[None, :D] - A[js, :D]) / np.maximum(h, 1e-9)[:, None]
+    J0 = np.zeros((2 * D, 2 * D))
+    J0[:D, :D] = H.T @ (H / sigma[ks, js][:, None] ** 2)
+    J0[D:, D:] = np.eye(D) / float(fparams.get("init_vel_sigma", 1.0)) ** 2
+    return np.linalg.inv(J0)
 
 
 def _separated_from(t_set, t_node, present, sigma, A, dz, D, acc, P0, t_init, truth_at, model=0):
