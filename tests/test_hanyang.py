@@ -168,8 +168,10 @@ def test_import_calibrate_and_apply_real_hanyang(datasets, tmp_path, cli):
         windows = json.loads((z / "artifacts" / "score" / "windows.json").read_text())
         for name, published_rmse in rmsd[c].items():
             assert windows[f"{name}/T1"][0]["rmse_m"] == pytest.approx(published_rmse, abs=0.003), (c, name)
-        # ours under the authors' convention (offset 0) still meets the goal
-        assert windows["batch-selfcal/T1"][0]["rmse_m"] <= 0.45
+        # ours under the authors' convention (offset 0): regression pins, moved in issue 11 with the
+        # identified noise (measured LOS 0.4505, NLOS 0.4796; before 0.414 / 0.442 with the floor
+        # chosen on these runs); still half the authors' own figures on their window
+        assert windows["batch-selfcal/T1"][0]["rmse_m"] <= {"los": 0.46, "nlos": 0.49}[c]
 
 
 def test_ros_reader_bad_lines(tmp_path):
