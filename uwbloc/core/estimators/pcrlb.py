@@ -120,11 +120,7 @@ def bound_for_input(inp, truth_at, sim: dict, fparams: dict, form: str) -> np.nd
     D = inp.dimension
     S = 2 * D
     valid = inp.valid()
-    sig_node = sim.get("sigma_m", {}) if isinstance(sim.get("sigma_m"), dict) else {}
-    sigma = inp.sigma.copy()
-    for j, aid in enumerate(inp.anchor_ids):
-        if aid in sig_node:
-            sigma[:, j] = float(sig_node[aid])
+    sigma = _true_sigma(inp, sim)
     dz = vertical_offsets(inp.anchors, D, inp.tag_height)
     A = np.nan_to_num(inp.anchors)
     cand = np.nonzero(valid.sum(axis=1) >= D + 1)[0]
@@ -177,11 +173,7 @@ def kind_bounds(inp, truth_at, sim: dict, fparams: dict) -> dict[str, np.ndarray
     S = 2 * D
     n = inp.n_sets
     valid = inp.valid()
-    sig_node = sim.get("sigma_m", {}) if isinstance(sim.get("sigma_m"), dict) else {}
-    sigma = inp.sigma.copy()
-    for j, aid in enumerate(inp.anchor_ids):
-        if aid in sig_node:
-            sigma[:, j] = float(sig_node[aid])
+    sigma = _true_sigma(inp, sim)
     dz = vertical_offsets(inp.anchors, D, inp.tag_height)
     A = np.nan_to_num(inp.anchors)
     model = CONTINUOUS if sim.get("motion_model") == "cwna" else PIECEWISE
@@ -264,6 +256,16 @@ def truth_interpolator(sim: dict, t: np.ndarray, pos: np.ndarray, vel: np.ndarra
         vel = np.asarray(vel, float)
         return lambda tq: hermite_at(t, pos, vel, np.asarray(tq, float))
     return dwna_truth_interpolator(t, pos, vel)
+
+
+def _true_sigma(inp, sim: dict) -> np.ndarray:
+    """The input's sigma with each node's simulated sigma (``[simulation] sigma_m``) where known."""
+    sig_node = sim.get("sigma_m", {}) if isinstance(sim.get("sigma_m"), dict) else {}
+    sigma = inp.sigma.copy()
+    for j, aid in enumerate(inp.anchor_ids):
+        if aid in sig_node:
+            sigma[:, j] = float(sig_node[aid])
+    return sigma
 
 
 def _initial_covariance(truth_at, t_init, ks, js, sigma, A, dz, D, fparams) -> np.ndarray:
