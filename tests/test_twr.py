@@ -464,8 +464,9 @@ def test_twr_config_errors_name_the_key(tmp_path):
         _stage(exp, "ingest")
 
 
-def _render_section(exp_dir):
-    """Render the report section with a real report-stage context (files really written)."""
+def _render_section(exp_dir, formats=("png",)):
+    """Render the report section with a real report-stage context (files really written);
+    ``formats`` is ``[report] formats`` (PNG only by default, PDF and LaTeX on request)."""
     from uwbloc.pipeline.base import REGISTRY, StageContext
     from uwbloc.report.base import ReportContext
     from uwbloc.report.sections.twr import SECTION
@@ -473,7 +474,7 @@ def _render_section(exp_dir):
     load_stages()
     e = load_experiment(exp_dir)
     assert SECTION.applies(e)
-    ctx = StageContext(e, REGISTRY["report"], {}, {"fingerprint": "test"}, quiet=True)
+    ctx = StageContext(e, REGISTRY["report"], {"formats": list(formats)}, {"fingerprint": "test"}, quiet=True)
     rc = ReportContext(ctx, SECTION)
     SECTION.render(rc)
     return rc, e.stage_dir("report")
@@ -490,7 +491,7 @@ def test_report_section_writes_the_method_table(tmp_path):
     exp = tmp_path / "rep"
     write_twr_experiment(exp, seed=1, n_sets=40)
     _stage(exp, "ingest")
-    rc, rep = _render_section(exp)
+    rc, rep = _render_section(exp, formats=("png", "pdf", "tex"))
     assert [b.kind for b in rc.blocks] == ["text", "table", "figure"]
     md = (rep / "tables" / "twr_methods.md").read_text()
     assert (rep / "tables" / "twr_methods.tex").read_text().count("\\\\") >= 4
