@@ -83,15 +83,26 @@ def _params(exp: Experiment) -> dict:
 
 
 def _inputs(exp: Experiment) -> list[Path]:
-    return [exp.ground_truth.file] if exp.ground_truth else []
+    """The ground truth file, or every file a ``{tag}`` file name matches."""
+    if not exp.ground_truth:
+        return []
+    f = str(exp.ground_truth.file)
+    if "{tag}" not in f:
+        return [exp.ground_truth.file]
+    import glob
+
+    return sorted(Path(x) for x in glob.glob(glob.escape(f).replace("{tag}", "*")))
 
 
-def load_truth(exp: Experiment):
-    """Read the experiment's ground truth with its registered reader -> (Truth, TruthSeries)."""
+def load_truth(exp: Experiment, file: Path | None = None):
+    """Read the experiment's ground truth (or ``file``, one tag's, in the same format) with its
+    registered reader -> (Truth, TruthSeries)."""
+    from dataclasses import replace
+
     from uwbloc.core.association import TruthSeries
     from uwbloc.io.formats import get_truth_reader
 
-    gt = exp.ground_truth
+    gt = exp.ground_truth if file is None else replace(exp.ground_truth, file=Path(file))
     reader = get_truth_reader(gt.format, f"{exp.config_path}: ground_truth.format: ")
     truth = reader(gt, exp)
     try:
@@ -199,199 +210,310 @@ def _pcrlb(bounds: dict, estimates: dict, track: dict, err: np.ndarray) -> dict:
             "ratio": rmse / bound if bound > 0 else None}
 
 
-def _run(ctx: StageContext) -> dict:
+class _Truth:
+    """One ground-truth file: the reader's result, its series and the gap threshold used."""
+
+    def __init__(self, truth, series, gap: float, file: Path):
+        self.truth, self.series, self.gap, self.file = truth, series, gap, file
+
+
+def _truths(exp: Experiment, p: dict, tags: list[str]) -> dict[str, _Truth]:
+    """{tag: its truth}. One ``[ground_truth] file`` serves every tag; a file name holding
+    ``{tag}`` (``"truth/{tag}.csv"``) is one file per tag, with the tag's safe file name put in
+    (an id from the data never becomes a path on its own). Tags without a file are left out."""
     from uwbloc.core import association as asc
-    from uwbloc.core import metrics
-    from uwbloc.io.formats.tum import write_tum
-    from uwbloc.schemas.score import ANCHOR_ERRORS, ERRORS, RANGE_RESIDUALS, TRUTH_TRACK
+
+    out: dict[str, _Truth] = {}
+    shared = None
+    for g in tags:
+        if shared is not None:
+            out[g] = shared
+            continue
+        file = _truth_file(exp, g)
+        if not file.is_file():
+            continue
+        truth, series = load_truth(exp, file)
+        t = _Truth(truth, series, p["max_gap_s"] if p["max_gap_s"] is not None else asc.default_max_gap(series), file)
+        out[g] = t
+        if "{tag}" not in str(exp.ground_truth.file):
+            shared = t
+    return out
+
+
+def _truth_file(exp: Experiment, tag: str) -> Path:
+    f = str(exp.ground_truth.file)
+    return Path(f.replace("{tag}", safe_name(tag))) if "{tag}" in f else Path(f)
+
+
+def _run(ctx: StageContext) -> dict:
+    """apply/ranges + localize/trajectory + the truth -> clock offset -> per track metrics -> write."""
+    from uwbloc.schemas.score import ANCHOR_ERRORS, RANGE_RESIDUALS
 
     exp, p = ctx.exp, ctx.params
-    dims = p["dimension"]
-    truth, series = load_truth(exp)
-    gap = p["max_gap_s"] if p["max_gap_s"] is not None else asc.default_max_gap(series)
     levers = {t.id: np.asarray(t.lever_arm, float) for t in exp.tags}
-    traj = ctx.read_table("localize", "trajectory")
-    tracks = _tracks(traj, p["algorithms"])
+    tracks = _tracks(ctx.read_table("localize", "trajectory"), p["algorithms"])
     if not tracks:
         raise StageInputError(f"{exp.root}: localize/trajectory.parquet has no estimates to score")
-    for tr in tracks:
-        if tr["tag"] not in levers:
-            ctx.warn(f"tag {tr['tag']} is not in [[tags]]: scored with a zero lever arm")
-    has_lever = any(np.any(v != 0) for v in levers.values())
-    if has_lever and series.quat is None:
-        ctx.warn("lever arms configured but the ground truth has no orientation: applied as world-frame offsets")
-
+    for g in dict.fromkeys(tr["tag"] for tr in tracks if tr["tag"] not in levers):
+        ctx.warn(f"tag {g} is not in [[tags]]: scored with a zero lever arm")
     applied = _applied_ranges(ctx, exp)  # apply/ranges.parquet, read once
+    truths = _truths(exp, p, list(dict.fromkeys([tr["tag"] for tr in tracks]
+                                                + ([] if applied is None else applied["tag"].tolist()))))
+    unscored = sorted({tr["tag"] for tr in tracks} - set(truths))
+    if unscored:
+        ctx.warn(f"no ground truth file for tag(s) {', '.join(unscored)}: not scored")
+    tracks = [tr for tr in tracks if tr["tag"] in truths]
+    if not tracks:
+        raise StageInputError(f"{exp.root}: no ground truth for any estimated tag ({exp.ground_truth.file})")
+    if any(np.any(v != 0) for v in levers.values()) and any(t.series.quat is None for t in truths.values()):
+        ctx.warn("lever arms configured but the ground truth has no orientation: applied as world-frame offsets")
+    offset, offset_info = _clock_offset(ctx, exp, p, tracks, truths, levers, applied)
+    sc = _Scoring(ctx, p, offset, levers)
+    for ti, tr in enumerate(ctx.progress(tracks, total=len(tracks), description="score")):
+        sc.add(ti, tr, truths[tr["tag"]])
+    sc.write_errors()
+    sc.truth_tracks(truths, list(dict.fromkeys(tr["tag"] for tr in tracks)), len(tracks))
+    anchor_summary = _anchor_errors(ctx, exp, p["dimension"], ANCHOR_ERRORS)  # self-localization (Table 7.1)
+    residual_summary = _range_residuals(ctx, applied, truths, levers, offset, RANGE_RESIDUALS)
+    sc.write_recording()
+    ctx.write_json("scores.json", sc.scores)
+    if sc.windows:
+        ctx.write_json("windows.json", sc.windows)
+    return {
+        "estimators": len(sc.scores), "dimension": p["dimension"], "max_gap_s": next(iter(truths.values())).gap,
+        "clock_offset": _clean(offset_info), "truth": _truth_summary(next(iter(truths.values()))),
+        **({"truth_per_tag": {g: _truth_summary(t) for g, t in truths.items()}, "unscored_tags": unscored}
+           if "{tag}" in str(exp.ground_truth.file) else {}),
+        "rmse_m": {k: v["rmse_m"] for k, v in sc.scores.items()},
+        "anchors": anchor_summary, "range_residuals": residual_summary, "windows": len(p["windows"]),
+        "window_rmse_m": {k: [w["rmse_m"] for w in v] for k, v in sc.windows.items()}, "tum": sc.tum_files,
+    }
 
-    # clock offset
+
+def _truth_summary(t: _Truth) -> dict:
+    from uwbloc.core import association as asc
+
+    s = t.series
+    rej = t.truth.extras.get("rejected", []) if t.truth.extras else []
+    gaps = asc.find_gaps(s.t, t.gap)
+    return {"samples": len(s.t), "period_s": s.period_s, "span_s": [float(s.t[0]), float(s.t[-1])],
+            "gaps": len(gaps), "gap_list": [list(g) for g in gaps[:50]],
+            "rejected_lines": len(rej), "rejected_first": [list(r) for r in rej[:10]],
+            "has_orientation": s.quat is not None, "has_velocity": s.vel is not None}
+
+
+def _clock_offset(ctx: StageContext, exp: Experiment, p: dict, tracks: list[dict], truths: dict[str, _Truth],
+                  levers: dict, applied: dict | None) -> tuple[float, dict]:
+    """The UWB-to-truth clock offset: given, or estimated from the trajectories (and from the
+    range residuals as the cross-check or the method); -> (offset, its summary)."""
     off_cfg = exp.ground_truth.clock_offset
-    offset_info: dict = {"mode": "given" if off_cfg != "estimate" else "estimated"}
-    if off_cfg == "estimate":
-        external = set(ctx.read_summary("localize").get("external", []))
-        if p["offset_from"] is not None:
-            src = [tr for tr in tracks if tr["algorithm"] in p["offset_from"]]
-        else:
-            src = [tr for tr in tracks if tr["algorithm"] not in external]
-        if not src:
-            raise ConfigError(exp.config_path, "score.offset_from", "algorithms present in trajectory.parquet",
-                              p["offset_from"])
+    if off_cfg != "estimate":
+        return float(off_cfg), {"mode": "given", "offset_s": float(off_cfg), "std_s": None}
+    external = set(ctx.read_summary("localize").get("external", []))
+    src = [tr for tr in tracks if (tr["algorithm"] in p["offset_from"] if p["offset_from"] is not None
+                                   else tr["algorithm"] not in external)]
+    if not src:
+        raise ConfigError(exp.config_path, "score.offset_from", "algorithms present in trajectory.parquet",
+                          p["offset_from"])
+    est_t = _offset_from_tracks(exp, p, src, truths, levers)
+    est_r = None
+    if p["offset_method"] == "ranges" or p["offset_crosscheck"]:
+        est_r = _offset_from_ranges(ctx, exp, applied, truths, levers, p, required=p["offset_method"] == "ranges")
+    est = est_r if p["offset_method"] == "ranges" else est_t
+    info = {"mode": "estimated", "offset_s": est.offset_s, "std_s": est.std_s, "std_curvature_s": est.std_curvature_s,
+            "n": est.n, "at_search_bound": est.at_bound, "method": p["offset_method"],
+            "search_s": p["offset_search_s"], "from_algorithms": sorted({tr["algorithm"] for tr in src}),
+            "trajectory": {"offset_s": est_t.offset_s, "std_s": est_t.std_s,
+                           "rmse_at_offset_m": math.sqrt(est_t.cost_m2), "n": est_t.n},
+            "ranges": None if est_r is None else {"offset_s": est_r.offset_s, "std_s": est_r.std_s, "n": est_r.n,
+                                                  "residual_rms_m": math.sqrt(est_r.cost_m2)}}
+    if est_r is not None and abs(est_r.offset_s - est_t.offset_s) > 3 * math.hypot(est_r.std_s, est_t.std_s) + 0.002:
+        ctx.warn(f"clock offset: trajectory error gives {est_t.offset_s:+.4f} s +- {est_t.std_s:.4f}, range "
+                 f"residuals {est_r.offset_s:+.4f} s +- {est_r.std_s:.4f}: they disagree")
+    if est.at_bound:
+        ctx.warn(f"estimated clock offset {est.offset_s:.3f} s is at the edge of the search range "
+                 f"+-{p['offset_search_s']} s: widen [score] offset_search_s")
+    return est.offset_s, info
+
+
+def _by_truth(truths: dict[str, _Truth], tags) -> list[tuple[_Truth, list[str]]]:
+    """Tags grouped by the truth file they share, in first-seen order (one group: one file)."""
+    groups: dict[int, tuple[_Truth, list[str]]] = {}
+    for g in dict.fromkeys(tags):
+        if g in truths:
+            groups.setdefault(id(truths[g]), (truths[g], []))[1].append(g)
+    return list(groups.values())
+
+
+def _pooled(ests: list):
+    """One clock for every truth file: per-file offset estimates pooled by inverse variance
+    (their bootstrap std); a single estimate is returned as it is."""
+    from uwbloc.core.association import OffsetEstimate
+
+    if len(ests) == 1:
+        return ests[0]
+    w = np.array([1.0 / max(e.std_s, 1e-9) ** 2 for e in ests])
+    wc = np.array([1.0 / max(e.std_curvature_s, 1e-9) ** 2 for e in ests])
+    n = sum(e.n for e in ests)
+    return OffsetEstimate(offset_s=float(np.sum(w * [e.offset_s for e in ests]) / w.sum()),
+                          std_s=float(1 / np.sqrt(w.sum())), std_curvature_s=float(1 / np.sqrt(wc.sum())),
+                          cost_m2=float(sum(e.cost_m2 * e.n for e in ests) / max(n, 1)), n=n,
+                          grid_s=ests[0].grid_s, cost_grid_m2=ests[0].cost_grid_m2,
+                          at_bound=any(e.at_bound for e in ests))
+
+
+def _offset_from_tracks(exp: Experiment, p: dict, src: list[dict], truths: dict[str, _Truth], levers: dict):
+    from uwbloc.core import association as asc
+
+    ests = []
+    for truth, tags in _by_truth(truths, [tr["tag"] for tr in src]):
+        mine = [tr for tr in src if tr["tag"] in tags]
         try:
-            est_t = asc.estimate_offset(series, [(tr["t"], tr["pos"], levers.get(tr["tag"], np.zeros(3))) for tr in src],
-                                        search_s=p["offset_search_s"], max_gap_s=gap, dims=dims,
-                                        n_boot=p["offset_bootstrap"], block_s=p["offset_block_s"])
+            ests.append(asc.estimate_offset(
+                truth.series, [(tr["t"], tr["pos"], levers.get(tr["tag"], np.zeros(3))) for tr in mine],
+                search_s=p["offset_search_s"], max_gap_s=truth.gap, dims=p["dimension"],
+                n_boot=p["offset_bootstrap"], block_s=p["offset_block_s"]))
         except ValueError as e:
+            spans = [(tr["t"][0], tr["t"][-1]) for tr in mine if len(tr["t"])]
             raise StageInputError(
                 f"{exp.root}: cannot estimate the clock offset: {e} (estimates span "
-                f"{min(tr['t'][0] for tr in src if len(tr['t'])):.3f}..{max(tr['t'][-1] for tr in src if len(tr['t'])):.3f} s, "
-                f"truth {series.t[0]:.3f}..{series.t[-1]:.3f} s; widen [score] offset_search_s or give "
+                f"{min(a for a, _ in spans):.3f}..{max(b for _, b in spans):.3f} s, truth "
+                f"{truth.series.t[0]:.3f}..{truth.series.t[-1]:.3f} s; widen [score] offset_search_s or give "
                 f"[ground_truth] clock_offset_s)") from None
-        est_r = None
-        if p["offset_method"] == "ranges" or p["offset_crosscheck"]:
-            est_r = _offset_from_ranges(ctx, exp, applied, series, levers, gap, p,
-                                        required=p["offset_method"] == "ranges")
-        est = est_r if p["offset_method"] == "ranges" else est_t
-        offset = est.offset_s
-        offset_info.update(offset_s=offset, std_s=est.std_s, std_curvature_s=est.std_curvature_s,
-                           n=est.n, at_search_bound=est.at_bound, method=p["offset_method"],
-                           search_s=p["offset_search_s"], from_algorithms=sorted({tr["algorithm"] for tr in src}),
-                           trajectory={"offset_s": est_t.offset_s, "std_s": est_t.std_s,
-                                       "rmse_at_offset_m": math.sqrt(est_t.cost_m2), "n": est_t.n},
-                           ranges=None if est_r is None else {
-                               "offset_s": est_r.offset_s, "std_s": est_r.std_s, "n": est_r.n,
-                               "residual_rms_m": math.sqrt(est_r.cost_m2)})
-        if est_r is not None and abs(est_r.offset_s - est_t.offset_s) > 3 * math.hypot(est_r.std_s, est_t.std_s) + 0.002:
-            ctx.warn(f"clock offset: trajectory error gives {est_t.offset_s:+.4f} s +- {est_t.std_s:.4f}, range "
-                     f"residuals {est_r.offset_s:+.4f} s +- {est_r.std_s:.4f}: they disagree")
-        if est.at_bound:
-            ctx.warn(f"estimated clock offset {offset:.3f} s is at the edge of the search range "
-                     f"+-{p['offset_search_s']} s: widen [score] offset_search_s")
-    else:
-        offset = float(off_cfg)
-        offset_info.update(offset_s=offset, std_s=None)
+    return _pooled(ests)
 
-    bounds, loc_estimates = _bound_tables(ctx, exp)
-    scores: dict[str, dict] = {}
-    windows_out: dict[str, list] = {}
-    err_cols: dict[str, list] = {k: [] for k in ERRORS.names}
-    mcap_msgs: list[tuple[int, int, str, str, bytes]] = []
-    tum_files = []
 
-    for ti, tr in enumerate(tracks):
+class _Scoring:
+    """Scores each (algorithm, tag) track against its truth and gathers what the stage writes:
+    scores.json, windows.json, errors.parquet, truth_track.parquet, tum/ pairs, score.mcap."""
+
+    def __init__(self, ctx: StageContext, p: dict, offset: float, levers: dict):
+        from uwbloc.schemas.score import ERRORS, TRUTH_TRACK
+
+        self.ctx, self.p, self.offset, self.levers, self.dims = ctx, p, offset, levers, p["dimension"]
+        self.bounds, self.loc_estimates = _bound_tables(ctx, ctx.exp)
+        self.scores: dict[str, dict] = {}
+        self.windows: dict[str, list] = {}
+        self.err: dict[str, list] = {k: [] for k in ERRORS.names}
+        self.truth_cols: dict[str, list] = {k: [] for k in TRUTH_TRACK.names}
+        self.msgs: list[tuple[int, int, str, str, bytes]] = []
+        self.tum_files: list[str] = []
+
+    def add(self, ti: int, tr: dict, truth: _Truth) -> None:
+        from uwbloc.core import association as asc
+        from uwbloc.core import metrics
+
         key = f"{tr['algorithm']}/{tr['tag']}"
-        lever = levers.get(tr["tag"], np.zeros(3))
-        a = asc.associate(series, tr["t"], offset_s=offset, max_gap_s=gap, lever=lever)
+        a = asc.associate(truth.series, tr["t"], offset_s=self.offset, max_gap_s=truth.gap,
+                          lever=self.levers.get(tr["tag"], np.zeros(3)))
         ok = a.ok
-        ev = metrics.error_vectors(tr["pos"], a.pos, dims)
+        ev = metrics.error_vectors(tr["pos"], a.pos, self.dims)
         en = np.where(ok, metrics.norms(ev), np.nan)
-        vv = metrics.error_vectors(tr["vel"], a.vel, dims)
-        vn = np.where(ok, metrics.norms(vv), np.nan)
+        vn = np.where(ok, metrics.norms(metrics.error_vectors(tr["vel"], a.vel, self.dims)), np.nan)
         has_vel = bool(np.any(np.isfinite(vn)))
         s = metrics.summarize(en[ok], vn[ok] if has_vel else None)
         cnt = a.counts()
-        s.update(n_total=len(a.t), n_outside_truth=cnt[asc.OUTSIDE], n_truth_gap=cnt[asc.GAP], dimension=dims)
-        s.update(_pcrlb(bounds, loc_estimates, tr, np.where(ok, en, np.nan)))
-        scores[key] = _clean(s)
-        if p["windows"]:
-            windows_out[key] = []
-            for (w0, w1), m in zip(p["windows"], metrics.in_windows(a.t, p["windows"])):
-                ws = metrics.summarize(en[ok & m], vn[ok & m] if has_vel else None)
-                windows_out[key].append(_clean(dict(ws, t0=w0, t1=w1)))
-        n = len(a.t)
-        err_cols["algorithm"] += [tr["algorithm"]] * n
-        err_cols["tag"] += [tr["tag"]] * n
-        err_cols["t"].append(a.t)
-        err_cols["t_truth"].append(a.t_truth)
-        err_cols["status"] += list(a.status)
-        err_cols["error_m"].append(en)
+        s.update(n_total=len(a.t), n_outside_truth=cnt[asc.OUTSIDE], n_truth_gap=cnt[asc.GAP], dimension=self.dims)
+        s.update(_pcrlb(self.bounds, self.loc_estimates, tr, np.where(ok, en, np.nan)))
+        self.scores[key] = _clean(s)
+        if self.p["windows"]:
+            self.windows[key] = [_clean(dict(metrics.summarize(en[ok & m], vn[ok & m] if has_vel else None), t0=w0, t1=w1))
+                                 for (w0, w1), m in zip(self.p["windows"], metrics.in_windows(a.t, self.p["windows"]))]
+        self._errors(tr, a, ev, en, vn)
+        self._tum(tr, a)
+        self._messages(ti, tr, a, ev, en, vn)
+
+    def _errors(self, tr: dict, a, ev: np.ndarray, en: np.ndarray, vn: np.ndarray) -> None:
+        E, n, ok = self.err, len(a.t), a.ok
+        E["algorithm"] += [tr["algorithm"]] * n
+        E["tag"] += [tr["tag"]] * n
+        E["t"].append(a.t)
+        E["t_truth"].append(a.t_truth)
+        E["status"] += list(a.status)
+        E["error_m"].append(en)
         for j, c in enumerate(("ex", "ey", "ez")):
-            err_cols[c].append(np.where(ok, ev[:, j], np.nan))
-        err_cols["vel_error_mps"].append(vn)
+            E[c].append(np.where(ok, ev[:, j], np.nan))
+        E["vel_error_mps"].append(vn)
         for j, c in enumerate(("x", "y", "z")):
-            err_cols[c].append(tr["pos"][:, j])
-            err_cols[f"truth_{c}"].append(a.pos[:, j])
-        # associated pairs for evo (2D: z = 0 in both, so evo's 3D APE is the 2D error)
+            E[c].append(tr["pos"][:, j])
+            E[f"truth_{c}"].append(a.pos[:, j])
+
+    def _tum(self, tr: dict, a) -> None:
+        """The associated pairs for evo (2D: z = 0 in both, so evo's 3D APE is the 2D error)."""
+        from uwbloc.io.formats.tum import write_tum
+
+        ok = a.ok
         est_p, ref_p = tr["pos"][ok].copy(), a.pos[ok].copy()
-        if dims == 2:
+        if self.dims == 2:
             est_p[:, 2] = 0.0
             ref_p[:, 2] = 0.0
         safe = safe_name(f"{tr['algorithm']}_{tr['tag']}")   # ids from the data never become paths
-        write_tum(ctx.path(f"tum/{safe}_est.tum"), a.t[ok], est_p)
-        write_tum(ctx.path(f"tum/{safe}_ref.tum"), a.t[ok], ref_p, a.quat[ok] if a.quat is not None else None)
-        tum_files.append(safe)
+        write_tum(self.ctx.path(f"tum/{safe}_est.tum"), a.t[ok], est_p)
+        write_tum(self.ctx.path(f"tum/{safe}_ref.tum"), a.t[ok], ref_p, a.quat[ok] if a.quat is not None else None)
+        self.tum_files.append(safe)
+
+    def _messages(self, ti: int, tr: dict, a, ev: np.ndarray, en: np.ndarray, vn: np.ndarray) -> None:
         topic = f"/score/{tr['algorithm']}/{tr['tag']}"
         head = f'"algorithm":{json.dumps(tr["algorithm"])},"tag":{json.dumps(tr["tag"])}'
-        idx = np.nonzero(ok)[0]
+        idx = np.nonzero(a.ok)[0]
         for tn, e0, e1, e2, e3, v0, p0, p1, p2 in zip(_ns(a.t[idx]).tolist(), en[idx].tolist(), ev[idx, 0].tolist(),
                                                       ev[idx, 1].tolist(), ev[idx, 2].tolist(), vn[idx].tolist(),
                                                       *(tr["pos"][idx, j].tolist() for j in range(3))):
             ts = f'{{"sec":{tn // 1_000_000_000},"nsec":{tn % 1_000_000_000}}}'
-            mcap_msgs.append((tn, ti, f"{topic}/error", "uwbloc.PositionError", (
+            self.msgs.append((tn, ti, f"{topic}/error", "uwbloc.PositionError", (
                 f'{{"timestamp":{ts},{head},"error_m":{_num(e0)},"ex":{_num(e1)},"ey":{_num(e2)},"ez":{_num(e3)},'
                 f'"vel_error_mps":{_num(v0)}}}').encode()))
-            mcap_msgs.append((tn, ti, f"{topic}/pose", "foxglove.PoseInFrame", _pose_msg(ts, p0, p1, p2)))
+            self.msgs.append((tn, ti, f"{topic}/pose", "foxglove.PoseInFrame", _pose_msg(ts, p0, p1, p2)))
 
-    err_tab = {k: (np.concatenate(v) if v and isinstance(v[0], np.ndarray) else v) for k, v in err_cols.items()}
-    for c in ("error_m", "ex", "ey", "ez", "vel_error_mps", "z", "truth_x", "truth_y", "truth_z"):
-        arr = np.asarray(err_tab[c], float)
-        err_tab[c] = pa.array(arr, mask=~np.isfinite(arr))
-    ctx.write_table("errors", pa.table(err_tab), ERRORS)
+    def write_errors(self) -> None:
+        from uwbloc.schemas.score import ERRORS
 
-    # truth track per tag at the truth's rate, UWB clock
-    tcols: dict[str, list] = {k: [] for k in TRUTH_TRACK.names}
-    t_uwb_truth = series.t - offset
-    for g in dict.fromkeys(tr["tag"] for tr in tracks):
-        a = asc.associate(series, t_uwb_truth, offset_s=offset, max_gap_s=gap, lever=levers.get(g, np.zeros(3)))
-        m = a.ok
-        tcols["tag"] += [g] * int(m.sum())
-        tcols["t"].append(t_uwb_truth[m])
-        tcols["t_truth"].append(series.t[m])
-        for j, c in enumerate(("x", "y", "z")):
-            tcols[c].append(a.pos[m, j])
-        for j, c in enumerate(("vx", "vy", "vz")):
-            tcols[c].append(a.vel[m, j])
-        idx = np.nonzero(m)[0]
-        q = a.quat[idx] if a.quat is not None else np.tile([0.0, 0.0, 0.0, 1.0], (len(idx), 1))
-        for tn, p0, p1, p2, q0, q1, q2, q3 in zip(_ns(t_uwb_truth[idx]).tolist(),
-                                                  *(a.pos[idx, j].tolist() for j in range(3)),
-                                                  *(q[:, j].tolist() for j in range(4))):
-            ts = f'{{"sec":{tn // 1_000_000_000},"nsec":{tn % 1_000_000_000}}}'
-            mcap_msgs.append((tn, len(tracks), f"/score/truth/{g}/pose", "foxglove.PoseInFrame",
-                              _pose_msg(ts, p0, p1, p2, (q0, q1, q2, q3))))
-    tt = {k: (np.concatenate(v) if v and isinstance(v[0], np.ndarray) else v) for k, v in tcols.items()}
-    for c in ("vx", "vy", "vz"):
-        arr = np.asarray(tt[c], float)
-        tt[c] = pa.array(arr, mask=~np.isfinite(arr))
-    ctx.write_table("truth_track", pa.table(tt), TRUTH_TRACK)
+        self.ctx.write_table("errors", _masked(self.err, ("error_m", "ex", "ey", "ez", "vel_error_mps", "z",
+                                                          "truth_x", "truth_y", "truth_z")), ERRORS)
 
-    # self-localization: each anchor's position error (Table 7.1)
-    anchor_summary = _anchor_errors(ctx, exp, dims, ANCHOR_ERRORS)
-    # per-anchor range residuals against the true distance
-    residual_summary = _range_residuals(ctx, applied, series, levers, gap, offset, RANGE_RESIDUALS)
+    def truth_tracks(self, truths: dict[str, _Truth], tags: list[str], channel: int) -> None:
+        """truth_track.parquet: each tag's truth at the truth's own rate, on the UWB clock."""
+        from uwbloc.core import association as asc
+        from uwbloc.schemas.score import TRUTH_TRACK
 
-    mcap_msgs.sort(key=lambda m: (m[0], m[1], m[2]))
-    with ctx.recording("score") as rec:
-        for tn, _, topic, schema, msg in mcap_msgs:
-            rec.write(topic, schema, tn, msg)
+        T = self.truth_cols
+        for g in tags:
+            series = truths[g].series
+            t_uwb = series.t - self.offset
+            a = asc.associate(series, t_uwb, offset_s=self.offset, max_gap_s=truths[g].gap,
+                              lever=self.levers.get(g, np.zeros(3)))
+            m = a.ok
+            T["tag"] += [g] * int(m.sum())
+            T["t"].append(t_uwb[m])
+            T["t_truth"].append(series.t[m])
+            for j, c in enumerate(("x", "y", "z")):
+                T[c].append(a.pos[m, j])
+            for j, c in enumerate(("vx", "vy", "vz")):
+                T[c].append(a.vel[m, j])
+            idx = np.nonzero(m)[0]
+            q = a.quat[idx] if a.quat is not None else np.tile([0.0, 0.0, 0.0, 1.0], (len(idx), 1))
+            for tn, p0, p1, p2, q0, q1, q2, q3 in zip(_ns(t_uwb[idx]).tolist(),
+                                                      *(a.pos[idx, j].tolist() for j in range(3)),
+                                                      *(q[:, j].tolist() for j in range(4))):
+                ts = f'{{"sec":{tn // 1_000_000_000},"nsec":{tn % 1_000_000_000}}}'
+                self.msgs.append((tn, channel, f"/score/truth/{g}/pose", "foxglove.PoseInFrame",
+                                  _pose_msg(ts, p0, p1, p2, (q0, q1, q2, q3))))
+        self.ctx.write_table("truth_track", _masked(T, ("vx", "vy", "vz")), TRUTH_TRACK)
 
-    ctx.write_json("scores.json", scores)
-    if windows_out:
-        ctx.write_json("windows.json", windows_out)
-    rej = truth.extras.get("rejected", []) if truth.extras else []
-    gaps = asc.find_gaps(series.t, gap)
-    return {
-        "estimators": len(scores), "dimension": dims, "max_gap_s": gap,
-        "clock_offset": _clean(offset_info),
-        "truth": {"samples": len(series.t), "period_s": series.period_s, "span_s": [float(series.t[0]), float(series.t[-1])],
-                  "gaps": len(gaps), "gap_list": [list(g) for g in gaps[:50]],
-                  "rejected_lines": len(rej), "rejected_first": [list(r) for r in rej[:10]],
-                  "has_orientation": series.quat is not None, "has_velocity": series.vel is not None},
-        "rmse_m": {k: v["rmse_m"] for k, v in scores.items()},
-        "anchors": anchor_summary,
-        "range_residuals": residual_summary,
-        "windows": len(p["windows"]),
-        "window_rmse_m": {k: [w["rmse_m"] for w in v] for k, v in windows_out.items()},
-        "tum": tum_files,
-    }
+    def write_recording(self) -> None:
+        self.msgs.sort(key=lambda m: (m[0], m[1], m[2]))
+        with self.ctx.recording("score") as rec:
+            for tn, _, topic, schema, msg in self.msgs:
+                rec.write(topic, schema, tn, msg)
+
+
+def _masked(cols: dict[str, list], float_cols: tuple[str, ...]) -> pa.Table:
+    """Column lists (of arrays or of values) as a table; the float columns' NaNs become nulls."""
+    tab = {k: (np.concatenate(v) if v and isinstance(v[0], np.ndarray) else v) for k, v in cols.items()}
+    for c in float_cols:
+        arr = np.asarray(tab[c], float)
+        tab[c] = pa.array(arr, mask=~np.isfinite(arr))
+    return pa.table(tab)
 
 
 def _applied_ranges(ctx: StageContext, exp: Experiment) -> dict | None:
@@ -410,10 +532,11 @@ def _applied_ranges(ctx: StageContext, exp: Experiment) -> dict | None:
             "anchors": {a.id: a for a in exp.anchors if a.known and a.x is not None and a.y is not None}}
 
 
-def _offset_from_ranges(ctx: StageContext, exp: Experiment, applied: dict | None, series, levers: dict, gap: float,
+def _offset_from_ranges(ctx: StageContext, exp: Experiment, applied: dict | None, truths: dict, levers: dict,
                         p: dict, required: bool):
     """Clock offset from the valid ranges of apply/ranges.parquet against the true path
-    (anchors with known positions only; at most ``offset_max_ranges`` ranges, evenly spaced)."""
+    (anchors with known positions only; at most ``offset_max_ranges`` ranges, evenly spaced;
+    with one truth file per tag, per file and pooled)."""
     from uwbloc.core import association as asc
 
     if applied is None:
@@ -421,31 +544,36 @@ def _offset_from_ranges(ctx: StageContext, exp: Experiment, applied: dict | None
             raise StageInputError(f"{exp.root}: [score] offset_method = \"ranges\" needs apply/ranges.parquet")
         return None
     t, d, valid, tag, node, anchors = (applied[k] for k in ("t", "d", "valid", "tag", "node", "anchors"))
-    use = valid & np.isfinite(t) & np.isfinite(d) & np.isin(node, list(anchors))
-    idx = np.nonzero(use)[0]
-    if len(idx) > p["offset_max_ranges"]:
-        idx = idx[np.linspace(0, len(idx) - 1, p["offset_max_ranges"]).astype(int)]
-    if len(idx) < 10:
+    ests = []
+    for truth, tags in _by_truth(truths, tag.tolist()):
+        use = valid & np.isfinite(t) & np.isfinite(d) & np.isin(node, list(anchors)) & np.isin(tag, tags)
+        idx = np.nonzero(use)[0]
+        if len(idx) > p["offset_max_ranges"]:
+            idx = idx[np.linspace(0, len(idx) - 1, p["offset_max_ranges"]).astype(int)]
+        if len(idx) < 10:
+            continue
+        dims_r = 3 if all(anchors[k].z is not None for k in set(node[idx])) else 2
+        A = np.array([anchors[k].position for k in node[idx]], float)
+        A[:, 2] = np.nan_to_num(A[:, 2])
+        lev = np.array([levers.get(g, np.zeros(3)) for g in tag[idx]], float)
+        link = np.array([f"{g}:{k}" for g, k in zip(tag[idx], node[idx])], dtype=object)
+        try:
+            ests.append(asc.estimate_offset_from_ranges(
+                truth.series, t[idx], d[idx], A, link, lev, search_s=p["offset_search_s"], max_gap_s=truth.gap,
+                n_boot=p["offset_bootstrap"], block_s=p["offset_block_s"], dims=dims_r))
+        except ValueError as e:
+            if required:
+                raise StageInputError(f"{exp.root}: clock offset from ranges: {e}") from None
+            ctx.warn(f"clock offset from ranges not computed: {e}")
+            return None
+    if not ests:
         if required:
             raise StageInputError(f"{exp.root}: too few valid ranges to known anchors for the clock offset")
         return None
-    dims_r = 3 if all(anchors[k].z is not None for k in set(node[idx])) else 2
-    A = np.array([anchors[k].position for k in node[idx]], float)
-    A[:, 2] = np.nan_to_num(A[:, 2])
-    lev = np.array([levers.get(g, np.zeros(3)) for g in tag[idx]], float)
-    link = np.array([f"{g}:{k}" for g, k in zip(tag[idx], node[idx])], dtype=object)
-    try:
-        return asc.estimate_offset_from_ranges(series, t[idx], d[idx], A, link, lev, search_s=p["offset_search_s"],
-                                               max_gap_s=gap, n_boot=p["offset_bootstrap"],
-                                               block_s=p["offset_block_s"], dims=dims_r)
-    except ValueError as e:
-        if required:
-            raise StageInputError(f"{exp.root}: clock offset from ranges: {e}") from None
-        ctx.warn(f"clock offset from ranges not computed: {e}")
-        return None
+    return _pooled(ests)
 
 
-def _range_residuals(ctx: StageContext, applied: dict | None, series, levers: dict, gap: float, offset: float,
+def _range_residuals(ctx: StageContext, applied: dict | None, truths: dict, levers: dict, offset: float,
                      schema) -> dict:
     """``range_residuals.parquet``: every range of apply/ranges.parquet to a surveyed anchor
     against the true distance at its own time; returns per link (``tag:node``) the figures
@@ -457,13 +585,14 @@ def _range_residuals(ctx: StageContext, applied: dict | None, series, levers: di
     if applied is None:
         return {}
     t, d, raw, valid, tag, node, anchors = (applied[k] for k in ("t", "d", "raw", "valid", "tag", "node", "anchors"))
-    keep = np.nonzero(np.isin(node, list(anchors)) & np.isfinite(t) & np.isfinite(d))[0]
+    keep = np.nonzero(np.isin(node, list(anchors)) & np.isfinite(t) & np.isfinite(d) & np.isin(tag, list(truths)))[0]
     keep = keep[np.lexsort((node[keep], tag[keep], t[keep]))]
     true_d = np.full(len(keep), np.nan)
     status = np.empty(len(keep), dtype=object)
     for g in dict.fromkeys(tag[keep].tolist()):
         rows = np.nonzero(tag[keep] == g)[0]
-        a = asc.associate(series, t[keep[rows]], offset_s=offset, max_gap_s=gap, lever=levers.get(g, np.zeros(3)))
+        a = asc.associate(truths[g].series, t[keep[rows]], offset_s=offset, max_gap_s=truths[g].gap,
+                          lever=levers.get(g, np.zeros(3)))
         status[rows] = a.status
         A = np.array([anchors[k].position for k in node[keep[rows]]], float)
         diff = a.pos - np.nan_to_num(A)
