@@ -92,15 +92,16 @@ def test_sigkill_five_times_then_the_same_bytes(tmp_path, engine):
     total = len(list(ref.glob("*/artifacts/*/summary.json")))
     assert total >= 4 * 5
     rng = np.random.default_rng(13 if engine == "serial" else 31)
-    # five kill points: unit counts spread at random over the run, at most total - 2 (so that a
-    # localize stage, seconds long, is still to come when the kill is due)
-    targets = sorted(int(x) for x in rng.choice(np.arange(1, total - 1), KILLS, replace=False))
+    # five kill points, drawn one at a time: each is a random unit count strictly above what is
+    # already complete and leaves room for the kills still to come, never above total - 2 (so a
+    # localize stage, seconds long, is still to come when the kill is due). Drawing them up front
+    # failed when a kill's extra delay let several quick units finish: later targets ran past the end.
     killed = 0
-    for target in targets:
+    for i in range(KILLS):
         before = _units(work)
-        target = max(target, len(before) + 1)                # strictly more than already complete
-        if target > total - 2:
-            break
+        room = (total - 2) - len(before)                     # unit counts still allowed as targets
+        assert room >= KILLS - i, (len(before), total)       # each kill leaves work for the next
+        target = len(before) + 1 + int(rng.integers(0, max(1, room // (KILLS - i))))
         killed += _run_and_kill(pkg, work, tmp_path, args, target, float(rng.uniform(0.0, 0.2)))
         assert not _unchanged(before, work), _unchanged(before, work)
     assert killed == KILLS                                    # every kill landed inside a run
