@@ -17,7 +17,7 @@ UWBLOC_STAMP := $(VENV)/.installed
 RULES  ?= $(DATA)/.rules.mk
 
 .DEFAULT_GOAL := all
-.PHONY: all test bench fuzz venv clean rules readme browser
+.PHONY: all test test-fast bench fuzz venv clean rules readme browser
 
 venv: $(UWBLOC_STAMP)
 
@@ -48,7 +48,7 @@ $(RULES): $(wildcard $(DATA)/*/experiment.toml) $(UWBLOC_STAMP) $(IMPORT_STAMP) 
 
 rules: $(RULES)
 
-ifeq ($(filter clean venv test bench fuzz rules browser,$(MAKECMDGOALS)),)
+ifeq ($(filter clean venv test test-fast bench fuzz rules browser,$(MAKECMDGOALS)),)
 include $(RULES)
 endif
 
@@ -65,8 +65,15 @@ readme: all
 browser:
 	@tools/install-browser.sh
 
+# the whole suite (what CI runs); `make test-fast` is its in-process layer: no CLI or other
+# process, no public recordings, no browser, nothing slow (markers given by tests/conftest.py,
+# see docs/testing.md), about 2 minutes on 2 cores
+FAST_TESTS := not e2e and not real and not browser and not slow
 test: $(UWBLOC_STAMP) browser
 	$(VENV)/bin/python -m pytest -q
+
+test-fast: $(UWBLOC_STAMP)
+	$(VENV)/bin/python -m pytest -q -m "$(FAST_TESTS)"
 
 bench: $(UWBLOC_STAMP)
 	$(VENV)/bin/python -m bench
