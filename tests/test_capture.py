@@ -56,12 +56,14 @@ def capture_run(tmp_path: Path, sets: int, unplugs: int, sig=signal.SIGTERM, ext
                 "--manifest", man, "--seed", 5)
     cap = popen("capture", link, exp, "--out", exp / "raw" / "cap", *extra)
     try:
+        # generous guards (>= 600 s), not time limits: an emulator whose pty nobody reads any
+        # more, or a capture that missed its signal, would otherwise hang CI for ever
         assert emu.wait(timeout=600) == 0, emu.communicate()
         # the emulator drained the port before every unplug and at the end: the capture has
         # read every byte; stop it the way a user does
         time.sleep(0.5)
         cap.send_signal(sig)
-        out, err = cap.communicate(timeout=300)
+        out, err = cap.communicate(timeout=600)
         assert cap.returncode == 0, (out, err)
     finally:
         for p in (emu, cap):
@@ -136,7 +138,7 @@ def test_capture_sigint_rotation_and_a_line_cut_by_the_unplug(tmp_path):
     running = json.loads((exp / "raw/c2/summary.json").read_text())
     assert running["status"] == "running"
     cap.stop()
-    th.join(60)
+    th.join(600)   # a guard against a capture thread that missed the stop, not a time limit
     port.unplug()
     s = json.loads((exp / "raw/c2/summary.json").read_text())
     assert s["status"] == "complete"

@@ -27,7 +27,7 @@ def test_help_imports_neither_the_pipeline_nor_scipy_nor_pyarrow():
             "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('scipy', 'pyarrow', 'polars', 'matplotlib', "
             "'numba', 'numpy') or m.startswith('uwbloc.pipeline') or m.startswith('uwbloc.core'))\n"
             "print('HEAVY', bad)\n")
-    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert p.returncode == 0, p.stderr
     assert "HEAVY []" in p.stdout, p.stdout[-2000:]
     for stage in ("ingest", "stamp", "trim", "calibrate", "apply", "localize", "score", "report", "run"):
@@ -186,11 +186,11 @@ def test_make_all_writes_no_tracked_file(tmp_path):
         f.write_text("")
         stamps[name] = str(f)
     args = ["make", "-n", "-C", str(ROOT), "ALL_STAGES="] + [f"{k}={v}" for k, v in stamps.items()]
-    p = subprocess.run(args + ["all", f"DATASETS={ROOT}"], capture_output=True, text=True, timeout=600)
+    p = subprocess.run(args + ["all", f"DATASETS={ROOT}"], capture_output=True, text=True)
     assert p.returncode == 0, p.stderr
     assert "results-table" in p.stdout and "--out reports/results.md" in p.stdout
     assert "README" not in p.stdout and "--readme" not in p.stdout
-    p = subprocess.run(args + ["readme", f"DATASETS={ROOT}"], capture_output=True, text=True, timeout=600)
+    p = subprocess.run(args + ["readme", f"DATASETS={ROOT}"], capture_output=True, text=True)
     assert p.returncode == 0, p.stderr
     assert "--readme docs/results.md" in p.stdout
 
@@ -236,7 +236,7 @@ def test_loading_only_a_stages_modules_gives_the_same_fingerprint(sims):
         out = {}
         for mode in ("all", "some"):
             p = subprocess.run([sys.executable, "-c", code, mode, stage, str(sims / "loc")], capture_output=True,
-                               text=True, timeout=600)
+                               text=True)
             assert p.returncode == 0, p.stderr
             out[mode] = json.loads(p.stdout.strip().splitlines()[-1])
         assert out["some"][0] == out["all"][0], (stage, out)

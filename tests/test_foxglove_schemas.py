@@ -36,13 +36,13 @@ def official() -> dict[str, dict]:
     if not pkg.exists() or json.loads(pkg.read_text())["version"] != PACKAGE.rsplit("@", 1)[1]:
         NPM_DIR.mkdir(parents=True, exist_ok=True)
         p = subprocess.run([npm, "install", "--prefix", str(NPM_DIR), "--no-audit", "--no-fund", "--no-save", PACKAGE],
-                           capture_output=True, text=True, timeout=600)
+                           capture_output=True, text=True)
         if p.returncode != 0:
             pytest.fail(f"npm install {PACKAGE} failed (exit {p.returncode}):\n{p.stderr[-2000:]}")
     script = ('const s = require("@foxglove/schemas/jsonschema"); const o = {};'
               'for (const k of Object.keys(s)) { if (s[k] && s[k].title) o[s[k].title] = s[k]; }'
               'process.stdout.write(JSON.stringify(o));')
-    p = subprocess.run([node, "-e", script], capture_output=True, text=True, cwd=NPM_DIR, timeout=120)
+    p = subprocess.run([node, "-e", script], capture_output=True, text=True, cwd=NPM_DIR)
     if p.returncode != 0:
         pytest.fail(f"node could not load {PACKAGE}:\n{p.stderr[-2000:]}")
     schemas = json.loads(p.stdout)

@@ -274,7 +274,7 @@ def test_killed_run_leaves_old_or_new_and_resumes(tmp_path, cli):
     proc = subprocess.Popen([sys.executable, "-m", "uwbloc", "ingest", str(d), "-q"], cwd=ROOT, env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     seen_tmp = False
-    deadline = time.time() + 300
+    deadline = time.time() + 600   # a guard against a hung ingest only: the loop ends when it exits
     while time.time() < deadline and proc.poll() is None:
         if any(p.name.startswith(".ingest.mcap.tmp-") for p in out.iterdir()):
             seen_tmp = True

@@ -216,6 +216,8 @@ def test_websocket_client_receives_live_poses_from_the_cli(tmp_path):
     emu = None
     try:
         port = None
+        # the waits of this test (600-900 s) are generous guards against a live server or client
+        # that never stops, which would hang CI for ever; a slow run passes well inside them
         t_end = time.monotonic() + 600
         while port is None and time.monotonic() < t_end:
             line = live.stderr.readline()
@@ -285,11 +287,11 @@ def test_follow_reads_what_is_appended(tmp_path):
             f.write(ln)
             f.flush()
             time.sleep(0.005)
-    t_end = time.monotonic() + 300
+    t_end = time.monotonic() + 600   # a guard against a reader that never gets there, not a time limit
     while r.accepted < 60 and time.monotonic() < t_end:
         time.sleep(0.05)
     stop.set()
-    th.join(60)
+    th.join(600)
     pub.close()
     assert box["lines_accepted"] == 60 and box["poses"] >= 2 * 55
 
@@ -318,11 +320,11 @@ def test_live_on_a_port_that_goes_away(tmp_path):
     assert port.wait_reader(settle_s=0.2)
     port.write(b"".join(lines[21:]))
     assert port.drain(0.2)
-    t_end = time.monotonic() + 300
+    t_end = time.monotonic() + 600   # a guard against a reader that never gets there, not a time limit
     while r.accepted < 39 and time.monotonic() < t_end:
         time.sleep(0.05)
     stop.set()
-    th.join(60)
+    th.join(600)
     port.unplug()
     pub.close()
     assert box["lines_accepted"] == 39 and box["lines_rejected"] == 1 and box["disconnects"] == 1

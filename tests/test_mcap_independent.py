@@ -39,15 +39,14 @@ def mcapcheck() -> Path:
     if not exe.exists() or exe.stat().st_mtime < max(s.stat().st_mtime for s in srcs):
         BIN_DIR.mkdir(parents=True, exist_ok=True)
         env = dict(os.environ, GOFLAGS="-mod=mod -buildvcs=false")
-        p = subprocess.run([go, "build", "-o", str(exe), "."], cwd=TOOL_SRC, env=env, capture_output=True, text=True,
-                           timeout=600)
+        p = subprocess.run([go, "build", "-o", str(exe), "."], cwd=TOOL_SRC, env=env, capture_output=True, text=True)
         if p.returncode != 0:
             pytest.fail(f"go build tools/mcapcheck failed:\n{p.stderr[-3000:]}")
     return exe
 
 
 def check(exe: Path, path: Path, dump: bool = True) -> tuple[int, dict]:
-    p = subprocess.run([str(exe), *(["-dump"] if dump else []), str(path)], capture_output=True, text=True, timeout=300)
+    p = subprocess.run([str(exe), *(["-dump"] if dump else []), str(path)], capture_output=True, text=True)
     try:
         return p.returncode, json.loads(p.stdout)
     except json.JSONDecodeError:

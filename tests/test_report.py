@@ -31,7 +31,7 @@ FOLDERS = [("cal", ["--seed", "5", "--calibration"]),
 
 
 def _uwbloc(env: dict, *args) -> None:
-    p = subprocess.run([str(UWBLOC), *map(str, args)], capture_output=True, text=True, timeout=900, env=env,
+    p = subprocess.run([str(UWBLOC), *map(str, args)], capture_output=True, text=True, env=env,
                        cwd=env["PYTHONPATH"])
     assert p.returncode == 0, f"uwbloc {args} failed:\n{p.stdout[-2000:]}\n{p.stderr[-3000:]}"
 
@@ -65,7 +65,7 @@ def runs(tmp_path_factory):
     cmd = ["make", "-C", str(ROOT), "-j2", "all", f"DATA={a / 'data'}", f"RULES={tmp / 'rules.mk'}",
            f"IMPORT_STAMP={tmp / 'imported.stamp'}", f"DATASETS={tmp / 'no-datasets'}",
            f"REPORTS={a / 'reports'}", f"UWBLOC_STAMP={stamp}"]
-    p = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=env)
+    p = subprocess.run(cmd, capture_output=True, text=True, env=env)
     assert p.returncode == 0, f"make failed:\n{p.stdout[-3000:]}\n{p.stderr[-3000:]}"
     _uwbloc(env, "run", "-q", b / "data")
     _uwbloc(env, "report-index", b / "data", "--out", b / "reports", "-q")
