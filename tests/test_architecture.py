@@ -1,11 +1,14 @@
-"""The import graph (issue 16): no upward imports between the layers and no import circles,
-read from the source (every import, module-level or in a function).
+"""The architecture rules of issue 16, read from the source.
 
-Layers: ``core`` (pure: imports only core and uwbloc.errors) < ``io`` / ``schemas`` (never
-pipeline, report, cli) < ``pipeline`` < ``cli``; ``report`` reads artifacts (never pipeline,
-cli or the estimators). ``KNOWN`` lists the ties that still break these rules, each to be
-removed as it is fixed: the test fails on any tie not listed *and* on a listed one that is
-gone, so the list can only shrink.
+The import graph: no upward imports between the layers and no import circles (every
+import, module-level or in a function). Layers: ``core`` (pure: imports only core and
+uwbloc.errors) < ``io`` / ``schemas`` / ``options`` (never pipeline, report, cli) <
+``pipeline`` < ``cli``; ``report`` reads artifacts (never pipeline, cli or the estimators).
+
+Thin stages: no function in ``uwbloc/pipeline/`` longer than ``MAX_FUNCTION_LINES``.
+
+Each ``KNOWN_*`` set lists what still breaks a rule, to be removed as it is fixed: a test
+fails on anything not listed *and* on a listed entry that is gone, so a list can only shrink.
 """
 
 from __future__ import annotations
@@ -16,24 +19,14 @@ from pathlib import Path
 
 PKG = Path(__file__).resolve().parent.parent / "uwbloc"
 
-KNOWN_UPWARD = {
-    # io readers take their [ingest] options from the ingest stage module
-    ("uwbloc.io.formats.hanyang", "uwbloc.pipeline.ingest"),
-    ("uwbloc.io.formats.lias", "uwbloc.pipeline.ingest"),
-    ("uwbloc.io.formats.librsf", "uwbloc.pipeline.ingest"),
-    ("uwbloc.io.formats.long_csv", "uwbloc.pipeline.ingest"),
-    ("uwbloc.io.formats.table43_csv", "uwbloc.pipeline.ingest"),
-    ("uwbloc.io.formats.uwbloc_serial", "uwbloc.pipeline.ingest"),
-    ("uwbloc.io.formats.uwbloc_serial", "uwbloc.pipeline.twr_options"),
-    # report sections that reuse the calibrate stage's helpers
-    ("uwbloc.report.sections.calibration", "uwbloc.pipeline.calibrate"),
-    ("uwbloc.report.sections.twr", "uwbloc.pipeline.calibrate"),
-    ("uwbloc.report.sections.twr", "uwbloc.pipeline.twr_options"),
-}
-KNOWN_CYCLES = {
-    frozenset({"uwbloc.config", "uwbloc.pipeline.base"}),
-    frozenset({"uwbloc.pipeline.calibrate", "uwbloc.pipeline.twr_delays"}),
-}
+# none left: the readers and report sections take their options from uwbloc.options, the
+# config validation gets the stage registry handed in (uwbloc.pipeline.plan.validate_experiment)
+KNOWN_UPWARD: set[tuple[str, str]] = set()
+KNOWN_CYCLES: set[frozenset[str]] = set()
+
+MAX_FUNCTION_LINES = 60
+# (module file under uwbloc/pipeline/, function name): functions still longer than that
+KNOWN_LONG: set[tuple[str, str]] = set()
 
 
 def _modules() -> dict[str, Path]:
@@ -81,7 +74,7 @@ def upward(graph: dict[str, set[str]]) -> set[tuple[str, str]]:
             ld = _layer(d)
             if lm == "core" and ld not in ("core", "errors"):
                 bad.add((m, d))
-            elif lm in ("io", "schemas") and ld in ("pipeline", "report", "cli", "importers"):
+            elif lm in ("io", "schemas", "options") and ld in ("pipeline", "report", "cli", "importers"):
                 bad.add((m, d))
             elif lm == "report" and (ld in ("pipeline", "cli") or d.startswith("uwbloc.core.estimators")):
                 bad.add((m, d))
@@ -149,3 +142,47 @@ def test_the_estimator_family_has_no_circle_and_core_stays_pure():
     est = {m for m in g if m.startswith("uwbloc.core")}
     assert not any(c & est for c in cycles(g))
     assert not {(m, d) for m, d in upward(g) if m in est}
+
+
+def long_functions(source: str, limit: int = MAX_FUNCTION_LINES) -> dict[str, int]:
+    """{qualified name: lines} of every function (nested and methods too) longer than
+    ``limit`` lines, from its ``def`` (decorators not counted) to its last line."""
+    out: dict[str, int] = {}
+
+    def walk(node: ast.AST, prefix: str) -> None:
+        for ch in ast.iter_child_nodes(node):
+            if isinstance(ch, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                n = ch.end_lineno - ch.lineno + 1
+                if n > limit:
+                    out[prefix + ch.name] = n
+                walk(ch, f"{prefix}{ch.name}.")
+            elif isinstance(ch, ast.ClassDef):
+                walk(ch, f"{prefix}{ch.name}.")
+            else:
+                walk(ch, prefix)
+
+    walk(ast.parse(source), "")
+    return out
+
+
+def test_the_length_checker_counts_nested_functions_and_methods():
+    body = "\n".join(f"    x{i} = {i}" for i in range(61))
+    src = (f"def short():\n    return 1\n\ndef long():\n{body}\n\n"
+           f"class C:\n    def m(self):\n    {body.replace(chr(10), chr(10) + '    ')}\n\n"
+           f"def outer():\n    def inner():\n    {body.replace(chr(10), chr(10) + '    ')}\n    return inner\n")
+    found = long_functions(src)
+    assert found == {"long": 62, "C.m": 62, "outer": 64, "outer.inner": 62}, found
+    assert long_functions(src, limit=100) == {}
+
+
+def test_no_long_functions_in_the_pipeline():
+    found = {}
+    modules = sorted((PKG / "pipeline").glob("*.py"))
+    assert len(modules) > 8
+    for p in modules:
+        for name, n in long_functions(p.read_text(encoding="utf-8")).items():
+            found[(p.name, name)] = n
+    new = {k: v for k, v in found.items() if k not in KNOWN_LONG}
+    assert not new, f"functions over {MAX_FUNCTION_LINES} lines in uwbloc/pipeline/: {new}"
+    gone = KNOWN_LONG - set(found)
+    assert not gone, f"shortened (remove from KNOWN_LONG): {sorted(gone)}"

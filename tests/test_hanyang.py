@@ -94,7 +94,8 @@ def test_import_calibrate_and_apply_real_hanyang(datasets, tmp_path, cli):
         fits[c] = row
         pts = pq.read_table(d / "calibrate" / "points.parquet").to_pydict()
         fits[c + "_bias"] = {dt: b for dt, b in zip(pts["d_true_m"], pts["bias_m"])}
-    # numbers seen on these files (docs/calibration.md): a1 ~ 0.995 both, a2 -0.03 m LOS, -0.13 m NLOS
+    # regression pins: numbers seen on these files (docs/calibration.md), a1 ~ 0.995 both, a2 -0.03 m
+    # LOS, -0.13 m NLOS
     assert fits["los"]["a1"] == pytest.approx(0.9948, abs=0.002)
     assert fits["nlos"]["a1"] == pytest.approx(0.9951, abs=0.002)
     assert fits["los"]["a2_m"] == pytest.approx(-0.030, abs=0.01)

@@ -202,7 +202,7 @@ def test_malformed_config_is_one_line_exit_2_before_any_stage(tmp_path, case):
 
 
 def test_valid_config_passes_validation(tmp_path):
-    from uwbloc.config import validate_experiment
+    from uwbloc.pipeline.plan import validate_experiment
 
     exp = validate_experiment(_valid(tmp_path / "exp"))
     assert [t.id for t in exp.tags] == ["T1"]

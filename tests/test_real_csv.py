@@ -62,7 +62,8 @@ def test_units_sets_and_every_line_accounted(demo):
 
 def test_demo_accuracy(demo):
     sc = json.loads((demo / "artifacts" / "score" / "scores.json").read_text())
-    # measured: ekf-normal 0.0612, rts 0.0515 m (5 cm range noise, 4 anchors, 20 m square)
+    # regression pins (the code's own earlier output + a margin): measured ekf-normal 0.0612,
+    # rts 0.0515 m (5 cm range noise, 4 anchors, 20 m square)
     assert sc["ekf-normal/robot-1"]["rmse_m"] < 0.070
     assert sc["rts/robot-1"]["rmse_m"] < 0.060
     assert sc["rts/robot-1"]["rmse_m"] < sc["ekf-normal/robot-1"]["rmse_m"]

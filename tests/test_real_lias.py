@@ -118,7 +118,8 @@ def test_fast_every_estimator_and_goal(lias):
     assert rigid <= BOUND_RIGID_RTS["fast"]
     assert min(rigid, _mean_rmse(sc, "batch-selfcal")) <= GOAL_M
     assert rigid < _mean_rmse(sc, "ekf-normal")
-    # the per-tag batch smoother with self-calibration is on par (make all: 0.039 m, 3 tags)
+    # the per-tag batch smoother with self-calibration is on par (make all: 0.039 m, 3 tags;
+    # 0.043 is a regression pin)
     assert _mean_rmse(sc, "batch-selfcal") <= 0.043 and _mean_rmse(sc, "batch-selfcal") < _mean_rmse(sc, "rts")
     off = json.loads((lias / "lias-fast" / "artifacts" / "score" / "summary.json").read_text())
     assert abs(off["clock_offset"]["offset_s"]) < 0.1
@@ -131,6 +132,7 @@ def test_mid_goal_and_uncalibrated_figure(lias):
     cal = _mean_rmse(_scores(lias / "lias-fast"), "rigid-rts")
     assert uncal > 1.5 * cal
     # without any calibration, batch-selfcal's per-anchor offset and scale recover most of it
-    # (make all: 0.048 m uncalibrated against 0.039 m calibrated, 0.152 m for rigid-rts uncalibrated)
+    # (make all: 0.048 m uncalibrated against 0.039 m calibrated, 0.152 m for rigid-rts uncalibrated;
+    # 0.055 is a regression pin)
     selfcal_uncal = _mean_rmse(_scores(lias / "lias-fast-uncal"), "batch-selfcal")
     assert selfcal_uncal <= 0.055 and selfcal_uncal < uncal / 2

@@ -23,7 +23,7 @@ GOAL_M = 0.10
 GIVEN = ["a0", "a2", "a4"]
 # measured through this pipeline (docs/selfloc.md "LIAS planar"): largest error of the 5 other
 # anchors fast 0.086 m (a6; 0.087 with the full static calibration), mid 0.073 m (a6; 0.074);
-# bounds = measured + ~0.01 m, never looser than the goal
+# bounds = measured + ~0.01 m, never looser than the goal: regression pins
 BOUND_MAX_M = {"fast": 0.095, "mid": 0.085}
 BOUND_RMS_M = {"fast": 0.065, "mid": 0.060}   # measured 0.057, 0.049
 

@@ -10,7 +10,8 @@ import pytest
 
 from conftest import run_cli
 
-# measured (docs/datasets.md): rts 0.177 m, ekf-separated 0.239 m, ekf-normal 0.262 m
+# regression pin (the code's own earlier output + a margin): measured (docs/datasets.md) rts
+# 0.177 m, ekf-separated 0.239 m, ekf-normal 0.262 m
 BOUND_RTS_M = 0.20
 
 

@@ -14,11 +14,12 @@ from __future__ import annotations
 import math
 import os
 import tomllib
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from uwbloc.errors import ConfigError
+from uwbloc.errors import ConfigError, StageInputError
 
 CONFIG_NAME = "experiment.toml"
 KINDS = ("localization", "calibration")
@@ -386,8 +387,13 @@ def check_input_file(path: Path, what: str, cfg: Path | None = None) -> None:
         raise ConfigError(cfg, what, f"a regular file (this is {kind})", str(path))
 
 
-def validate_experiment(folder: str | Path | Experiment) -> Experiment:
+def validate_experiment(folder: str | Path | Experiment, stages: Sequence[Any]) -> Experiment:
     """Validate the whole ``experiment.toml`` of ``folder`` before any stage runs.
+
+    ``stages``: the stage registry in order, handed in by the caller (the pipeline's
+    :func:`uwbloc.pipeline.plan.validate_experiment` passes ``stages_in_order()``), so that
+    this module never imports the pipeline. Each has ``name``, ``applies_to(exp)`` and
+    ``params`` (``params(exp) -> dict`` or None).
 
     Beyond :func:`load_experiment` (shared keys, duplicate anchor and tag ids): no unknown
     top-level table; every ``[[raw]]`` names a known format, only that format's option keys
@@ -396,15 +402,12 @@ def validate_experiment(folder: str | Path | Experiment) -> Experiment:
     can get ranges; every stage that applies validates its own table (``params``, the same
     validators the stages use). Raises :class:`ConfigError` (one line) on the first problem.
     """
-    from uwbloc.errors import StageInputError
+    # local: uwbloc.io.formats imports numpy, and this module is on the CLI's start-up path
     from uwbloc.io.formats import (RANGE_READER_KEYS, TRUTH_READER_KEYS, known_range_formats,
                                    known_truth_formats)
-    from uwbloc.pipeline.base import load_stages, stage_params, stages_in_order
 
     exp = folder if isinstance(folder, Experiment) else load_experiment(folder)
     path = exp.config_path
-    load_stages()
-    stages = stages_in_order()
     allowed = set(SHARED_TABLES) | set(EXTRA_TABLES) | {st.name for st in stages}
     for k in exp.data:
         if k not in allowed:
@@ -450,10 +453,10 @@ def validate_experiment(folder: str | Path | Experiment) -> Experiment:
                                       "known keys: " + ", ".join(sorted(keys)))
         check_input_file(gt.file, "ground_truth.file", path)
     for st in stages:
-        if not st.applies_to(exp):
+        if not st.applies_to(exp) or st.params is None:
             continue
         try:
-            stage_params(st, exp)
+            st.params(exp)
         except StageInputError:
             pass   # needs another experiment's artifacts: checked when the stage runs
     return exp

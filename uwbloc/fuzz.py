@@ -482,7 +482,7 @@ def _check_stream(path: Path, exp, whole) -> list[str]:
     from uwbloc.io.formats.uwbloc_serial import parse
 
     try:
-        from uwbloc.pipeline.ingest import ingest_options
+        from uwbloc.options.ingest import ingest_options
 
         o = ingest_options(exp, exp.raw[0])
         s = parse(path, exp.anchor_ids(), o["tags"], o["max_distance_m"], segment_lines=3, chunk_bytes=61)

@@ -393,3 +393,14 @@ def sigma_at(d: np.ndarray, model: np.ndarray, sigma: np.ndarray, b0: np.ndarray
         out[lin] = np.maximum(np.asarray(b0, float)[lin] + np.asarray(b1, float)[lin] * d[lin],
                               np.asarray(floor, float)[lin])
     return out
+
+
+def pose_distance(pose, anchor_xyz, lever_arm) -> float:
+    """True distance of a calibration point with a surveyed body pose ``[x, y, z, yaw_rad]``:
+    |anchor - (p + Rz(yaw) lever_arm)| in 3D (``[[raw]] pose``, docs/calibration.md)."""
+    x, y, z, yaw = pose
+    lever = np.array(lever_arm)
+    c, s = math.cos(yaw), math.sin(yaw)
+    rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    p = np.array([x, y, z]) + rz @ lever
+    return float(np.linalg.norm(np.array(anchor_xyz) - p))

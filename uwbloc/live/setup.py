@@ -39,7 +39,7 @@ def load(folder: str | Path) -> LiveConfig:
         if e.key != "raw":
             raise
         return _from_toml(root)
-    from uwbloc.pipeline.ingest import ingest_options
+    from uwbloc.options.ingest import ingest_options
 
     o = ingest_options(exp)
     A = np.array([[np.nan if v is None else float(v) for v in (a.x, a.y, a.z)] if a.known else [np.nan] * 3

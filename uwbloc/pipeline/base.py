@@ -19,17 +19,23 @@ Artifacts are deterministic (no wall-clock times or absolute paths inside), so a
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import hashlib
+import importlib
 import json
 import os
+import pkgutil
+import sys
 import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pyarrow as pa
 
+import uwbloc.pipeline
 from uwbloc import __version__
 from uwbloc.config import Experiment, load_experiment
 from uwbloc.errors import StageInputError
@@ -180,20 +186,16 @@ class StageContext:
         if self.quiet or not _is_tty():
             yield from it
             return
-        from rich.progress import track
+        from rich.progress import track   # ~0.15 s to import: only for a bar on a terminal
 
         yield from track(it, total=total, description=description or self.name, transient=True)
 
 
 def _is_tty() -> bool:
-    import sys
-
     return sys.stderr.isatty()
 
 
 def _json_default(o: Any) -> Any:
-    import numpy as np
-
     if isinstance(o, np.generic):
         return o.item()
     if isinstance(o, np.ndarray):
@@ -301,9 +303,6 @@ def experiment_lock(exp: Experiment, quiet: bool = False) -> Iterator[None]:
     would delete the other's in-flight temporaries). A second run *waits* for the first,
     saying so once on stderr; the kernel drops the lock of a killed process, so a SIGKILL
     never leaves a stale lock. Re-entrant within one process."""
-    import fcntl
-    import sys
-
     key = str(exp.root.resolve())
     held = _HELD.get(key)
     if held is not None:
@@ -423,11 +422,6 @@ def _remove_stale(out_dir: Path, previous: list[str], current: set[str]) -> list
 
 def load_stages() -> None:
     """Import every module of ``uwbloc.pipeline`` so their stages register."""
-    import importlib
-    import pkgutil
-
-    import uwbloc.pipeline as pkg
-
-    for m in pkgutil.iter_modules(pkg.__path__):
+    for m in pkgutil.iter_modules(uwbloc.pipeline.__path__):
         if m.name not in ("base", "runner") and not m.name.startswith("_"):
             importlib.import_module(f"uwbloc.pipeline.{m.name}")

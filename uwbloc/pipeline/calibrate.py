@@ -9,6 +9,9 @@ from the config (contract):
 - ``[[raw]] pose = [x, y, z, yaw_rad]``                  surveyed body pose: true distance =
   |anchor - (p + Rz(yaw) lever_arm)| in 3D (anchors' z default 0, with a warning)
 
+The true-distance keys are read by :mod:`uwbloc.options.calibration` (shared with the
+antenna-delay step, :mod:`uwbloc.pipeline.twr_delays`, and the report's TWR section).
+
 Writes ``calibration.parquet`` (schema CALIBRATION), ``points.parquet`` (CALIB_STATS) and
 summary.json (per link a1, a2, sigma; bias per point). Options ``[calibrate]``:
 ``trim_fraction`` (0.05), ``min_samples`` (10 per point), ``min_points`` (2 distances),
@@ -27,9 +30,11 @@ import pyarrow as pa
 
 from uwbloc.config import Experiment
 from uwbloc.core import calibration as cal
-from uwbloc.errors import ConfigError, StageInputError
+from uwbloc.errors import StageInputError
 from uwbloc.io.parquet import to_table
+from uwbloc.options.calibration import match_sources, raw_truth_spec, true_distance
 from uwbloc.pipeline.base import Stage, StageContext, register
+from uwbloc.pipeline.twr_delays import antenna_delay_step
 from uwbloc.schemas.calibration import CALIB_STATS, CALIBRATION
 
 
@@ -43,125 +48,52 @@ def _params(exp: Experiment) -> dict:
         "min_true_m": s.float("min_true_m", 0.0, min=0.0),
     }
     s.check_unknown()
-    p["truth"] = [_raw_truth_spec(exp, i) for i in range(len(exp.raw))]
+    p["truth"] = [raw_truth_spec(exp, i) for i in range(len(exp.raw))]
     return p
 
 
-def _raw_truth_spec(exp: Experiment, i: int) -> dict:
-    """Validated true-distance spec of raw[i] (JSON-able, so it is fingerprinted)."""
-    r = exp.raw[i]
-    key = f"raw[{i}]"
-    o = r.options
-    has_d, has_p = "true_distance_m" in o, "pose" in o
-    if has_d == has_p:
-        raise ConfigError(exp.config_path, f"{key}.true_distance_m",
-                          "exactly one of true_distance_m (number or {\"tag:node\" = m} table) or pose = [x, y, z, yaw_rad]"
-                          " on every [[raw]] of a calibration experiment", o.get("true_distance_m", o.get("pose")))
-    if has_d:
-        v = o["true_distance_m"]
-        if isinstance(v, dict):
-            out = {}
-            for k, x in v.items():
-                if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x) or x < 0:
-                    raise ConfigError(exp.config_path, f"{key}.true_distance_m.{k}", "a distance in metres >= 0", x)
-                out[str(k)] = float(x)
-            return {"links": out}
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
-            raise ConfigError(exp.config_path, f"{key}.true_distance_m", "a distance in metres >= 0", v)
-        return {"distance": float(v)}
-    v = o["pose"]
-    if (not isinstance(v, list) or len(v) != 4
-            or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
-        raise ConfigError(exp.config_path, f"{key}.pose", "a list [x, y, z, yaw_rad] of 4 numbers", v)
-    return {"pose": [float(x) for x in v]}
-
-
-def _source_aliases(exp: Experiment, i: int) -> set[str]:
-    r = exp.raw[i]
-    out = {str(r.file), os.path.relpath(r.file, exp.root), r.file.name}
-    raw_cfg = exp.data.get("raw", [])
-    if i < len(raw_cfg) and isinstance(raw_cfg[i], dict) and isinstance(raw_cfg[i].get("file"), str):
-        out.add(raw_cfg[i]["file"])
-    try:
-        out.add(str(r.file.resolve()))
-    except OSError:
-        pass
-    return out
-
-
-def _match_sources(exp: Experiment, sources: list[str]) -> dict[str, int]:
-    """Map each ``source`` value of the ranges table to its [[raw]] index."""
-    out: dict[str, int] = {}
-    aliases = [_source_aliases(exp, i) for i in range(len(exp.raw))]
-    for s in sources:
-        hits = [i for i, a in enumerate(aliases) if s in a]
-        if len(hits) != 1:
-            hits = [i for i, a in enumerate(aliases) if Path(s).name in {Path(x).name for x in a}]
-        if len(hits) != 1:
-            raise StageInputError(f"{exp.config_path}: cannot tell which [[raw]] entry the ranges of source {s!r} "
-                                  f"come from ({len(hits)} candidates)")
-        out[s] = hits[0]
-    return out
-
-
-def _true_distance(exp: Experiment, spec: dict, tag: str, node: str, warn) -> float:
-    if "distance" in spec:
-        return spec["distance"]
-    if "links" in spec:
-        links = spec["links"]
-        for k in (f"{tag}:{node}", f"*:{node}", node):
-            if k in links:
-                return links[k]
-        return math.nan
-    x, y, z, yaw = spec["pose"]
-    anchors = {a.id: a for a in exp.anchors}
-    a = anchors.get(node)
-    if a is None or not a.known or a.x is None or a.y is None:
-        return math.nan
-    tags = {t.id: t for t in exp.tags}
-    lever = np.array(tags[tag].lever_arm if tag in tags else (0.0, 0.0, 0.0))
-    if tag not in tags:
-        warn(f"tag {tag} not in [[tags]]: lever arm taken as 0")
-    c, s = math.cos(yaw), math.sin(yaw)
-    rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    p = np.array([x, y, z]) + rz @ lever
-    az = a.z if a.z is not None else 0.0
-    return float(np.linalg.norm(np.array([a.x, a.y, az]) - p))
-
-
-def antenna_delay_step(ctx: StageContext) -> dict | None:
-    """Place for the TWR engineer's antenna-delay calibration.
-
-    Called before the range fit. When ``artifacts/ingest/twr.parquet`` exists, a step here
-    may estimate per-node antenna delays from the raw timestamps and return a dict that is
-    stored under ``summary["antenna_delay"]`` (and may write its own table via ``ctx``).
-    Implemented in :mod:`uwbloc.pipeline.twr_delays` (writes ``antenna_delays.parquet``);
-    returns None when the ingest wrote no twr.parquet.
-    """
-    from uwbloc.pipeline.twr_delays import antenna_delay_step as step
-
-    return step(ctx)
-
-
 def _run(ctx: StageContext) -> dict:
-    exp = ctx.exp
-    p = ctx.params
     body: dict = {}
-    ad = antenna_delay_step(ctx)
+    ad = antenna_delay_step(ctx)   # TWR experiments: per-node antenna delays first (None otherwise)
     if ad is not None:
         body["antenna_delay"] = ad
+    t, n_rows = _valid_ranges(ctx)
+    d = t.column("distance_m").to_numpy(zero_copy_only=False).astype(float)
+    d_true, point, combo = _true_distances(ctx, t)
+    use = _fitted(ctx, d_true, combo)
+    p = ctx.params
+    m = pa.array(use)
+    res = cal.calibrate(t.column("tag").combine_chunks().filter(m), t.column("node").combine_chunks().filter(m),
+                        point.filter(m), d_true[use], d[use], trim_fraction=p["trim_fraction"],
+                        min_samples=p["min_samples"], min_points=p["min_points"], pool_tags=p["pool_tags"])
+    for w in res.warnings:
+        ctx.warn(w)
+    ctx.write_table("calibration", to_table(_clean(res.models, CALIBRATION), CALIBRATION), CALIBRATION, "calibration")
+    ctx.write_table("points", to_table(_clean(res.points, CALIB_STATS), CALIB_STATS), CALIB_STATS, "calib_stats")
+    body.update(_summary(res, int(use.sum()), n_rows))
+    return body
+
+
+def _valid_ranges(ctx: StageContext) -> tuple[pa.Table, int]:
+    """The valid rows of ``trim/ranges.parquet`` and the number of rows it has."""
     table = ctx.read_table("trim", "ranges")
     n_rows = table.num_rows
     valid = np.asarray(table.column("valid").to_numpy(zero_copy_only=False), dtype=bool) if n_rows else np.zeros(0, bool)
     t = table.filter(valid) if n_rows else table
     if t.num_rows == 0:
-        raise StageInputError(f"{exp.root}: no valid ranges to calibrate on ({n_rows} rows, all invalid: "
+        raise StageInputError(f"{ctx.exp.root}: no valid ranges to calibrate on ({n_rows} rows, all invalid: "
                               "see artifacts/trim/summary.json and artifacts/ingest/quarantine.parquet)")
+    return t, n_rows
+
+
+def _true_distances(ctx: StageContext, t: pa.Table) -> tuple[np.ndarray, pa.DictionaryArray, np.ndarray]:
+    """Per row: the true distance (NaN when unknown, warned once per link point), the point
+    label (the raw file, as a dictionary array) and the (raw, tag, node) combination code."""
+    exp = ctx.exp
     tag_c, tag_names = cal._factorize(t.column("tag"))
     node_c, node_names = cal._factorize(t.column("node"))
     src_c, src_names = cal._factorize(t.column("source"))
-    d = t.column("distance_m").to_numpy(zero_copy_only=False).astype(float)
-    src_idx = _match_sources(exp, sorted(set(src_names)))
+    src_idx = match_sources(exp, sorted(set(src_names)))
     raw_i = np.array([src_idx[s] for s in src_names], dtype=np.int64)[src_c]
     # true distance per distinct (raw, tag, node), spread back to the rows
     combo = (raw_i * len(tag_names) + tag_c) * len(node_names) + node_c
@@ -171,33 +103,35 @@ def _run(ctx: StageContext) -> dict:
     for k, u in enumerate(uniq):
         ri, rest = divmod(int(u), len(tag_names) * len(node_names))
         tg, nd = tag_names[rest // len(node_names)], node_names[rest % len(node_names)]
-        vals[k] = _true_distance(exp, p["truth"][ri], tg, nd, ctx.warn)
+        vals[k] = true_distance(exp, ctx.params["truth"][ri], tg, nd, ctx.warn)
         if not math.isfinite(vals[k]):
             unknown.append(f"raw[{ri}] {tg}:{nd}")
-    d_true = vals[inv]
     for u in unknown:
         ctx.warn(f"{u}: no true distance (no matching true_distance_m key, or anchor without known position): "
                  "its ranges are not used")
     labels = [os.path.relpath(exp.raw[i].file, exp.root) for i in range(len(exp.raw))]
     point = pa.DictionaryArray.from_arrays(pa.array(raw_i, type=pa.int32()), pa.array(labels, type=pa.string()))
+    return vals[inv], point, combo
+
+
+def _fitted(ctx: StageContext, d_true: np.ndarray, combo: np.ndarray) -> np.ndarray:
+    """Rows the fit uses: a known true distance, not closer than ``min_true_m``."""
+    min_true_m = ctx.params["min_true_m"]
     use = np.isfinite(d_true)
-    if p["min_true_m"] > 0:
-        near = use & (d_true < p["min_true_m"])
+    if min_true_m > 0:
+        near = use & (d_true < min_true_m)
         if near.any():
-            ctx.warn(f"{len(np.unique(combo[near]))} link point(s) closer than min_true_m = {p['min_true_m']} m "
+            ctx.warn(f"{len(np.unique(combo[near]))} link point(s) closer than min_true_m = {min_true_m} m "
                      "not fitted")
         use &= ~near
     if not use.any():
-        raise StageInputError(f"{exp.root}: no range has a known true distance; set true_distance_m or pose "
+        raise StageInputError(f"{ctx.exp.root}: no range has a known true distance; set true_distance_m or pose "
                               "on the [[raw]] entries (see docs/calibration.md)")
-    m = pa.array(use)
-    res = cal.calibrate(t.column("tag").combine_chunks().filter(m), t.column("node").combine_chunks().filter(m),
-                        point.filter(m), d_true[use], d[use], trim_fraction=p["trim_fraction"],
-                        min_samples=p["min_samples"], min_points=p["min_points"], pool_tags=p["pool_tags"])
-    for w in res.warnings:
-        ctx.warn(w)
-    ctx.write_table("calibration", to_table(_clean(res.models, CALIBRATION), CALIBRATION), CALIBRATION, "calibration")
-    ctx.write_table("points", to_table(_clean(res.points, CALIB_STATS), CALIB_STATS), CALIB_STATS, "calib_stats")
+    return use
+
+
+def _summary(res, ranges_used: int, n_rows: int) -> dict:
+    """summary.json body: the fitted links and the bias per calibration point."""
     links = []
     for i in range(len(res.models["node"])):
         m = {c: _num(res.models[c][i]) for c in ("tag", "node", "a1", "a2_m", "a1_se", "a2_se_m", "r2", "sigma_m",
@@ -211,12 +145,11 @@ def _run(ctx: StageContext) -> dict:
             bias.setdefault(f"{pts['tag'][i]}:{pts['node'][i]}", []).append(
                 [round(float(pts["d_true_m"][i]), 4), round(float(pts["bias_m"][i]), 4)])
     n_invalid = int(sum(1 for v in res.models["valid"] if not v))
-    body.update({"direction": cal.DIRECTION, "model": "d_true = a1 * d_meas + a2", "normality_test": cal.NORMALITY_TEST,
-                 "ranges_used": int(use.sum()), "ranges_rows": n_rows, "points": len(pts["node"]),
-                 "links": links, "invalid_links": n_invalid,
-                 "mean_bias_m": {k: round(float(np.mean([b for _, b in v])), 4) for k, v in bias.items()},
-                 "bias_by_distance_m": bias})
-    return body
+    return {"direction": cal.DIRECTION, "model": "d_true = a1 * d_meas + a2", "normality_test": cal.NORMALITY_TEST,
+            "ranges_used": ranges_used, "ranges_rows": n_rows, "points": len(pts["node"]),
+            "links": links, "invalid_links": n_invalid,
+            "mean_bias_m": {k: round(float(np.mean([b for _, b in v])), 4) for k, v in bias.items()},
+            "bias_by_distance_m": bias}
 
 
 def _num(v):

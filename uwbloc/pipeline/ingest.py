@@ -9,7 +9,8 @@ measurement sets globally across files (file order, then line order), and writes
 - ``ingest.mcap``: a ``uwbloc.RangeSet`` per set on ``/ranges/<tag>`` and a
   ``foxglove.Log`` per rejected line on ``/quarantine``.
 
-Options (``[ingest]``; ``max_distance_m`` may also be set per ``[[raw]]``):
+Options (``[ingest]``; ``max_distance_m`` may also be set per ``[[raw]]``; parsed by
+:mod:`uwbloc.options.ingest`, which the readers share):
 
 ```toml
 [ingest]
@@ -25,55 +26,36 @@ from __future__ import annotations
 import json
 import os
 from collections import Counter
+from dataclasses import dataclass, field
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
+import pyarrow.parquet as pq
 
 from uwbloc.config import Experiment, RawLog, check_input_file
+from uwbloc.io.atomic import atomic_path
 from uwbloc.io.formats import _rules, get_range_reader
 from uwbloc.io.mcap_io import to_ns
-from uwbloc.io.parquet import to_table
+from uwbloc.io.parquet import PROVENANCE_KEY, SCHEMA_KEY, to_table
+from uwbloc.options.ingest import ingest_options
+from uwbloc.options.twr import delays_file, twr_options
 from uwbloc.pipeline.base import Stage, StageContext, register
+from uwbloc.schemas import SCHEMA_VERSION
+from uwbloc.schemas.columns import annotate
 from uwbloc.schemas.foxglove import time_msg
 from uwbloc.schemas.ranges import QUARANTINE, RANGES
-
-DEFAULT_MAX_DISTANCE_M = 500.0
-
-
-def ingest_options(exp: Experiment, raw: RawLog | None = None, extra: tuple[str, ...] = ()) -> dict:
-    """Validated ``[ingest]`` options, with per-file ``[[raw]] max_distance_m``.
-
-    ``[[raw]]`` tables also carry keys of other stages (calibration's ``true_distance_m``,
-    ``pose``), so unknown keys there are not reported; ``extra`` is unused (kept for readers).
-    """
-    s = exp.section("ingest")
-    max_d = s.float("max_distance_m", DEFAULT_MAX_DISTANCE_M, min=0.0, min_exclusive=True)
-    fast = s.bool("fast", True)
-    s.check_unknown()
-    if raw is not None:
-        r = raw.section(exp.config_path)
-        max_d = r.float("max_distance_m", max_d, min=0.0, min_exclusive=True)
-    tags = [t.id for t in exp.tags] if "tags" in exp.data else None
-    return {"max_distance_m": max_d, "fast": fast, "tags": tags}
-
+from uwbloc.schemas.twr import TWR_EXCHANGES
 
 def _params(exp: Experiment) -> dict:
     p = {k: v for k, v in ingest_options(exp).items() if k != "fast"}
     p["raw"] = [{"file": _source(r, exp), "format": r.format, "options": r.options} for r in exp.raw]
     p["anchors"] = exp.anchor_ids()
-    try:
-        from uwbloc.pipeline.twr_options import twr_options
-
-        p["twr"] = twr_options(exp).params()
-    except ImportError:  # pragma: no cover - TWR options module absent
-        pass
+    p["twr"] = twr_options(exp).params()
     return p
 
 
 def _inputs(exp: Experiment) -> list:
-    from uwbloc.pipeline.twr_options import delays_file
-
     extra = delays_file(exp)  # [twr] antenna_delays_from: another experiment's fitted delays
     return [r.file for r in exp.raw] + ([extra] if extra is not None else [])
 
@@ -121,10 +103,6 @@ class _RangesWriter:
     ROW_GROUP = 1 << 20
 
     def __init__(self, ctx: StageContext):
-        from uwbloc.io.parquet import PROVENANCE_KEY, SCHEMA_KEY
-        from uwbloc.schemas import SCHEMA_VERSION
-        from uwbloc.schemas.columns import annotate
-
         self.path = ctx.path("ranges.parquet")
         schema = annotate(RANGES, "ranges")
         meta = dict(schema.metadata or {})
@@ -136,8 +114,6 @@ class _RangesWriter:
         self.writer = None
 
     def __enter__(self):
-        from uwbloc.io.atomic import atomic_path
-
         self._ctx = atomic_path(self.path)
         self.tmp = self._ctx.__enter__()
         return self
@@ -149,8 +125,6 @@ class _RangesWriter:
             self._flush()
 
     def _flush(self) -> None:
-        import pyarrow.parquet as pq
-
         if self.writer is None:
             self.writer = pq.ParquetWriter(self.tmp, self.schema, compression="zstd")
         if self.buf:
@@ -196,101 +170,149 @@ class _Stats:
 
 
 def _run(ctx: StageContext) -> dict:
-    exp = ctx.exp
-    qrows, qtimes, twr_tables, per_file = [], [], [], []
-    set_base = 0
-    stats = _Stats()
+    tot = _Totals()
     with _RangesWriter(ctx) as rw, ctx.recording("ingest") as rec:
         mc = _McapSets(ctx, rec)
-        for raw in exp.raw:
-            where = f"{exp.config_path}: raw[{raw.index}] ({raw.file.name}): "
-            reader = get_range_reader(raw.format, where)
-            check_input_file(raw.file, f"raw[{raw.index}].file", exp.config_path)
-            parsed = reader(raw, exp)
-            src = _source(raw, exp)
-            max_d = ingest_options(exp, raw)["max_distance_m"]
-            # quarantined lines (sorted) get the time of the last set before them in this file;
-            # a streaming reader's quarantine grows as its parts are consumed
-            Q = parsed.quarantine
-            qt: list[float] = []
-            qk = 0
-            last_t = 0.0
-            n = n_sets = n_valid = invalidated = 0
-            top = set_base
-            for cols in parsed.iter_columns():
-                cols = dict(cols)
-                # the shared validity rule once more, on whatever the reader returned: no valid
-                # range is NaN, infinite, negative or above max_distance_m (docs/ingest.md)
-                invalidated += _enforce_rule(cols, max_d)
-                m = len(cols["set_index"])
-                si = np.asarray(cols["set_index"], dtype=np.int64) + set_base
-                cols["set_index"] = si
-                cols["source"] = _const_dict(src, m)
-                t = to_table(cols, RANGES)
-                del cols
-                if m:
-                    n_sets += int(np.unique(si).size)
-                    top = max(top, int(si.max()) + 1)
-                    lines_np = t.column("line").to_numpy()
-                    tp_np = t.column("t_package").to_numpy()
-                    if np.any(np.diff(lines_np) < 0):
-                        o = np.argsort(lines_np, kind="stable")
-                        lines_np, tp_np = lines_np[o], tp_np[o]
-                    hi = int(lines_np[-1])
-                    while qk < len(Q) and Q[qk][0] <= hi:
-                        k = int(np.searchsorted(lines_np, Q[qk][0])) - 1
-                        qt.append(float(tp_np[k]) if k >= 0 else last_t)
-                        qk += 1
-                    last_t = float(tp_np[-1])
-                    del lines_np, tp_np
-                n += m
-                n_valid += stats.add(t)
-                mc.write_sets(t)
-                rw.add(t)
-                del t
-            parsed.check_accounting()   # after the parts: a streaming reader's counts are final now
-            while qk < len(Q):
-                qt.append(last_t if n else 0.0)
-                qk += 1
-            if "twr" in parsed.extras:
-                from uwbloc.schemas.twr import TWR_EXCHANGES
-
-                tc = dict(parsed.extras["twr"])
-                tc["set_index"] = np.asarray(tc["set_index"], np.int64) + set_base
-                tc["source"] = _const_dict(src, len(tc["set_index"]))
-                twr_tables.append(to_table(tc, TWR_EXCHANGES))
-            set_base = top
-            for (line, rawb, reason, detail), t_q in zip(parsed.quarantine, qt):
-                qrows.append((src, line, rawb, reason, detail))
-                qtimes.append(t_q)
-            rej = Counter(q[2] for q in parsed.quarantine)
-            per_file.append({
-                "source": src, "format": raw.format, "lines_total": parsed.lines_total,
-                "lines_accepted": parsed.lines_accepted, "lines_rejected": len(parsed.quarantine),
-                "rejected_by_reason": dict(sorted(rej.items())), "lines_skipped": sum(parsed.skipped.values()),
-                "lines_skipped_by_kind": dict(sorted(parsed.skipped.items())), "sets": n_sets,
-                "ranges": n, "ranges_valid": n_valid, "ranges_invalidated_by_rule": invalidated,
-                "outside_experiment": _outside(raw, exp),
-                **({"fast_path_lines": parsed.extras["fast_path_lines"]} if "fast_path_lines" in parsed.extras else {}),
-            })
-            if parsed.lines_total and not parsed.lines_accepted:
-                ctx.warn(f"{src}: no line accepted ({len(parsed.quarantine)} rejected; see quarantine.parquet)")
-            del parsed
+        for raw in ctx.exp.raw:
+            _ingest_file(ctx, raw, tot, rw, mc)
         if rw.writer is None and not rw.buf:
             rw.add(RANGES.empty_table())
-        mc.write_quarantine(qrows, qtimes)
-
+        mc.write_quarantine(tot.qrows, tot.qtimes)
+    q = tot.qrows
     qcols = {
-        "source": [q[0] for q in qrows], "line": np.array([q[1] for q in qrows], np.int64),
-        "raw": [q[2] for q in qrows], "reason": [q[3] for q in qrows], "detail": [q[4] for q in qrows],
+        "source": [r[0] for r in q], "line": np.array([r[1] for r in q], np.int64),
+        "raw": [r[2] for r in q], "reason": [r[3] for r in q], "detail": [r[4] for r in q],
     }
     ctx.write_table("quarantine", to_table(qcols, QUARANTINE), QUARANTINE, "quarantine")
-    if twr_tables:
-        from uwbloc.schemas.twr import TWR_EXCHANGES
+    if tot.twr_tables:
+        ctx.write_table("twr", pa.concat_tables(tot.twr_tables), TWR_EXCHANGES, "twr")
+    return _summary(ctx, tot)
 
-        ctx.write_table("twr", pa.concat_tables(twr_tables), TWR_EXCHANGES, "twr")
 
-    rej = Counter(q[3] for q in qrows)
+@dataclass
+class _Totals:
+    """What ingest accumulates over the raw files (the ranges themselves are streamed out)."""
+
+    stats: _Stats = field(default_factory=_Stats)
+    qrows: list = field(default_factory=list)      # (source, line, raw bytes, reason, detail)
+    qtimes: list = field(default_factory=list)     # the time given to each quarantined line
+    twr_tables: list = field(default_factory=list)
+    per_file: list = field(default_factory=list)   # summary["files"]
+    set_base: int = 0                              # the next global set index
+
+
+@dataclass
+class _FileCounts:
+    ranges: int = 0
+    sets: int = 0
+    valid: int = 0
+    invalidated: int = 0
+    top: int = 0   # one past the highest global set index of the file
+
+
+class _QuarantineTimes:
+    """Quarantined lines (sorted) get the time of the last set before them in their file; a
+    streaming reader's quarantine grows as its parts are consumed."""
+
+    def __init__(self, quarantine: list):
+        self.q = quarantine
+        self.times: list[float] = []
+        self.k = 0
+        self.last_t = 0.0
+
+    def advance(self, t: pa.Table) -> None:
+        """Times of the quarantined lines up to the last line of this (non-empty) part."""
+        lines_np = t.column("line").to_numpy()
+        tp_np = t.column("t_package").to_numpy()
+        if np.any(np.diff(lines_np) < 0):
+            o = np.argsort(lines_np, kind="stable")
+            lines_np, tp_np = lines_np[o], tp_np[o]
+        hi = int(lines_np[-1])
+        while self.k < len(self.q) and self.q[self.k][0] <= hi:
+            k = int(np.searchsorted(lines_np, self.q[self.k][0])) - 1
+            self.times.append(float(tp_np[k]) if k >= 0 else self.last_t)
+            self.k += 1
+        self.last_t = float(tp_np[-1])
+
+    def finish(self) -> list[float]:
+        """The lines after the last set get its time (0 when the file gave no range)."""
+        while self.k < len(self.q):
+            self.times.append(self.last_t)
+            self.k += 1
+        return self.times
+
+
+def _ingest_file(ctx: StageContext, raw: RawLog, tot: _Totals, rw: _RangesWriter, mc: "_McapSets") -> None:
+    """One raw log: read, number its sets after the previous files', stream its ranges out."""
+    exp = ctx.exp
+    reader = get_range_reader(raw.format, f"{exp.config_path}: raw[{raw.index}] ({raw.file.name}): ")
+    check_input_file(raw.file, f"raw[{raw.index}].file", exp.config_path)
+    parsed = reader(raw, exp)
+    src = _source(raw, exp)
+    qt = _QuarantineTimes(parsed.quarantine)
+    c = _stream_parts(parsed, src, ingest_options(exp, raw)["max_distance_m"], tot, qt, rw, mc)
+    parsed.check_accounting()   # after the parts: a streaming reader's counts are final now
+    times = qt.finish()
+    if "twr" in parsed.extras:
+        tc = dict(parsed.extras["twr"])
+        tc["set_index"] = np.asarray(tc["set_index"], np.int64) + tot.set_base
+        tc["source"] = _const_dict(src, len(tc["set_index"]))
+        tot.twr_tables.append(to_table(tc, TWR_EXCHANGES))
+    tot.set_base = c.top
+    for (line, rawb, reason, detail), t_q in zip(parsed.quarantine, times):
+        tot.qrows.append((src, line, rawb, reason, detail))
+        tot.qtimes.append(t_q)
+    tot.per_file.append(_file_summary(raw, exp, src, parsed, c))
+    if parsed.lines_total and not parsed.lines_accepted:
+        ctx.warn(f"{src}: no line accepted ({len(parsed.quarantine)} rejected; see quarantine.parquet)")
+
+
+def _stream_parts(parsed, src: str, max_d: float, tot: _Totals, qt: _QuarantineTimes, rw: _RangesWriter,
+                  mc: "_McapSets") -> _FileCounts:
+    """Each part of a reader's columns -> a RANGES table, written to ranges.parquet and
+    ingest.mcap and counted; only counts stay in memory."""
+    c = _FileCounts(top=tot.set_base)
+    for cols in parsed.iter_columns():
+        cols = dict(cols)
+        # the shared validity rule once more, on whatever the reader returned: no valid
+        # range is NaN, infinite, negative or above max_distance_m (docs/ingest.md)
+        c.invalidated += _enforce_rule(cols, max_d)
+        m = len(cols["set_index"])
+        si = np.asarray(cols["set_index"], dtype=np.int64) + tot.set_base
+        cols["set_index"] = si
+        cols["source"] = _const_dict(src, m)
+        t = to_table(cols, RANGES)
+        del cols
+        if m:
+            c.sets += int(np.unique(si).size)
+            c.top = max(c.top, int(si.max()) + 1)
+            qt.advance(t)
+        c.ranges += m
+        c.valid += tot.stats.add(t)
+        mc.write_sets(t)
+        rw.add(t)
+        del t
+    return c
+
+
+def _file_summary(raw: RawLog, exp: Experiment, src: str, parsed, c: _FileCounts) -> dict:
+    rej = Counter(q[2] for q in parsed.quarantine)
+    return {
+        "source": src, "format": raw.format, "lines_total": parsed.lines_total,
+        "lines_accepted": parsed.lines_accepted, "lines_rejected": len(parsed.quarantine),
+        "rejected_by_reason": dict(sorted(rej.items())), "lines_skipped": sum(parsed.skipped.values()),
+        "lines_skipped_by_kind": dict(sorted(parsed.skipped.items())), "sets": c.sets,
+        "ranges": c.ranges, "ranges_valid": c.valid, "ranges_invalidated_by_rule": c.invalidated,
+        "outside_experiment": _outside(raw, exp),
+        **({"fast_path_lines": parsed.extras["fast_path_lines"]} if "fast_path_lines" in parsed.extras else {}),
+    }
+
+
+def _summary(ctx: StageContext, tot: _Totals) -> dict:
+    """summary.json body: totals over the files, per node and per tag; warns about tags
+    without ranges and raw files outside the folder."""
+    exp, per_file, stats = ctx.exp, tot.per_file, tot.stats
+    rej = Counter(q[3] for q in tot.qrows)
     skipped: Counter = Counter()
     for f in per_file:
         skipped.update(f["lines_skipped_by_kind"])
@@ -318,7 +340,7 @@ def _run(ctx: StageContext) -> dict:
         "nodes": nodes,
         "ranges_by_node": {k: by_node[k] for k in nodes},
         "tags": tags,
-        "twr_exchanges": int(sum(t.num_rows for t in twr_tables)),
+        "twr_exchanges": int(sum(t.num_rows for t in tot.twr_tables)),
         "files": per_file,
     }
 

@@ -14,11 +14,14 @@ or a config error stop the run before anything is written.
 from __future__ import annotations
 
 import copy
+import difflib
+import os
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from uwbloc import config
 from uwbloc.config import CONFIG_NAME, Experiment, load_experiment
 from uwbloc.errors import ConfigError, StageInputError, UwblocError
 from uwbloc.pipeline.base import REGISTRY, StageResult, input_files, load_stages, run_stage, stages_in_order
@@ -45,8 +48,6 @@ def check_stage_name(name: str | None, option: str = "--until") -> None:
         return
     names = stage_names()
     if name not in names:
-        import difflib
-
         close = difflib.get_close_matches(name, names, n=1)
         hint = f" (did you mean {close[0]!r}?)" if close else ""
         raise UwblocError(f"{option} {name!r}: no such stage{hint}; stages: {', '.join(names)}")
@@ -96,17 +97,21 @@ def _stages_up_to(exp: Experiment, until: str | None) -> list[str]:
     return out
 
 
+def validate_experiment(folder: str | Path | Experiment) -> Experiment:
+    """The whole ``experiment.toml`` checked before any stage runs: the file-level rules of
+    :func:`uwbloc.config.validate_experiment`, handed the stage registry (every stage's table
+    is a known table; every stage that applies validates its options)."""
+    load_stages()
+    return config.validate_experiment(folder, stages_in_order())
+
+
 def validate(exp: Experiment, stages: list[str]) -> None:
     """Every option of every stage that will run, checked now (a typo in ``[score]`` stops
-    the run before ingest). Uses the whole-file validator of ``uwbloc.config`` when it has
-    one, and every stage's own ``params`` validator (each checks its table's unknown keys).
-    A missing input of another experiment (not made yet) is not a config error: it is
+    the run before ingest): the whole-file validation (:func:`validate_experiment`) and
+    every stage's own ``params`` validator (each checks its table's unknown keys). A
+    missing input of another experiment (not made yet) is not a config error: it is
     made by the dependency step or reported when the stage runs."""
-    import uwbloc.config as config
-
-    whole = getattr(config, "validate_experiment", None)
-    if callable(whole):
-        whole(exp)
+    validate_experiment(exp)
     for name in stages:
         st = REGISTRY[name]
         if st.params is None:
@@ -152,18 +157,10 @@ def _later(a: str | None, b: str | None) -> str | None:
     return a if REGISTRY[a].order >= REGISTRY[b].order else b
 
 
-def plan_run(folders: list[Path], until: str | None = None,
-             overrides: dict[str, dict[str, Any]] | None = None) -> list[Step]:
-    """The ordered steps for ``uwbloc run FOLDERS``: dependencies first, all validated.
-
-    1. how far each experiment must go: a named one to ``until``; one another needs, to
-       the stage whose artifacts are read (further if named too);
-    2. every experiment's config validated for the stages it will run;
-    3. a dependency-first order (named order otherwise), a cycle being an error."""
-    load_stages()
-    check_stage_name(until)
-    shown = {Path(f).resolve(): Path(f) for f in folders}
-    named = list(shown)
+def _walk_dependencies(named: list[Path], shown: dict[Path, Path], until: str | None,
+                       overrides: dict[str, dict[str, Any]] | None):
+    """Every experiment the named ones need, how far each must go, who needs it, and the
+    dependency edges {root: {dependency: latest stage needed}}."""
     limit: dict[Path, str | None] = {r: until for r in named}
     needed_by: dict[Path, list[str]] = {r: [] for r in named}
     exps: dict[Path, Experiment] = {}
@@ -183,6 +180,11 @@ def plan_run(folders: list[Path], until: str | None = None,
             if dep not in limit or new != limit[dep]:
                 limit[dep] = new
                 work.append(dep)
+    return exps, limit, needed_by, edges
+
+
+def _dependency_order(named: list[Path], edges: dict[Path, dict[Path, str]]) -> list[Path]:
+    """Dependencies first, the named order otherwise; a cycle is an error."""
     order: list[Path] = []
     state: dict[Path, int] = {}
     path: list[Path] = []
@@ -203,8 +205,24 @@ def plan_run(folders: list[Path], until: str | None = None,
 
     for r in named:
         visit(r)
+    return order
+
+
+def plan_run(folders: list[Path], until: str | None = None,
+             overrides: dict[str, dict[str, Any]] | None = None) -> list[Step]:
+    """The ordered steps for ``uwbloc run FOLDERS``: dependencies first, all validated.
+
+    1. how far each experiment must go: a named one to ``until``; one another needs, to
+       the stage whose artifacts are read (further if named too);
+    2. every experiment's config validated for the stages it will run;
+    3. a dependency-first order (named order otherwise), a cycle being an error."""
+    load_stages()
+    check_stage_name(until)
+    shown = {Path(f).resolve(): Path(f) for f in folders}
+    named = list(shown)
+    exps, limit, needed_by, edges = _walk_dependencies(named, shown, until, overrides)
     steps = []
-    for r in order:
+    for r in _dependency_order(named, edges):
         stages = _stages_up_to(exps[r], limit[r])
         validate(exps[r], stages)
         steps.append(Step(shown.get(r, _display(r)), limit[r], r in shown, needed_by.get(r, []), stages))
@@ -212,8 +230,6 @@ def plan_run(folders: list[Path], until: str | None = None,
 
 
 def _display(p: Path) -> Path:
-    import os
-
     try:
         rel = os.path.relpath(p)
     except ValueError:

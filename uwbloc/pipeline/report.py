@@ -26,10 +26,13 @@ import html
 import json
 import os
 import re
+from urllib.parse import quote
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 
+from uwbloc.errors import ConfigError
 from uwbloc.pipeline.base import SUMMARY, STAGE_ORDER, Stage, StageContext, register
+from uwbloc.report.base import FORMATS, ReportContext, load_sections
 
 DEFAULT_INDEX = "../../reports/index.html"
 
@@ -69,7 +72,7 @@ ul.artifacts { columns: 2; font-size: 13px; }
 
 
 def _md_to_html(md: str) -> str:
-    from markdown_it import MarkdownIt
+    from markdown_it import MarkdownIt   # ~0.1 s to import: only when a page is written
 
     return MarkdownIt("commonmark", {"html": False}).enable("table").render(md)
 
@@ -93,9 +96,6 @@ def page_html(title: str, meta: str, sections: list[tuple[str, str]], links: str
 
 
 def _params(exp) -> dict:
-    from uwbloc.errors import ConfigError
-    from uwbloc.report.base import FORMATS
-
     s = exp.section("report")
     fm = s.list("formats", ["png"], item=str)
     bad = [f for f in fm if f not in FORMATS]
@@ -114,8 +114,6 @@ def _rel_link(target, start) -> str:
 
 def _links(ctx: StageContext) -> tuple[str, str]:
     """(HTML nav, Markdown line): the index, the calibration experiment's page, the artifacts."""
-    from urllib.parse import quote
-
     exp = ctx.exp
     out = ctx.out_dir
     items: list[tuple[str, str]] = [("All experiments (index)", _rel_link(exp.root / ctx.params.get("index", DEFAULT_INDEX), out))]
@@ -133,8 +131,6 @@ def _links(ctx: StageContext) -> tuple[str, str]:
 
 def _artifacts_md(ctx: StageContext) -> str:
     """Every file the other stages list in their summaries, linked (relative)."""
-    from urllib.parse import quote
-
     exp = ctx.exp
     lines = []
     for st in STAGE_ORDER:
@@ -160,11 +156,9 @@ def _md_escape(s: str) -> str:
 
 
 def _run(ctx: StageContext) -> dict:
-    import matplotlib
+    import matplotlib   # heavy: only when the report is drawn
 
     matplotlib.use("Agg")
-    from uwbloc.report.base import ReportContext, load_sections
-
     exp = ctx.exp
     intro = (f"{exp.description}\n\n" if exp.description else "") + \
         f"Kind: {exp.kind}; {len(exp.anchors)} anchors; tags: {', '.join(t.id for t in exp.tags)}.\n"

@@ -32,11 +32,11 @@ from pathlib import Path
 
 import numpy as np
 
+from uwbloc.config import Section
 from uwbloc.errors import UwblocError
 from uwbloc.io.formats import ParsedLog, Truth, _rules, range_reader, truth_reader
-
-DEFAULT_MAX_DISTANCE_M = 500.0
 from uwbloc.io.formats.tum import finish_truth
+from uwbloc.options.ingest import DEFAULT_MAX_DISTANCE_M, ingest_options
 
 STATIC_FIELDS = 21
 STATIC_DISTANCE_COL = 4
@@ -246,8 +246,6 @@ def ros_anchor(path: Path) -> tuple[str, tuple[float, float, float]]:
 
 
 def _max_d(raw, exp) -> float:
-    from uwbloc.pipeline.ingest import ingest_options
-
     return ingest_options(exp, raw)["max_distance_m"]
 
 
@@ -299,8 +297,6 @@ def read_rtk(path: Path, z_offset_m: float = 1.0) -> Truth:
 
 @truth_reader("hanyang-rtk", keys=("z_offset_m",))
 def read_hanyang_rtk(gt, exp=None) -> Truth:
-    from uwbloc.config import Section
-
     cfg = exp.config_path if exp is not None else Path(gt.file)
     s = Section(cfg, "ground_truth", gt.options)
     z = s.float("z_offset_m", 1.0)

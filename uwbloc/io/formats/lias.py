@@ -38,6 +38,7 @@ import numpy as np
 from uwbloc.core.rigid_body import CONVENTIONS, quat_from_components
 from uwbloc.errors import UwblocError
 from uwbloc.io.formats import ParsedLog, Truth, _rules, range_reader, truth_reader
+from uwbloc.options.ingest import ingest_options
 
 N_ANCHORS = 8
 N_TAGS = 3
@@ -167,8 +168,6 @@ def read_lias(raw, exp) -> ParsedLog:
     s.list("use_tags", None, item=str)  # validated; other keys (pose, ...) belong to later stages
     every = s.int("every", 1, min=1)
     use = _tag_subset(raw.options, tag_ids)
-    from uwbloc.pipeline.ingest import ingest_options
-
     m = LiasMatrix(raw.file, every, ingest_options(exp, raw)["max_distance_m"])
     n = m.line.size
     T = len(use)

@@ -20,6 +20,7 @@ import numpy as np
 
 from uwbloc.errors import UwblocError
 from uwbloc.io.formats import ParsedLog, Truth, _rules, range_reader, truth_reader
+from uwbloc.options.ingest import ingest_options
 
 
 def scan_range2(path: Path) -> dict[str, tuple[float, float, int]]:
@@ -44,8 +45,6 @@ def read_librsf(raw, exp) -> ParsedLog:
     tol = s.float("anchor_tolerance_m", 0.05, min=0.0)
     grouping = s.str("sets", "cycle", choices=("cycle", "record"))
     known = {a.id: a for a in exp.anchors}
-    from uwbloc.pipeline.ingest import ingest_options
-
     max_d = ingest_options(exp, raw)["max_distance_m"]
     lines = _rules.split_lines(Path(raw.file).read_bytes())   # the shared line rule: LF only, CR kept
     q: list[tuple[int, bytes, str, str | None]] = []

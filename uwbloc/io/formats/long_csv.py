@@ -36,6 +36,7 @@ import numpy as np
 
 from uwbloc.errors import UwblocError
 from uwbloc.io.formats import ParsedLog, _rules, range_reader
+from uwbloc.options.ingest import ingest_options
 
 RANGE_UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
@@ -122,8 +123,6 @@ def read_long_csv(raw, exp) -> ParsedLog:
     tunit = s.str("time_unit", "s", choices=tuple(TIME_UNITS))
     tol = s.float("anchor_tolerance_m", 0.05, min=0.0)
     set_tol = s.float("set_tolerance_s", 0.0, min=0.0)
-    from uwbloc.pipeline.ingest import ingest_options
-
     max_d = ingest_options(exp, raw)["max_distance_m"]
     lines, rows, bad = split_rows_checked(raw.file, delim)
     header = None

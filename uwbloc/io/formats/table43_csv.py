@@ -28,6 +28,7 @@ from uwbloc.io.formats import ParsedLog, range_reader
 from uwbloc.io.formats import _rangelog as R
 from uwbloc.io.formats import _rules
 from uwbloc.io.formats.uwbloc_serial import DEFAULT_MAX_DISTANCE_M, Reject, _time, _uint
+from uwbloc.options.ingest import ingest_options
 
 _RE_HEAD = re.compile(r"sample,time((?:,dist\d+)+)")
 _RE_NEG = re.compile(rb"-\s*\d+(?:\.\d*)?")
@@ -148,8 +149,6 @@ def _parse_row(content: bytes, n_nodes: int, has_eol: bool):
 @range_reader("table43-csv", keys=("tag",))
 def read(raw, exp) -> ParsedLog:
     """``[[raw]] format = "table43-csv"``; options ``tag``, ``max_distance_m``."""
-    from uwbloc.pipeline.ingest import ingest_options
-
     o = ingest_options(exp, raw, extra=("tag",))
     tag = raw.section(exp.config_path).str("tag", exp.tags[0].id)
     return parse(raw.file, exp.anchor_ids(), tag, o["tags"], o["max_distance_m"])

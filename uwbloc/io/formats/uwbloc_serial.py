@@ -24,6 +24,7 @@ millimetres, ``distance_m = mm / 1000``.
 
 from __future__ import annotations
 
+import ctypes
 import re
 from pathlib import Path
 
@@ -33,7 +34,10 @@ import pyarrow.compute as pc
 
 from uwbloc.io.formats import ParsedLog, range_reader
 from uwbloc.io.formats import _rangelog as R
-from uwbloc.io.formats import _rules
+from uwbloc.io.formats import _rules, _serial_jit   # numba only when its kernel is first asked for
+from uwbloc.options.ingest import DEFAULT_MAX_DISTANCE_M, ingest_options
+from uwbloc.options.twr import TwrOptions, convert, twr_options
+from uwbloc.schemas.twr import RANGE_METHOD
 
 VERSION = 1
 HEADER_PREFIX = b"#uwbloc-serial"
@@ -41,7 +45,6 @@ DEFAULT_CHUNK = 1 << 20
 JIT_MIN_BYTES = 8 << 20   # engine "auto": the compiled kernel for files from this size on
 STREAM_MIN_BYTES = 32 << 20   # read(): from this size on the columns come in parts (ingest memory)
 SEGMENT_LINES = 1 << 18       # lines per part
-DEFAULT_MAX_DISTANCE_M = 500.0
 
 _ID = rb"[A-Za-z0-9_.\-]+"
 _RE_TIME = re.compile(rb"\d+(?:\.\d+)?")
@@ -319,8 +322,6 @@ class _Chunker:
 
     def __init__(self, fast: bool, engine: str = "auto"):
         self.fast = fast
-        from uwbloc.io.formats import _serial_jit
-
         self.jit = _serial_jit if (engine in ("auto", "numba") and _serial_jit.get_kernel() is not None) else None
         if engine == "numba" and self.jit is None:
             raise RuntimeError("numba is not available")
@@ -583,8 +584,6 @@ def _trim_heap() -> None:
     global _MALLOC_TRIM
     if _MALLOC_TRIM is None:
         try:
-            import ctypes
-
             _MALLOC_TRIM = ctypes.CDLL("libc.so.6").malloc_trim
         except (OSError, AttributeError):
             _MALLOC_TRIM = False
@@ -788,11 +787,7 @@ def _set_index_of_lines(b: R.LineBatch, accepted: np.ndarray, which: list[int]) 
 def _twr_rows(b: R.LineBatch, idx: list[int], ch: _Chunker, twr, max_distance_m: float):
     """Distances of the accepted T lines via the TWR core (``[twr]`` options)."""
     if twr is None:
-        from uwbloc.pipeline.twr_options import TwrOptions
-
         twr = TwrOptions()
-    from uwbloc.pipeline.twr_options import convert
-    from uwbloc.schemas.twr import RANGE_METHOD
 
     if callable(twr):
         twr = twr()
@@ -829,13 +824,9 @@ def _twr_rows(b: R.LineBatch, idx: list[int], ch: _Chunker, twr, max_distance_m:
 @range_reader("uwbloc-serial", keys=())
 def read(raw, exp) -> ParsedLog:
     """``[[raw]] format = "uwbloc-serial"``; options: ``max_distance_m`` (else ``[ingest]``)."""
-    from uwbloc.pipeline.ingest import ingest_options
-
     o = ingest_options(exp, raw)
 
     def twr():
-        from uwbloc.pipeline.twr_options import twr_options
-
         return twr_options(exp)
 
     seg = SEGMENT_LINES if raw.file.stat().st_size >= STREAM_MIN_BYTES else None

@@ -19,6 +19,7 @@ import math
 
 import numpy as np
 
+from uwbloc.io.safe_names import safe_name
 from uwbloc.report.base import ReportSection
 
 FIG52_TARGET_M = 4.0
@@ -56,7 +57,7 @@ def _render_apply(rc) -> None:
 
 
 def _render_calibration(rc) -> None:
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt   # heavy: only when the section is drawn
 
     cal = rc.read_table("calibrate", "calibration").to_pydict()
     pts = rc.read_table("calibrate", "points").to_pydict()
@@ -121,20 +122,14 @@ def _natural(s: str):
 
 
 def _samples(rc):
-    """Valid trimmed-input samples with their point label (same mapping as calibrate)."""
-    from uwbloc.pipeline import calibrate as cst
-
-    exp = rc.stage.exp
+    """Valid trimmed-input samples with their point label, read from the artifacts: the
+    ``source`` of a range (ingest: the raw file relative to the experiment) is the ``point``
+    label calibrate gives the raw file's calibration points."""
     t = rc.read_table("trim", "ranges")
     t = t.filter(t.column("valid"))
-    srcs = t.column("source").combine_chunks().cast("string").to_pylist()
-    idx = cst._match_sources(exp, sorted(set(srcs)))
-    import os
-
-    lab = {i: os.path.relpath(exp.raw[i].file, exp.root) for i in range(len(exp.raw))}
     return (np.array(t.column("tag").combine_chunks().cast("string").to_pylist(), dtype=object),
             np.array(t.column("node").combine_chunks().cast("string").to_pylist(), dtype=object),
-            np.array([lab[idx[s]] for s in srcs], dtype=object),
+            np.array(t.column("source").combine_chunks().cast("string").to_pylist(), dtype=object),
             t.column("distance_m").to_numpy(zero_copy_only=False).astype(float))
 
 
@@ -209,8 +204,6 @@ def _fit_figure(rc, plt, cal, pts, t, n, lb, single) -> None:
     a1.set_xlabel("d_true (m)")
     a1.set_ylabel("residual (mm)")
     fig.tight_layout()
-    from uwbloc.io.safe_names import safe_name
-
     rc.figure(f"fit_{safe_name(lb)}", fig, f"Calibration fit, node {lb}: measured vs true distance, fitted line, residuals")
 
 

@@ -13,12 +13,16 @@ measured one (``uwbloc.core.twr.closed_form_tof``).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 
 from uwbloc.config import Experiment
 from uwbloc.core import twr as core
+from uwbloc.io.formats import get_truth_reader
+from uwbloc.options.calibration import match_sources, raw_truth_spec, true_distance
+from uwbloc.options.twr import convert, twr_options
 from uwbloc.report.base import ReportSection
 from uwbloc.schemas.twr import TIMESTAMP_FIELDS
 
@@ -52,22 +56,18 @@ def true_distances(exp: Experiment, twr_table, ranges_table, warn=lambda m: None
     nodes = _col(twr_table, "node").to_pylist()
     srcs = _col(twr_table, "source").to_pylist()
     out = np.full(n, np.nan)
-    if exp.kind == "calibration":
-        from uwbloc.pipeline.calibrate import _match_sources, _raw_truth_spec, _true_distance
-
-        specs = [_raw_truth_spec(exp, i) for i in range(len(exp.raw))]
-        idx = _match_sources(exp, sorted(set(srcs)))
+    if exp.kind == "calibration":   # the same truth as the calibrate stage's antenna-delay fit
+        specs = [raw_truth_spec(exp, i) for i in range(len(exp.raw))]
+        idx = match_sources(exp, sorted(set(srcs)))
         cache: dict = {}
         for j, (s, tg, nd) in enumerate(zip(srcs, tags, nodes)):
             k = (idx[s], tg, nd)
             if k not in cache:
-                cache[k] = _true_distance(exp, specs[k[0]], tg, nd, warn)
+                cache[k] = true_distance(exp, specs[k[0]], tg, nd, warn)
             out[j] = cache[k]
         return out, "true distances from the calibration runs' true_distance_m / pose"
     if exp.ground_truth is None or ranges_table is None:
         return out, "no ground truth: bias not available"
-    from uwbloc.io.formats import get_truth_reader
-
     truth = get_truth_reader(exp.ground_truth.format)(exp.ground_truth, exp)
     off = exp.ground_truth.clock_offset
     note_off = ""
@@ -92,7 +92,7 @@ def true_distances(exp: Experiment, twr_table, ranges_table, warn=lambda m: None
     if truth.quat is None:
         pos = pos + np.array([lever.get(tg, np.zeros(3)) for tg in np.array(tags, dtype=object)[inside]])
     else:  # rotate the lever arm with the nearest truth orientation
-        from scipy.spatial.transform import Rotation
+        from scipy.spatial.transform import Rotation   # scipy is heavy: only for oriented truth
 
         q = truth.quat[np.clip(np.searchsorted(truth.t, t_ex[inside]), 0, len(truth.t) - 1)]
         la = np.array([lever.get(tg, np.zeros(3)) for tg in np.array(tags, dtype=object)[inside]])
@@ -109,10 +109,6 @@ def method_rows(exp: Experiment, twr_table, d_true: np.ndarray, node_delays: dic
     """Per method: n, bias, std, RMSE, p95 |error| (m) on the exchanges it can use, and the
     closed-form bias for simulated experiments. ``node_delays`` replaces the configured
     per-node antenna delays (e.g. those the calibrate stage fitted)."""
-    import dataclasses
-
-    from uwbloc.pipeline.twr_options import twr_options
-
     opts = twr_options(exp)
     if node_delays is not None:
         opts = dataclasses.replace(opts, antenna_delay_ticks={**opts.antenna_delay_ticks, **node_delays})
@@ -149,8 +145,6 @@ def method_rows(exp: Experiment, twr_table, d_true: np.ndarray, node_delays: dic
 
 
 def _convert(opts, method, nodes, tags, ts, n):
-    from uwbloc.pipeline.twr_options import convert
-
     return convert(opts, np.full(n, method, dtype=object), nodes, tags, *ts)
 
 
@@ -208,7 +202,7 @@ def _render(rc) -> None:
                "method, whose bias they absorb)", rows, sim)
     errs = [(r["name"], r["errors"]) for r in rows if r["errors"].size]
     if errs:
-        import matplotlib.pyplot as plt
+        import matplotlib.pyplot as plt   # heavy: only when a figure is drawn
 
         fig, ax = plt.subplots(figsize=(6.5, 3.2))
         ax.boxplot([1e3 * e for _, e in errs], whis=(2.5, 97.5), showfliers=False)

@@ -14,8 +14,11 @@ antenna_delays_from = "../cal"  # or: the delays a calibration experiment's cali
                                 # entries of antenna_delay_ticks override single nodes
 ```
 
-Every key is optional. This module registers no stage: ingest calls :func:`twr_options`
-and :func:`convert` (both pure apart from reading ``exp``), calibrate fits the delays.
+Every key is optional. The serial reader (``uwbloc.io.formats.uwbloc_serial``) calls
+:func:`twr_options` and :func:`convert` (both pure apart from reading ``exp`` and, with
+``antenna_delays_from``, the other experiment's delays table), the ingest stage fingerprints
+:meth:`TwrOptions.params`, calibrate fits the delays and the report's TWR section converts
+every exchange with each method.
 """
 
 from __future__ import annotations
@@ -58,7 +61,7 @@ def delays_file(exp: Experiment):
 
 
 def _fitted_delays(exp: Experiment, ref: str) -> dict[str, float]:
-    import pyarrow.parquet as pq
+    import pyarrow.parquet as pq   # heavy; only when the delays come from another experiment
 
     path = delays_file(exp)
     source = path.parents[2]  # <experiment>/artifacts/calibrate/antenna_delays.parquet
