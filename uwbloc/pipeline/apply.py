@@ -136,14 +136,7 @@ def _run(ctx: StageContext) -> dict:
     p = ctx.params
     table = ctx.read_table("trim", "ranges")
     n = table.num_rows
-    calib = None
-    cdir = _calib_dir(ctx.exp)
-    if cdir is not None:
-        f = cdir / "artifacts" / "calibrate" / "calibration.parquet"
-        if not f.exists():
-            raise StageInputError(f"{ctx.exp.config_path}: [apply] calibration = {p['calibration']!r}: {f} does not "
-                                  f"exist (run 'uwbloc calibrate {cdir}' first)")
-        calib = parquet.read_table(f)
+    calib = _read_calibration(ctx)
     d = table.column("distance_m").to_numpy(zero_copy_only=False).astype(float) if n else np.empty(0)
     corrected, sigma, missing = apply_calibration(table.column("tag"), table.column("node"), d, calib, p["sigma_m"],
                                                  p["sigma_model"], p["fallback_node"], p["sigma_source"])
@@ -154,6 +147,29 @@ def _run(ctx: StageContext) -> dict:
     with np.errstate(invalid="ignore"):
         below = valid & (corrected < p["min_valid_m"])
     valid = valid & ~below
+    schema = applied_schema(table.schema)
+    table, reason = _applied_table(table, valid, below, corrected, d, sigma)
+    ctx.write_table("ranges", table, schema, "applied")
+    return _summary(p, table, valid, below, corrected, d, sigma, missing, reason)
+
+
+def _read_calibration(ctx: StageContext) -> pa.Table | None:
+    """The ``[apply] calibration`` experiment's calibration.parquet (None: pass-through)."""
+    cdir = _calib_dir(ctx.exp)
+    if cdir is None:
+        return None
+    f = cdir / "artifacts" / "calibrate" / "calibration.parquet"
+    if not f.exists():
+        raise StageInputError(f"{ctx.exp.config_path}: [apply] calibration = {ctx.params['calibration']!r}: {f} does "
+                              f"not exist (run 'uwbloc calibrate {cdir}' first)")
+    return parquet.read_table(f)
+
+
+def _applied_table(table: pa.Table, valid: np.ndarray, below: np.ndarray, corrected: np.ndarray, d: np.ndarray,
+                   sigma: np.ndarray) -> tuple[pa.Table, pa.Array]:
+    """trim's table with valid/reason/distance_m updated, distance_raw_m and sigma_m added;
+    and the new reason column (as strings)."""
+    n = table.num_rows
     sch = table.schema.remove_metadata()
     rtype = sch.field("reason").type
     reason = table.column("reason").combine_chunks().cast(pa.string())
@@ -165,8 +181,10 @@ def _run(ctx: StageContext) -> dict:
     table = table.set_column(sch.get_field_index("distance_m"), sch.field("distance_m"), pa.array(corrected))
     table = table.append_column(pa.field("distance_raw_m", pa.float64(), nullable=True), pa.array(d))
     table = table.append_column(pa.field("sigma_m", pa.float64(), nullable=False), pa.array(sigma))
-    schema = applied_schema(sch)
-    ctx.write_table("ranges", table, schema, "applied")
+    return table, reason
+
+
+def _summary(p: dict, table: pa.Table, valid, below, corrected, d, sigma, missing, reason) -> dict:
     delta = corrected[valid] - d[valid]
     per_node = {}
     nc, nn = cal._factorize(table.column("node"))
@@ -175,7 +193,7 @@ def _run(ctx: StageContext) -> dict:
         if m.any():
             per_node[nd] = {"n_valid": int(m.sum()), "mean_correction_m": round(float(np.mean(corrected[m] - d[m])), 4),
                             "sigma_m": round(float(np.median(sigma[m])), 4)}
-    return {"calibration": p["calibration"], "rows": n, "valid_out": int(valid.sum()),
+    return {"calibration": p["calibration"], "rows": table.num_rows, "valid_out": int(valid.sum()),
             "below_min_valid": int(below.sum()), "uncalibrated_nodes": sorted(missing),
             "mean_correction_m": round(float(delta.mean()), 4) if delta.size else None,
             "per_node": per_node,

@@ -41,7 +41,17 @@ def _run(ctx: StageContext) -> dict:
                         r.column("n_slots").to_numpy(), slot_s)
     out = r.append_column(pa.field("t_node", pa.float64(), nullable=False), pa.array(t_node))
     ctx.write_table("ranges", out, STAMPED, "stamped")
+    _write_mcap(ctx, r, t_node)
     n = out.num_rows
+    lead = (r.column("t_package").to_numpy() - t_node) if n else np.zeros(0)
+    return {"ranges": n, "slot_s": slot_s,
+            "max_lead_s": float(lead.max()) if n else 0.0,
+            "single_range_sets": int((r.column("n_slots").to_numpy() == 1).sum()) if n else 0}
+
+
+def _write_mcap(ctx: StageContext, r: pa.Table, t_node: np.ndarray) -> None:
+    """stamp.mcap: a ``uwbloc.Range`` per range at its node time on ``/ranges/<tag>/node``."""
+    n = r.num_rows
     with ctx.recording("stamp") as rec:
         if n:
             # pre-encoded JSON (one message per range: the bulk of the stage's time)
@@ -68,10 +78,6 @@ def _run(ctx: StageContext) -> dict:
                 msg = (f'{{"timestamp":{{"sec":{sec_l[i]},"nsec":{nsec_l[i]}}},"set_index":{si[i]},"tag":{c[1]},'
                        f'"node":{c[2]},"distance_m":{ds},"valid":{"true" if valid[i] else "false"},"reason":{c[3]}}}')
                 rec.write(c[0], "uwbloc.Range", t_l[i], msg.encode())
-    lead = (r.column("t_package").to_numpy() - t_node) if n else np.zeros(0)
-    return {"ranges": n, "slot_s": slot_s,
-            "max_lead_s": float(lead.max()) if n else 0.0,
-            "single_range_sets": int((r.column("n_slots").to_numpy() == 1).sum()) if n else 0}
 
 
 register(Stage(

@@ -67,28 +67,12 @@ def _run(ctx: StageContext) -> dict:
     node_c, node_names = _factorize(table.column("node"))
     tcol = "t_node" if "t_node" in table.column_names else "t_package"
     t = table.column(tcol).to_numpy(zero_copy_only=False).astype(float) if n else np.empty(0)
-    md = p["max_distance_m"]
-    if isinstance(md, dict):
-        maxd = np.array([md.get(x, md["*"]) for x in node_names], dtype=float)[node_c]
-    else:
-        maxd = float(md)
-    rules = TrimRules(min_distance_m=p["min_distance_m"], max_distance_m=300.0, median_test=p["median_test"],
-                      window=p["window"], k_mad=p["k_mad"], min_deviation_m=p["min_deviation_m"],
-                      min_series=p["min_series"])
     key = tag_c * max(len(node_names), 1) + node_c
-    new_reason = trim(key, t, d, valid_in, maxd, rules)
+    new_reason = trim(key, t, d, valid_in, _max_distances(p["max_distance_m"], node_c, node_names), _rules(p))
     rejected_mask = np.not_equal(new_reason, None) if n else np.zeros(0, bool)
     valid = valid_in & ~rejected_mask
-    rtype = table.schema.field("reason").type
-    reason = table.column("reason").combine_chunks().cast(pa.string())
-    if rejected_mask.any():
-        reason = pc.if_else(pa.array(rejected_mask), pa.array(new_reason, type=pa.string()), reason)
-    table = table.set_column(table.schema.get_field_index("valid"), table.schema.field("valid"),
-                             pa.array(valid, type=pa.bool_()))
-    table = table.set_column(table.schema.get_field_index("reason"), table.schema.field("reason"),
-                             reason.dictionary_encode().cast(rtype) if n else pa.array([], type=rtype))
-    schema = table.schema.remove_metadata()
-    ctx.write_table("ranges", table, schema, "stamped" if src == "stamp" else "ranges")
+    out = _trimmed_table(table, valid, new_reason, rejected_mask)
+    ctx.write_table("ranges", out, out.schema.remove_metadata(), "stamped" if src == "stamp" else "ranges")
     rej = new_reason[rejected_mask]
     rejected = Counter(rej.tolist())
     per_node: dict[str, Counter] = {}
@@ -97,6 +81,33 @@ def _run(ctx: StageContext) -> dict:
     return {"source_stage": src, "rows": n, "valid_in": int(valid_in.sum()), "valid_out": int(valid.sum()),
             "rejected": dict(sorted(rejected.items())),
             "rejected_by_node": {k: dict(sorted(v.items())) for k, v in sorted(per_node.items())}}
+
+
+def _max_distances(md: float | dict, node_c: np.ndarray, node_names: list[str]) -> float | np.ndarray:
+    """``[trim] max_distance_m``: one bound, or per range its node's (``"*"`` for the rest)."""
+    if isinstance(md, dict):
+        return np.array([md.get(x, md["*"]) for x in node_names], dtype=float)[node_c]
+    return float(md)
+
+
+def _rules(p: dict) -> TrimRules:
+    return TrimRules(min_distance_m=p["min_distance_m"], max_distance_m=300.0, median_test=p["median_test"],
+                     window=p["window"], k_mad=p["k_mad"], min_deviation_m=p["min_deviation_m"],
+                     min_series=p["min_series"])
+
+
+def _trimmed_table(table: pa.Table, valid: np.ndarray, new_reason: np.ndarray, rejected_mask: np.ndarray) -> pa.Table:
+    """The input table with ``valid`` and ``reason`` updated (every row kept)."""
+    n = table.num_rows
+    rtype = table.schema.field("reason").type
+    reason = table.column("reason").combine_chunks().cast(pa.string())
+    if rejected_mask.any():
+        reason = pc.if_else(pa.array(rejected_mask), pa.array(new_reason, type=pa.string()), reason)
+    table = table.set_column(table.schema.get_field_index("valid"), table.schema.field("valid"),
+                             pa.array(valid, type=pa.bool_()))
+    table = table.set_column(table.schema.get_field_index("reason"), table.schema.field("reason"),
+                             reason.dictionary_encode().cast(rtype) if n else pa.array([], type=rtype))
+    return table
 
 
 register(Stage(
