@@ -15,8 +15,8 @@ Files (docs/scale.md):
 - ``truth/<tag>.csv``: per tag ``t,x,y,z,vx,vy,vz`` at its package times.
 - ``experiment.toml`` (written last: a folder whose generation was killed has none, so it
   is not an experiment): anchors, tags, one ``[[raw]]`` per file, ``[timing]``,
-  ``[localize] algorithms = ["ekf-separated"], noise = "off"``, ``[ground_truth]`` when there is a single
-  tag (the score stage takes one truth per experiment), and ``[simulation]`` with every
+  ``[localize] algorithms = ["ekf-separated"]``, ``[ground_truth]`` (``truth/{tag}.csv``
+  with several tags: the score stage reads each tag's file), and ``[simulation]`` with every
   parameter, the counts and the arguments that regenerate the folder byte for byte.
 
 Every file is written under a temporary name and renamed when complete (raw files as
@@ -311,12 +311,12 @@ def _config(name: str, opts: BuildingOptions, p: bs.BuildingParams, tags: list[s
     for f in counts["files"]:
         parts.append(toml_writer.table("raw", {"file": f["file"], "format": "uwbloc-serial"}, array=True))
     parts.append(toml_writer.table("timing", {"slot_s": p.slot_s}))
-    if len(tags) == 1:
-        parts.append(toml_writer.table("ground_truth", {"file": f"truth/{tags[0]}.csv", "format": "uwbloc-truth",
-                                                        "clock_offset_s": 0.0}))
-    # noise = "off": the filter's configured noise. The stage's default noise identification
-    # ("auto") does not converge on these days today (range sigmas driven to 0, no estimate)
-    parts.append(toml_writer.table("localize", {"algorithms": ["ekf-separated"], "noise": "off"}))
+    # one truth file per tag: the score stage puts each tag's (safe) name into {tag}
+    parts.append(toml_writer.table("ground_truth", {"file": f"truth/{tags[0]}.csv" if len(tags) == 1 else
+                                                    "truth/{tag}.csv", "format": "uwbloc-truth",
+                                                    "clock_offset_s": 0.0}))
+    # the noise is identified per tag from the ranges (the stage's default, noise = "auto")
+    parts.append(toml_writer.table("localize", {"algorithms": ["ekf-separated"]}))
     simtab = bs.describe(p)
     simtab.update({"kind": SIM_KIND, "truth": "truth/{tag}.csv", "rotate_minutes": int(opts.rotate_minutes),
                    "sets": int(counts["sets"]), "ranges": int(counts["ranges"]),

@@ -214,27 +214,14 @@ def build_inputs(exp: Experiment, tab: pa.Table) -> list[tuple[Any, np.ndarray, 
     out = []
     for tag in dict.fromkeys(tags.tolist()):
         rows = np.nonzero(tags == tag)[0]
-        keys = np.array([f"{source[i]}\x00{set_index[i]}" for i in rows], dtype=object)
-        uniq, first, inv = np.unique(keys, return_index=True, return_inverse=True)
-        # order sets by package time, then by first appearance (stable)
-        order = np.lexsort((rows[first], t_pkg[rows[first]]))
-        rank = np.empty(len(uniq), np.int64)
-        rank[order] = np.arange(len(uniq))
-        k = rank[inv]
+        k, n = _set_rows(rows, source, set_index, t_pkg)
         j = np.array([col_of[nodes[i]] for i in rows], dtype=np.int64)
-        n, N = len(uniq), len(ids)
+        N = len(ids)
         D = np.full((n, N), np.nan)
         T = np.full((n, N), np.nan)
         SG = np.full((n, N), np.nan)
         ok = valid[rows] & np.isfinite(d[rows])
-        # a duplicated (set, node) keeps its first valid row; later duplicates are not used
-        flat = k * N + j
-        dup = np.zeros(len(rows), bool)
-        seen: set[int] = set()
-        for i in np.nonzero(ok)[0]:
-            if flat[i] in seen:
-                dup[i] = True
-            seen.add(int(flat[i]))
+        dup = _later_duplicates(ok, k * N + j)
         use = ok & ~dup
         D[k[use], j[use]] = d[rows][use]
         T[k[use], j[use]] = t_node[rows][use]
@@ -251,11 +238,34 @@ def build_inputs(exp: Experiment, tab: pa.Table) -> list[tuple[Any, np.ndarray, 
     return out
 
 
-def truth_positions(exp: Experiment, t: np.ndarray, dim: int) -> np.ndarray | None:
-    """Ground-truth tag positions at UWB times t (NaN outside the truth's span), or None."""
+def _set_rows(rows: np.ndarray, source: np.ndarray, set_index: np.ndarray, t_pkg: np.ndarray) -> tuple[np.ndarray, int]:
+    """Each row's set number k among one tag's sets (a set = one (source, set_index)), the sets
+    ordered by package time, then by first appearance (stable); -> (k per row, number of sets)."""
+    keys = np.array([f"{source[i]}\x00{set_index[i]}" for i in rows], dtype=object)
+    uniq, first, inv = np.unique(keys, return_index=True, return_inverse=True)
+    order = np.lexsort((rows[first], t_pkg[rows[first]]))
+    rank = np.empty(len(uniq), np.int64)
+    rank[order] = np.arange(len(uniq))
+    return rank[inv], len(uniq)
+
+
+def _later_duplicates(ok: np.ndarray, cell: np.ndarray) -> np.ndarray:
+    """A duplicated (set, node) cell keeps its first valid row; the later ones are flagged."""
+    dup = np.zeros(len(ok), bool)
+    seen: set[int] = set()
+    for i in np.nonzero(ok)[0]:
+        if cell[i] in seen:
+            dup[i] = True
+        seen.add(int(cell[i]))
+    return dup
+
+
+def truth_positions(exp: Experiment, t: np.ndarray, dim: int, tag: str) -> np.ndarray | None:
+    """Ground-truth positions of ``tag`` at UWB times t (NaN outside the truth's span), or None."""
     gt = exp.ground_truth
-    if gt is None or isinstance(gt.clock_offset, str):
+    if gt is None or isinstance(gt.clock_offset, str) or not gt.file_for(tag).is_file():
         return None
+    gt = gt.for_tag(tag)
     from uwbloc.io.formats import get_truth_reader
 
     truth = get_truth_reader(gt.format, f"{exp.config_path}: ")(gt, exp)
@@ -284,12 +294,14 @@ def _run(ctx: StageContext) -> dict:
     summary: dict[str, Any] = {"algorithms": p["algorithms"], "tags": [], "estimates": {}, "tuning": {},
                                "noise": {}}
     tune_rows: dict[str, list] = {}
-    tagp = [_tag_setup(ctx, exp, p, inp, summary, tune_rows) for inp, *_ in per_tag]
+    tagp = [_tag_setup(ctx, exp, p, inp, summary, tune_rows)
+            for inp, *_ in ctx.progress(per_tag, total=len(per_tag), description="localize: noise per tag")]
     joint = _run_joint(exp, p, [t[0] for t in tagp], [t[1] for t in tagp])
     out = _Outputs(tab, exp.slot_s)
     for (inp, fprm, noise), (_, rows, k, j, dup) in zip(tagp, per_tag):
         summary["tags"].append(inp.tag)
-        for alg in p["algorithms"]:
+        head = f"localize {inp.tag}".replace("[", "\\[")   # an id from the data is no rich markup
+        for alg in ctx.progress(p["algorithms"], total=len(p["algorithms"]), description=head):
             res = joint.get((alg, inp.tag)) or _estimate(exp, p, alg, inp, fprm, noise)
             res.validate(inp)
             _check_result(ctx, alg, inp, res, summary)
@@ -346,7 +358,7 @@ def _tune(exp: Experiment, p: dict, inp, fprm: dict, summary: dict, tune_rows: d
     from uwbloc.core.estimators import tuning
 
     crit = p["tune"]
-    truth = truth_positions(exp, inp.t_set, inp.dimension) if crit == "rmse" else None
+    truth = truth_positions(exp, inp.t_set, inp.dimension, inp.tag) if crit == "rmse" else None
     tr = tuning.tune_grid(inp, fprm, p["q_factors"], p["r_factors"], crit, truth)
     if tr is None:
         return
@@ -568,26 +580,15 @@ def _pcrlb_table(ctx: StageContext, exp: Experiment, inputs: list, p: dict) -> d
     sim = exp.data.get("simulation")
     if not isinstance(sim, dict) or exp.ground_truth is None:
         return {}
-    try:
-        from uwbloc.io.formats import get_truth_reader
-
-        gt = exp.ground_truth
-        truth = get_truth_reader(gt.format, f"{exp.config_path}: ")(gt, exp)
-        if truth.vel is None:
-            raise ValueError("the truth has no velocities (needed for the exact path)")
-        off = 0.0 if isinstance(gt.clock_offset, str) else float(gt.clock_offset)
-        D = exp.dimension
-        truth_at = pcrlb.truth_interpolator(sim, np.asarray(truth.t, float) - off, np.asarray(truth.pos, float)[:, :D],
-                                            np.asarray(truth.vel, float)[:, :D])
-    except Exception as e:  # noqa: BLE001 - reported, not fatal
-        ctx.warn(f"PCRLB: cannot read the simulation's truth: {type(e).__name__}: {e}")
-        return {}
     from uwbloc.core.estimators.params import DEFAULTS
     from uwbloc.schemas.trajectory import PCRLB
 
     cols: dict[str, list] = {f.name: [] for f in PCRLB}
     out = {}
     for inp in inputs:
+        truth_at = _sim_truth(ctx, exp, sim, inp.tag)
+        if truth_at is None:
+            continue
         bounds = pcrlb.kind_bounds(inp, truth_at, sim, {"init_vel_sigma": p["filter"].get(
             "init_vel_sigma", DEFAULTS.init_vel_sigma)})
         for kind, B in bounds.items():
@@ -598,8 +599,29 @@ def _pcrlb_table(ctx: StageContext, exp: Experiment, inputs: list, p: dict) -> d
             cols["set_index"] += inp.set_index.tolist()
             cols["t"] += inp.t_set.tolist()
             cols["bound_mse_m2"] += [float(v) if np.isfinite(v) else None for v in tr]
+    if not out:
+        return {}
     ctx.write_table("pcrlb", parquet.to_table(cols, PCRLB), PCRLB, "pcrlb")
     return out
+
+
+def _sim_truth(ctx: StageContext, exp: Experiment, sim: dict, tag: str):
+    """The simulation's exact path of ``tag`` (pcrlb.truth_interpolator), or None with a warning."""
+    from uwbloc.core.estimators import pcrlb
+    from uwbloc.io.formats import get_truth_reader
+
+    try:
+        gt = exp.ground_truth.for_tag(tag)
+        truth = get_truth_reader(gt.format, f"{exp.config_path}: ")(gt, exp)
+        if truth.vel is None:
+            raise ValueError("the truth has no velocities (needed for the exact path)")
+        off = 0.0 if isinstance(gt.clock_offset, str) else float(gt.clock_offset)
+        D = exp.dimension
+        return pcrlb.truth_interpolator(sim, np.asarray(truth.t, float) - off, np.asarray(truth.pos, float)[:, :D],
+                                        np.asarray(truth.vel, float)[:, :D])
+    except Exception as e:  # noqa: BLE001 - reported, not fatal
+        ctx.warn(f"PCRLB: cannot read the simulation's truth of {tag}: {type(e).__name__}: {e}")
+        return None
 
 
 def _write_mcap(ctx: StageContext, exp: Experiment, results, ids, A, anchor_est, ext_tracks=()) -> None:

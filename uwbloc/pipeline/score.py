@@ -86,12 +86,11 @@ def _inputs(exp: Experiment) -> list[Path]:
     """The ground truth file, or every file a ``{tag}`` file name matches."""
     if not exp.ground_truth:
         return []
-    f = str(exp.ground_truth.file)
-    if "{tag}" not in f:
+    if not exp.ground_truth.per_tag:
         return [exp.ground_truth.file]
     import glob
 
-    return sorted(Path(x) for x in glob.glob(glob.escape(f).replace("{tag}", "*")))
+    return sorted(Path(x) for x in glob.glob(glob.escape(str(exp.ground_truth.file)).replace("{tag}", "*")))
 
 
 def load_truth(exp: Experiment, file: Path | None = None):
@@ -102,7 +101,7 @@ def load_truth(exp: Experiment, file: Path | None = None):
     from uwbloc.core.association import TruthSeries
     from uwbloc.io.formats import get_truth_reader
 
-    gt = exp.ground_truth if file is None else replace(exp.ground_truth, file=Path(file))
+    gt = exp.ground_truth if file is None else replace(exp.ground_truth, file=Path(file))  # one tag's file
     reader = get_truth_reader(gt.format, f"{exp.config_path}: ground_truth.format: ")
     truth = reader(gt, exp)
     try:
@@ -229,20 +228,15 @@ def _truths(exp: Experiment, p: dict, tags: list[str]) -> dict[str, _Truth]:
         if shared is not None:
             out[g] = shared
             continue
-        file = _truth_file(exp, g)
+        file = exp.ground_truth.file_for(g)
         if not file.is_file():
             continue
         truth, series = load_truth(exp, file)
         t = _Truth(truth, series, p["max_gap_s"] if p["max_gap_s"] is not None else asc.default_max_gap(series), file)
         out[g] = t
-        if "{tag}" not in str(exp.ground_truth.file):
+        if not exp.ground_truth.per_tag:
             shared = t
     return out
-
-
-def _truth_file(exp: Experiment, tag: str) -> Path:
-    f = str(exp.ground_truth.file)
-    return Path(f.replace("{tag}", safe_name(tag))) if "{tag}" in f else Path(f)
 
 
 def _run(ctx: StageContext) -> dict:
@@ -283,7 +277,7 @@ def _run(ctx: StageContext) -> dict:
         "estimators": len(sc.scores), "dimension": p["dimension"], "max_gap_s": next(iter(truths.values())).gap,
         "clock_offset": _clean(offset_info), "truth": _truth_summary(next(iter(truths.values()))),
         **({"truth_per_tag": {g: _truth_summary(t) for g, t in truths.items()}, "unscored_tags": unscored}
-           if "{tag}" in str(exp.ground_truth.file) else {}),
+           if exp.ground_truth.per_tag else {}),
         "rmse_m": {k: v["rmse_m"] for k, v in sc.scores.items()},
         "anchors": anchor_summary, "range_residuals": residual_summary, "windows": len(p["windows"]),
         "window_rmse_m": {k: [w["rmse_m"] for w in v] for k, v in sc.windows.items()}, "tum": sc.tum_files,

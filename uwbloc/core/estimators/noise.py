@@ -280,12 +280,17 @@ def _parabola(f, x: float, h: float = 0.1, step: bool = True) -> tuple[float, fl
     curv = (lp - 2.0 * l0 + lm) / h ** 2
     if not step:
         return x, l0, curv
+    tried = [(l0, x), (lm, x * math.exp(-h)), (lp, x * math.exp(h))]
     if curv < 0:
-        dx = float(np.clip(-(lp - lm) / (2.0 * h) / curv, -0.5, 0.5))
-    else:  # not concave here: move to the better side
-        dx = 0.5 if lp > lm else -0.5
-    x_new = x * math.exp(dx)
-    return x_new, f(x_new), curv
+        x_new = x * math.exp(float(np.clip(-(lp - lm) / (2.0 * h) / curv, -0.5, 0.5)))
+        tried.append((f(x_new), x_new))
+    else:  # not concave here: a bounded search one unit of log either side
+        x_new, f_new = _brent(f, x, 1.0, 0.02)
+        tried.append((f_new, x_new))
+    # safeguarded: never a point worse than one already evaluated (an unguarded Newton step
+    # on a likelihood that is not parabolic can jump back and forth between two values forever)
+    f_best, x_best = max(tried, key=lambda c: c[0] if math.isfinite(c[0]) else -math.inf)
+    return x_best, f_best, curv
 
 
 def identify_noise(inp: EstimatorInput, params: dict[str, Any] | FilterParams | None = None, *,
