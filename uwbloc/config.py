@@ -11,6 +11,7 @@ The full format is documented in README.md ("Experiment folders").
 
 from __future__ import annotations
 
+import glob
 import math
 import os
 import tomllib
@@ -183,6 +184,26 @@ class GroundTruth:
     format: str
     clock_offset: float | str  # seconds added to UWB times to get truth times, or "estimate"
     options: dict[str, Any]
+
+    @property
+    def per_tag(self) -> bool:
+        """A file name holding ``{tag}``: one truth file per tag."""
+        return "{tag}" in str(self.file)
+
+    def file_for(self, tag: str) -> Path:
+        """The truth file of ``tag``: ``{tag}`` replaced by the tag's safe file name (an id from
+        the data never becomes a path on its own); the one file when there is no ``{tag}``."""
+        if not self.per_tag:
+            return self.file
+        from uwbloc.io.safe_names import safe_name
+
+        return Path(str(self.file).replace("{tag}", safe_name(tag)))
+
+    def for_tag(self, tag: str) -> "GroundTruth":
+        """This table with ``file`` = the tag's own file (what a truth reader is handed)."""
+        from dataclasses import replace
+
+        return replace(self, file=self.file_for(tag)) if self.per_tag else self
 
 
 @dataclass
@@ -451,7 +472,12 @@ def validate_experiment(folder: str | Path | Experiment, stages: Sequence[Any]) 
                 if k not in keys:
                     raise ConfigError(path, f"ground_truth.{k}", f"no such key for format {gt.format!r} (typo?); "
                                       "known keys: " + ", ".join(sorted(keys)))
-        check_input_file(gt.file, "ground_truth.file", path)
+        if gt.per_tag:   # one truth file per tag: at least one must be there
+            if not glob.glob(glob.escape(str(gt.file)).replace("{tag}", "*")):
+                raise ConfigError(path, "ground_truth.file", "a file name whose {tag} matches a file of some tag",
+                                  str(gt.file))
+        else:
+            check_input_file(gt.file, "ground_truth.file", path)
     for st in stages:
         if not st.applies_to(exp) or st.params is None:
             continue
