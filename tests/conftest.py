@@ -30,9 +30,49 @@ def run_cli(*args: str | os.PathLike, check: bool = True, cwd: Path | None = Non
     return p
 
 
+def run_cli_inprocess(*args: str | os.PathLike, check: bool = True, cwd: Path | None = None):
+    """``uwbloc ARGS`` in this process: ``uwbloc.cli.app.main`` (the entry point of ``python -m
+    uwbloc``, with its one-line errors and exit codes) inside typer's CliRunner isolation
+    (stdout, stderr and the environment swapped); return a CompletedProcess like run_cli's.
+    ``main`` rather than ``CliRunner.invoke(app)``: the error handling lives in ``main``, so
+    invoking ``app`` would give other exit codes and messages than the real command."""
+    import contextlib
+    import traceback
+
+    from typer.testing import CliRunner
+
+    from uwbloc.cli.app import main
+
+    argv = [str(a) for a in args]
+    with contextlib.chdir(cwd or ROOT), CliRunner().isolation(env={"MPLBACKEND": "Agg"}) as (out, err, _):
+        try:
+            main(argv)
+            code = 0
+        except SystemExit as e:
+            code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+        except Exception:  # what the interpreter does with an uncaught exception (--debug)
+            sys.stderr.write(traceback.format_exc())
+            code = 1
+        sys.stdout.flush()
+        sys.stderr.flush()
+        stdout, stderr = out.getvalue().decode(), err.getvalue().decode()
+    p = subprocess.CompletedProcess(["uwbloc", *argv], code, stdout, stderr)
+    if check and code != 0:
+        raise AssertionError(f"uwbloc {' '.join(argv)} exited {code} (in-process)\n"
+                             f"stdout:\n{stdout}\nstderr:\n{stderr}")
+    return p
+
+
 @pytest.fixture
 def cli():
     return run_cli
+
+
+@pytest.fixture(params=["subprocess", "inprocess"])
+def cli_either(request):
+    """A cheap CLI test run both ways: as a real process (e2e, like `cli`) and in this process
+    (run_cli_inprocess, in the fast layer)."""
+    return run_cli if request.param == "subprocess" else run_cli_inprocess
 
 
 @pytest.fixture(scope="session")
@@ -45,7 +85,8 @@ def datasets() -> Path:
 # --- test layers (issue 16, docs/testing.md) --------------------------------------------------
 # Each test gets its layer's markers at collection, so that `make test-fast` (in-process only)
 # leaves out the others without anyone having to remember a decorator:
-#   e2e      starts a real process: the uwbloc CLI (the `cli` fixture, run_cli, scale_helpers.run),
+#   e2e      starts a real process: the uwbloc CLI (the `cli` fixture, run_cli, scale_helpers.run,
+#            the subprocess half of `cli_either`),
 #            `python -c`, make, go, node/npm, a Dask LocalCluster's workers
 #   real     reads the public recordings in ../shared/datasets (the `datasets` fixture)
 #   browser  drives a real headless Chromium (selenium's webdriver)
@@ -75,7 +116,9 @@ NAMED_MARKS: dict[str, tuple[str, ...]] = {
     "test_batch::test_huber_robust_to_gross_positive_outliers": ("slow",),           # 7.7 s
     "test_selfloc::test_noisy_anchor_errors_match_the_cramer_rao_bound": ("slow",),  # 7.3 s, 24 trials
     "test_selfloc::test_robust_loss_resists_outliers": ("slow",),                    # 5.3 s
-    "test_filters::test_normal_form_within_5_percent_of_pcrlb": ("slow",),           # 12 s fixture, 20 seeds
+    # with the 10 % NLOS one above, the tests of test_filters' normal_clean fixture (20 seeds, 11-12 s set-up)
+    "test_filters::test_normal_form_within_5_percent_of_pcrlb": ("slow",),
+    "test_filters::test_smoother_below_filter_bound": ("slow",),
     # slow: one long computation each (seconds measured as above)
     "test_filters::test_multilateration_initialisation_without_prior": ("slow",),    # 8 s: simulate seed 4
     "test_rigid_body::test_rigid_rts_beats_per_tag_filter_on_known_truth": ("slow",),  # 6.8 s
@@ -111,6 +154,11 @@ def _names_used(fn, seen: set) -> set:
     return names
 
 
+def _our_fixture(d) -> bool:   # a fixture of tests/ (not pytest's tmp_path & co), cli_either aside
+    code = getattr(d.func, "__code__", None)
+    return code is not None and code.co_filename.startswith(_TESTS_DIR) and d.argname != "cli_either"
+
+
 def layer_marks(item) -> set[str]:
     module = item.module.__name__.rsplit(".", 1)[-1]
     marks = set()
@@ -121,9 +169,12 @@ def layer_marks(item) -> set[str]:
     names = _names_used(item.function, seen)
     for defs in item._fixtureinfo.name2fixturedefs.values():
         for d in defs:
-            if getattr(d.func, "__code__", None) and d.func.__code__.co_filename.startswith(_TESTS_DIR):
-                names |= _names_used(d.func, seen)   # our fixtures (not pytest's tmp_path & co)
+            if _our_fixture(d):
+                names |= _names_used(d.func, seen)
     marks |= {m for n, m in _NAME_MARKS.items() if n in names}
+    callspec = getattr(item, "callspec", None)
+    if callspec is not None and callspec.params.get("cli_either") == "subprocess":
+        marks.add("e2e")
     if item.get_closest_marker("datasets"):
         marks.add("real")
     return marks

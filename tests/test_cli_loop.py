@@ -35,13 +35,13 @@ def test_help_imports_neither_the_pipeline_nor_scipy_nor_pyarrow():
     assert "--debug" in p.stdout
 
 
-def test_missing_folder_is_named_as_missing(tmp_path):
-    p = run_cli("ingest", tmp_path / "nope", check=False)
+def test_missing_folder_is_named_as_missing(tmp_path, cli_either):
+    p = cli_either("ingest", tmp_path / "nope", check=False)
     assert p.returncode == 2
     assert "no such folder" in p.stderr and "experiment.toml" not in p.stderr
     empty = tmp_path / "empty"
     empty.mkdir()
-    p = run_cli("ingest", empty, check=False)
+    p = cli_either("ingest", empty, check=False)
     assert p.returncode == 2 and "no experiment.toml" in p.stderr
 
 

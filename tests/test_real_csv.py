@@ -69,13 +69,13 @@ def test_demo_accuracy(demo):
     assert sc["rts/robot-1"]["rmse_m"] < sc["ekf-normal/robot-1"]["rmse_m"]
 
 
-def test_clear_errors(tmp_path):
-    p = run_cli("import", "csv", DEMO / "ranges.csv", tmp_path / "x", "--set", "time=stamp", "--set", "tag=device",
+def test_clear_errors(tmp_path, cli_either):
+    p = cli_either("import", "csv", DEMO / "ranges.csv", tmp_path / "x", "--set", "time=stamp", "--set", "tag=device",
                 "--set", "anchor=beacon", "--set", "range=dist_mm", "--set", "anchors=anchors.csv", check=False)
     assert p.returncode == 2 and "'stamp'" in p.stderr and "stamp_ms" in p.stderr
-    p = run_cli("import", "csv", DEMO / "ranges.csv", tmp_path / "y", "--set", "time=stamp_ms", check=False)
+    p = cli_either("import", "csv", DEMO / "ranges.csv", tmp_path / "y", "--set", "time=stamp_ms", check=False)
     assert p.returncode == 2 and "anchor" in p.stderr
-    p = run_cli("import", "csv", DEMO, tmp_path / "z", "--set", "range_unit=furlong", check=False)
+    p = cli_either("import", "csv", DEMO, tmp_path / "z", "--set", "range_unit=furlong", check=False)
     assert p.returncode == 2 and "range_unit" in p.stderr
 
 

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 
-from conftest import run_cli
-
 
 def _write(d, name, scores, windows=None):
     p = d / name / "artifacts" / "score"
@@ -19,7 +17,7 @@ def _s(rmse, med=0.01, p95=0.02, mx=0.05, n=10):
     return {"rmse_m": rmse, "median_m": med, "p95_m": p95, "max_m": mx, "n": n}
 
 
-def test_table_and_readme_block(tmp_path):
+def test_table_and_readme_block(tmp_path, cli_either):
     data = tmp_path / "data"
     _write(data, "real-lias-fast", {"ekf-normal/t0": _s(0.05), "ekf-normal/t1": _s(0.04), "ekf-normal/t2": _s(0.06, mx=0.2),
                                     "rigid-rts/t0": _s(0.03), "rigid-rts/t1": _s(0.04), "rigid-rts/t2": _s(0.05)})
@@ -28,7 +26,7 @@ def test_table_and_readme_block(tmp_path):
     _write(data, "sim-default", {"ekf-normal/T1": _s(9.0)})           # not a real recording: left out
     readme = tmp_path / "README.md"
     readme.write_text("# x\nbefore\n<!-- results:begin -->\nold table\n<!-- results:end -->\nafter\n")
-    run_cli("results-table", data, "--readme", readme)
+    cli_either("results-table", data, "--readme", readme)
     text = readme.read_text()
     assert text.startswith("# x\nbefore\n<!-- results:begin -->\n") and text.endswith("<!-- results:end -->\nafter\n")
     assert "old table" not in text and "sim-default" not in text and "9.000" not in text
@@ -41,14 +39,14 @@ def test_table_and_readme_block(tmp_path):
     # published figures appear once per recording, on its window row
     assert sum("LS 0.98" in r for r in rows) == 1
     # idempotent: running again gives the same file
-    run_cli("results-table", data, "--readme", readme)
+    cli_either("results-table", data, "--readme", readme)
     assert readme.read_text() == text
 
 
-def test_missing_markers_is_an_error(tmp_path):
+def test_missing_markers_is_an_error(tmp_path, cli_either):
     (tmp_path / "data").mkdir()
     readme = tmp_path / "README.md"
     readme.write_text("# no markers\n")
-    p = run_cli("results-table", tmp_path / "data", "--readme", readme, check=False)
+    p = cli_either("results-table", tmp_path / "data", "--readme", readme, check=False)
     assert p.returncode == 2 and "results:begin" in p.stderr
     assert readme.read_text() == "# no markers\n"

@@ -89,12 +89,12 @@ def test_bad_config_names_file_key_and_expectation(tmp_path, edit, key, expected
     assert expected in msg
 
 
-def test_cli_reports_config_error_in_one_line_without_traceback(tmp_path):
+def test_cli_reports_config_error_in_one_line_without_traceback(tmp_path, cli_either):
     write_exp(tmp_path, GOOD.replace('kind = "localization"', 'kind = 3'))
-    p = run_cli("run", tmp_path, check=False)
+    p = cli_either("run", tmp_path, check=False)
     assert p.returncode == 2
     assert "experiment.kind" in p.stderr and "Traceback" not in p.stderr
-    p = run_cli("--debug", "run", tmp_path, check=False)
+    p = cli_either("--debug", "run", tmp_path, check=False)
     assert p.returncode != 0 and "Traceback" in p.stderr
 
 
