@@ -130,3 +130,8 @@ def test_survey_command_on_a_mixed_log(tmp_path):
     assert "[[anchors]]" in s["toml"]
     p = run_cli("survey", exp, "--known", "Z", check=False)
     assert p.returncode == 2 and "known anchor 'Z'" in p.stderr
+    # the same log through the chain: the anchors' rows are not localized as tags, and said so
+    run_cli("run", exp, "--until", "localize", "-q")
+    loc = json.loads((exp / "artifacts" / "localize" / "summary.json").read_text())
+    assert loc["tags"] == ["robot"] and loc["anchor_to_anchor_ranges"] == len(d)
+    assert any("anchor-to-anchor" in w and "uwbloc survey" in w for w in loc["warnings"]), loc["warnings"]

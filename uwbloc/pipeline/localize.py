@@ -213,6 +213,8 @@ def build_inputs(exp: Experiment, tab: pa.Table) -> list[tuple[Any, np.ndarray, 
     tag_cfg = {t.id: t for t in exp.tags}
     out = []
     for tag in dict.fromkeys(tags.tolist()):
+        if tag in col_of and col_of[tag] < len(anchor_ids):  # an anchor's ranges to the others: the survey's
+            continue
         rows = np.nonzero(tags == tag)[0]
         k, n = _set_rows(rows, source, set_index, t_pkg)
         j = np.array([col_of[nodes[i]] for i in rows], dtype=np.int64)
@@ -288,11 +290,17 @@ def _run(ctx: StageContext) -> dict:
     per_tag = build_inputs(exp, tab)
     if not per_tag:
         raise StageInputError(f"{exp.root}: apply/ranges.parquet has no ranges to localize")
+    n_aa = int(np.isin(_strs(tab, "tag"), exp.anchor_ids()).sum())
+    if n_aa:
+        ctx.warn(f"{n_aa} anchor-to-anchor ranges (rows whose tag is an anchor) are not localized: "
+                 "`uwbloc survey` estimates the anchors from them (docs/anchor-survey.md)")
     if "t_node" not in tab.column_names:
         ctx.warn("apply/ranges.parquet has no t_node (no stamp stage upstream): range times taken as "
                  "t_package - (n_slots - slot + 1) * slot_s (thesis 6.2)")
     summary: dict[str, Any] = {"algorithms": p["algorithms"], "tags": [], "estimates": {}, "tuning": {},
                                "noise": {}}
+    if n_aa:
+        summary["anchor_to_anchor_ranges"] = n_aa
     tune_rows: dict[str, list] = {}
     tagp = [_tag_setup(ctx, exp, p, inp, summary, tune_rows)
             for inp, *_ in ctx.progress(per_tag, total=len(per_tag), description="localize: noise per tag")]
