@@ -67,8 +67,16 @@ def write_table(path: str | Path, table: pa.Table, schema: pa.Schema, schema_nam
     return path
 
 
-def read_table(path: str | Path) -> pa.Table:
-    return pq.read_table(path)
+def read_table(path: str | Path, columns: list[str] | None = None) -> pa.Table:
+    """One Parquet file as a table (a folder: a hive-partitioned dataset).
+
+    A file is read through ``ParquetFile``, not ``pq.read_table``: the latter imports
+    ``pyarrow.dataset`` on every stage's start-up path."""
+    path = Path(path)
+    if path.is_dir():
+        return pq.read_table(path, columns=columns)
+    with pq.ParquetFile(path) as f:
+        return f.read(columns=columns)
 
 
 def read_metadata(path: str | Path) -> dict[str, Any]:
