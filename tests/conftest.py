@@ -202,8 +202,19 @@ def pytest_collection_modifyitems(config, items):
 _started: list | None = None
 
 
+# the processes the layers are about: an interpreter (the CLI, `python -c`, a stage's child) and
+# the tools the e2e tests drive. Helpers that libraries start on their own (matplotlib's fc-list
+# when it builds its font cache on a fresh machine, ctypes' ldconfig, ...) are not counted.
+_WATCHED = {"make", "go", "node", "npm", "npx", "uwbloc", "chromium", "chromedriver", "evo_ape", "evo_traj"}
+
+
+def _watched(argv) -> bool:
+    exe = os.path.basename(str(argv[0] if isinstance(argv, (list, tuple)) and argv else argv))
+    return exe == os.path.basename(sys.executable) or exe.startswith("python") or exe in _WATCHED
+
+
 def _audit(event: str, args: tuple) -> None:
-    if event == "subprocess.Popen" and _started is not None:
+    if event == "subprocess.Popen" and _started is not None and _watched(args[1]):
         _started.append(args[1])
 
 
