@@ -274,3 +274,27 @@ def fit_antenna_delays(method, poll_tx, poll_rx, resp_tx, resp_rx, final_tx, fin
         out[nd] = {"delay_ticks": d, "std_err_ticks": se, "n": m, "n_outliers": n_out,
                    "rms_residual_m": float(np.sqrt(np.mean(res * res)) * tick_s * C)}
     return out
+
+
+def truth_distances(t: np.ndarray, truth_t: np.ndarray, truth_pos: np.ndarray, truth_quat: np.ndarray | None,
+                    lever: np.ndarray, anchor: np.ndarray) -> np.ndarray:
+    """True tag-anchor distance of each exchange at time ``t`` (s, on the truth's clock).
+
+    The truth position (``truth_pos`` (m, 3) at ``truth_t``) is interpolated linearly, the
+    tag's lever arm (``lever`` (n, 3), body frame) added, rotated by the nearest truth
+    orientation when there is one (``truth_quat`` (m, 4), scalar last); ``anchor`` (n, 3) is
+    each exchange's anchor position (NaN: unknown). NaN outside the truth's time span.
+    """
+    t = np.asarray(t, dtype=float)
+    out = np.full(t.shape[0], np.nan)
+    inside = np.isfinite(t) & (t >= truth_t[0]) & (t <= truth_t[-1])
+    pos = np.stack([np.interp(t[inside], truth_t, truth_pos[:, i]) for i in range(3)], axis=1)
+    if truth_quat is None:
+        pos = pos + lever[inside]
+    else:
+        from scipy.spatial.transform import Rotation   # scipy is heavy: only for oriented truth
+
+        q = truth_quat[np.clip(np.searchsorted(truth_t, t[inside]), 0, len(truth_t) - 1)]
+        pos = pos + Rotation.from_quat(q).apply(lever[inside])
+    out[inside] = np.linalg.norm(anchor[inside] - pos, axis=1)
+    return out

@@ -86,21 +86,12 @@ def true_distances(exp: Experiment, twr_table, ranges_table, warn=lambda m: None
         v = key.get((s, int(l)))
         if v is not None:
             t_ex[j] = v[0] - (v[1] - int(sl) + 1) * exp.slot_s + off
-    inside = np.isfinite(t_ex) & (t_ex >= truth.t[0]) & (t_ex <= truth.t[-1])
-    pos = np.stack([np.interp(t_ex[inside], truth.t, truth.pos[:, i]) for i in range(3)], axis=1)
-    lever = {t.id: np.array(t.lever_arm) for t in exp.tags}
-    if truth.quat is None:
-        pos = pos + np.array([lever.get(tg, np.zeros(3)) for tg in np.array(tags, dtype=object)[inside]])
-    else:  # rotate the lever arm with the nearest truth orientation
-        from scipy.spatial.transform import Rotation   # scipy is heavy: only for oriented truth
-
-        q = truth.quat[np.clip(np.searchsorted(truth.t, t_ex[inside]), 0, len(truth.t) - 1)]
-        la = np.array([lever.get(tg, np.zeros(3)) for tg in np.array(tags, dtype=object)[inside]])
-        pos = pos + Rotation.from_quat(q).apply(la)
+    lever = {t.id: t.lever_arm for t in exp.tags}
     anchors = {a.id: a for a in exp.anchors if a.known}
+    la = np.array([lever.get(tg, (0.0, 0.0, 0.0)) for tg in tags], dtype=float).reshape(-1, 3)
     apos = np.array([[anchors[nd].x, anchors[nd].y, anchors[nd].z or 0.0] if nd in anchors else [np.nan] * 3
-                     for nd in np.array(nodes, dtype=object)[inside]], dtype=float).reshape(-1, 3)
-    out[inside] = np.linalg.norm(apos - pos, axis=1)
+                     for nd in nodes], dtype=float).reshape(-1, 3)
+    out = core.truth_distances(t_ex, truth.t, truth.pos, truth.quat, la, apos)
     return out, ("true distances from the ground truth at t_package - (n_slots - slot + 1) * slot_s"
                  + note_off)
 
