@@ -71,7 +71,7 @@ def _render_calibration(rc) -> None:
     shared = all(len([1 for (t, n, d) in by if (t, n) == lk]) == len(dists) for lk in links) and \
         len(by) == len(links) * len(dists)
     rc.text(f"Model: **{summary.get('model')}** (direction `{summary.get('direction')}`), fitted per link on the "
-            f"trimmed means ({rc.stage.exp.data.get('calibrate', {}).get('trim_fraction', 0.05) * 100:g} % cut each side); "
+            f"trimmed means ({summary['provenance']['params']['trim_fraction'] * 100:g} % cut each side); "
             f"normality test: D'Agostino-Pearson K² on the untrimmed sample. "
             f"{summary.get('ranges_used')} ranges, {summary.get('points')} calibration points.")
     for name, col, title in (("calibration_trimmed_means", "trimmed_mean_m", "Table 5.1: trimmed mean of the measurements (mm)"),
