@@ -8,13 +8,16 @@ experiment, in ``order``, into ``artifacts/report/`` and assembles the page.
 
 from __future__ import annotations
 
+import importlib
 import io
 import math
+import pkgutil
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 from uwbloc.config import Experiment
+from uwbloc.io import atomic
 
 
 @dataclass
@@ -90,7 +93,7 @@ def subplots(nrows: int = 1, ncols: int = 1, *, figsize=None, **kw):
     """``pyplot.subplots`` without pyplot: a bare ``matplotlib.figure.Figure`` (saved through
     the Agg canvas by ``savefig``). Importing pyplot costs 0.3-0.6 s, a tenth of a report;
     these figures need no window manager and no global state."""
-    from matplotlib.figure import Figure
+    from matplotlib.figure import Figure   # matplotlib is heavy: only when a figure is drawn
 
     fig = Figure(figsize=figsize)
     return fig, fig.subplots(nrows, ncols, **kw)
@@ -100,7 +103,7 @@ def read_parquet(path, columns: Sequence[str] | None = None):
     """A Parquet file as a pyarrow Table, through ``ParquetFile`` rather than
     ``pq.read_table``: the latter imports ``pyarrow.dataset`` (0.4-0.6 s), a quarter of a
     small report's time."""
-    import pyarrow.parquet as pq
+    import pyarrow.parquet as pq   # ~0.08 s on top of pyarrow: only when a table is read
 
     with pq.ParquetFile(path) as f:
         return f.read(columns=list(columns) if columns is not None else None)
@@ -137,8 +140,6 @@ class ReportContext:
               fmts: Sequence[str | None] | None = None, note: str | None = None) -> None:
         """Write ``tables/<name>.md`` (and ``tables/<name>.tex`` when LaTeX is asked for) and add
         the table to the page."""
-        from uwbloc.io import atomic
-
         md = markdown_table(header, rows, fmts)
         atomic.write_text(self.stage.path(f"tables/{name}.md"), f"{caption}\n\n{md}" + (f"\n{note}\n" if note else ""))
         tex = None
@@ -154,15 +155,13 @@ class ReportContext:
         """Write ``figures/<name>.png`` (and ``.pdf`` when asked for; deterministic bytes) and
         add it to the page. ``name`` says what the figure shows (``error_cdf``), not where
         the thesis has it; an id from the data in it goes through ``safe_name``."""
-        from uwbloc.io import atomic
-
         out = {}
         for fmt in ("png", "pdf"):
             if fmt == "png" or fmt in self.formats:
                 out[fmt] = f"figures/{name}.{fmt}"
                 atomic.write_bytes(self.stage.path(out[fmt]), figure_bytes(fig, fmt))
         if getattr(fig.canvas, "manager", None) is not None:  # a pyplot figure: release it
-            import matplotlib.pyplot as plt
+            import matplotlib.pyplot as plt   # only a pyplot figure (already imported) gets here
 
             plt.close(fig)
         self.blocks.append(Block("figure", self.section.name, {"name": name, "caption": caption,
@@ -170,10 +169,7 @@ class ReportContext:
 
 
 def load_sections() -> list[ReportSection]:
-    import importlib
-    import pkgutil
-
-    import uwbloc.report.sections as pkg
+    import uwbloc.report.sections as pkg   # local: the section modules import this module
 
     secs = []
     for m in sorted(pkgutil.iter_modules(pkg.__path__), key=lambda m: m.name):

@@ -43,6 +43,8 @@ import numpy as np
 from uwbloc.config import Section
 from uwbloc.errors import ConfigError, UwblocError
 from uwbloc.io.formats import ParsedLog, Truth, range_reader, truth_reader
+from uwbloc.io.formats.tum import finish_truth
+from uwbloc.io.ros2 import open_bag   # rosbags itself is imported when a bag is opened
 
 NLINK = "nlink_parser/msg/LinktrackNodeframe2"
 GTEC = "gtec_msgs/msg/Ranging"
@@ -85,8 +87,6 @@ def scan_ranges(path: Path, topics: list[str] | None = None, tag_value: str | No
     """Read every range message of a bag: per message (line, time, tag, [(anchor, range)])
     plus the rejected ones (line, raw bytes, reason, detail). Used by the reader and by the
     importer (to list tags and anchors and check times before writing a config)."""
-    from uwbloc.io.ros2 import open_bag
-
     msgs, rejected, skipped = [], [], {}
     with open_bag(path) as r:
         avail = range_topics(r)
@@ -220,8 +220,6 @@ def _pose_of(msg, msgtype: str, child: str | None, parent: str | None):
 
 
 def scan_truth(path: Path, topic: str, child: str | None = None, parent: str | None = None) -> dict:
-    from uwbloc.io.ros2 import open_bag
-
     with open_bag(path) as r:
         types = {c.topic: c.msgtype for c in r.connections}
         if topic not in types:
@@ -261,8 +259,6 @@ def scan_truth(path: Path, topic: str, child: str | None = None, parent: str | N
 
 @truth_reader("ros2", keys=("topic", "child_frame", "parent_frame"))
 def read_ros2_truth(gt, exp=None) -> Truth:
-    from uwbloc.io.formats.tum import finish_truth
-
     cfg = exp.config_path if exp is not None else Path(gt.file)
     s = Section(cfg, "ground_truth", gt.options)
     topic = s.str("topic", None)

@@ -16,7 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
+from uwbloc.config import Section
 from uwbloc.errors import UwblocError
+from uwbloc.io import atomic
 from uwbloc.io.formats import Truth, truth_reader
 
 
@@ -53,8 +55,6 @@ def finish_truth(path: Path, t: list[float], pos: list[list[float]], quat: list[
 def read_tum(gt, exp=None) -> Truth:
     path = Path(gt.file) if not isinstance(gt, (str, Path)) else Path(gt)
     if exp is not None and getattr(gt, "options", None):
-        from uwbloc.config import Section
-
         Section(exp.config_path, "ground_truth", gt.options).check_unknown()
     if not path.exists():
         raise UwblocError(f"ground truth file {path} does not exist")
@@ -108,6 +108,4 @@ def format_tum(t: np.ndarray, pos: np.ndarray, quat: np.ndarray | None = None) -
 
 
 def write_tum(path: str | Path, t: np.ndarray, pos: np.ndarray, quat: np.ndarray | None = None) -> None:
-    from uwbloc.io import atomic
-
     atomic.write_text(path, format_tum(t, pos, quat))
