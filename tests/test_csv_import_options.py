@@ -147,3 +147,46 @@ def test_set_tolerance_groups_individually_stamped_rows(rec, tmp_path):
         assert sizes.max() == expect_max
         if tol:
             assert len(sizes) == n_rows // 4  # one set per round of 4 anchors
+
+
+def _path_b(t):
+    return np.c_[7.5 - 4 * np.sin(0.2 * t), 5 + 3 * np.cos(0.1 * t)]
+
+
+def test_per_tag_truth_imports_as_one_experiment_and_scores_every_tag(tmp_path):
+    """A two-tag log with one truth file per tag (``truth=truth/{tag}.csv``): one experiment,
+    each tag scored against its own path (against the other tag's path the error would be
+    metres); a tag without its file is an error at import, naming the tag."""
+    rng = np.random.default_rng(11)
+    d = tmp_path / "rec"
+    (d / "truth").mkdir(parents=True)
+    paths = {"robot": _path, "cart": _path_b}
+    rows = ["t_ms,round,tag,anchor,d_mm"]
+    for k, t0 in enumerate(np.arange(2.0, 60.0, 0.25)):
+        for tag, f in paths.items():
+            for j, (a, (x, y)) in enumerate(ANCHORS.items()):
+                p = f(np.array([t0]))[0]
+                dist = np.hypot(p[0] - x, p[1] - y) + rng.normal(0, 0.03)
+                rows.append(f"{t0 * 1000:.0f},{k},{tag},{a},{dist * 1000:.0f}")
+    (d / "ranges.csv").write_text("\n".join(rows) + "\n")
+    (d / "anchors.csv").write_text("id,x,y\n" + "".join(f"{a},{x},{y}\n" for a, (x, y) in ANCHORS.items()))
+    tt = np.arange(0.0, 65.0, 0.05)
+    for tag, f in paths.items():
+        p = f(tt)
+        (d / "truth" / f"{tag}.csv").write_text("time,px,py\n" + "".join(f"{t:.3f},{x:.5f},{y:.5f}\n"
+                                                                          for t, (x, y) in zip(tt, p)))
+    args = [("truth=truth/{tag}.csv" if a == "truth=truth.csv" else a) for a in BASE]
+    out = tmp_path / "exp"
+    run_cli("import", "csv", d / "ranges.csv", out, *args)
+    cfg = tomllib.loads((out / "experiment.toml").read_text())
+    assert cfg["ground_truth"]["file"].endswith("truth/{tag}.csv")
+    (out / "experiment.toml").write_text((out / "experiment.toml").read_text()
+                                         + '\n[localize]\nalgorithms = ["ekf-separated", "rts"]\n')
+    run_cli("run", out, "--until", "score", "-q")
+    res = json.loads((out / "artifacts" / "score" / "summary.json").read_text())
+    assert sorted(res["rmse_m"]) == ["ekf-separated/cart", "ekf-separated/robot", "rts/cart", "rts/robot"]
+    assert all(v < 0.1 for v in res["rmse_m"].values()), res["rmse_m"]
+    assert sorted(res["truth_per_tag"]) == ["cart", "robot"] and res["unscored_tags"] == []
+    (d / "truth" / "cart.csv").unlink()
+    msg = _fails(d, tmp_path / "exp2", "truth=truth/{tag}.csv")
+    assert "cart" in msg and "no file for tag" in msg

@@ -163,7 +163,7 @@ def run(src: Path, out: Path, opts: dict[str, Any]) -> list[Path]:
             elif any(z is not None for *_, z in anchors):
                 warn("the truth has no z column and the tags no (common) height: the range residuals of the score "
                      "stage take the truth at z = 0 against anchors with heights; give truth_z or tag_height")
-        _check_truth(gt, out, anchors, t_span, o)
+        _check_truth(gt, out, anchors, t_span, o, tags)
         doc.table("ground_truth", gt)
     # sigma_m only when the user gives one: otherwise the localize stage identifies it from the ranges
     ap = {**({"sigma_m": float(o["sigma_m"])} if "sigma_m" in o else {}), "min_valid_m": 0.0}
@@ -216,20 +216,33 @@ def _check_ranges(ranges: Path, o: dict[str, Any]) -> tuple[float, float]:
     return min(ts), max(ts)
 
 
-def _check_truth(gt: dict[str, Any], out: Path, anchors: list, t_span: tuple[float, float], o: dict[str, Any]) -> None:
+def _check_truth(gt: dict[str, Any], out: Path, anchors: list, t_span: tuple[float, float], o: dict[str, Any],
+                 tags: list[str]) -> None:
     """Read the truth with the reader the experiment will use (columns exist, rows parse),
     then check its unit against the anchors (the truth lies within 10x the anchors'
     extent of their centre) and its time span against the ranges' (they overlap, with the
-    clock offset; with "estimate", within 10 s)."""
-    import numpy as np
-
+    clock offset; with "estimate", within 10 s). A ``{tag}`` file name (one truth file per
+    tag): every tag of the log must have its file, and each is checked."""
     from uwbloc.config import GroundTruth
-    from uwbloc.io.formats import get_truth_reader
 
     opts = {k: v for k, v in gt.items() if k not in ("file", "format", "clock_offset_s") and v is not None}
-    off = gt["clock_offset_s"]
     g = GroundTruth(Path(out, gt["file"]).resolve() if not Path(gt["file"]).is_absolute() else Path(gt["file"]),
-                    "csv", off, opts)
+                    "csv", gt["clock_offset_s"], opts)
+    if g.per_tag:
+        missing = [t for t in tags if not g.file_for(t).exists()]
+        if missing:
+            raise UwblocError(f"truth {gt['file']!r}: no file for tag(s) {', '.join(missing)} "
+                              f"(expected {g.file_for(missing[0])})")
+    for one in ([g.for_tag(t) for t in tags] if g.per_tag else [g]):
+        _check_one_truth(one, anchors, t_span, o)
+
+
+def _check_one_truth(g, anchors: list, t_span: tuple[float, float], o: dict[str, Any]) -> None:
+    import numpy as np
+
+    from uwbloc.io.formats import get_truth_reader
+
+    off = g.clock_offset
     if not g.file.exists():
         raise UwblocError(f"ground truth file {g.file} does not exist")
     tr = get_truth_reader("csv")(g, None)
