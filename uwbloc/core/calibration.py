@@ -395,6 +395,82 @@ def sigma_at(d: np.ndarray, model: np.ndarray, sigma: np.ndarray, b0: np.ndarray
     return out
 
 
+def apply_models(tags, nodes, d: np.ndarray, models: dict[str, list] | None, fallback_sigma: float,
+                 sigma_model: str = "calibrated", fallback_node: str | None = None, sigma_source: str = "thesis"):
+    """Corrected distances, sigmas, and the nodes that had no valid model.
+
+    ``models``: the columns of a calibration table (schema CALIBRATION, e.g.
+    ``table.to_pydict()``); per range the (tag, node) row, else (``*``, node), else the same
+    for ``fallback_node``. ``tags``, ``nodes``: label columns (numpy, or Arrow dictionary
+    columns: then nothing is re-encoded). Work is per distinct (tag, node), then two gathers.
+    """
+    d = np.asarray(d, dtype=float)
+    n = d.size
+    sigma = np.full(n, fallback_sigma)
+    out = d.astype(float).copy()
+    missing: set[str] = set()
+    if models is None or n == 0:
+        return out, sigma, missing
+    # distinct (tag, node) pairs -> model row; inv maps each range to its pair
+    tc, tn = _factorize(tags)
+    nc, nn = _factorize(nodes)
+    pair_code = tc * len(nn) + nc
+    present = np.flatnonzero(np.bincount(pair_code, minlength=len(tn) * len(nn)))
+    remap = np.zeros(len(tn) * len(nn), dtype=np.int64)
+    remap[present] = np.arange(present.size)
+    inv = remap[pair_code]
+    uniq = [(tn[u // len(nn)], nn[u % len(nn)]) for u in present]
+    a1, a2, direction, s0, b0, b1, fl, model = _pair_models(models, uniq, fallback_sigma, sigma_model,
+                                                            fallback_node, sigma_source, missing)
+    # every model as d_true = A * d_meas + B (meas_from_true inverted); pass-through: A=1, B=0
+    fwd = direction == "true_from_meas"
+    ok = np.isfinite(a1)
+    A = np.where(ok, np.where(fwd, a1, 1.0 / a1), 1.0)
+    B = np.where(ok, np.where(fwd, a2, -a2 / a1), 0.0)
+    out = A[inv] * d + B[inv]
+    # the spreads were measured on d_meas; the corrected distance A * d_meas + B has |A| times them
+    if (model == "linear").any():
+        sigma = sigma_at(out, model[inv], s0[inv], b0[inv], b1[inv], fl[inv]) * np.abs(A)[inv]
+    else:
+        sigma = (s0 * np.abs(A))[inv]
+    return out, sigma, missing
+
+
+def _pair_models(c: dict[str, list], uniq: list[tuple[str, str]], fallback_sigma: float, sigma_model: str,
+                 fallback_node: str | None, sigma_source: str, missing: set[str]):
+    """Per distinct (tag, node): range model (a1, a2, direction) and sigma model (s0, b0, b1,
+    floor, kind); nodes without a valid range model are added to ``missing``."""
+    lut = {(t, nd): i for i, (t, nd, v) in enumerate(zip(c["tag"], c["node"], c["fit_valid"])) if v}
+    slut = {(t, nd): i for i, (t, nd, v) in enumerate(zip(c["tag"], c["node"], c["sigma_valid"])) if v}
+    k = len(uniq)
+    a1 = np.full(k, np.nan); a2 = np.full(k, np.nan); direction = np.full(k, DIRECTION, dtype=object)
+    s0 = np.full(k, fallback_sigma); b0 = np.zeros(k); b1 = np.zeros(k); fl = np.zeros(k)
+    model = np.full(k, "constant", dtype=object)
+    for j, (tg, nd) in enumerate(uniq):
+        i = _lookup(lut, tg, nd, fallback_node)
+        if i is None:
+            missing.add(nd)
+        else:
+            a1[j], a2[j], direction[j] = c["a1"][i], c["a2_m"][i], c["direction"][i]
+        i = _lookup(slut, tg, nd, fallback_node)
+        if i is not None and c["sigma_m"][i] is not None:
+            s0[j] = c["sigma_m"][i]
+            scale = 1.0
+            if sigma_source == "normal" and c["sigma_normal_m"][i] is not None:
+                scale = c["sigma_normal_m"][i] / c["sigma_m"][i]
+                s0[j] = c["sigma_normal_m"][i]
+            if sigma_model == "calibrated" and c["sigma_model"][i] == "linear":
+                model[j], b0[j], b1[j], fl[j] = ("linear", scale * c["sigma_b0_m"][i], scale * c["sigma_b1"][i],
+                                                 scale * c["sigma_floor_m"][i])
+    return a1, a2, direction, s0, b0, b1, fl, model
+
+
+def _lookup(lut: dict, tag: str, node: str, fallback_node: str | None):
+    for k in ((tag, node), ("*", node)) + (((tag, fallback_node), ("*", fallback_node)) if fallback_node else ()):
+        if k in lut:
+            return lut[k]
+    return None
+
 def pose_distance(pose, anchor_xyz, lever_arm) -> float:
     """True distance of a calibration point with a surveyed body pose ``[x, y, z, yaw_rad]``:
     |anchor - (p + Rz(yaw) lever_arm)| in 3D (``[[raw]] pose``, docs/calibration.md)."""

@@ -67,69 +67,10 @@ def _inputs(exp: Experiment) -> list[Path]:
 def apply_calibration(tags, nodes, d: np.ndarray, calib: pa.Table | None,
                       fallback_sigma: float, sigma_model: str = "calibrated", fallback_node: str | None = None,
                       sigma_source: str = "thesis"):
-    """Corrected distances, sigmas, and the nodes that had no valid model.
-
-    ``tags``, ``nodes``: label columns (numpy, or the tables' Arrow dictionary columns:
-    then nothing is re-encoded). Work is per distinct (tag, node), then two gathers.
-    """
-    d = np.asarray(d, dtype=float)
-    n = d.size
-    sigma = np.full(n, fallback_sigma)
-    out = d.astype(float).copy()
-    missing: set[str] = set()
-    if calib is None or n == 0:
-        return out, sigma, missing
-    c = calib.to_pydict()
-    lut = {(t, nd): i for i, (t, nd, v) in enumerate(zip(c["tag"], c["node"], c["fit_valid"])) if v}
-    slut = {(t, nd): i for i, (t, nd, v) in enumerate(zip(c["tag"], c["node"], c["sigma_valid"])) if v}
-    # distinct (tag, node) pairs -> model row; inv maps each range to its pair
-    tc, tn = cal._factorize(tags)
-    nc, nn = cal._factorize(nodes)
-    pair_code = tc * len(nn) + nc
-    present = np.flatnonzero(np.bincount(pair_code, minlength=len(tn) * len(nn)))
-    remap = np.zeros(len(tn) * len(nn), dtype=np.int64)
-    remap[present] = np.arange(present.size)
-    inv = remap[pair_code]
-    uniq = [(tn[u // len(nn)], nn[u % len(nn)]) for u in present]
-    k = len(uniq)
-    a1 = np.full(k, np.nan); a2 = np.full(k, np.nan); direction = np.full(k, cal.DIRECTION, dtype=object)
-    s0 = np.full(k, fallback_sigma); b0 = np.zeros(k); b1 = np.zeros(k); fl = np.zeros(k)
-    model = np.full(k, "constant", dtype=object)
-    for j, (tg, nd) in enumerate(uniq):
-        i = _lookup(lut, tg, nd, fallback_node)
-        if i is None:
-            missing.add(nd)
-        else:
-            a1[j], a2[j], direction[j] = c["a1"][i], c["a2_m"][i], c["direction"][i]
-        i = _lookup(slut, tg, nd, fallback_node)
-        if i is not None and c["sigma_m"][i] is not None:
-            s0[j] = c["sigma_m"][i]
-            scale = 1.0
-            if sigma_source == "normal" and c["sigma_normal_m"][i] is not None:
-                scale = c["sigma_normal_m"][i] / c["sigma_m"][i]
-                s0[j] = c["sigma_normal_m"][i]
-            if sigma_model == "calibrated" and c["sigma_model"][i] == "linear":
-                model[j], b0[j], b1[j], fl[j] = ("linear", scale * c["sigma_b0_m"][i], scale * c["sigma_b1"][i],
-                                                 scale * c["sigma_floor_m"][i])
-    # every model as d_true = A * d_meas + B (meas_from_true inverted); pass-through: A=1, B=0
-    fwd = direction == "true_from_meas"
-    ok = np.isfinite(a1)
-    A = np.where(ok, np.where(fwd, a1, 1.0 / a1), 1.0)
-    B = np.where(ok, np.where(fwd, a2, -a2 / a1), 0.0)
-    out = A[inv] * d + B[inv]
-    # the spreads were measured on d_meas; the corrected distance A * d_meas + B has |A| times them
-    if (model == "linear").any():
-        sigma = cal.sigma_at(out, model[inv], s0[inv], b0[inv], b1[inv], fl[inv]) * np.abs(A)[inv]
-    else:
-        sigma = (s0 * np.abs(A))[inv]
-    return out, sigma, missing
-
-
-def _lookup(lut: dict, tag: str, node: str, fallback_node: str | None):
-    for k in ((tag, node), ("*", node)) + (((tag, fallback_node), ("*", fallback_node)) if fallback_node else ()):
-        if k in lut:
-            return lut[k]
-    return None
+    """Corrected distances, sigmas, and the nodes that had no valid model: the core's
+    :func:`uwbloc.core.calibration.apply_models` on a calibration table."""
+    return cal.apply_models(tags, nodes, d, None if calib is None else calib.to_pydict(), fallback_sigma,
+                            sigma_model, fallback_node, sigma_source)
 
 
 def _run(ctx: StageContext) -> dict:
