@@ -2,8 +2,9 @@
 
 The import graph: no upward imports between the layers and no import circles (every
 import, module-level or in a function). Layers: ``core`` (pure: imports only core and
-uwbloc.errors) < ``io`` / ``schemas`` / ``options`` (never pipeline, report, cli) <
-``pipeline`` < ``cli``; ``report`` reads artifacts (never pipeline, cli or the estimators).
+uwbloc.errors) < ``options`` (config, core, errors only) < ``io`` / ``schemas`` (never
+pipeline, report, cli) < ``pipeline`` < ``cli``; ``report`` reads artifacts (never pipeline,
+cli or the estimators).
 
 Thin stages: no function in ``uwbloc/pipeline/`` longer than ``MAX_FUNCTION_LINES``.
 
@@ -74,7 +75,9 @@ def upward(graph: dict[str, set[str]]) -> set[tuple[str, str]]:
             ld = _layer(d)
             if lm == "core" and ld not in ("core", "errors"):
                 bad.add((m, d))
-            elif lm in ("io", "schemas", "options") and ld in ("pipeline", "report", "cli", "importers"):
+            elif lm == "options" and ld not in ("options", "config", "core", "errors"):
+                bad.add((m, d))   # uwbloc/options/__init__.py: config, core and errors only
+            elif lm in ("io", "schemas") and ld in ("pipeline", "report", "cli", "importers"):
                 bad.add((m, d))
             elif lm == "report" and (ld in ("pipeline", "cli") or d.startswith("uwbloc.core.estimators")):
                 bad.add((m, d))
@@ -121,8 +124,10 @@ def cycles(graph: dict[str, set[str]]) -> set[frozenset[str]]:
 
 def test_the_checker_finds_an_upward_import_and_a_circle():
     g = {"uwbloc.core.a": {"uwbloc.io.b"}, "uwbloc.io.b": {"uwbloc.core.a"}, "uwbloc.report.c": {"uwbloc.pipeline.d"},
-         "uwbloc.pipeline.d": set()}
-    assert upward(g) == {("uwbloc.core.a", "uwbloc.io.b"), ("uwbloc.report.c", "uwbloc.pipeline.d")}
+         "uwbloc.pipeline.d": set(), "uwbloc.options.e": {"uwbloc.config", "uwbloc.core.a", "uwbloc.io.b"},
+         "uwbloc.config": set()}
+    assert upward(g) == {("uwbloc.core.a", "uwbloc.io.b"), ("uwbloc.report.c", "uwbloc.pipeline.d"),
+                         ("uwbloc.options.e", "uwbloc.io.b")}
     assert cycles(g) == {frozenset({"uwbloc.core.a", "uwbloc.io.b"})}
 
 
