@@ -190,3 +190,32 @@ def test_per_tag_truth_imports_as_one_experiment_and_scores_every_tag(tmp_path):
     (d / "truth" / "cart.csv").unlink()
     msg = _fails(d, tmp_path / "exp2", "truth=truth/{tag}.csv")
     assert "cart" in msg and "no file for tag" in msg
+
+
+def test_score_takes_the_tag_height_when_the_truth_has_no_z(imported, tmp_path):
+    """The score stage itself: a truth without z (the import's `z = 0.8` removed) and the tag's
+    configured height: the residuals are still unbiased (3D with the tag height); with the
+    height removed too, the score stage warns that the tag is taken at z = 0."""
+    import shutil
+
+    out, _ = imported
+    exp = tmp_path / "exp"
+    shutil.copytree(out, exp, ignore=shutil.ignore_patterns("score"))
+    cfg = exp / "experiment.toml"
+    text = cfg.read_text()
+    assert f"z = {TAG_H}\n" in text and f"height = {TAG_H}\n" in text
+    text = text.replace(f"z = {TAG_H}\n", "", 1)
+    # the experiment refers to its files relative to its folder: point at the original ones
+    text = text.replace('file = "../../', f'file = "{out.parent.parent.as_posix()}/')
+    cfg.write_text(text)
+    run_cli("score", exp, "-q", "--force")
+    res = json.loads((exp / "artifacts" / "score" / "summary.json").read_text())
+    for link, r in res["range_residuals"].items():
+        assert abs(r["median_m"]) < 0.01, (link, r)
+    assert not any("z = 0" in w for w in res.get("warnings", []))
+    cfg.write_text(text.replace(f"height = {TAG_H}\n", "", 1))
+    run_cli("score", exp, "-q", "--force")
+    res = json.loads((exp / "artifacts" / "score" / "summary.json").read_text())
+    assert any("tag at z = 0" in w and "robot" in w for w in res.get("warnings", [])), res
+    # the bias z = 0 gives: measured sqrt(d^2 + 1.7^2) against "true" sqrt(d^2 + 2.5^2)
+    assert all(r["median_m"] < -0.05 for r in res["range_residuals"].values()), res["range_residuals"]

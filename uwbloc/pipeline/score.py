@@ -572,12 +572,16 @@ def _range_residuals(ctx: StageContext, applied: dict | None, truths: dict, leve
     """``range_residuals.parquet``: every range of apply/ranges.parquet to a surveyed anchor
     against the true distance at its own time; returns per link (``tag:node``) the figures
     of the valid ranges (n, median, robust sigma = 1.4826 MAD, RMS, p95 of |residual|).
-    The true distance is 3D when the anchor's height is known (truth z, lever arm included),
-    planar otherwise."""
+    The true distance is 3D when the anchor's height is known: the tag's height from the
+    truth's z (lever arm included), or, in a 2D experiment, the tag's configured ``height``
+    (what the estimators assume); planar otherwise. A 2D truth whose z is 0 throughout, with
+    anchors above the floor and no tag height, is warned about (the z is likely missing)."""
     from uwbloc.core import association as asc
 
     if applied is None:
         return {}
+    exp = ctx.exp
+    tag_h = {tg.id: tg.height for tg in exp.tags if tg.height is not None} if exp.dimension == 2 else {}
     t, d, raw, valid, tag, node, anchors = (applied[k] for k in ("t", "d", "raw", "valid", "tag", "node", "anchors"))
     keep = np.nonzero(np.isin(node, list(anchors)) & np.isfinite(t) & np.isfinite(d) & np.isin(tag, list(truths)))[0]
     keep = keep[np.lexsort((node[keep], tag[keep], t[keep]))]
@@ -589,8 +593,15 @@ def _range_residuals(ctx: StageContext, applied: dict | None, truths: dict, leve
                           lever=levers.get(g, np.zeros(3)))
         status[rows] = a.status
         A = np.array([anchors[k].position for k in node[keep[rows]]], float)
-        diff = a.pos - np.nan_to_num(A)
-        has_z = np.isfinite(A[:, 2]) & np.isfinite(a.pos[:, 2])
+        pos = a.pos.copy()
+        if g in tag_h:
+            pos[:, 2] = tag_h[g]
+        elif (exp.dimension == 2 and np.any(np.nan_to_num(A[:, 2]) != 0) and a.ok.any()
+              and np.all(pos[a.ok, 2] == 0)):
+            ctx.warn(f"range residuals of {g}: the truth's z is 0 throughout and the tag has no height, while "
+                     "anchors have heights: the true distances take the tag at z = 0 (give [[tags]] height)")
+        diff = pos - np.nan_to_num(A)
+        has_z = np.isfinite(A[:, 2]) & np.isfinite(pos[:, 2])
         diff[:, 2] = np.where(has_z, diff[:, 2], 0.0)
         true_d[rows] = np.where(a.ok, np.sqrt(np.sum(diff * diff, axis=1)), np.nan)
     res = d[keep] - true_d
