@@ -38,10 +38,15 @@ def _cli(*args) -> None:
         raise RuntimeError(f"uwbloc {' '.join(map(str, args))}: exit {p.returncode}\n{p.stdout}\n{p.stderr}")
 
 
-def _one(work: Path, seed: int, extra: tuple[str, ...] = (), tag: str = "") -> dict:
+def _one(work: Path, seed: int, extra: tuple[str, ...] = (), tag: str = "", add: tuple[str, ...] = ()) -> dict:
+    """``add``: estimators run besides the simulated experiment's default list."""
     exp = work / f"s{seed}{tag}"
     _cli("simulate", exp, "--seed", seed, *extra)
-    _cli("run", exp, "--until", "score")
+    sets = []
+    if add:
+        algs = tomllib.loads((exp / "experiment.toml").read_text())["localize"]["algorithms"] + list(add)
+        sets = ["--set", "localize.algorithms=" + json.dumps(algs)]
+    _cli("run", exp, "--until", "score", *sets)
     sc = json.loads((exp / "artifacts/score/scores.json").read_text())
     loc = json.loads((exp / "artifacts/localize/summary.json").read_text())
     sim = tomllib.loads((exp / "experiment.toml").read_text())["simulation"]
@@ -78,7 +83,8 @@ def run() -> list[dict]:
                         ignore=shutil.ignore_patterns("artifacts"))
         with ThreadPoolExecutor(2) as ex:
             clean = list(ex.map(lambda s: _one(work, s, ("--no-bias",)), SEEDS))
-            nlos = list(ex.map(lambda s: _one(work, s, ("--no-bias", "--nlos-rate", "0.1"), "n"), SEEDS[:5]))
+            nlos = list(ex.map(lambda s: _one(work, s, ("--no-bias", "--nlos-rate", "0.1"), "n",
+                                              ("ekf-separated-robust",)), SEEDS[:5]))
             biased = list(ex.map(lambda s: _one(work, s, ("--calibration-ref", "../sim-calibration"), "b"),
                                  SEEDS[:5]))
     finally:
@@ -97,7 +103,14 @@ def run() -> list[dict]:
             worst = max(worst, abs(e["sigma_m"] / r["sim"]["sigma_m"][a] - 1.0))
     out.append({"name": "identified sigma, worst of 10 seeds x 4 anchors", "value": 100 * worst, "unit": "% off",
                 "target": "<= 10 %", "met": worst <= 0.10})
-    rob = _against(nlos, clean[:5], "ekf-robust/T1", "ekf-separated/T1")   # the default list's robust filter
+    # the best robust filter: the default list's (ekf-robust, normal form) or the separated one
+    rob_n = _against(nlos, clean[:5], "ekf-robust/T1", "ekf-separated/T1")
+    rob_s = _against(nlos, clean[:5], "ekf-separated-robust/T1", "ekf-separated/T1")
+    rob = min(rob_n, rob_s)
+    out.append({"name": "10 % NLOS: ekf-robust / clean filter bound", "value": rob_n, "unit": "x",
+                "target": "(reported)", "met": None})
+    out.append({"name": "10 % NLOS: ekf-separated-robust / clean filter bound", "value": rob_s, "unit": "x",
+                "target": "(reported)", "met": None})
     sm = min(_against(nlos, clean[:5], k, "rts/T1") for k in ("rts/T1", "batch/T1", "batch-selfcal/T1"))
     out.append({"name": "10 % NLOS: best robust filter / clean filter bound", "value": rob, "unit": "x",
                 "target": "<= 1.5", "met": rob <= 1.5})

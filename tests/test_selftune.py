@@ -186,9 +186,11 @@ def test_robust_variants_never_hurt_and_help_under_nlos():
         print(f"{robust}: clean {rm(clean_r) / rm(clean_p):.3f}x {plain}; NLOS {rm(nlos_r) / b:.2f}x clean bound "
               f"({plain} {rm(nlos_p) / b:.1f}x)")
         assert rm(clean_r) <= 1.02 * rm(clean_p)
-        # measured (4 seeds): ekf-robust 1.013x clean, 1.04x the clean bound under NLOS (ekf-normal
-        # 9.4x); ekf-separated-robust 1.001x clean, 7.45x under NLOS (ekf-separated 24x: a lone
-        # range has no neighbours to be judged by)
+        # measured (4 seeds): ekf-robust 1.013x clean, 1.06x the clean bound under NLOS (ekf-normal
+        # 9.4x); ekf-separated-robust 1.001x clean, 2.67x under NLOS (ekf-separated 23.5x; 7.45x
+        # before its weights came from the whole set: robust_set). On these seeds the identified
+        # accel_sigma under NLOS is 0.27-0.36 for a true 0.07 (the outliers inflate it), which
+        # leaves the separated filter trusting single ranges more than it should
         assert rm(nlos_r) < 0.5 * rm(nlos_p)
         if robust == "ekf-robust":   # the best robust filter
             assert rm(nlos_r) <= 1.5 * b

@@ -92,6 +92,7 @@ class _State:
     run: int = 0
     resets: int = 0
     args: tuple | None = None                  # (x, kernel arguments with the gate, without)
+    args_set: tuple | None = None              # the same with no loss (the set's weights given)
     pool: dict = field(default_factory=dict)   # anchor column -> (t_node, d, sigma) before init
 
 
@@ -266,6 +267,24 @@ class OnlineFilter:
         except Exception:  # noqa: BLE001 - any numba API difference: the dispatchers themselves
             self._update, self._predict = k.update_nb, k.predict_nb
 
+    def _set_weights(self, alg, st: _State, t_set, cols, dist, off, order) -> np.ndarray:
+        """Robust weights of this set's ranges (indexed as ``cols``) from the joint IRLS of
+        :func:`~uwbloc.core.estimators.kernels.set_weights_nb`, at the state before the set."""
+        sigma_a, model, _, loss, loss_c, irls, *_, var_j = self._consts(alg)
+        n = len(order)
+        t_ep = np.array([t_set - off[i] for i in order], float)
+        ep_ptr = np.arange(n + 1, dtype=np.int64)
+        r_anchor = np.array([cols[i] for i in order], np.int64)
+        r_d = np.array([dist[i] for i in order], float)
+        r_var = np.array([var_j[cols[i]] for i in order], float)
+        w = np.ones(n)
+        self.k.set_weights_nb(st.x, st.P, float(st.t), t_ep, ep_ptr, 0, n, r_anchor, r_d, r_var, self.anchors,
+                              self.dz, self.D, sigma_a, model, loss, loss_c, irls, w)
+        out = np.ones(len(cols))
+        for pos_, i in enumerate(order):
+            out[i] = w[pos_]
+        return out
+
     def _step(self, alg, st: _State, tag, t_set, cols, dist, off, nodes) -> Estimate | None:
         D = self.D
         k = self.k
@@ -297,6 +316,15 @@ class OnlineFilter:
             # earliest range first: the largest offset before t_set (poll order already is)
             order = range(len(cols)) if all(off[i] >= off[i + 1] for i in range(len(off) - 1)) \
                 else sorted(range(len(cols)), key=lambda i: -off[i])
+            wset = None
+            if loss > 0 and len(cols) > 1 and self.params[alg].get("robust_set"):
+                # the set's weights before any of its ranges updates (as the offline filter:
+                # kernels.set_weights_nb), then R / w and no per-range loss
+                wset = self._set_weights(alg, st, t_set, cols, dist, off, list(order))
+                if st.args_set is None or st.args_set[0] is not x:
+                    base0 = (x, P, idx, dd, var, self.anchors, self.dz, D, gate, 0, loss_c, 1)
+                    st.args_set = (x, base0 + (True, *outs), base0 + (False, *outs))
+                args = st.args_set
             for i in order:
                 j = cols[i]
                 tn = t_set - off[i]
@@ -314,11 +342,14 @@ class OnlineFilter:
                         P[D + a, D + a] += reset_vvar
                 idx[0] = j
                 dd[0] = dist[i]
-                var[0] = var_j[j]
+                var[0] = var_j[j] if wset is None else var_j[j] / wset[i]
                 nv, nd, _, nf = upd(*a_up)
+                code = o_status.item(0)
+                if wset is not None and code == 0:
+                    code = 3 if wset[i] < 0.5 else 0
+                    nf = 0 if code == 3 else 1
                 st.run = st.run + 1 if nf < 1 else 0
                 innov[j] = o_innov.item(0)
-                code = o_status.item(0)
                 status[j] = _STATUS.get(code, "not_processed")
                 if code == 2 or code == 3:
                     n_rej += 1

@@ -356,7 +356,7 @@ class _Problem:
 
 
 def _initial_trajectory(inp: EstimatorInput, p: dict, prob: _Problem):
-    fp = {k: p[k] for k in COMMON}
+    fp = {**{k: p[k] for k in COMMON}, "robust_set": False}   # the start as measured (see rts.py)
     r0 = run_ekf(inp, fp, form="separated", algorithm="rts", smooth=True, variant="ekf-separated-robust")
     if len(r0.t) < 2:
         return None

@@ -353,7 +353,8 @@ def filter_pass(inp: EstimatorInput, p: FilterParams, form: str, smooth: bool = 
     out = run_filter(t_ep=t_ep, ep_ptr=ep_ptr, r_anchor=r_anchor, r_d=r_d, r_var=r_var, x0=x0, P0=P0, e0=e0, t0=t0,
                      gate=gate_threshold(p.gate_prob), loss=losses.code(p.loss), loss_c=p.c, n_iter=p.irls_iters,
                      gate_reset=p.gate_reset, reset_var=p.reset_sigma ** 2, reset_vvar=p.init_vel_sigma ** 2,
-                     min_full=D if form == "normal" else 1, store_pred=smooth, **kw)
+                     min_full=D if form == "normal" else 1, store_pred=smooth,
+                     ep_set=ep_set if (form == "separated" and p.robust_set) else None, **kw)
     xf, Pf, xp, Pp = out.xf, out.Pf, out.xp, out.Pp
     if used_by_init:
         out.status[in_init] = api.USED

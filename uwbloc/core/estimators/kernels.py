@@ -216,8 +216,73 @@ def update_nb(x, P, idx, d, var, anchors, dz, dim, gate, loss, loss_c, n_iter, u
 
 
 @nb.njit(cache=True)
+def set_weights_nb(x, P, t_now, t_ep, ep_ptr, e_lo, e_hi, r_anchor, r_d, r_var, anchors, dz, dim, sigma_a, model,
+                   loss, loss_c, n_iter, w_out):
+    """Robust weights of one set's ranges (epochs e_lo..e_hi-1, each at its own time) from a
+    joint IRLS over the set, before any of them updates the state: the ranges are linearised
+    at the prior mean carried to their own times, ``y_k = H_k F_k dx + v_k`` with ``dx`` the
+    state error at ``t_now`` (prior ``P``) and ``v_k ~ N(0, var_k + H_k Q_k H_k^T)`` (the
+    process noise from ``t_now`` to the range's time, its correlation between ranges
+    neglected), and the weights are the loss's on the posterior residuals standardised by
+    ``sqrt(var_k)``, as the normal form's IRLS. A range is judged by the other ranges of its
+    set, which a lone prior-standardised innovation cannot do. Writes w_out[a:b]."""
+    S_ = 2 * dim
+    a0 = ep_ptr[e_lo]
+    m = ep_ptr[e_hi] - a0
+    Ht = np.zeros((m, S_))
+    y = np.zeros(m)
+    V = np.zeros(m)
+    hrow = np.zeros(S_)
+    xi = np.empty(S_)
+    Qi = np.zeros((S_, S_))
+    for ee in range(e_lo, e_hi):
+        dt = t_ep[ee] - t_now
+        if dt < 0.0:
+            dt = 0.0
+        for i in range(S_):
+            xi[i] = x[i]
+            for j in range(S_):
+                Qi[i, j] = 0.0
+        predict_nb(xi, Qi, dt, dim, sigma_a, model)   # xi = F x, Qi = F 0 F^T + Q = Q(dt)
+        for k in range(ep_ptr[ee], ep_ptr[ee + 1]):
+            kk = k - a0
+            h = range_and_jacobian_nb(xi, anchors, dz, r_anchor[k], dim, hrow)
+            y[kk] = r_d[k] - h
+            q = 0.0
+            for i in range(dim):
+                for j in range(dim):
+                    q += hrow[i] * Qi[i, j] * hrow[j]
+            V[kk] = r_var[k] + q
+            # H F: position part hrow, velocity part dt * hrow (F = [[I, dt I], [0, I]])
+            for i in range(dim):
+                Ht[kk, i] = hrow[i]
+                Ht[kk, dim + i] = dt * hrow[i]
+    w = np.ones(m)
+    Pinv = np.linalg.inv(P)
+    for it in range(n_iter):
+        L = Pinv.copy()
+        g = np.zeros(S_)
+        for kk in range(m):
+            c = w[kk] / V[kk]
+            for i in range(S_):
+                g[i] += c * Ht[kk, i] * y[kk]
+                for j in range(S_):
+                    L[i, j] += c * Ht[kk, i] * Ht[kk, j]
+        dx = np.linalg.solve(L, g)
+        for kk in range(m):
+            e = y[kk]
+            for i in range(S_):
+                e -= Ht[kk, i] * dx[i]
+            wa = weight_nb(e / np.sqrt(V[kk]), loss, loss_c)
+            w[kk] = wa if wa > 1e-12 else 1e-12
+    for kk in range(m):
+        w_out[a0 + kk] = w[kk]
+
+
+@nb.njit(cache=True)
 def filter_epochs(t_ep, ep_ptr, r_anchor, r_d, r_var, anchors, dz, dim, x0, P0, e0, t0,
-                  sigma_a, model, gate, loss, loss_c, n_iter, gate_reset, reset_var, reset_vvar, min_full, store_pred):
+                  sigma_a, model, gate, loss, loss_c, n_iter, gate_reset, reset_var, reset_vvar, min_full, store_pred,
+                  ep_set, by_set):
     """Predict/update over epochs e0..E-1 starting from (x0, P0) at time t0.
 
     Per epoch e (time t_e, ranges ep_ptr[e]:ep_ptr[e+1]):
@@ -249,7 +314,18 @@ def filter_epochs(t_ep, ep_ptr, r_anchor, r_d, r_var, anchors, dz, dim, x0, P0, 
     t_prev = t0
     run = 0
     resets = 0
+    wset = np.ones(M)
+    set_end = e0          # by_set: epochs e < set_end belong to the set whose weights are in wset
+    set_multi = False     # ... and that set has more than one range (else: per-range weights)
     for e in range(e0, E):
+        if by_set and loss > 0 and e >= set_end:
+            set_end = e + 1
+            while set_end < E and ep_set[set_end] == ep_set[e]:
+                set_end += 1
+            set_multi = ep_ptr[set_end] - ep_ptr[e] > 1
+            if set_multi:
+                set_weights_nb(x, P, t_prev, t_ep, ep_ptr, e, set_end, r_anchor, r_d, r_var, anchors, dz, dim,
+                               sigma_a, model, loss, loss_c, n_iter, wset)
         dt = t_ep[e] - t_prev
         if dt > 0.0:
             predict_nb(x, P, dt, dim, sigma_a, model)
@@ -271,9 +347,25 @@ def filter_epochs(t_ep, ep_ptr, r_anchor, r_d, r_var, anchors, dz, dim, x0, P0, 
                 for i in range(dim):
                     P[i, i] += reset_var
                     P[dim + i, dim + i] += reset_vvar
-            nv, nd, ld, nf = update_nb(x, P, r_anchor[a:b], r_d[a:b], r_var[a:b], anchors, dz, dim, gate, loss,
-                                       loss_c, n_iter, use_gate, status[a:b], innov[a:b], weight[a:b], rnis[a:b],
-                                       rs[a:b])
+            if by_set and loss > 0 and set_multi:
+                # weights from the set (set_weights_nb): the update takes R / w, no per-range loss
+                vw = r_var[a:b] / wset[a:b]
+                nv, nd, ld, nf = update_nb(x, P, r_anchor[a:b], r_d[a:b], vw, anchors, dz, dim, gate, 0,
+                                           loss_c, 1, use_gate, status[a:b], innov[a:b], weight[a:b], rnis[a:b],
+                                           rs[a:b])
+                nf = 0
+                for k in range(a, b):
+                    if status[k] == 0:
+                        weight[k] = wset[k]
+                        rs[k] = rs[k] - vw[k - a] + r_var[k]     # the unweighted prior variance
+                        if wset[k] < 0.5:
+                            status[k] = 3
+                        else:
+                            nf += 1
+            else:
+                nv, nd, ld, nf = update_nb(x, P, r_anchor[a:b], r_d[a:b], r_var[a:b], anchors, dz, dim, gate, loss,
+                                           loss_c, n_iter, use_gate, status[a:b], innov[a:b], weight[a:b], rnis[a:b],
+                                           rs[a:b])
             # lost = some ranges rejected and fewer than min_full (or all present) fully used
             if nf < b - a and nf < min_full:
                 run += 1
@@ -308,12 +400,14 @@ class FilterOutput(NamedTuple):
 
 def run_filter(*, t_ep, ep_ptr, r_anchor, r_d, r_var, anchors, dz, dim, x0, P0, e0, t0, sigma_a, model,
                gate=np.inf, loss=0, loss_c=0.0, n_iter=1, gate_reset=0, reset_var=0.0, reset_vvar=0.0,
-               min_full=1, store_pred=False) -> FilterOutput:
+               min_full=1, store_pred=False, ep_set=None) -> FilterOutput:
     """Keyword front of :func:`filter_epochs` (numba dispatches on positions)."""
     return FilterOutput(*filter_epochs(t_ep, ep_ptr, r_anchor, r_d, r_var, anchors, dz, int(dim), x0, P0, int(e0),
                                        float(t0), float(sigma_a), int(model), float(gate), int(loss), float(loss_c),
                                        int(n_iter), int(gate_reset), float(reset_var), float(reset_vvar),
-                                       int(min_full), bool(store_pred)))
+                                       int(min_full), bool(store_pred),
+                                       np.zeros(len(t_ep), np.int64) if ep_set is None else np.asarray(ep_set, np.int64),
+                                       ep_set is not None))
 
 
 @nb.njit(cache=True)

@@ -30,10 +30,14 @@ filter bound with 10 % heavy-tailed NLOS; ``bench/bench_selftune.py`` prints the
 - ``ekf-robust`` (normal form, IRLS on the posterior residuals of a whole set):
   Geman-McClure c = 4: 1.013x the plain filter clean, 1.34x the clean bound under NLOS
   (Hampel 1.001x / 1.34x on those seeds but one seed in 20 diverged to 4x).
-- ``ekf-separated-robust`` (one range per update, weighted once by its prior-standardised
-  innovation): Hampel: 1.006x clean, 1.96x under NLOS; Geman-McClure would cost 1.039x on
-  every clean recording (its weight is already 0.88 at |r| = 1, a redescending loss with a
-  flat core loses nothing there).
+- ``ekf-separated-robust`` (one range per update): Hampel. Weighted once by its
+  prior-standardised innovation it reached 1.006x clean but 1.96x under NLOS (a lone range
+  cannot be judged by the other ranges of its set); since the weights of a set's ranges come
+  from a joint IRLS over the set (``robust_set``, each range at its own time), on the CLI's
+  default path (seeds 1000-1003, noise identified): 1.000-1.003x the plain filter clean,
+  1.32-1.51x the clean bound under 10 % NLOS. Geman-McClure would cost 1.039x on every clean
+  recording (its weight is already 0.88 at |r| = 1, a redescending loss with a flat core loses
+  nothing there).
 
 The numba kernel :func:`uwbloc.core.estimators.kernels.weight_nb` implements the same
 weights with the integer codes :data:`CODES` (``tests/test_losses.py`` checks that the two

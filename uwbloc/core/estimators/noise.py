@@ -302,7 +302,8 @@ def identify_noise(inp: EstimatorInput, params: dict[str, Any] | FilterParams | 
     ``accel=False``; ``motion_model`` the model it is identified in)."""
     base = params if isinstance(params, FilterParams) else FilterParams.from_dict(
         dict(params or {}), ignore=("smooth", "base"))
-    p = variant("ekf-separated-robust", {"accel_sigma": base.accel_sigma, "motion_model": base.motion_model,
+    p = variant("ekf-separated-robust", {"robust_set": False,   # per-range weights, as measured
+                                         "accel_sigma": base.accel_sigma, "motion_model": base.motion_model,
                                          "q_factor": base.q_factor, "init_vel_sigma": base.init_vel_sigma,
                                          "init_window_s": base.init_window_s,
                                          "init_lookahead_s": base.init_lookahead_s})

@@ -24,6 +24,10 @@ gate_reset         5          re-acquire after this many updates in a row with a
                               gate off once, position variance += reset_sigma^2, velocity
                               variance += init_vel_sigma^2
 reset_sigma        10.0       (m) see gate_reset
+robust_set         False      separated form with a loss: the weights of a set's ranges come from a
+                              joint IRLS over the set before any of them updates the state (each range
+                              at its own time; kernels.set_weights_nb), a lone range keeps its
+                              prior-standardised weight. True in ekf-separated-robust
 init_gate_prob     0.999      an initial fit must pass a chi-square test of its residuals at this
                               probability (fits with more ranges than unknowns)
 init_window_s      1.0        initialisation window (s): a constant-velocity fit of the ranges of
@@ -58,6 +62,7 @@ class FilterParams:
     loss_c: float | None = None
     irls_iters: int = 5
     gate_reset: int = 5
+    robust_set: bool = False
     reset_sigma: float = 10.0
     init_gate_prob: float = 0.999
     init_window_s: float = 1.0
@@ -111,7 +116,7 @@ DEFAULTS = FilterParams()
 # the robust variants: IRLS with a redescending loss (losses.py says which and why), the
 # gate off (robust.py)
 ROBUST = {"loss": "gm", "gate_prob": 0.0, "irls_iters": 5, "gate_reset": 5}
-ROBUST_SEPARATED = {**ROBUST, "loss": "hampel"}
+ROBUST_SEPARATED = {**ROBUST, "loss": "hampel", "robust_set": True}
 PLAIN = {"loss": "none", "gate_prob": 0.0}
 # the parameters every estimator of the family shares with the batch smoothers
 COMMON = ("accel_sigma", "q_factor", "r_factor")

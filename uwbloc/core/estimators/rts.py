@@ -35,6 +35,10 @@ def rts(inp: EstimatorInput, params: dict) -> EstimatorResult:
     base = params.pop("base", "ekf-separated-robust")
     if base not in BASES:
         raise ValueError(f"rts base: expected one of {sorted(BASES)}, got {base!r}")
+    # the base filter's robust weights stay per range (robust_set False) unless asked: the
+    # set weights of ekf-separated-robust are not yet measured under the smoother on the
+    # real recordings, whose regression figures were taken with per-range weights
+    params = {"robust_set": False, **params}
     res = run_ekf(inp, params, form=BASES[base][0], algorithm="rts", smooth=True, variant=base)
     res.extras["base"] = base
     res.params["base"] = base
