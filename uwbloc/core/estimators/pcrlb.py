@@ -199,11 +199,13 @@ def kind_bounds(inp, truth_at, sim: dict, fparams: dict) -> dict[str, np.ndarray
     pres = valid.copy()
     pres[: k0 + 1] = False
     ks, js = np.nonzero(pres)
-    # steps: (time, set row, anchor or -1 for a set time); ranges before sets at equal times
+    # steps: (time, set row, anchor or -1 for a set time); at equal times the ranges come
+    # before the set's step (lexsort's last key is the first: time, then ranges first), so the
+    # bound at a set time holds the ranges taken at that time (simultaneous ranges, slot_s = 0)
     st = np.concatenate([tn[ks, js], inp.t_set[k0:]])
     sk = np.concatenate([ks, np.arange(k0, n)])
     sj = np.concatenate([js, np.full(n - k0, -1)])
-    order = np.lexsort((sj < 0, sj, sk, st))
+    order = np.lexsort((sj, sk, sj < 0, st))
     st, sk, sj = st[order], sk[order], sj[order]
     keep = st >= t_init
     st, sk, sj = st[keep], sk[keep], sj[keep]
