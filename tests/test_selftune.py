@@ -138,6 +138,18 @@ def test_identification_is_robust_to_nlos():
 
 
 # ------------------------------------------------------- the bound of each estimator's kind
+def test_filter_bound_of_simultaneous_ranges_is_the_normal_form_bound():
+    """Ranges taken at the set time (slot_s = 0): the causal bound at each set holds that set's
+    ranges, so it equals the normal-form recursion (an independent implementation,
+    pcrlb.bound_for_input) on the thesis' walk. It once recorded the bound before them (2x)."""
+    inp, s, sim, truth_at = _sim(51, slot_s=0.0, motion_model="dwna")
+    f = np.trace(pcrlb.kind_bounds(inp, truth_at, sim, {"init_vel_sigma": 1.0})["filter"], axis1=1, axis2=2)
+    g = np.trace(pcrlb.bound_for_input(inp, truth_at, sim, {"init_vel_sigma": 1.0}, "normal"), axis1=1, axis2=2)
+    ok = np.isfinite(f) & np.isfinite(g)
+    assert ok.sum() > 900
+    assert np.max(np.abs(f[ok] - g[ok]) / g[ok]) < 1e-9
+
+
 def test_default_path_reaches_each_estimators_own_bound():
     """4 seeds pooled (the bench runs 10 through the CLI): filters against the causal PCRLB,
     smoothers against the fixed-interval bound, both along the simulation's true process."""
@@ -186,14 +198,13 @@ def test_robust_variants_never_hurt_and_help_under_nlos():
         print(f"{robust}: clean {rm(clean_r) / rm(clean_p):.3f}x {plain}; NLOS {rm(nlos_r) / b:.2f}x clean bound "
               f"({plain} {rm(nlos_p) / b:.1f}x)")
         assert rm(clean_r) <= 1.02 * rm(clean_p)
-        # measured (4 seeds): ekf-robust 1.013x clean, 1.06x the clean bound under NLOS (ekf-normal
-        # 9.4x); ekf-separated-robust 1.001x clean, 2.67x under NLOS (ekf-separated 23.5x; 7.45x
-        # before its weights came from the whole set: robust_set). On these seeds the identified
-        # accel_sigma under NLOS is 0.27-0.36 for a true 0.07 (the outliers inflate it), which
-        # leaves the separated filter trusting single ranges more than it should
+        # measured (4 seeds): ekf-robust (slots 0 ms) 1.017x clean, 1.27x the clean bound under
+        # NLOS (ekf-normal 16.8x); ekf-separated-robust 1.001x clean, 1.43x under NLOS
+        # (ekf-separated 16.6x). Before the set weights (robust_set) and the contaminated-Gaussian
+        # accel likelihood, ekf-separated-robust was 7.45x: a lone range was judged alone, and
+        # the NLOS excesses inflated the identified accel_sigma 4-5x
         assert rm(nlos_r) < 0.5 * rm(nlos_p)
-        if robust == "ekf-robust":   # the best robust filter
-            assert rm(nlos_r) <= 1.5 * b
+        assert rm(nlos_r) <= 1.5 * b
 
 
 # ----------------------------------------------------------------- initialisation

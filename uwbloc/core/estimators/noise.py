@@ -15,11 +15,15 @@ less than ``tol`` (relative) or ``max_iters``:
 1. **Q given R** -- the innovation log-likelihood of the separated-form EKF (every range at
    its own time),
 
-       l(accel) = -1/2 sum_i [ rho(y_i / sqrt(s_i)) * 2 + log s_i ],   s_i = H_i P_i^- H_i^T + R_i
+       l(accel) = sum_i log[ N(y_i; 0, s_i) + N(3 sqrt(R_i); 0, R_i) ],   s_i = H_i P_i^- H_i^T + R_i
 
-   maximised over log(accel_sigma) with Brent's bounded method (``scipy.optimize``);
-   ``rho`` is Huber's loss at 3 (the Gaussian log-likelihood for 99.7 % of the innovations:
-   a gross NLOS excess cannot drag the process noise up).
+   maximised over log(accel_sigma) with Brent's bounded method (``scipy.optimize``), then
+   safeguarded Newton steps. The likelihood is a contaminated Gaussian: each innovation is
+   Gaussian or an outlier whose density (that of the range noise alone at 3 sigma, the same
+   3 as the EM's trimming) does not depend on Q, so an NLOS excess adds a constant and
+   cannot drag the process noise up. (A Huber-robust likelihood, used before, still grows
+   with |y|: with 10 % NLOS it identified 0.27-0.36 m/s^2 for a true 0.07; this gives
+   0.058-0.061, and on clean data 0.067-0.069 where Huber gave 0.070-0.073.)
 2. **R given Q** -- one EM step (Shumway and Stoffer 1982) on the RTS-smoothed states: with
    the smoothed residual ``e_i = d_i - h_i(x_i^s)`` and its smoothed variance
    ``c_i = H_i P_i^s H_i^T``, ``E[v_i^2 | all ranges] = e_i^2 + c_i`` and
@@ -68,9 +72,9 @@ from uwbloc.core.estimators.params import FilterParams, variant
 from uwbloc.core.estimators.ranging import vertical_offsets
 
 TRIM_K = 3.0
-METHOD = ("ML: Brent/Newton on the robust innovation log-likelihood (Q), robust EM on the RTS residuals (R), "
-          "alternated; R inflated by (1 + rho) / (1 - rho) where the innovations are not white")
-HUBER_K = 3.0
+METHOD = ("ML: Brent/Newton on the contaminated-Gaussian innovation log-likelihood (Q), robust EM on the RTS "
+          "residuals (R), alternated; R inflated by (1 + rho) / (1 - rho) where the innovations are not white")
+OUTLIER_K = 3.0   # the outlier density of the Q likelihood: the range noise's at this many sigma
 
 
 def _truncated_factor(k: float) -> float:
@@ -171,7 +175,9 @@ class _Problem:
         if fp.in_init is not None:
             ok &= ~fp.in_init
         u = o.innovation[ok] / np.sqrt(o.s[ok])
-        return float(-0.5 * np.sum(2.0 * losses.rho(u, "huber", HUBER_K) + np.log(o.s[ok]) + losses.LOG2PI))
+        inlier = -0.5 * u * u - 0.5 * np.log(o.s[ok])
+        outlier = -0.5 * OUTLIER_K ** 2 - 0.5 * np.log(fp.r_var[ok])   # does not depend on Q
+        return float(np.sum(np.logaddexp(inlier, outlier)) - 0.5 * len(u) * losses.LOG2PI)
 
     def _scales(self, s, j, z, inlier):
         N = self.inp.n_anchors
