@@ -199,6 +199,12 @@ class GroundTruth:
 
         return Path(str(self.file).replace("{tag}", safe_name(tag)))
 
+    def files(self) -> list[Path]:
+        """The truth files there are: the one file, or every file a ``{tag}`` name matches."""
+        if not self.per_tag:
+            return [self.file]
+        return sorted(Path(x) for x in glob.glob(glob.escape(str(self.file)).replace("{tag}", "*")))
+
     def for_tag(self, tag: str) -> "GroundTruth":
         """This table with ``file`` = the tag's own file (what a truth reader is handed)."""
         from dataclasses import replace
@@ -473,7 +479,7 @@ def validate_experiment(folder: str | Path | Experiment, stages: Sequence[Any]) 
                     raise ConfigError(path, f"ground_truth.{k}", f"no such key for format {gt.format!r} (typo?); "
                                       "known keys: " + ", ".join(sorted(keys)))
         if gt.per_tag:   # one truth file per tag: at least one must be there
-            if not glob.glob(glob.escape(str(gt.file)).replace("{tag}", "*")):
+            if not gt.files():
                 raise ConfigError(path, "ground_truth.file", "a file name whose {tag} matches a file of some tag",
                                   str(gt.file))
         else:

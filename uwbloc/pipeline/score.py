@@ -84,24 +84,16 @@ def _params(exp: Experiment) -> dict:
 
 def _inputs(exp: Experiment) -> list[Path]:
     """The ground truth file, or every file a ``{tag}`` file name matches."""
-    if not exp.ground_truth:
-        return []
-    if not exp.ground_truth.per_tag:
-        return [exp.ground_truth.file]
-    import glob
-
-    return sorted(Path(x) for x in glob.glob(glob.escape(str(exp.ground_truth.file)).replace("{tag}", "*")))
+    return exp.ground_truth.files() if exp.ground_truth else []
 
 
-def load_truth(exp: Experiment, file: Path | None = None):
-    """Read the experiment's ground truth (or ``file``, one tag's, in the same format) with its
-    registered reader -> (Truth, TruthSeries)."""
-    from dataclasses import replace
-
+def load_truth(exp: Experiment, tag: str | None = None):
+    """Read the experiment's ground truth (``tag``'s own file when there is one per tag) with
+    its registered reader -> (Truth, TruthSeries)."""
     from uwbloc.core.association import TruthSeries
     from uwbloc.io.formats import get_truth_reader
 
-    gt = exp.ground_truth if file is None else replace(exp.ground_truth, file=Path(file))  # one tag's file
+    gt = exp.ground_truth if tag is None else exp.ground_truth.for_tag(tag)
     reader = get_truth_reader(gt.format, f"{exp.config_path}: ground_truth.format: ")
     truth = reader(gt, exp)
     try:
@@ -212,8 +204,8 @@ def _pcrlb(bounds: dict, estimates: dict, track: dict, err: np.ndarray) -> dict:
 class _Truth:
     """One ground-truth file: the reader's result, its series and the gap threshold used."""
 
-    def __init__(self, truth, series, gap: float, file: Path):
-        self.truth, self.series, self.gap, self.file = truth, series, gap, file
+    def __init__(self, truth, series, gap: float):
+        self.truth, self.series, self.gap = truth, series, gap
 
 
 def _truths(exp: Experiment, p: dict, tags: list[str]) -> dict[str, _Truth]:
@@ -228,11 +220,10 @@ def _truths(exp: Experiment, p: dict, tags: list[str]) -> dict[str, _Truth]:
         if shared is not None:
             out[g] = shared
             continue
-        file = exp.ground_truth.file_for(g)
-        if not file.is_file():
+        if not exp.ground_truth.file_for(g).is_file():
             continue
-        truth, series = load_truth(exp, file)
-        t = _Truth(truth, series, p["max_gap_s"] if p["max_gap_s"] is not None else asc.default_max_gap(series), file)
+        truth, series = load_truth(exp, g)
+        t = _Truth(truth, series, p["max_gap_s"] if p["max_gap_s"] is not None else asc.default_max_gap(series))
         out[g] = t
         if not exp.ground_truth.per_tag:
             shared = t
