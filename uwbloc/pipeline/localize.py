@@ -202,7 +202,8 @@ def build_inputs(exp: Experiment, tab: pa.Table) -> list[tuple[Any, np.ndarray, 
     valid = _col(tab, "valid").astype(bool)
     sig = np.asarray(tab.column("sigma_m").to_numpy(zero_copy_only=False), dtype=float)
     anchor_ids = exp.anchor_ids()
-    extra = sorted(set(nodes.tolist()) - set(anchor_ids))
+    anchor_set = set(anchor_ids)
+    extra = sorted(set(nodes.tolist()) - anchor_set)
     ids = anchor_ids + extra
     col_of = {a: j for j, a in enumerate(ids)}
     A = np.full((len(ids), 3), np.nan)
@@ -213,7 +214,7 @@ def build_inputs(exp: Experiment, tab: pa.Table) -> list[tuple[Any, np.ndarray, 
     tag_cfg = {t.id: t for t in exp.tags}
     out = []
     for tag in dict.fromkeys(tags.tolist()):
-        if tag in col_of and col_of[tag] < len(anchor_ids):  # an anchor's ranges to the others: the survey's
+        if tag in anchor_set:   # an anchor's ranges to the others: the survey's (uwbloc survey)
             continue
         rows = np.nonzero(tags == tag)[0]
         k, n = _set_rows(rows, source, set_index, t_pkg)
@@ -593,8 +594,12 @@ def _pcrlb_table(ctx: StageContext, exp: Experiment, inputs: list, p: dict) -> d
 
     cols: dict[str, list] = {f.name: [] for f in PCRLB}
     out = {}
+    paths: dict[Path, Any] = {}   # one read per truth file (one file may serve every tag)
     for inp in inputs:
-        truth_at = _sim_truth(ctx, exp, sim, inp.tag)
+        f = exp.ground_truth.file_for(inp.tag)
+        if f not in paths:
+            paths[f] = _sim_truth(ctx, exp, sim, inp.tag)
+        truth_at = paths[f]
         if truth_at is None:
             continue
         bounds = pcrlb.kind_bounds(inp, truth_at, sim, {"init_vel_sigma": p["filter"].get(
