@@ -224,7 +224,8 @@ def set_weights_nb(x, P, t_now, t_ep, ep_ptr, e_lo, e_hi, r_anchor, r_d, r_var, 
     state error at ``t_now`` (prior ``P``) and ``v_k ~ N(0, var_k + H_k Q_k H_k^T)`` (the
     process noise from ``t_now`` to the range's time, its correlation between ranges
     neglected), and the weights are the loss's on the posterior residuals standardised by
-    ``sqrt(var_k)``, as the normal form's IRLS. A range is judged by the other ranges of its
+    ``sqrt(var_k + H_k Q_k H_k^T)``, their noise without the state's uncertainty (the normal
+    form's IRLS, whose ranges have no Q_k, uses ``sqrt(var_k)``). A range is judged by the other ranges of its
     set, which a lone prior-standardised innovation cannot do. Writes w_out[a:b]."""
     S_ = 2 * dim
     a0 = ep_ptr[e_lo]
@@ -347,7 +348,7 @@ def filter_epochs(t_ep, ep_ptr, r_anchor, r_d, r_var, anchors, dz, dim, x0, P0, 
                 for i in range(dim):
                     P[i, i] += reset_var
                     P[dim + i, dim + i] += reset_vvar
-            if by_set and loss > 0 and set_multi:
+            if set_multi:
                 # weights from the set (set_weights_nb): the update takes R / w, no per-range loss
                 vw = r_var[a:b] / wset[a:b]
                 nv, nd, ld, nf = update_nb(x, P, r_anchor[a:b], r_d[a:b], vw, anchors, dz, dim, gate, 0,
