@@ -10,7 +10,7 @@ keep their inode and bytes through all later runs (the runner only touches a fre
 summary's mtime).
 
 The kill points are random (seeded) but always inside a run: the killer waits until a
-random number of units, more than already complete, exist, then a random extra delay (< 0.2 s), then
+random number of units, more than already complete, exist, then a random extra delay (< 0.1 s), then
 kills the whole process group (the run and, with ``--engine local``, its Dask workers).
 """
 
@@ -83,26 +83,27 @@ def _run_and_kill(pkg: Path, folder: Path, cwd: Path, args: list[str], at_units:
 def test_sigkill_five_times_then_the_same_bytes(tmp_path, engine):
     pkg = frozen_package(tmp_path)
     ref = tmp_path / "ref"
-    make_recordings(ref, 3, minutes=0.3)
+    make_recordings(ref, 5, minutes=0.3)
     work = tmp_path / "work"
     shutil.copytree(ref, work)
     args = ["--until", "score", "-q"] + (["--engine", "local", "--workers", "2"] if engine == "local" else [])
     run(pkg, "run", ref, "--until", "score", "-q", cwd=tmp_path)         # the uninterrupted (serial) run
     want = artifact_bytes(ref)
     total = len(list(ref.glob("*/artifacts/*/summary.json")))
-    assert total >= 4 * 5
+    assert total >= 6 * 5
     rng = np.random.default_rng(13 if engine == "serial" else 31)
-    # five kill points, drawn one at a time: each is a random unit count strictly above what is
-    # already complete and leaves room for the kills still to come, never above total - 2 (so a
-    # localize stage, seconds long, is still to come when the kill is due). Drawing them up front
-    # failed when a kill's extra delay let several quick units finish: later targets ran past the end.
+    # five kill points, drawn one at a time: each is one or two units above what is already
+    # complete, then a random delay, so a kill lands at a random point of the next unit or two.
+    # Wider draws (up to total / 5 units ahead) failed in CI: with the units that finish during a
+    # kill's delay, four kills used up 19 of 21 units and the fifth had nothing left to kill. Six
+    # recordings (>= 30 units) leave room for five such kills even when each overshoots by several.
     killed = 0
     for i in range(KILLS):
         before = _units(work)
         room = (total - 2) - len(before)                     # unit counts still allowed as targets
         assert room >= KILLS - i, (len(before), total)       # each kill leaves work for the next
-        target = len(before) + 1 + int(rng.integers(0, max(1, room // (KILLS - i))))
-        killed += _run_and_kill(pkg, work, tmp_path, args, target, float(rng.uniform(0.0, 0.2)))
+        target = len(before) + 1 + int(rng.integers(0, 2))
+        killed += _run_and_kill(pkg, work, tmp_path, args, target, float(rng.uniform(0.0, 0.1)))
         assert not _unchanged(before, work), _unchanged(before, work)
     assert killed == KILLS                                    # every kill landed inside a run
     before = _units(work)
