@@ -285,3 +285,22 @@ def test_cli_warns_when_the_written_noise_is_off(cli, tmp_path):
     loc = json.loads((exp / "artifacts/localize/summary.json").read_text())
     assert "sigma" not in loc["noise"]["T1"]["identified"]     # r_factor written: R is the user's
     assert any("ekf-separated/T1: NIS per dof" in w and "over-stated" in w for w in loc.get("warnings", []))
+
+
+def test_a_low_nis_after_the_colored_inflation_is_explained_not_blamed_on_the_user():
+    """localize's NIS warning: after noise.py inflated R for correlated range errors (Hanyang:
+    rho up to 0.87, NIS per dof 0.098) the cause named is that inflation and its anchors, not
+    "a written sigma_m"; without an inflation (or without an identification) it is the
+    over-stated written noise."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from uwbloc.pipeline.localize import _low_nis_cause
+
+    colored = SimpleNamespace(anchor_ids=["3", "5"], inflation=np.array([7.5, 1.0]), rho=np.array([0.87, 0.01]))
+    msg = _low_nis_cause(colored)
+    assert "correlated" in msg and "3 (rho 0.87)" in msg and "5 (rho" not in msg and "written" not in msg
+    white = SimpleNamespace(anchor_ids=["3"], inflation=np.array([1.0]), rho=np.array([0.01]))
+    for n in (white, None, SimpleNamespace(anchor_ids=["3"], inflation=None, rho=None)):
+        assert "over-stated" in _low_nis_cause(n)

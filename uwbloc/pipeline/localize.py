@@ -313,7 +313,7 @@ def _run(ctx: StageContext) -> dict:
         for alg in ctx.progress(p["algorithms"], total=len(p["algorithms"]), description=head):
             res = joint.get((alg, inp.tag)) or _estimate(exp, p, alg, inp, fprm, noise)
             res.validate(inp)
-            _check_result(ctx, alg, inp, res, summary)
+            _check_result(ctx, alg, inp, res, summary, noise)
             out.add(alg, inp, res, rows, k, j, dup)
     ext_tracks = [_add_external(exp, e, out, summary) for e in p["external"]]
     summary["external"] = [e["name"] for e in p["external"]]
@@ -358,7 +358,7 @@ def _noise_warnings(ctx: StageContext, exp: Experiment, p: dict, tag: str, noise
     for j, a in enumerate(noise.anchor_ids):
         sc = noise.scale[j]
         if cal and p["identify_sigma"] and np.isfinite(sc) and not 0.5 <= sc <= 2.0:
-            ctx.warn(f"{tag}/{a}: the calibration's range sigma is {sc:.2f} times what this run shows "
+            ctx.warn(f"{tag}/{a}: this run's ranges show {sc:.2f} times the calibration's range sigma "
                      f"(identified {noise.sigma_m[j]:.4f} m): the run's value is used")
 
 
@@ -427,9 +427,11 @@ def _run_joint(exp: Experiment, p: dict, inputs: list, fprms: list[dict]) -> dic
     return joint
 
 
-def _check_result(ctx: StageContext, alg: str, inp, res, summary: dict) -> None:
+def _check_result(ctx: StageContext, alg: str, inp, res, summary: dict, noise=None) -> None:
     """Summary figures of one result, and the warnings a user must see (no estimate, a solver
-    that did not converge, a filter whose NIS is outside its chi-square interval)."""
+    that did not converge, a filter whose NIS is outside its chi-square interval, with its
+    likely cause: a low NIS after the identification inflated R for correlated range errors is
+    that inflation, not a written value)."""
     from uwbloc.core.estimators import api
 
     ex = {kk: v for kk, v in res.extras.items()
@@ -443,10 +445,24 @@ def _check_result(ctx: StageContext, alg: str, inp, res, summary: dict) -> None:
                  f"ranges fixes a position with {inp.dimension + 1} or more anchors)")
     nis, lo, hi = (res.extras.get(k) for k in ("mean_nis_per_dof", "nis_interval_lo", "nis_interval_hi"))
     if nis is not None and lo is not None and not (lo <= nis <= hi) and not res.smoothed:
-        cause = ("the noise is over-stated (R or Q too large: a written sigma_m, r_factor or accel_sigma?)"
-                 if nis < lo else "the noise is under-stated or the ranges hold outliers (NLOS): R or Q too "
+        cause = (_low_nis_cause(noise) if nis < lo else "the noise is under-stated or the ranges hold outliers (NLOS): R or Q too "
                  "small, or non-Gaussian errors (a robust variant copes with them)")
         ctx.warn(f"{alg}/{inp.tag}: NIS per dof {nis:.3f} outside its 95 % interval [{lo:.3f}, {hi:.3f}]: {cause}")
+
+
+def _low_nis_cause(noise) -> str:
+    """Why a filter's NIS is below its interval: R inflated for correlated range errors by the
+    identification (noise.py: the AR(1) factor (1 + rho) / (1 - rho), so that a slowly varying
+    error is not taken as independent information at every range), or an over-stated written
+    noise."""
+    vif = None if noise is None or noise.inflation is None else np.asarray(noise.inflation, float)
+    if vif is not None and np.any(np.nan_to_num(vif, nan=1.0) > 1.0):
+        hit = [f"{a} (rho {noise.rho[j]:.2f})" for j, a in enumerate(noise.anchor_ids)
+               if np.isfinite(vif[j]) and vif[j] > 1.0]
+        return ("expected here: the range errors are correlated over time (lag-one autocorrelation of the "
+                f"innovations: {', '.join(hit)}), so the identified R is inflated for them and the NIS, which "
+                "measures the white part, is low by design (docs/localization.md, noise identification)")
+    return "the noise is over-stated (R or Q too large: a written sigma_m, r_factor or accel_sigma?)"
 
 
 def _add_external(exp: Experiment, e: dict, out: "_Outputs", summary: dict):
