@@ -75,12 +75,12 @@ def test_check_inside(tmp_path):
 def test_runner_refuses_a_write_outside_the_stage_folder(tmp_path):
     """A real StageContext on a real experiment folder: ctx.path refuses traversal."""
     from uwbloc.config import load_experiment
-    from uwbloc.pipeline.base import Stage, StageContext
+    from uwbloc.pipeline.base import Output, Stage, StageContext
 
     (tmp_path / "experiment.toml").write_text('[experiment]\nname = "x"\nkind = "calibration"\n'
                                           '[[raw]]\nfile = "a.log"\nformat = "uwbloc-serial"\ntrue_distance_m = 3.0\n')
     exp = load_experiment(tmp_path)
-    ctx = StageContext(exp, Stage("report", run=lambda c: {}), {}, {"fingerprint": "0"}, quiet=True)
+    ctx = StageContext(exp, Stage("report", run=lambda c: {}, outputs=(Output("tables/*"),)), {}, {"fingerprint": "0"}, quiet=True)
     ok = ctx.path(f"tables/{safe_name('../../../OUTSIDE/PWNED')}.md")
     assert ok.resolve().is_relative_to(exp.stage_dir("report").resolve())
     with pytest.raises(UnsafePathError):

@@ -108,7 +108,7 @@ def _toy_stage(calls: list):
         return {"rows": n}
 
     return base.Stage(name="toy-test", run=run, params=lambda exp: {"n": exp.section("toy-test").int("n", 3)},
-                      inputs=lambda exp: [exp.root / "input.txt"])
+                      inputs=lambda exp: [exp.root / "input.txt"], outputs=(base.Output("values.parquet"),))
 
 
 def test_runner_skips_fresh_and_reruns_on_change(tmp_path):
@@ -143,7 +143,8 @@ def test_runner_removes_outputs_a_rerun_no_longer_writes(tmp_path):
             ctx.write_text(f"per/{i}.txt", str(i))
         return {}
 
-    base.register(base.Stage(name="toy-stale", run=run, params=lambda exp: {"n": exp.section("toy-stale").int("n", 3)}))
+    base.register(base.Stage(name="toy-stale", run=run, params=lambda exp: {"n": exp.section("toy-stale").int("n", 3)},
+                             outputs=(base.Output("per/*.txt", always=False),)))
     try:
         exp = write_exp(tmp_path, GOOD)
         base.run_stage(exp, "toy-stale")
@@ -192,3 +193,58 @@ def test_makerules_lists_real_dependencies(tmp_path):
         assert "$(CODE_STAMP): $(CODE_FILES)" in mk
     finally:
         base.REGISTRY.pop("toy-test")
+
+
+# --- declared outputs (issue 16: a stage's outputs are declared and checked by the runner) ---
+
+def test_a_stage_writing_an_undeclared_file_or_missing_a_declared_one_is_refused(tmp_path):
+    """The runner refuses a file the stage does not declare (at ctx.path, before it is
+    written) and a run that did not write an ``always`` output (after the stage, before the
+    summary: the stage is not recorded as done and the next run redoes it)."""
+    def undeclared(ctx):
+        ctx.write_text("declared.txt", "a")
+        ctx.write_text("other.txt", "b")
+        return {}
+
+    def missing(ctx):
+        ctx.write_text("declared.txt", "a")
+        return {}
+
+    exp = write_exp(tmp_path, GOOD)
+    for name, fn, want in (("toy-undeclared", undeclared, "other.txt"), ("toy-missing", missing, "needed.txt")):
+        base.register(base.Stage(name=name, run=fn, outputs=(base.Output("declared.txt"), base.Output("needed.txt"))
+                                 if name == "toy-missing" else (base.Output("declared.txt"),)))
+        try:
+            with pytest.raises(base.UndeclaredOutput, match=want):
+                base.run_stage(exp, name)
+            d = exp / "artifacts" / name
+            assert not (d / "summary.json").exists() and not (d / "other.txt").exists()
+        finally:
+            base.REGISTRY.pop(name)
+
+
+def test_every_stage_declares_its_outputs_and_readers_name_declared_files():
+    """Every registered stage declares what it writes; every literal
+    ``stage_dir("<stage>") / "<file>"`` and ``input_path("<stage>", "<file>")`` in the package
+    names a file that stage declares (a typo in a reader is found here, not at run time); the
+    README's stage table names every file a stage always writes."""
+    import re
+
+    base.load_stages()
+    pkg = Path(base.__file__).resolve().parent.parent
+    for st in base.stages_in_order():
+        assert st.outputs, st.name
+    pat = re.compile(r"""(?:stage_dir\(\s*["']([a-z]+)["']\s*\)\s*/\s*|input_path\(\s*["']([a-z]+)["']\s*,\s*)["']([^"'{}]+)["']""")
+    seen = 0
+    for f in sorted(pkg.rglob("*.py")):
+        for m in pat.finditer(f.read_text()):
+            stage, name = m.group(1) or m.group(2), m.group(3)
+            seen += 1
+            assert base.REGISTRY[stage].declares(name), f"{f.relative_to(pkg)}: {stage}/{name} is not declared"
+    assert seen >= 20     # the pattern finds the readers (report sections, score, io exports)
+    readme = (pkg.parent / "README.md").read_text()
+    for st in base.stages_in_order():
+        row = next(line for line in readme.splitlines() if line.startswith(f"| {st.name} |"))
+        for o in st.outputs:
+            if o.checked:
+                assert f"`{o.name}`" in row, (st.name, o.name)

@@ -32,7 +32,7 @@ from uwbloc.config import Experiment
 from uwbloc.core import calibration as cal
 from uwbloc.errors import StageInputError
 from uwbloc.io import parquet
-from uwbloc.pipeline.base import Stage, StageContext, register
+from uwbloc.pipeline.base import Output, Stage, StageContext, register
 
 REASON_BELOW = "apply_below_min_valid"
 
@@ -150,6 +150,7 @@ def applied_schema(trim_schema: pa.Schema) -> pa.Schema:
 
 register(Stage(
     name="apply", run=_run, kinds=("localization",), upstream=("trim",), params=_params, inputs=_inputs,
+    outputs=(Output("ranges.parquet", "corrected distance_m, distance_raw_m, sigma_m"),),
     help="Correct ranges with a calibration (or pass through), add per-range sigma, mark ranges below min_valid_m.",
     table=lambda s: [("calibration", s.get("calibration") or "(none: pass-through)"), ("rows", s.get("rows")),
                      ("valid out", s.get("valid_out")), ("below min_valid_m", s.get("below_min_valid")),

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import fnmatch
 import hashlib
 import importlib
 import json
@@ -47,6 +48,34 @@ from uwbloc.schemas import SCHEMA_VERSION
 SUMMARY = "summary.json"
 
 
+@dataclass(frozen=True)
+class Output:
+    """One file a stage writes into ``artifacts/<stage>/``: a name, or a glob (``fnmatch``) for
+    a family of files (one per estimator and tag, one per figure).
+
+    name:    file name relative to the stage folder, or a glob
+    what:    one line for the docs
+    always:  written on every run (the runner checks it was); False for files that depend on
+             the data or the options (a glob is never checked: its family may be empty)
+    """
+
+    name: str
+    what: str = ""
+    always: bool = True
+
+    def matches(self, filename: str) -> bool:
+        return fnmatch.fnmatchcase(filename, self.name)
+
+    @property
+    def checked(self) -> bool:
+        return self.always and not any(c in self.name for c in "*?[")
+
+
+class UndeclaredOutput(RuntimeError):
+    """A stage wrote, or a reader asked for, a file that the stage's ``outputs`` do not declare
+    (a programming error: the declaration is the contract between stages)."""
+
+
 @dataclass
 class Stage:
     """A pipeline stage.
@@ -61,6 +90,10 @@ class Stage:
     params:     ``params(exp) -> dict``: the options it uses (validated); fingerprinted
     applies:    ``applies(exp) -> bool``, further restricting ``kinds``
     table:      ``table(summary) -> list[(label, value)]`` for the short printed table
+    outputs:    the files it writes (:class:`Output`), besides ``summary.json``: the runner
+                refuses a file not declared here (``ctx.path``) and a run that did not write an
+                ``always`` one, and a stage reading another's file (``ctx.input_path``) must
+                name one that stage declares
     """
 
     name: str
@@ -72,7 +105,11 @@ class Stage:
     params: Callable[[Experiment], dict] | None = None
     applies: Callable[[Experiment], bool] | None = None
     table: Callable[[dict], list[tuple[str, Any]]] | None = None
+    outputs: tuple[Output, ...] = ()
     order: int = 100
+
+    def declares(self, filename: str) -> bool:
+        return filename == SUMMARY or any(o.matches(filename) for o in self.outputs)
 
     def applies_to(self, exp: Experiment) -> bool:
         if exp.kind not in self.kinds:
@@ -129,6 +166,9 @@ class StageContext:
     # --- reading upstream artifacts -------------------------------------------------
     def input_path(self, stage: str, filename: str, exp: Experiment | None = None) -> Path:
         e = exp or self.exp
+        if stage in REGISTRY and not REGISTRY[stage].declares(filename):
+            raise UndeclaredOutput(f"stage '{self.name}' reads {stage}/{filename}, which stage '{stage}' does not "
+                                   "declare in its outputs")
         p = e.stage_dir(stage) / filename
         if not p.exists():
             raise StageInputError(f"{e.root}: stage '{self.name}' needs {p} (run 'uwbloc {stage} {e.root}' first)")
@@ -149,6 +189,8 @@ class StageContext:
         symlink out of it): a name built from an id goes through
         :func:`uwbloc.io.safe_names.safe_name`; anything else raises ``UnsafePathError``.
         """
+        if not self.stage.declares(filename):
+            raise UndeclaredOutput(f"stage '{self.name}' writes {filename}, which its Stage.outputs do not declare")
         self.out_dir.mkdir(parents=True, exist_ok=True)
         p = check_inside(self.out_dir, filename)
         p.parent.mkdir(parents=True, exist_ok=True)
@@ -376,6 +418,9 @@ def _run_stage(exp: Experiment, name: str, force: bool, quiet: bool) -> StageRes
     t0 = time.perf_counter()
     body = stage.run(ctx) or {}
     elapsed = time.perf_counter() - t0
+    missing = [o.name for o in stage.outputs if o.checked and o.name not in ctx.outputs]
+    if missing:   # before the summary: the stage is not recorded as done
+        raise UndeclaredOutput(f"stage '{name}' did not write its declared output(s) {', '.join(missing)}")
     outputs = {n: {"sha256": sha256_file(p), "bytes": p.stat().st_size} for n, p in sorted(ctx.outputs.items())}
     doc = dict(body)
     if ctx.warnings:

@@ -33,7 +33,7 @@ from uwbloc.core import calibration as cal
 from uwbloc.errors import StageInputError
 from uwbloc.io.parquet import to_table
 from uwbloc.options.calibration import match_sources, raw_truth_spec, true_distance
-from uwbloc.pipeline.base import Stage, StageContext, register
+from uwbloc.pipeline.base import Output, Stage, StageContext, register
 from uwbloc.pipeline.twr_delays import antenna_delay_step
 from uwbloc.schemas.calibration import CALIB_STATS, CALIBRATION
 
@@ -179,6 +179,9 @@ def _inputs(exp: Experiment) -> list[Path]:
 register(Stage(
     name="calibrate", run=_run, kinds=("calibration",), upstream=("ingest", "trim"), params=_params,
     inputs=_inputs,
+    outputs=(Output("calibration.parquet", "a1, a2, their standard errors and the sigma model per link"),
+             Output("points.parquet", "per-distance statistics"),
+             Output("antenna_delays.parquet", "fitted antenna delays (DS-TWR timestamp logs only)", always=False)),
     help="Fit per-link range models d_true = a1 d_meas + a2 and noise sigmas from static runs at known distances.",
     table=lambda s: [(f"{l['tag']}:{l['node']}",
                       (f"a1={l['a1']:.4f} a2={l['a2_m']:.4f} m sigma={l['sigma_m']:.4f} m"

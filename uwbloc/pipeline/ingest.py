@@ -40,7 +40,7 @@ from uwbloc.io.mcap_io import to_ns
 from uwbloc.io.parquet import PROVENANCE_KEY, SCHEMA_KEY, to_table
 from uwbloc.options.ingest import ingest_options
 from uwbloc.options.twr import delays_file, twr_options
-from uwbloc.pipeline.base import Stage, StageContext, register
+from uwbloc.pipeline.base import Output, Stage, StageContext, register
 from uwbloc.schemas import SCHEMA_VERSION
 from uwbloc.schemas.columns import annotate
 from uwbloc.schemas.foxglove import time_msg
@@ -422,4 +422,8 @@ register(Stage(
     name="ingest", run=_run,
     help="Read every raw log of the experiment: ranges, quarantine (every rejected line with its reason), MCAP.",
     kinds=("localization", "calibration"), inputs=_inputs, params=_params, table=_table,
+    outputs=(Output("ranges.parquet", "one row per set and node"),
+             Output("quarantine.parquet", "every rejected line, its bytes and reason"),
+             Output("ingest.mcap", "the ranges as a recording"),
+             Output("twr.parquet", "DS-TWR timestamp records (timestamp logs only)", always=False)),
 ))

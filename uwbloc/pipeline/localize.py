@@ -40,7 +40,7 @@ from uwbloc.core.estimators import losses
 from uwbloc.errors import ConfigError, StageInputError
 from uwbloc.io import parquet
 from uwbloc.io.mcap_io import to_ns
-from uwbloc.pipeline.base import Stage, StageContext, register
+from uwbloc.pipeline.base import Output, Stage, StageContext, register
 
 DEFAULT_ALGORITHMS = ["ekf-normal", "ekf-separated", "ekf-robust", "rts", "batch", "batch-selfcal"]
 
@@ -731,4 +731,10 @@ def _table(s: dict) -> list[tuple[str, Any]]:
 
 STAGE = register(Stage(
     name="localize", run=_run, help="Run the localization estimators (EKF normal/separated/robust, RTS, ...) per tag",
-    kinds=("localization",), upstream=("apply",), inputs=_inputs, params=_params, table=_table))
+    kinds=("localization",), upstream=("apply",), inputs=_inputs, params=_params, table=_table,
+    outputs=(Output("trajectory.parquet", "per (algorithm, tag, set): position, velocity, covariance, NIS"),
+             Output("ranges_used.parquet", "every range once per algorithm: status, innovation, weight"),
+             Output("anchors.parquet", "configured and estimated anchors"),
+             Output("tuning.parquet", "the Q/R grid (empty unless tune is on)"),
+             Output("localize.mcap", "poses, paths and anchors"),
+             Output("pcrlb.parquet", "the Cramer-Rao bound per set (simulations)", always=False))))

@@ -31,7 +31,7 @@ from urllib.parse import quote
 os.environ.setdefault("MPLBACKEND", "Agg")
 
 from uwbloc.errors import ConfigError
-from uwbloc.pipeline.base import SUMMARY, STAGE_ORDER, Stage, StageContext, register
+from uwbloc.pipeline.base import Output, STAGE_ORDER, SUMMARY, Stage, StageContext, register
 from uwbloc.report.base import FORMATS, ReportContext, load_sections
 
 DEFAULT_INDEX = "../../reports/index.html"
@@ -202,4 +202,7 @@ register(Stage(
     name="report", run=_run, help="Write the experiment's report: score table first, error CDF, error over time, tracks, then the thesis "
          "sections (PNG figures; --set formats='[\"png\",\"pdf\"]' adds PDF).",
     upstream=tuple(s for s in STAGE_ORDER if s != "report"), params=_params,
+    outputs=(Output("index.html", "the page"), Output("index.md", "the page as Markdown"),
+             Output("figures/*", "PNG (and PDF on request) figures, named by content", always=False),
+             Output("tables/*", "Markdown (and LaTeX on request) tables", always=False)),
 ))

@@ -41,7 +41,7 @@ import pyarrow as pa
 from uwbloc.config import Experiment
 from uwbloc.errors import ConfigError, StageInputError, UwblocError
 from uwbloc.io.safe_names import safe_name
-from uwbloc.pipeline.base import Stage, StageContext, register
+from uwbloc.pipeline.base import Output, Stage, StageContext, register
 
 STAGE = "score"
 
@@ -672,4 +672,12 @@ register(Stage(
     name=STAGE, run=_run, help="Score every estimator against the ground truth (RMSE etc.; evo-checkable TUM pairs).",
     kinds=("localization",), upstream=("localize",), inputs=_inputs, params=_params,
     applies=lambda exp: exp.ground_truth is not None, table=_table,
+    outputs=(Output("scores.json", "per estimator and tag: RMSE, percentiles, bound ratio"),
+             Output("errors.parquet", "per estimate: error against the associated truth"),
+             Output("truth_track.parquet", "the truth at its own times"),
+             Output("score.mcap", "truth and errors as a recording"),
+             Output("range_residuals.parquet", "each range against the true distance", always=False),
+             Output("anchor_errors.parquet", "estimated anchors against the configured ones", always=False),
+             Output("windows.json", "the scored windows' figures", always=False),
+             Output("tum/*.tum", "evo-checkable TUM pairs per estimator and tag", always=False)),
 ))

@@ -20,7 +20,7 @@ import pyarrow.compute as pc
 from uwbloc.config import Experiment
 from uwbloc.core.stamping import node_times
 from uwbloc.io.formats._rules import MAX_ABS_TIME_S
-from uwbloc.pipeline.base import Stage, StageContext, register
+from uwbloc.pipeline.base import Output, Stage, StageContext, register
 from uwbloc.schemas.ranges import STAMPED
 
 
@@ -83,4 +83,5 @@ def _write_mcap(ctx: StageContext, r: pa.Table, t_node: np.ndarray) -> None:
 register(Stage(
     name="stamp", run=_run, help="Per-node measurement times: t_node = t_package - (N-k+1)*slot (thesis 6.2).",
     kinds=("localization",), upstream=("ingest",), params=_params,
+    outputs=(Output("ranges.parquet", "ingest's ranges + t_node"), Output("stamp.mcap", "the stamped ranges")),
 ))

@@ -18,7 +18,7 @@ from uwbloc.config import Experiment
 from uwbloc.core.calibration import _factorize
 from uwbloc.core.trim import TrimRules, trim
 from uwbloc.errors import ConfigError
-from uwbloc.pipeline.base import REGISTRY, Stage, StageContext, register
+from uwbloc.pipeline.base import Output, REGISTRY, Stage, StageContext, register
 
 
 def _source_stage(exp: Experiment) -> str:
@@ -114,6 +114,7 @@ register(Stage(
     name="trim", run=_run,
     help="Reject outliers (physical bounds, running-median test) per (tag, node); every row kept with its reason.",
     upstream=("ingest", "stamp"), params=_params,
+    outputs=(Output("ranges.parquet", "every row, outliers marked invalid with a reason"),),
     table=lambda s: [("rows", s.get("rows")), ("valid in", s.get("valid_in")), ("valid out", s.get("valid_out")),
                      ("rejected", ", ".join(f"{k}={v}" for k, v in s.get("rejected", {}).items()) or "0")],
 ))
