@@ -173,7 +173,7 @@ def test_tuning_grid_equals_separate_runs():
     assert tr.rows()[tr.best]["rmse_m"] >= 0.95 * rows[(1.0, 1.0)]["rmse_m"]
     assert rows[(1.0, 1.0)]["rmse_m"] < rows[(3.0, 0.5)]["rmse_m"]
     # the robust variant goes through the per-point kernel: same figures as separate runs too
-    rob = tuning.tune_grid(inp, {"accel_sigma": 0.1, "loss": "gm", "loss_c": 4.0}, [1.0, 3.0], [1.0], "nis")
+    rob = tuning.tune_grid(inp, {"accel_sigma": 0.1, "loss": "hampel"}, [1.0, 3.0], [1.0], "nis")   # ekf-robust's loss
     for row in rob.rows():
         res = api.get_algorithm("ekf-robust")(inp, {"accel_sigma": 0.1, "q_factor": row["q_factor"]})
         assert row["loglik"] == pytest.approx(res.extras["log_likelihood"], abs=1e-6)

@@ -27,9 +27,17 @@ Which loss each robust EKF uses (``params.VARIANTS``), measured on the simulator
 true noise given; RMSE relative to the plain filter on Gaussian data, and to the clean
 filter bound with 10 % heavy-tailed NLOS; ``bench/bench_selftune.py`` prints these figures):
 
-- ``ekf-robust`` (normal form, IRLS on the posterior residuals of a whole set):
-  Geman-McClure c = 4: 1.013x the plain filter clean, 1.34x the clean bound under NLOS
-  (Hampel 1.001x / 1.34x on those seeds but one seed in 20 diverged to 4x).
+- ``ekf-robust`` (normal form, IRLS on the posterior residuals of a whole set): Hampel.
+  Geman-McClure c = 4 was its loss before; on the CLI's default path (noise identified,
+  ``uwbloc simulate --no-bias [--nlos-rate 0.1]`` + ``uwbloc run``, seeds 3000-3029, none
+  used for any default) Geman-McClure cost 1.004-1.035x ekf-normal's RMSE on clean data
+  (10 seeds; above the 1.02x a robust variant may cost) and Hampel 0.999-1.010x; under
+  10 % heavy-tailed NLOS (30 seeds) Hampel's pooled RMSE is 1.013x Geman-McClure's (worst
+  seed 1.10x), both 0.50x ekf-normal's, and no seed diverged (an earlier measurement, with
+  the true noise given and before the identification, had one seed in 20 at 4x). On real
+  recordings whose identified R is inflated for correlated errors (Hanyang) the
+  standardised residuals are ~0.3 and Geman-McClure's weight (0.99 there) alone made
+  ekf-robust worse than ekf-normal (0.6895 vs 0.6878 m); Hampel's is exactly 1.
 - ``ekf-separated-robust`` (one range per update): Hampel. Weighted once by its
   prior-standardised innovation it reached 1.006x clean but 1.96x under NLOS (a lone range
   cannot be judged by the other ranges of its set); since the weights of a set's ranges come

@@ -113,10 +113,10 @@ class FilterParams:
 
 NAMES = tuple(f.name for f in fields(FilterParams))
 DEFAULTS = FilterParams()
-# the robust variants: IRLS with a redescending loss (losses.py says which and why), the
-# gate off (robust.py)
-ROBUST = {"loss": "gm", "gate_prob": 0.0, "irls_iters": 5, "gate_reset": 5}
-ROBUST_SEPARATED = {**ROBUST, "loss": "hampel", "robust_set": True}
+# the robust variants: IRLS with Hampel's redescending loss (flat core: full weight within
+# 2 sigma, so nothing is lost on Gaussian data; losses.py says why), the gate off (robust.py)
+ROBUST = {"loss": "hampel", "gate_prob": 0.0, "irls_iters": 5, "gate_reset": 5}
+ROBUST_SEPARATED = {**ROBUST, "robust_set": True}
 PLAIN = {"loss": "none", "gate_prob": 0.0}
 # the parameters every estimator of the family shares with the batch smoothers
 COMMON = ("accel_sigma", "q_factor", "r_factor")

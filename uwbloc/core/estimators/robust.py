@@ -27,14 +27,15 @@ Two mechanisms act inside every EKF update of :mod:`uwbloc.core.estimators.filte
    (Joseph form), so a down-weighted node costs little information and is re-admitted as
    soon as its residuals are back to normal: no state is kept per node.
 
-``ekf-robust`` = normal-form EKF with Geman-McClure IRLS (c = 4) and the re-acquisition
-rule; the gate is available (``gate_prob``) but **off by default**: on the simulator's
+``ekf-robust`` = normal-form EKF with Hampel IRLS (2, 4, 8) and the re-acquisition rule
+(Geman-McClure c = 4 until 0.1.x: :mod:`~uwbloc.core.estimators.losses` says why it changed); the gate is available (``gate_prob``) but **off by default**: on the simulator's
 heavy-tailed NLOS (10 % of ranges, Lomax excess, mean 1 m) any gate, even at 1 - 1e-9,
 made things worse (20 seeds: RMSE/bound 1.35 without the gate, 1.99 with it at 1 - 1e-9,
 2.1 at 0.9999): a few small undetectable outliers make the filter briefly overconfident and
 biased, the gate then rejects the *good* ranges until the re-acquisition rule fires, while
-the redescending loss down-weights smoothly and recovers by itself. ``ekf-separated-robust``
-is the same in separated form with the Hampel loss.
+the redescending loss down-weights smoothly and recovers by itself (those figures were
+measured with Geman-McClure). ``ekf-separated-robust`` is the same in separated form, with
+the weights of a set's ranges from a joint IRLS over the set (``robust_set``).
 """
 
 from __future__ import annotations
@@ -51,7 +52,7 @@ weight = losses.weight
 ROBUST_DEFAULTS = ROBUST
 
 
-@register_algorithm("ekf-robust", "normal-form EKF with Geman-McClure IRLS reweighting (gate optional)",
+@register_algorithm("ekf-robust", "normal-form EKF with Hampel IRLS reweighting (gate optional)",
                     bound="filter-normal", params="filter")
 def ekf_robust(inp: EstimatorInput, params: dict) -> EstimatorResult:
     return run_ekf(inp, params, form="normal", algorithm="ekf-robust", variant="ekf-robust")
