@@ -346,7 +346,7 @@ class OnlineFilter:
                 nv, nd, _, nf = upd(*a_up)
                 code = o_status.item(0)
                 if wset is not None and code == 0:
-                    code = 3 if wset[i] < 0.5 else 0
+                    code = 3 if wset[i] < self.k.FULL_WEIGHT else 0
                     nf = 0 if code == 3 else 1
                 st.run = st.run + 1 if nf < 1 else 0
                 innov[j] = o_innov.item(0)

@@ -74,7 +74,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
-from uwbloc.core.estimators import api, losses
+from uwbloc.core.estimators import api, kernels, losses
 from uwbloc.core.estimators.api import EstimatorInput, EstimatorResult, register_algorithm
 from uwbloc.core.estimators.filtering import run_ekf
 from uwbloc.core.estimators.params import COMMON, DEFAULTS as FILTER_DEFAULTS
@@ -468,7 +468,7 @@ def _result(inp, p, prob: _Problem, x, hist, converged, iters, algorithm, res) -
     pred = prob.range_model(x)[0]
     resid = prob.d - pred
     e = resid / prob.sig
-    used = w >= 0.5
+    used = w >= kernels.FULL_WEIGHT
     st = res.status
     st[prob.ks, prob.js] = np.where(used, api.USED, api.DOWNWEIGHTED)
     innov = np.full(inp.d.shape, np.nan)

@@ -25,6 +25,13 @@ from typing import NamedTuple
 import numba as nb
 import numpy as np
 
+# A range whose final robust weight is below this counts as down-weighted (status 3,
+# "downweighted"; not "fully used" for the re-acquisition rule), in every estimator: the
+# filters' kernels here, the online filter (uwbloc.live.online) and the batch smoothers. It
+# lives in this file because numba freezes a global into the compiled (and cached) kernel:
+# the cache is invalidated by this file's changes, not by another module's.
+FULL_WEIGHT = 0.5
+
 @nb.njit(cache=True)
 def predict_nb(x, P, dt, dim, sigma_a, model):
     """In place: x <- F x, P <- F P F^T + Q (explicit loops: F is identity plus a dt block)."""
@@ -146,7 +153,7 @@ def update_nb(x, P, idx, d, var, anchors, dz, dim, gate, loss, loss_c, n_iter, u
     innovation variance s_k = H_k P^- H_k^T + var_k (unweighted: the noise identification's
     likelihood uses it).
     Returns (nis, dof, logdet S, n_full) of the update (zeros when nothing was used);
-    n_full = ranges used with weight >= 0.5. The maths: ekf_normal.py (batch form, computed
+    n_full = ranges used with weight >= FULL_WEIGHT (0.5). The maths: ekf_normal.py (batch form, computed
     as sequential scalar updates: :func:`_scalar_pass`) and robust.py (gate, IRLS).
     """
     S_ = 2 * dim
@@ -209,8 +216,8 @@ def update_nb(x, P, idx, d, var, anchors, dz, dim, gate, loss, loss_c, n_iter, u
     for k in range(m):
         if keep[k]:
             out_weight[k] = w[k]
-            out_status[k] = 0 if w[k] >= 0.5 else 3
-            if w[k] >= 0.5:
+            out_status[k] = 0 if w[k] >= FULL_WEIGHT else 3
+            if w[k] >= FULL_WEIGHT:
                 n_full += 1
     return nis, nk, logdet, n_full
 
@@ -359,7 +366,7 @@ def filter_epochs(t_ep, ep_ptr, r_anchor, r_d, r_var, anchors, dz, dim, x0, P0, 
                     if status[k] == 0:
                         weight[k] = wset[k]
                         rs[k] = rs[k] - vw[k - a] + r_var[k]     # the unweighted prior variance
-                        if wset[k] < 0.5:
+                        if wset[k] < FULL_WEIGHT:
                             status[k] = 3
                         else:
                             nf += 1

@@ -10,7 +10,10 @@ growing with distance) while the run fixes its *level*: a static calibration mea
 noise at rest, and a moving tag sees several times that (multipath changes with the pose).
 
 Method: maximum likelihood, by alternating two exact conditional steps until both change by
-less than ``tol`` (relative) or ``max_iters``:
+less than ``tol`` (relative) or ``max_iters`` (100; simulations converge in 3-10
+iterations; where the anchors' scales trade off along a ridge, as with Hanyang's four
+anchors in a 2 m cluster, the alternation creeps: 45 iterations there, and 30, the
+earlier cap, stopped it 3 % short):
 
 1. **Q given R** -- the innovation log-likelihood of the separated-form EKF (every range at
    its own time),
@@ -300,7 +303,7 @@ def _parabola(f, x: float, h: float = 0.1, step: bool = True) -> tuple[float, fl
 
 
 def identify_noise(inp: EstimatorInput, params: dict[str, Any] | FilterParams | None = None, *,
-                   sigma: bool = True, accel: bool = True, max_iters: int = 30, tol: float = 0.003,
+                   sigma: bool = True, accel: bool = True, max_iters: int = 100, tol: float = 0.003,
                    max_ranges: int = 20_000, colored: bool = True) -> NoiseEstimate | None:
     """Identify the per-anchor range sigma (``sigma``) and/or the acceleration std
     (``accel``) of one tag's input; None when the filter cannot be started. ``params``: the
