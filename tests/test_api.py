@@ -28,8 +28,8 @@ def test_api_examples_run(tmp_path):
     assert got[0] == ["sim-small ['ingest', 'stamp', 'trim', 'apply', 'localize', 'score', 'report']"]
     lines_total, valid = map(int, got[1][0].split())
     assert lines_total == 82 and 200 < valid < 80 * 4  # 80 sets + 2 header lines; Table 4.4 missing ranges
-    assert got[1][1] == str(sorted(f"{a}/T1" for a in ("ekf-normal", "ekf-separated", "ekf-robust", "rts", "batch",
-                                                       "batch-selfcal", "selfloc")))
+    assert got[1][1] == str(sorted(f"{a}/T1" for a in ("ekf-normal", "ekf-separated", "ekf-robust", "ekf-separated-robust",
+                                                       "rts", "batch", "batch-selfcal", "selfloc")))
     assert got[1][2] == "True"
     assert got[2] == ["False ['ekf-normal/T1']", "True"]
     assert got[3][0] == "['ingest/quarantine', 'ingest/ranges', 'stamp/ranges']"

@@ -20,5 +20,6 @@ def test_readme_example_config_is_valid(tmp_path):
     assert exp.ground_truth.clock_offset == "estimate" and exp.tags[0].lever_arm == (0.0, 0.0, -0.30)
     load_stages()
     params = REGISTRY["localize"].params(exp)
-    assert params["algorithms"] == ["ekf-normal", "ekf-separated", "ekf-robust", "rts", "batch", "batch-selfcal", "selfloc"]
+    assert params["algorithms"] == ["ekf-normal", "ekf-separated", "ekf-robust", "ekf-separated-robust", "rts", "batch",
+                                    "batch-selfcal", "selfloc"]
     assert REGISTRY["score"].params(exp)["windows"] == [[10.0, 120.0]]

@@ -224,7 +224,8 @@ def test_cli_end_to_end_on_a_simulated_experiment(cli, tmp_path):
     cli("simulate", exp, "--seed", "5", "--points", "200", "--no-bias", "--motion-model", "dwna")
     cfg = exp / "experiment.toml"
     text = cfg.read_text()
-    default = 'algorithms = ["ekf-normal", "ekf-separated", "ekf-robust", "rts", "batch", "batch-selfcal", "selfloc"]'
+    default = ('algorithms = ["ekf-normal", "ekf-separated", "ekf-robust", "ekf-separated-robust", "rts", "batch", '
+               '"batch-selfcal", "selfloc"]')
     assert default in text  # simulated experiments run the thesis' estimators, selfloc included
     cfg.write_text(text.replace(default, 'algorithms = ["selfloc", "ekf-normal"]')
                    + '\n[localize.selfloc]\nknown_anchors = ["0x1", "0x2", "0x3"]\n')

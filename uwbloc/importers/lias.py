@@ -351,7 +351,8 @@ def write_dynamic(src: Path, out: Path, run: str, opts: dict[str, Any]) -> Path:
                 "(x, y, yaw) from all 24 ranges; the per-tag filters are reported beside them, and the batch\n"
                 "smoothers per tag (batch-selfcal also fits a range offset and scale per anchor and tag:\n"
                 "docs/batch.md).")
-    algorithms = ["ekf-normal", "ekf-separated", "ekf-robust", "rts", "batch", "batch-selfcal", "rigid-ekf", "rigid-rts"]
+    algorithms = ["ekf-normal", "ekf-separated", "ekf-robust", "ekf-separated-robust", "rts", "batch", "batch-selfcal",
+                  "rigid-ekf", "rigid-rts"]
     known = selfloc_known_anchors(opts) if cal else []
     if known:
         algorithms.append("selfloc")

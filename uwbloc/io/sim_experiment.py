@@ -114,7 +114,8 @@ def _num(v: float) -> str:
     return repr(float(v))
 
 
-LOCALIZE_ALGORITHMS = ["ekf-normal", "ekf-separated", "ekf-robust", "rts", "batch", "batch-selfcal", "selfloc"]
+LOCALIZE_ALGORITHMS = ["ekf-normal", "ekf-separated", "ekf-robust", "ekf-separated-robust", "rts", "batch", "batch-selfcal",
+                       "selfloc"]
 # estimators that need simultaneous ranges (sets): left out of per-range experiments
 SET_ONLY_ALGORITHMS = ("selfloc",)
 

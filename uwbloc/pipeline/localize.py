@@ -16,7 +16,7 @@ experiments: the bound per set along the true path), ``localize.mcap``:
 
 ``[localize]`` options (see docs/localization.md):
 
-    algorithms   = ["ekf-normal", "ekf-separated", "ekf-robust", "rts", "batch", "batch-selfcal"]
+    algorithms   = ["ekf-normal", "ekf-separated", "ekf-robust", "ekf-separated-robust", "rts", "batch", "batch-selfcal"]
     accel_sigma  = 0.5        # m/s^2 (default: [simulation] accel_sigma_mps2 when present)
     q_factor = 1.0, r_factor = 1.0, motion_model = "piecewise"
     gate_prob, loss, loss_c, irls_iters, gate_reset, reset_sigma, init_vel_sigma, init_window_s, init_lookahead_s
@@ -42,7 +42,7 @@ from uwbloc.io import parquet
 from uwbloc.io.mcap_io import to_ns
 from uwbloc.pipeline.base import Output, Stage, StageContext, register
 
-DEFAULT_ALGORITHMS = ["ekf-normal", "ekf-separated", "ekf-robust", "rts", "batch", "batch-selfcal"]
+DEFAULT_ALGORITHMS = ["ekf-normal", "ekf-separated", "ekf-robust", "ekf-separated-robust", "rts", "batch", "batch-selfcal"]
 
 
 def _params(exp: Experiment) -> dict:

@@ -27,7 +27,7 @@ COLS = [("rmse_m", "RMSE (m)", ".4f"), ("min_m", "min (m)", ".4f"), ("max_m", "m
         ("n", "n", "d"), ("ratio", "RMSE/PCRLB", ".3f")]
 
 
-PREFERRED = ["ekf-normal", "ekf-separated", "ekf-robust", "rts", "batch", "batch-selfcal", "selfloc"]  # column order; others after, by name
+PREFERRED = ["ekf-normal", "ekf-separated", "ekf-robust", "ekf-separated-robust", "rts", "batch", "batch-selfcal", "selfloc"]  # column order; others after, by name
 
 
 def _fmt(v, f: str) -> str:

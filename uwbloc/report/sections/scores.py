@@ -68,7 +68,7 @@ def _render(rc) -> None:
     scores, summary, err, truth, anchors, windows = loaded
     _COLS.clear()
 
-    order = ["ekf-normal", "ekf-separated", "ekf-robust", "rts", "batch", "batch-selfcal", "selfloc"]
+    order = ["ekf-normal", "ekf-separated", "ekf-robust", "ekf-separated-robust", "rts", "batch", "batch-selfcal", "selfloc"]
     keys = sorted(scores, key=lambda k: (order.index(k.split("/")[0]) if k.split("/")[0] in order else len(order), k))
     colors = {k: PALETTE[i % len(PALETTE)] for i, k in enumerate(keys)}
     dims = summary.get("dimension", rc.exp.dimension)
