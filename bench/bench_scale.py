@@ -29,7 +29,10 @@ import time
 from pathlib import Path
 
 N_RECORDINGS = 8
-HOURS = 0.05            # 1800 sets per recording at 10 Hz
+HOURS = 0.2             # 12 min, 7200 sets per recording at 10 Hz (a short experiment). At 3 min (1800
+                        # sets, the size until 2026-12-22) the cluster's fixed start-up (~3 s: the
+                        # scheduler, two worker processes importing the pipeline and loading the
+                        # compiled kernels) is a quarter of the parallel run: 1.36x on an idle machine
 REPEAT = 2
 GEN_MINUTES = (2, 8)    # building-day generation: two durations, 100 tags
 

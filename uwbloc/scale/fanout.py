@@ -105,6 +105,23 @@ def check_engine(engine: str, address: str | None) -> None:
         raise UwblocError("--engine dask needs --address tcp://SCHEDULER:8786 (or use --engine local)")
 
 
+# The local cluster's workers, tuned for uwbloc's tasks (one experiment's stages each, CPU-bound
+# Python and numba code over seconds to minutes) rather than Dask's defaults for many small
+# tasks on shared data. Measured on 8 single-tag recordings of 12 min (7200 sets each), 2-core
+# machine, idle: serial 63.9 s; two independent serial processes of 4 recordings each 33.4 s
+# (the machine's ceiling, 1.91x); the cluster with Dask's defaults 41.8 s (1.53x, one run),
+# without the workers' statistical profiler (it samples every thread's stack every 10 ms)
+# 39.0 s (one run), and also without Dask's MALLOC_TRIM_THRESHOLD_=65536 (glibc then hands
+# freed memory back to the OS at once, so the numpy temporaries of every step are mapped and
+# faulted in again: a serial run of 4 recordings took 36.9 s with it, 34.9 s without) 37.9
+# and 38.1 s in bench_scale (1.68x; single CLI runs varied 39-44 s while other work ran). The
+# thread limits (one BLAS/OpenMP thread per worker) stay.
+LOCAL_WORKER_CONFIG = {
+    "distributed.worker.profile.enabled": False,
+    "distributed.nanny.pre-spawn-environ": {"OMP_NUM_THREADS": 1, "MKL_NUM_THREADS": 1, "OPENBLAS_NUM_THREADS": 1},
+}
+
+
 def client_for(engine: str, address: str | None = None, workers: int = 2):
     """A Dask client: a new loopback LocalCluster (``local``) or the scheduler at ``address`` (``dask``).
     Returns (client, cluster or None); close both."""
@@ -112,8 +129,11 @@ def client_for(engine: str, address: str | None = None, workers: int = 2):
     from distributed import Client, LocalCluster
 
     if engine == "local":
-        cluster = LocalCluster(n_workers=int(workers), threads_per_worker=1, processes=True, host="127.0.0.1",
-                               dashboard_address=None, silence_logs=40)
+        import dask
+
+        with dask.config.set(LOCAL_WORKER_CONFIG):   # read by the nannies (environment) and passed to the workers
+            cluster = LocalCluster(n_workers=int(workers), threads_per_worker=1, processes=True, host="127.0.0.1",
+                                   dashboard_address=None, silence_logs=40)
         return Client(cluster), cluster
     try:
         return Client(address, timeout="30s"), None
