@@ -252,3 +252,16 @@ def test_unknown_anchor_ranges_are_accounted_not_used():
     r = api.get_algorithm("ekf-separated")(none, {"accel_sigma": 0.1})
     assert len(r.t) == 0 and r.extras["initialised"] is False
     assert np.all(r.status[:, 0] == api.NOT_PROCESSED) and np.all(r.status[:, 1:] == api.MISSING)
+
+
+def test_chi2_quantile_equals_scipy_stats_without_importing_it():
+    """filtering.chi2_ppf computes scipy.stats' chi2.ppf from scipy.special (the import of
+    scipy.stats costs localize 0.5 s): the same floats, bit for bit, over the probabilities
+    and dofs the estimators use (gates, the initial fit's test, NIS intervals)."""
+    from scipy.stats import chi2
+
+    from uwbloc.core.estimators.filtering import chi2_ppf
+
+    for p in (0.0, 0.025, 0.5, 0.9, 0.95, 0.975, 0.99, 0.999, 0.9999, 1 - 1e-9):
+        for k in (1, 2, 3, 4, 7, 100, 9354):
+            assert chi2_ppf(p, k) == float(chi2.ppf(p, k)), (p, k)

@@ -184,8 +184,7 @@ class OnlineFilter:
         return out
 
     def _init(self, p, st: _State, t_set, cols, dist, off) -> tuple[list[int], float] | None:
-        from scipy.stats import chi2
-
+        from uwbloc.core.estimators.filtering import chi2_ppf
         from uwbloc.core.estimators.ranging import multilaterate
 
         D = self.D
@@ -219,7 +218,7 @@ class OnlineFilter:
         m = int(np.isfinite(d).sum())
         ok = []
         for pos, cov, ssr in fits or []:
-            if p.get("init_gate_prob", 0) and m > D and ssr > chi2.ppf(float(p["init_gate_prob"]), m - D):
+            if p.get("init_gate_prob", 0) and m > D and ssr > chi2_ppf(float(p["init_gate_prob"]), m - D):
                 continue
             ok.append((np.array(pos, float), np.array(cov, float)))
         if not ok:
@@ -242,9 +241,9 @@ class OnlineFilter:
             p = self.params[alg]
             gate = np.inf
             if float(p["gate_prob"]) > 0:
-                from scipy.stats import chi2
+                from uwbloc.core.estimators.filtering import chi2_ppf
 
-                gate = float(chi2.ppf(float(p["gate_prob"]), 1))
+                gate = chi2_ppf(float(p["gate_prob"]), 1)
             c = self._const[alg] = (
                 float(p["accel_sigma"]) * np.sqrt(float(p["q_factor"])), self.models[p["motion_model"]], gate,
                 int(p["loss_code"]), float(p["loss_c"]), int(p["irls_iters"]), int(p["gate_reset"]),

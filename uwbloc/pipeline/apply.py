@@ -26,7 +26,6 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.compute as pc
 
 from uwbloc.config import Experiment
 from uwbloc.core import calibration as cal
@@ -110,6 +109,7 @@ def _applied_table(table: pa.Table, valid: np.ndarray, below: np.ndarray, correc
                    sigma: np.ndarray) -> tuple[pa.Table, pa.Array]:
     """trim's table with valid/reason/distance_m updated, distance_raw_m and sigma_m added;
     and the new reason column (as strings)."""
+    import pyarrow.compute as pc  # lazy: 0.09 s of every command's start-up
     n = table.num_rows
     sch = table.schema.remove_metadata()
     rtype = sch.field("reason").type
@@ -126,6 +126,7 @@ def _applied_table(table: pa.Table, valid: np.ndarray, below: np.ndarray, correc
 
 
 def _summary(p: dict, table: pa.Table, valid, below, corrected, d, sigma, missing, reason) -> dict:
+    import pyarrow.compute as pc  # lazy: 0.09 s of every command's start-up
     delta = corrected[valid] - d[valid]
     per_node = {}
     nc, nn = cal._factorize(table.column("node"))

@@ -31,7 +31,7 @@ import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pyarrow as pa
@@ -41,9 +41,11 @@ from uwbloc import __version__
 from uwbloc.config import Experiment, load_experiment
 from uwbloc.errors import StageInputError
 from uwbloc.io import atomic, parquet
-from uwbloc.io.mcap_io import Recording
 from uwbloc.io.safe_names import check_inside
 from uwbloc.schemas import SCHEMA_VERSION
+
+if TYPE_CHECKING:
+    from uwbloc.io.mcap_io import Recording
 
 SUMMARY = "summary.json"
 
@@ -205,6 +207,8 @@ class StageContext:
         return p
 
     def recording(self, name: str | None = None, metadata: dict[str, str] | None = None) -> Recording:
+        from uwbloc.io.mcap_io import Recording   # mcap: 0.03 s of every command's start-up
+
         p = self.path(f"{name or self.name}.mcap")
         md = {"experiment": self.exp.name, "fingerprint": self.provenance["fingerprint"]}
         md.update(metadata or {})

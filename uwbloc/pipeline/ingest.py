@@ -30,7 +30,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from uwbloc.config import Experiment, RawLog, check_input_file
@@ -153,6 +152,7 @@ class _Stats:
         self.rows = 0
 
     def add(self, t: pa.Table) -> int:
+        import pyarrow.compute as pc  # lazy: 0.09 s of every command's start-up
         if not t.num_rows:
             return 0
         g = pa.table({"node": pc.cast(t.column("node"), pa.string()), "valid": t.column("valid")}) \
@@ -355,6 +355,7 @@ class _McapSets:
         self.node_lists: dict[tuple, str] = {}
 
     def write_sets(self, ranges: pa.Table) -> None:
+        import pyarrow.compute as pc  # lazy: 0.09 s of every command's start-up
         n = ranges.num_rows
         if not n:
             return

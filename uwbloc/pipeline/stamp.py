@@ -15,7 +15,6 @@ import json
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.compute as pc
 
 from uwbloc.config import Experiment
 from uwbloc.core.stamping import node_times
@@ -51,6 +50,7 @@ def _run(ctx: StageContext) -> dict:
 
 def _write_mcap(ctx: StageContext, r: pa.Table, t_node: np.ndarray) -> None:
     """stamp.mcap: a ``uwbloc.Range`` per range at its node time on ``/ranges/<tag>/node``."""
+    import pyarrow.compute as pc  # lazy: 0.09 s of every command's start-up
     n = r.num_rows
     with ctx.recording("stamp") as rec:
         if n:

@@ -12,7 +12,6 @@ from collections import Counter
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.compute as pc
 
 from uwbloc.config import Experiment
 from uwbloc.core.calibration import _factorize
@@ -98,6 +97,7 @@ def _rules(p: dict) -> TrimRules:
 
 def _trimmed_table(table: pa.Table, valid: np.ndarray, new_reason: np.ndarray, rejected_mask: np.ndarray) -> pa.Table:
     """The input table with ``valid`` and ``reason`` updated (every row kept)."""
+    import pyarrow.compute as pc  # lazy: 0.09 s of every command's start-up
     n = table.num_rows
     rtype = table.schema.field("reason").type
     reason = table.column("reason").combine_chunks().cast(pa.string())

@@ -50,10 +50,12 @@ def resolve_params(params: dict[str, Any]) -> dict[str, Any]:
 
 
 def chi2_ppf(prob: float, dof: int) -> float:
-    # scipy.stats costs seconds at import: imported on first use only
-    from scipy.stats import chi2
+    """The chi-square quantile, computed as scipy.stats' ``chi2.ppf`` computes it (its
+    ``chi2_gen._ppf`` is ``2 gammaincinv(dof / 2, prob)``), from scipy.special: importing
+    scipy.stats costs 0.5-0.6 s more (seconds under load) and localize paid it on every run."""
+    from scipy.special import gammaincinv
 
-    return float(chi2.ppf(prob, dof))
+    return float(2.0 * gammaincinv(dof / 2.0, prob))
 
 
 def gate_threshold(gate_prob: float) -> float:

@@ -111,7 +111,7 @@ def _init_pose(d, sig, lev, A, dz) -> tuple[np.ndarray, np.ndarray] | None:
 
 
 def _run(inputs: list[EstimatorInput], params: dict[str, Any], smooth: bool, name: str) -> list[EstimatorResult]:
-    from scipy.stats import chi2
+    from uwbloc.core.estimators.filtering import chi2_ppf
 
     p = dict(DEFAULTS)
     p.update({k: v for k, v in params.items() if k in DEFAULTS})
@@ -119,7 +119,7 @@ def _run(inputs: list[EstimatorInput], params: dict[str, Any], smooth: bool, nam
     qa = (float(p["accel_sigma"]) ** 2) * float(p["q_factor"])
     qy = (float(p["yaw_accel_sigma"]) ** 2) * float(p["q_factor"])
     rf = float(p["r_factor"])
-    gate = float(chi2.ppf(float(p["gate_prob"]), 1)) if float(p["gate_prob"]) < 1 else np.inf
+    gate = chi2_ppf(float(p["gate_prob"]), 1) if float(p["gate_prob"]) < 1 else np.inf
     warmup = int(p["warmup"])
 
     # events: unique set times over all tags; each holds (input index, set row) pairs

@@ -30,7 +30,6 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.compute as pc
 
 from uwbloc.io.formats import ParsedLog, range_reader
 from uwbloc.io.formats import _rangelog as R
@@ -297,6 +296,7 @@ def _swar_ids(W, s, e, interner: R.Interner):
     Key = the field's bytes and its length in one uint64; keys are hashed by Arrow's
     dictionary_encode, the (few) distinct values checked against the id grammar.
     """
+    import pyarrow.compute as pc  # lazy: 0.09 s of every command's start-up
     L = e - s
     ok = (L >= 1) & (L <= 7)
     Lc = np.clip(L, 0, 7)
