@@ -82,7 +82,8 @@ def run() -> list[dict]:
     out.append({"name": "fresh run, nothing to do: uwbloc run sim-calibration sim-default (11 stages)", "value": noop,
                 "unit": "s", "baseline": numpy_s, "target": "(issue: 7.4 s before)", "met": None})
     rep = _best(uw + ["report", "-q", "--force", str(exp)], env, repeat=3)
-    out.append({"name": "report stage alone, sim-default (7 estimators, PNG)", "value": rep, "unit": "s",
+    n_alg = len(__import__("tomllib").loads((exp / "experiment.toml").read_text())["localize"]["algorithms"])
+    out.append({"name": f"report stage alone, sim-default ({n_alg} estimators, PNG)", "value": rep, "unit": "s",
                 "target": "<= 3 s", "met": rep <= 3.0})
 
     if os.environ.get("BENCH_MAKE_ALL") == "1":
