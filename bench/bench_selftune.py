@@ -83,8 +83,7 @@ def run() -> list[dict]:
                         ignore=shutil.ignore_patterns("artifacts"))
         with ThreadPoolExecutor(2) as ex:
             clean = list(ex.map(lambda s: _one(work, s, ("--no-bias",)), SEEDS))
-            nlos = list(ex.map(lambda s: _one(work, s, ("--no-bias", "--nlos-rate", "0.1"), "n",
-                                              ("ekf-separated-robust",)), SEEDS[:5]))
+            nlos = list(ex.map(lambda s: _one(work, s, ("--no-bias", "--nlos-rate", "0.1"), "n"), SEEDS[:5]))
             biased = list(ex.map(lambda s: _one(work, s, ("--calibration-ref", "../sim-calibration"), "b"),
                                  SEEDS[:5]))
     finally:

@@ -89,6 +89,8 @@ def test_localize_defaults_set_override_and_errors(sim, cli):
     assert "fresh, skipped" in again.stdout
     bad = cli("localize", sim, "--algorithm", "nope", check=False)
     assert bad.returncode == 2 and "localize.algorithms" in bad.stderr and "ekf-normal" in bad.stderr
+    bad = cli("localize", sim, "--set", 'algorithms=["ekf-separated", "ekf-separated"]', check=False)  # rows twice
+    assert bad.returncode == 2 and "localize.algorithms" in bad.stderr and "ekf-separated twice" in bad.stderr
     bad = cli("localize", sim, "--set", "loss=\"cauchy\"", check=False)
     assert bad.returncode == 2 and "localize.loss" in bad.stderr
     cli("localize", sim, "-q")  # no override: the experiment's [localize] algorithms

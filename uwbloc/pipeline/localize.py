@@ -55,6 +55,9 @@ def _params(exp: Experiment) -> dict:
         if a not in api.ALGORITHMS:
             raise ConfigError(exp.config_path, "localize.algorithms",
                               "names of registered algorithms: " + ", ".join(sorted(api.ALGORITHMS)), a)
+    twice = sorted({a for a in algs if algs.count(a) > 1})
+    if twice:   # each would write its rows again under the same name in trajectory.parquet
+        raise ConfigError(exp.config_path, "localize.algorithms", "each algorithm once", f"{', '.join(twice)} twice")
     # only what the user writes: every default comes from core.estimators.params.FilterParams
     common: dict[str, Any] = {}
     for k in ("accel_sigma", "q_factor", "r_factor"):
