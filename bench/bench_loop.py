@@ -90,6 +90,7 @@ def run() -> list[dict]:
         d = WORK / "all"
         shutil.copytree(ROOT / "data", d / "data", ignore=shutil.ignore_patterns("artifacts", ".rules.mk", "*.stamp",
                                                                                  "real-*"))
+        shutil.copytree(ROOT / "examples", d / "examples")   # csv-demo reads ../../examples/csv-demo/*.csv
         mk = ["make", "-C", str(ROOT), "-j2", "all", f"DATA={d / 'data'}", f"RULES={d / 'rules.mk'}",
               f"IMPORT_STAMP={d / 'imported.stamp'}", f"CODE_STAMP={d / 'code.stamp'}", f"REPORTS={d / 'reports'}"]
         full = _wall(mk, env)
