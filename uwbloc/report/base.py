@@ -72,6 +72,18 @@ def latex_table(header: Sequence[str], rows: Sequence[Sequence[Any]], caption: s
     return "\n".join(out) + "\n"
 
 
+# the order estimators are shown in (tables, legends, the index's columns): the thesis' filters,
+# their robust variants, the smoothers, then the rest by name
+ESTIMATOR_ORDER = ("ekf-normal", "ekf-separated", "ekf-robust", "ekf-separated-robust", "rts", "batch", "batch-selfcal",
+                   "selfloc", "rigid-ekf", "rigid-rts")
+
+
+def estimator_rank(key: str) -> tuple[int, str]:
+    """Sort key for an estimator name or an ``algorithm/tag`` key: ESTIMATOR_ORDER, then by name."""
+    a = key.split("/")[0]
+    return (ESTIMATOR_ORDER.index(a) if a in ESTIMATOR_ORDER else len(ESTIMATOR_ORDER), key)
+
+
 PNG_DPI = 100  # ~900 px for a 9-inch figure: sharp on the page (max 1180 px wide), 2x cheaper than 150
 
 

@@ -27,7 +27,6 @@ COLS = [("rmse_m", "RMSE (m)", ".4f"), ("min_m", "min (m)", ".4f"), ("max_m", "m
         ("n", "n", "d"), ("ratio", "RMSE/PCRLB", ".3f")]
 
 
-PREFERRED = ["ekf-normal", "ekf-separated", "ekf-robust", "ekf-separated-robust", "rts", "batch", "batch-selfcal", "selfloc"]  # column order; others after, by name
 
 
 def _fmt(v, f: str) -> str:
@@ -99,7 +98,9 @@ def _matrix(recs: list[dict]) -> tuple[list[str], list[tuple[dict, str, dict[str
             by_tag.setdefault(g, {})[a] = v
         for g in sorted(by_tag):
             rows.append((r, g, by_tag[g]))
-    algs.sort(key=lambda a: (PREFERRED.index(a) if a in PREFERRED else len(PREFERRED), a))
+    from uwbloc.report.base import estimator_rank   # the report's column order
+
+    algs.sort(key=estimator_rank)
     return algs, rows
 
 

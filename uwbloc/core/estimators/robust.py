@@ -28,7 +28,8 @@ Two mechanisms act inside every EKF update of :mod:`uwbloc.core.estimators.filte
    soon as its residuals are back to normal: no state is kept per node.
 
 ``ekf-robust`` = normal-form EKF with Hampel IRLS (2, 4, 8) and the re-acquisition rule
-(Geman-McClure c = 4 until 0.1.x: :mod:`~uwbloc.core.estimators.losses` says why it changed); the gate is available (``gate_prob``) but **off by default**: on the simulator's
+(it used Geman-McClure c = 4 before; :mod:`~uwbloc.core.estimators.losses` says why it
+changed); the gate is available (``gate_prob``) but **off by default**: on the simulator's
 heavy-tailed NLOS (10 % of ranges, Lomax excess, mean 1 m) any gate, even at 1 - 1e-9,
 made things worse (20 seeds: RMSE/bound 1.35 without the gate, 1.99 with it at 1 - 1e-9,
 2.1 at 0.9999): a few small undetectable outliers make the filter briefly overconfident and

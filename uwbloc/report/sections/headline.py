@@ -22,11 +22,9 @@ import json
 
 import numpy as np
 
-from uwbloc.report.base import ReportSection, read_parquet, subplots
+from uwbloc.report.base import ReportSection, estimator_rank, read_parquet, subplots
 
 PALETTE = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf", "#7f7f7f"]
-ORDER = ["ekf-normal", "ekf-separated", "ekf-robust", "ekf-separated-robust", "rts", "batch", "batch-selfcal",
-         "selfloc", "rigid-ekf", "rigid-rts"]
 MAX_POINTS = 4000  # per series in the small multiples and the track view (evenly decimated; stated)
 MAX_PANELS = 12  # small multiples beyond this: the best ones (the table has all)
 
@@ -37,11 +35,7 @@ def _applies(exp) -> bool:
 
 
 def ordered_keys(scores: dict) -> list[str]:
-    def k(key):
-        a = key.split("/")[0]
-        return (ORDER.index(a) if a in ORDER else len(ORDER), key)
-
-    return sorted((k_ for k_, v in scores.items() if isinstance(v, dict)), key=k)
+    return sorted((k_ for k_, v in scores.items() if isinstance(v, dict)), key=estimator_rank)
 
 
 def colours(keys: list[str]) -> dict[str, str]:

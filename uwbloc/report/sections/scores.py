@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from uwbloc.report.base import ReportSection, read_parquet, subplots
+from uwbloc.report.base import ReportSection, estimator_rank, read_parquet, subplots
 
 PALETTE = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf", "#7f7f7f"]
 # the thesis' own numbers (7.2.2, real hall experiment in Freiburg: not among the datasets here)
@@ -68,8 +68,7 @@ def _render(rc) -> None:
     scores, summary, err, truth, anchors, windows = loaded
     _COLS.clear()
 
-    order = ["ekf-normal", "ekf-separated", "ekf-robust", "ekf-separated-robust", "rts", "batch", "batch-selfcal", "selfloc"]
-    keys = sorted(scores, key=lambda k: (order.index(k.split("/")[0]) if k.split("/")[0] in order else len(order), k))
+    keys = sorted(scores, key=estimator_rank)
     colors = {k: PALETTE[i % len(PALETTE)] for i, k in enumerate(keys)}
     dims = summary.get("dimension", rc.exp.dimension)
     off = summary.get("clock_offset", {})
