@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from uwbloc.core import rigid_body as rb
+from uwbloc.core.estimators.params import DEFAULT_ALGORITHMS
 from uwbloc.errors import UwblocError
 from uwbloc.importers import Importer
 from uwbloc.importers._common import TomlDoc, finish, ref
@@ -351,8 +352,7 @@ def write_dynamic(src: Path, out: Path, run: str, opts: dict[str, Any]) -> Path:
                 "(x, y, yaw) from all 24 ranges; the per-tag filters are reported beside them, and the batch\n"
                 "smoothers per tag (batch-selfcal also fits a range offset and scale per anchor and tag:\n"
                 "docs/batch.md).")
-    algorithms = ["ekf-normal", "ekf-separated", "ekf-robust", "ekf-separated-robust", "rts", "batch", "batch-selfcal",
-                  "rigid-ekf", "rigid-rts"]
+    algorithms = [*DEFAULT_ALGORITHMS, "rigid-ekf", "rigid-rts"]
     known = selfloc_known_anchors(opts) if cal else []
     if known:
         algorithms.append("selfloc")

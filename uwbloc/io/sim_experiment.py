@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from uwbloc.core import simulate as sim
+from uwbloc.core.estimators.params import DEFAULT_ALGORITHMS
 from uwbloc.io import toml_writer
 from uwbloc.io.atomic import write_bytes
 from uwbloc.io.formats import Truth
@@ -114,8 +115,7 @@ def _num(v: float) -> str:
     return repr(float(v))
 
 
-LOCALIZE_ALGORITHMS = ["ekf-normal", "ekf-separated", "ekf-robust", "ekf-separated-robust", "rts", "batch", "batch-selfcal",
-                       "selfloc"]
+LOCALIZE_ALGORITHMS = [*DEFAULT_ALGORITHMS, "selfloc"]
 # estimators that need simultaneous ranges (sets): left out of per-range experiments
 SET_ONLY_ALGORITHMS = ("selfloc",)
 

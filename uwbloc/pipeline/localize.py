@@ -37,12 +37,13 @@ import pyarrow as pa
 
 from uwbloc.config import Experiment
 from uwbloc.core.estimators import losses
+from uwbloc.core.estimators.params import DEFAULT_ALGORITHMS as _DEFAULT_ALGORITHMS
 from uwbloc.errors import ConfigError, StageInputError
 from uwbloc.io import parquet
 from uwbloc.io.mcap_io import to_ns
 from uwbloc.pipeline.base import Output, Stage, StageContext, register
 
-DEFAULT_ALGORITHMS = ["ekf-normal", "ekf-separated", "ekf-robust", "ekf-separated-robust", "rts", "batch", "batch-selfcal"]
+DEFAULT_ALGORITHMS = list(_DEFAULT_ALGORITHMS)   # the list lives with the estimators' defaults (params.py)
 
 
 def _params(exp: Experiment) -> dict:

@@ -121,6 +121,11 @@ PLAIN = {"loss": "none", "gate_prob": 0.0}
 # the parameters every estimator of the family shares with the batch smoothers
 COMMON = ("accel_sigma", "q_factor", "r_factor")
 
+# what localize runs when [localize] algorithms is not written (importers and `uwbloc simulate`
+# write this list plus what their data allows: selfloc, the rigid-body estimators)
+DEFAULT_ALGORITHMS = ("ekf-normal", "ekf-separated", "ekf-robust", "ekf-separated-robust", "rts", "batch",
+                      "batch-selfcal")
+
 # algorithm -> (form, robust)
 VARIANTS = {"ekf-normal": ("normal", False), "ekf-separated": ("separated", False),
             "ekf-robust": ("normal", True), "ekf-separated-robust": ("separated", True)}
