@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
@@ -43,6 +45,17 @@ def to_table(columns: dict[str, Any], schema: pa.Schema) -> pa.Table:
     if extra:
         raise ValueError(f"columns not in schema: {sorted(extra)}")
     return pa.Table.from_arrays(out, schema=schema)
+
+
+def columns(cols: dict[str, list], nullable_floats: Iterable[str] = ()) -> dict[str, Any]:
+    """Columns filled in pieces (lists of values, or lists of numpy arrays, one per piece) as
+    whole columns for :func:`to_table`; in ``nullable_floats`` NaN and inf become nulls (as
+    ``None`` would, without a Python float per value)."""
+    out: dict[str, Any] = {k: (np.concatenate(v) if v and isinstance(v[0], np.ndarray) else v) for k, v in cols.items()}
+    for c in nullable_floats:
+        arr = np.asarray(out[c], float)
+        out[c] = pa.array(arr, mask=~np.isfinite(arr), type=pa.float64())
+    return out
 
 
 def write_table(path: str | Path, table: pa.Table, schema: pa.Schema, schema_name: str,

@@ -33,6 +33,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from uwbloc.config import Experiment, RawLog, check_input_file
+from uwbloc.io import mcap_encode as menc
 from uwbloc.io.atomic import atomic_path
 from uwbloc.io.formats import _rules, get_range_reader
 from uwbloc.io.mcap_io import to_ns
@@ -359,7 +360,7 @@ class _McapSets:
         n = ranges.num_rows
         if not n:
             return
-        rec, enc = self.rec, json.dumps
+        rec, enc = self.rec, menc.jstr
         topics, node_lists = self.topics, self.node_lists
         si = ranges.column("set_index").to_numpy()
         bounds = np.flatnonzero(np.diff(si)) + 1
@@ -368,7 +369,7 @@ class _McapSets:
         # readers bound times (|t| < 9.2e9 s, docs/ingest.md); the clip only keeps the cast safe
         t_pk = np.nan_to_num(ranges.column("t_package").to_numpy()[starts], nan=0.0)
         t_ns = np.round(np.clip(t_pk, 0.0, _rules.MAX_ABS_TIME_S) * 1e9).astype(np.int64)
-        sec_l, nsec_l = (t_ns // 1_000_000_000).tolist(), (t_ns % 1_000_000_000).tolist()
+        ts = menc.times(t_ns)
         t_l = t_ns.tolist()
         si_l = si[starts].tolist()
         line_l = ranges.column("line").to_numpy()[starts].tolist()
@@ -386,11 +387,8 @@ class _McapSets:
             nl = node_lists.get(key)
             if nl is None:
                 nl = node_lists[key] = ",".join(enc(x) for x in key)
-            d = ",".join("null" if x != x or x in (_INF, -_INF) else repr(x) for x in dist[s:e])
-            v = ",".join("true" if x else "false" for x in valid[s:e])
-            msg = (f'{{"timestamp":{{"sec":{sec_l[j]},"nsec":{nsec_l[j]}}},"set_index":{si_l[j]},'
-                   f'"tag":{tp[1]},"nodes":[{nl}],"distance_m":[{d}],"valid":[{v}],"line":{line_l[j]}}}')
-            rec.write(tp[0], "uwbloc.RangeSet", t_l[j], msg.encode())
+            rec.write(tp[0], "uwbloc.RangeSet", t_l[j], menc.range_set(ts[j], si_l[j], tp[1], nl, dist[s:e], valid[s:e],
+                                                                        line_l[j]))
 
     def write_quarantine(self, qrows: list, qtimes: list[float]) -> None:
         for (sname, ln, rawb, reason, detail), qt in zip(qrows, qtimes):
@@ -401,7 +399,6 @@ class _McapSets:
                             "file": sname, "line": int(ln)})
 
 
-_INF = float("inf")
 
 
 def _table(s: dict) -> list[tuple[str, object]]:

@@ -37,9 +37,11 @@ import pyarrow as pa
 
 from uwbloc.config import Experiment
 from uwbloc.core.estimators import losses
+from uwbloc.core.estimators.api import STATUS as _STATUS_NAMES
 from uwbloc.core.estimators.params import DEFAULT_ALGORITHMS as _DEFAULT_ALGORITHMS
 from uwbloc.errors import ConfigError, StageInputError
 from uwbloc.io import parquet
+from uwbloc.io import mcap_encode as menc
 from uwbloc.io.mcap_io import to_ns
 from uwbloc.pipeline.base import Output, Stage, StageContext, register
 
@@ -514,32 +516,30 @@ class _Outputs:
         self._add_track(name, tag, [-1] * len(t), t, pos, None)
 
     def _add_track(self, alg, tag, set_index, t, pos, res) -> None:
+        """One estimator's track: float columns as arrays (NaN and inf become nulls at write)."""
         T, m = self.traj, len(t)
+        nan = np.full(m, np.nan)
         T["algorithm"] += [alg] * m
         T["tag"] += [tag] * m
-        T["set_index"] += list(set_index)
-        T["t"] += np.asarray(t, float).tolist()
+        T["set_index"].append(np.asarray(set_index, np.int64).reshape(m))
+        T["t"].append(np.asarray(t, float).reshape(m))
         vel = res.vel if res is not None else None
         for c, src, i in self._TRAJ_COLS:
             a = (pos if src == "pos" else vel)
-            T[c] += [None] * m if a is None else [None if not np.isfinite(v) else float(v) for v in a[:, i]]
+            T[c].append(nan if a is None else np.asarray(a, float)[:, i])
         for c, src, a_, b_ in self._COV_COLS:
-            T[c] += [None] * m if res is None else [None if not np.isfinite(v) else float(v)
-                                                    for v in getattr(res, src)[:, a_, b_]]
-        T["nis"] += [None] * m if res is None else [None if not np.isfinite(v) else float(v) for v in res.nis]
-        T["nis_dof"] += [0] * m if res is None else res.nis_dof.tolist()
-        T["n_used"] += [0] * m if res is None else res.n_used.tolist()
-        T["n_rejected"] += [0] * m if res is None else res.n_rejected.tolist()
+            T[c].append(nan if res is None else np.asarray(getattr(res, src), float)[:, a_, b_])
+        T["nis"].append(nan if res is None else np.asarray(res.nis, float))
+        for c in ("nis_dof", "n_used", "n_rejected"):
+            T[c].append(np.zeros(m, np.int64) if res is None else np.asarray(getattr(res, c), np.int64))
         T["smoothed"] += [bool(res.smoothed) if res is not None else False] * m
 
     def _add_ranges(self, alg, inp, res, rows, k, j, dup) -> None:
         """Per input row: the status of (k, j); rows invalid upstream keep their reason."""
-        from uwbloc.core.estimators import api
-
         U = self.used
         st = res.status[k, j]
         reason_codes = res.reasons()[k, j]
-        names = np.array([api.STATUS[int(c)] for c in st], dtype=object)
+        names = np.array([_STATUS_NAMES[int(c)] for c in range(max(_STATUS_NAMES) + 1)], dtype=object)[st]
         bad = ~self.valid_in[rows] | ~np.isfinite(self.d_in[rows])
         names[bad] = "missing"
         rin = self.reasons_in[rows]
@@ -549,17 +549,15 @@ class _Outputs:
         n = len(rows)
         U["algorithm"] += [alg] * n
         U["tag"] += [inp.tag] * n
-        U["set_index"] += self.setidx_in[rows].tolist()
+        U["set_index"].append(self.setidx_in[rows])
         U["node"] += self.nodes_in[rows].tolist()
         for c, a in (("t_node", self.tnode_in), ("distance_m", self.d_in), ("sigma_m", self.sig_in)):
-            U[c] += [float(v) if np.isfinite(v) else None for v in a[rows]]
+            U[c].append(a[rows])
         U["status"] += names.tolist()
         U["used"] += (names == "used").tolist()
         U["reason"] += [None if r is None else str(r) for r in rs]
-        inn = res.innovation[k, j]
-        U["innovation_m"] += [float(v) if np.isfinite(v) and u else None for v, u in zip(inn, ~bad & ~dup)]
-        w = res.weight[k, j] if res.weight is not None else np.full(n, np.nan)
-        U["weight"] += [float(v) if np.isfinite(v) else None for v in w]
+        U["innovation_m"].append(np.where(~bad & ~dup, res.innovation[k, j], np.nan))
+        U["weight"].append(res.weight[k, j] if res.weight is not None else np.full(n, np.nan))
 
     def status_counts(self) -> dict:
         counts: dict[str, dict[str, int]] = {}
@@ -571,8 +569,12 @@ class _Outputs:
     def write(self, ctx: StageContext, tune_rows: dict, exp: Experiment, inputs: list) -> None:
         from uwbloc.schemas.trajectory import RANGES_USED, TRAJECTORY, TUNING
 
-        ctx.write_table("trajectory", parquet.to_table(self.traj, TRAJECTORY), TRAJECTORY, "trajectory")
-        ctx.write_table("ranges_used", parquet.to_table(self.used, RANGES_USED), RANGES_USED, "ranges_used")
+        # every float column but t: NaN and inf are written as nulls
+        traj = parquet.columns(self.traj, [c for c in self.traj if c.startswith(("x", "y", "z", "v", "cov_", "nis"))
+                                           and c != "nis_dof"])
+        used = parquet.columns(self.used, ["t_node", "distance_m", "sigma_m", "innovation_m", "weight"])
+        ctx.write_table("trajectory", parquet.to_table(traj, TRAJECTORY), TRAJECTORY, "trajectory")
+        ctx.write_table("ranges_used", parquet.to_table(used, RANGES_USED), RANGES_USED, "ranges_used")
         tune = {f.name: tune_rows.get(f.name, []) for f in TUNING}
         ctx.write_table("tuning", parquet.to_table(tune, TUNING), TUNING, "tuning")
         _write_anchors(ctx, exp, inputs[0], self.anchor_est)
@@ -658,7 +660,7 @@ def _sim_truth(ctx: StageContext, exp: Experiment, sim: dict, tag: str):
 
 
 def _write_mcap(ctx: StageContext, exp: Experiment, results, ids, A, anchor_est, ext_tracks=()) -> None:
-    from uwbloc.schemas.foxglove import anchor_scene, pose, time_msg
+    from uwbloc.schemas.foxglove import anchor_scene
 
     t_all = [r.t for _, _, r in results if len(r.t)]
     t0 = min(float(np.min(t)) for t in t_all) if t_all else 0.0
@@ -671,45 +673,34 @@ def _write_mcap(ctx: StageContext, exp: Experiment, results, ids, A, anchor_est,
             pts = [(aid, *map(float, np.nan_to_num(est[j]))) for j, aid in enumerate(ids) if np.all(np.isfinite(est[j, :2]))]
             rec.write(f"/localize/{alg}/anchors", "foxglove.SceneUpdate", tn0,
                       anchor_scene(tn0, pts, rgba=(0.1, 0.4, 0.9, 1.0), prefix=f"{alg}/anchor"))
-        for alg, inp, r in results:
+        for alg, inp, r in results:   # pre-encoded from the result's columns (uwbloc.io.mcap_encode)
+            n = len(r.t)
+            if not n:
+                continue
             base = f"/localize/{alg}/{inp.tag}"
-            poses = []
-            for i in range(len(r.t)):
-                tn = to_ns(float(r.t[i]))
-                ps = pose(*r.pos[i])
-                poses.append(ps)
-                rec.write(f"{base}/pose", "foxglove.PoseInFrame", tn, {"timestamp": time_msg(tn), "frame_id": "world",
-                                                                       "pose": ps})
-                k = int(r.set_row[i])
-                tr = float(np.nansum(np.diag(r.cov_pos[i])))
-                rec.write(f"{base}/innovation", "uwbloc.Innovation", tn, {
-                    "timestamp": time_msg(tn), "algorithm": alg, "tag": inp.tag,
-                    "set_index": int(inp.set_index[k]), "nis": float(r.nis[i]), "nis_dof": int(r.nis_dof[i]),
-                    "n_used": int(r.n_used[i]), "n_rejected": int(r.n_rejected[i]), "nodes": list(inp.anchor_ids),
-                    "innovation_m": [float(v) for v in r.innovation[k]],
-                    "status": [api_status(int(s)) for s in r.status[k]],
-                    "sigma_pos_m": float(np.sqrt(tr)) if np.isfinite(tr) else None})
-            if poses:
-                tn = to_ns(float(r.t[-1]))
-                rec.write(f"{base}/path", "foxglove.PosesInFrame", tn, {"timestamp": time_msg(tn), "frame_id": "world",
-                                                                        "poses": poses})
+            t_ns = menc.ns(r.t)
+            ts = menc.times(t_ns)
+            pose_texts = menc.poses(r.pos)
+            k = np.asarray(r.set_row, np.int64)
+            tr = np.nansum(np.diagonal(r.cov_pos, axis1=1, axis2=2), axis=1)
+            with np.errstate(invalid="ignore"):
+                sig = np.where(np.isfinite(tr), np.sqrt(tr), np.nan)
+            inno = menc.innovations(ts, alg, inp.tag, inp.set_index[k], r.nis, r.nis_dof, r.n_used, r.n_rejected,
+                                    inp.anchor_ids, r.innovation[k], r.status[k], _STATUS_NAMES, sig)
+            for tn, pm, im in zip(t_ns.tolist(), menc.pose_in_frame(ts, pose_texts), inno):
+                rec.write(f"{base}/pose", "foxglove.PoseInFrame", tn, pm)
+                rec.write(f"{base}/innovation", "uwbloc.Innovation", tn, im)
+            rec.write(f"{base}/path", "foxglove.PosesInFrame", int(t_ns[-1]), menc.poses_in_frame(ts[-1], pose_texts))
         for name, tag, t_e, pos_e in ext_tracks:  # [[localize.external]]: poses and path, no innovations
+            if not len(t_e):
+                continue
             base = f"/localize/{name}/{tag}"
-            poses = [pose(*map(float, q)) for q in pos_e]
-            for tt, ps in zip(t_e, poses):
-                tn = to_ns(float(tt))
-                rec.write(f"{base}/pose", "foxglove.PoseInFrame", tn, {"timestamp": time_msg(tn), "frame_id": "world",
-                                                                       "pose": ps})
-            if poses:
-                tn = to_ns(float(t_e[-1]))
-                rec.write(f"{base}/path", "foxglove.PosesInFrame", tn, {"timestamp": time_msg(tn), "frame_id": "world",
-                                                                        "poses": poses})
-
-
-def api_status(code: int) -> str:
-    from uwbloc.core.estimators.api import STATUS
-
-    return STATUS[code]
+            t_ns = menc.ns(t_e)
+            ts = menc.times(t_ns)
+            pose_texts = menc.poses(pos_e)
+            for tn, pm in zip(t_ns.tolist(), menc.pose_in_frame(ts, pose_texts)):
+                rec.write(f"{base}/pose", "foxglove.PoseInFrame", tn, pm)
+            rec.write(f"{base}/path", "foxglove.PosesInFrame", int(t_ns[-1]), menc.poses_in_frame(ts[-1], pose_texts))
 
 
 def _table(s: dict) -> list[tuple[str, Any]]:

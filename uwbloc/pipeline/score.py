@@ -31,7 +31,6 @@ the exclusion counts), ``errors.parquet``, ``truth_track.parquet``, ``anchor_err
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
@@ -40,6 +39,8 @@ import pyarrow as pa
 
 from uwbloc.config import Experiment
 from uwbloc.errors import ConfigError, StageInputError, UwblocError
+from uwbloc.io import mcap_encode as menc
+from uwbloc.io import parquet
 from uwbloc.io.safe_names import safe_name
 from uwbloc.pipeline.base import Output, Stage, StageContext, register
 
@@ -139,24 +140,6 @@ def _tracks(tab: pa.Table, algorithms: list[str] | None) -> list[dict]:
             idx = idx[np.argsort(t[idx], kind="stable")]
             out.append({"algorithm": a, "tag": g, "t": t[idx], "pos": pos[idx], "vel": vel[idx]})
     return out
-
-
-def _ns(t: np.ndarray) -> np.ndarray:
-    """Seconds -> MCAP nanoseconds (int64, negative clamped to 0: see uwbloc.io.mcap_io.to_ns)."""
-    return np.maximum(0, np.round(np.asarray(t, float) * 1e9)).astype(np.int64)
-
-
-def _num(v: float) -> str:
-    """A float as JSON (repr round-trips float64); NaN/inf -> null."""
-    return repr(v) if math.isfinite(v) else "null"
-
-
-def _pose_msg(ts: str, x: float, y: float, z: float, q=(0.0, 0.0, 0.0, 1.0)) -> bytes:
-    """foxglove.PoseInFrame, pre-encoded (the stage writes ~2 messages per estimate: json.dumps
-    of dicts was the larger part of its run time on a 13k-set LIAS log)."""
-    return (f'{{"timestamp":{ts},"frame_id":"world","pose":{{"position":{{"x":{_num(x)},"y":{_num(y)},'
-            f'"z":{_num(z)}}},"orientation":{{"x":{_num(q[0])},"y":{_num(q[1])},"z":{_num(q[2])},'
-            f'"w":{_num(q[3])}}}}}}}').encode()
 
 
 def _clean(d: dict) -> dict:
@@ -439,16 +422,14 @@ class _Scoring:
 
     def _messages(self, ti: int, tr: dict, a, ev: np.ndarray, en: np.ndarray, vn: np.ndarray) -> None:
         topic = f"/score/{tr['algorithm']}/{tr['tag']}"
-        head = f'"algorithm":{json.dumps(tr["algorithm"])},"tag":{json.dumps(tr["tag"])}'
         idx = np.nonzero(a.ok)[0]
-        for tn, e0, e1, e2, e3, v0, p0, p1, p2 in zip(_ns(a.t[idx]).tolist(), en[idx].tolist(), ev[idx, 0].tolist(),
-                                                      ev[idx, 1].tolist(), ev[idx, 2].tolist(), vn[idx].tolist(),
-                                                      *(tr["pos"][idx, j].tolist() for j in range(3))):
-            ts = f'{{"sec":{tn // 1_000_000_000},"nsec":{tn % 1_000_000_000}}}'
-            self.msgs.append((tn, ti, f"{topic}/error", "uwbloc.PositionError", (
-                f'{{"timestamp":{ts},{head},"error_m":{_num(e0)},"ex":{_num(e1)},"ey":{_num(e2)},"ez":{_num(e3)},'
-                f'"vel_error_mps":{_num(v0)}}}').encode()))
-            self.msgs.append((tn, ti, f"{topic}/pose", "foxglove.PoseInFrame", _pose_msg(ts, p0, p1, p2)))
+        t_ns = menc.ns(a.t[idx])
+        ts = menc.times(t_ns)
+        errs = menc.position_errors(ts, tr["algorithm"], tr["tag"], en[idx], ev[idx, 0], ev[idx, 1], ev[idx, 2], vn[idx])
+        poses = menc.pose_in_frame(ts, menc.poses(tr["pos"][idx]))
+        for tn, em, pm in zip(t_ns.tolist(), errs, poses):
+            self.msgs.append((tn, ti, f"{topic}/error", "uwbloc.PositionError", em))
+            self.msgs.append((tn, ti, f"{topic}/pose", "foxglove.PoseInFrame", pm))
 
     def write_errors(self) -> None:
         from uwbloc.schemas.score import ERRORS
@@ -476,13 +457,10 @@ class _Scoring:
             for j, c in enumerate(("vx", "vy", "vz")):
                 T[c].append(a.vel[m, j])
             idx = np.nonzero(m)[0]
-            q = a.quat[idx] if a.quat is not None else np.tile([0.0, 0.0, 0.0, 1.0], (len(idx), 1))
-            for tn, p0, p1, p2, q0, q1, q2, q3 in zip(_ns(t_uwb[idx]).tolist(),
-                                                      *(a.pos[idx, j].tolist() for j in range(3)),
-                                                      *(q[:, j].tolist() for j in range(4))):
-                ts = f'{{"sec":{tn // 1_000_000_000},"nsec":{tn % 1_000_000_000}}}'
-                self.msgs.append((tn, channel, f"/score/truth/{g}/pose", "foxglove.PoseInFrame",
-                                  _pose_msg(ts, p0, p1, p2, (q0, q1, q2, q3))))
+            q = a.quat[idx] if a.quat is not None else None
+            t_ns = menc.ns(t_uwb[idx])
+            for tn, pm in zip(t_ns.tolist(), menc.pose_in_frame(menc.times(t_ns), menc.poses(a.pos[idx], q))):
+                self.msgs.append((tn, channel, f"/score/truth/{g}/pose", "foxglove.PoseInFrame", pm))
         self.ctx.write_table("truth_track", _masked(T, ("vx", "vy", "vz")), TRUTH_TRACK)
 
     def write_recording(self) -> None:
@@ -494,11 +472,7 @@ class _Scoring:
 
 def _masked(cols: dict[str, list], float_cols: tuple[str, ...]) -> pa.Table:
     """Column lists (of arrays or of values) as a table; the float columns' NaNs become nulls."""
-    tab = {k: (np.concatenate(v) if v and isinstance(v[0], np.ndarray) else v) for k, v in cols.items()}
-    for c in float_cols:
-        arr = np.asarray(tab[c], float)
-        tab[c] = pa.array(arr, mask=~np.isfinite(arr))
-    return pa.table(tab)
+    return pa.table(parquet.columns(cols, float_cols))
 
 
 def _applied_ranges(ctx: StageContext, exp: Experiment) -> dict | None:

@@ -11,19 +11,18 @@ overridable per stage with ``[stamp] slot_s`` (``uwbloc stamp EXP --set slot_s=0
 
 from __future__ import annotations
 
-import json
 
 import numpy as np
 import pyarrow as pa
 
 from uwbloc.config import Experiment
 from uwbloc.core.stamping import node_times
+from uwbloc.io import mcap_encode as menc
 from uwbloc.io.formats._rules import MAX_ABS_TIME_S
 from uwbloc.pipeline.base import Output, Stage, StageContext, register
 from uwbloc.schemas.ranges import STAMPED
 
 
-_INF = float("inf")
 
 
 def _params(exp: Experiment) -> dict:
@@ -58,14 +57,14 @@ def _write_mcap(ctx: StageContext, r: pa.Table, t_node: np.ndarray) -> None:
             # ingest bounds times (|t| < 9.2e9 s); the clip keeps the int64 cast safe whatever the slot options
             t_ns = np.round(np.clip(np.nan_to_num(t_node, nan=0.0), 0.0, MAX_ABS_TIME_S) * 1e9).astype(np.int64)
             t_l = t_ns.tolist()
-            sec_l, nsec_l = (t_ns // 1_000_000_000).tolist(), (t_ns % 1_000_000_000).tolist()
+            ts = menc.times(t_ns)
             si = r.column("set_index").to_numpy().tolist()
             tags = pc.cast(r.column("tag"), pa.string()).to_pylist()
             nodes = pc.cast(r.column("node"), pa.string()).to_pylist()
             dist = r.column("distance_m").to_numpy(zero_copy_only=False).tolist()
             valid = r.column("valid").to_numpy(zero_copy_only=False).tolist()
             reason = pc.cast(r.column("reason"), pa.string()).to_pylist()
-            enc = json.dumps
+            enc = menc.jstr
             cache: dict = {}
             for i in ctx.progress(range(n), total=n, description="stamp.mcap"):
                 tag, node, rs = tags[i], nodes[i], reason[i]
@@ -73,11 +72,7 @@ def _write_mcap(ctx: StageContext, r: pa.Table, t_node: np.ndarray) -> None:
                 c = cache.get(k)
                 if c is None:
                     c = cache[k] = (f"/ranges/{tag}/node", enc(tag), enc(node), "null" if rs is None else enc(rs))
-                d = dist[i]
-                ds = "null" if d != d or d in (_INF, -_INF) else repr(d)
-                msg = (f'{{"timestamp":{{"sec":{sec_l[i]},"nsec":{nsec_l[i]}}},"set_index":{si[i]},"tag":{c[1]},'
-                       f'"node":{c[2]},"distance_m":{ds},"valid":{"true" if valid[i] else "false"},"reason":{c[3]}}}')
-                rec.write(c[0], "uwbloc.Range", t_l[i], msg.encode())
+                rec.write(c[0], "uwbloc.Range", t_l[i], menc.range_msg(ts[i], si[i], c[1], c[2], dist[i], valid[i], c[3]))
 
 
 register(Stage(

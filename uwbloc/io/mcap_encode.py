@@ -1,0 +1,141 @@
+"""The MCAP channels the stages write in bulk, encoded from columns (one module for every
+stage: ingest, stamp, localize, score).
+
+A stage writes one message per range, per set or per estimate: 745 000 messages for the
+localize stage on the LIAS fast recording (3 tags x 9 estimators x 13 800 sets, a pose and
+an innovation each), 800 000 for its score stage. Built as one dict per message and passed
+through ``json.dumps``, the encoding alone was about 30 s of a 88 s localize run. The standard
+library has no way to encode many messages of one shape from columns, and a faster JSON
+library (orjson) would still need the dict per message and writes floats in another form
+(``1e-5`` for Python's ``1e-05``), which would change every recording's bytes. So these
+functions format the JSON text from numpy columns directly:
+
+- the output is byte for byte what ``uwbloc.io.mcap_io.encode`` (compact ``json.dumps``,
+  NaN and inf as ``null``) gives for the same message as a dict, key order included;
+  tests/test_mcap_encode.py checks that over random values, non-finite ones and unicode ids;
+- floats are ``repr`` (what ``json.dumps`` writes: the shortest text that reads back the same
+  float64), ints ``str``, strings ``json.dumps`` (escaped, ASCII);
+- each function returns one ``bytes`` per message, ready for ``Recording.write``.
+
+The schemas are in :mod:`uwbloc.schemas.foxglove` (Foxglove's well-known ones) and
+:mod:`uwbloc.schemas.channels` (uwbloc's own).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+
+import numpy as np
+
+IDENTITY = (0.0, 0.0, 0.0, 1.0)   # x, y, z, w
+_NULL = "null"
+
+
+def jstr(s: str) -> str:
+    """A string as JSON (escaped as json.dumps does)."""
+    return json.dumps(s)
+
+
+def num(v: float) -> str:
+    """One float as JSON: repr (round-trips float64), NaN and inf as null."""
+    return repr(v) if v == v and v not in (float("inf"), float("-inf")) else _NULL
+
+
+def nums(a) -> list[str]:
+    """A float column as JSON texts (NaN and inf as null)."""
+    a = np.asarray(a, dtype=float)
+    out = list(map(repr, a.tolist()))
+    for i in np.flatnonzero(~np.isfinite(a)).tolist():
+        out[i] = _NULL
+    return out
+
+
+def ns(t_s) -> np.ndarray:
+    """Seconds -> MCAP nanoseconds, int64, negative times clamped to 0 (as mcap_io.to_ns)."""
+    return np.maximum(0, np.round(np.asarray(t_s, float) * 1e9)).astype(np.int64)
+
+
+def times(t_ns: np.ndarray) -> list[str]:
+    """Foxglove ``time`` objects, ``{"sec":S,"nsec":N}``, from nanoseconds (>= 0)."""
+    t_ns = np.asarray(t_ns, np.int64)
+    return [f'{{"sec":{s},"nsec":{n}}}' for s, n in zip((t_ns // 1_000_000_000).tolist(),
+                                                        (t_ns % 1_000_000_000).tolist())]
+
+
+def poses(pos: np.ndarray, quat: np.ndarray | None = None) -> list[str]:
+    """foxglove ``Pose`` objects from (n, 2 or 3) positions (z = 0.0 when 2D) and (n, 4)
+    quaternions x, y, z, w (identity when None)."""
+    pos = np.asarray(pos, float)
+    n = len(pos)
+    x, y = nums(pos[:, 0]), nums(pos[:, 1])
+    z = nums(pos[:, 2]) if pos.shape[1] > 2 else ["0.0"] * n
+    if quat is None:
+        o = ',"orientation":{"x":0.0,"y":0.0,"z":0.0,"w":1.0}}'
+        return [f'{{"position":{{"x":{a},"y":{b},"z":{c}}}{o}' for a, b, c in zip(x, y, z)]
+    q = [nums(np.asarray(quat, float)[:, j]) for j in range(4)]
+    return [f'{{"position":{{"x":{a},"y":{b},"z":{c}}},"orientation":{{"x":{d},"y":{e},"z":{f},"w":{g}}}}}'
+            for a, b, c, d, e, f, g in zip(x, y, z, *q)]
+
+
+def pose_in_frame(ts: Sequence[str], pose_texts: Sequence[str], frame_id: str = "world") -> list[bytes]:
+    """foxglove.PoseInFrame messages from time and Pose texts."""
+    fid = jstr(frame_id)
+    return [f'{{"timestamp":{t},"frame_id":{fid},"pose":{p}}}'.encode() for t, p in zip(ts, pose_texts)]
+
+
+def poses_in_frame(ts: str, pose_texts: Sequence[str], frame_id: str = "world") -> bytes:
+    """One foxglove.PosesInFrame message (a whole path) from a time text and Pose texts."""
+    return f'{{"timestamp":{ts},"frame_id":{jstr(frame_id)},"poses":[{",".join(pose_texts)}]}}'.encode()
+
+
+def innovations(ts: Sequence[str], algorithm: str, tag: str, set_index, nis, nis_dof, n_used, n_rejected,
+                nodes: Sequence[str], innovation_m: np.ndarray, status: np.ndarray, status_names,
+                sigma_pos_m) -> list[bytes]:
+    """uwbloc.Innovation messages, one per estimate: ``innovation_m`` and ``status`` (integer
+    codes, named by ``status_names[code]``) are (n, anchors), in the order of ``nodes``."""
+    head = f'"algorithm":{jstr(algorithm)},"tag":{jstr(tag)}'
+    node_list = ",".join(jstr(a) for a in nodes)
+    inn = np.asarray(innovation_m, float)
+    inn_texts = [",".join(row) for row in _rows(nums(inn.ravel()), inn.shape[1] if inn.ndim == 2 else 0, len(inn))]
+    st_cache: dict[tuple, str] = {}
+    st_texts = []
+    for key in map(tuple, np.asarray(status).tolist()):
+        s = st_cache.get(key)
+        if s is None:
+            s = st_cache[key] = ",".join(jstr(status_names[c]) for c in key)
+        st_texts.append(s)
+    return [(f'{{"timestamp":{t},{head},"set_index":{k},"nis":{e},"nis_dof":{d},"n_used":{u},"n_rejected":{r},'
+             f'"nodes":[{node_list}],"innovation_m":[{i}],"status":[{s}],"sigma_pos_m":{sp}}}').encode()
+            for t, k, e, d, u, r, i, s, sp in zip(ts, np.asarray(set_index).tolist(), nums(nis),
+                                                  np.asarray(nis_dof).tolist(), np.asarray(n_used).tolist(),
+                                                  np.asarray(n_rejected).tolist(), inn_texts, st_texts,
+                                                  nums(sigma_pos_m))]
+
+
+def position_errors(ts: Sequence[str], algorithm: str, tag: str, error_m, ex, ey, ez, vel_error_mps) -> list[bytes]:
+    """uwbloc.PositionError messages (score)."""
+    head = f'"algorithm":{jstr(algorithm)},"tag":{jstr(tag)}'
+    return [(f'{{"timestamp":{t},{head},"error_m":{e},"ex":{a},"ey":{b},"ez":{c},"vel_error_mps":{v}}}').encode()
+            for t, e, a, b, c, v in zip(ts, nums(error_m), nums(ex), nums(ey), nums(ez), nums(vel_error_mps))]
+
+
+def range_set(ts: str, set_index: int, tag_json: str, nodes_json: str, distances: Sequence[float],
+              valid: Sequence[bool], line: int) -> bytes:
+    """One uwbloc.RangeSet message (ingest); ``tag_json`` and ``nodes_json`` (the comma-joined
+    JSON strings) are encoded once per tag and node list by the caller."""
+    d = ",".join(num(x) for x in distances)
+    v = ",".join("true" if x else "false" for x in valid)
+    return (f'{{"timestamp":{ts},"set_index":{set_index},"tag":{tag_json},"nodes":[{nodes_json}],'
+            f'"distance_m":[{d}],"valid":[{v}],"line":{line}}}').encode()
+
+
+def range_msg(ts: str, set_index: int, tag_json: str, node_json: str, distance: float, valid: bool,
+              reason_json: str) -> bytes:
+    """One uwbloc.Range message (stamp); the JSON strings are encoded once by the caller."""
+    return (f'{{"timestamp":{ts},"set_index":{set_index},"tag":{tag_json},"node":{node_json},'
+            f'"distance_m":{num(distance)},"valid":{"true" if valid else "false"},"reason":{reason_json}}}').encode()
+
+
+def _rows(flat: list[str], width: int, n: int) -> list[list[str]]:
+    return [flat[i * width:(i + 1) * width] for i in range(n)]
