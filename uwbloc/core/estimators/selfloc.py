@@ -186,7 +186,10 @@ class Options:
     transform: str = "rigid"      # rigid | similarity
     known: str = "align"          # align (thesis) | fix (re-solve with known anchors held)
     bias: str = "none"            # none | anchor | anchor+group: range offsets estimated jointly
-    max_nfev: int | None = None
+    # evaluations of each solve: converged solves take 4-7 (simulated and LIAS, plain loss), robust ones
+    # end linearly (docs/selfloc.md); an uncalibrated biased run never met ftol and took 100 x n
+    # (35 900 evaluations, 58 s on 200 sets) before this bound
+    max_nfev: int | None = 200
     ftol: float = 1e-10
     xtol: float = 1e-10
     gtol: float = 1e-10
