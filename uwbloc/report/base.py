@@ -121,6 +121,32 @@ def read_parquet(path, columns: Sequence[str] | None = None):
         return f.read(columns=list(columns) if columns is not None else None)
 
 
+def read_columns(path, columns: Sequence[str] | None = None) -> dict[str, Any]:
+    """A Parquet file as numpy columns, converted in Arrow (no Python object per number):
+    floats, and integers with nulls, as float64 with NaN for null; other integers as int64;
+    booleans as bool (null = False); text and dictionary columns as object arrays (null = None)."""
+    import numpy as np
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    t = read_parquet(path, columns)
+    out: dict[str, Any] = {}
+    for name in t.column_names:
+        c = t[name]
+        if pa.types.is_dictionary(c.type):
+            c = c.cast(c.type.value_type)
+        ty = c.type
+        if pa.types.is_floating(ty) or (pa.types.is_integer(ty) and c.null_count):
+            out[name] = np.asarray(pc.fill_null(c.cast(pa.float64()), float("nan")).to_numpy(zero_copy_only=False), float)
+        elif pa.types.is_integer(ty):
+            out[name] = np.asarray(c.to_numpy(zero_copy_only=False), np.int64)
+        elif pa.types.is_boolean(ty):
+            out[name] = np.asarray(pc.fill_null(c, False).to_numpy(zero_copy_only=False), bool)
+        else:
+            out[name] = np.asarray(c.to_numpy(zero_copy_only=False), dtype=object)
+    return out
+
+
 class ReportContext:
     """Handed to each section's ``render``; collects blocks and writes their files."""
 

@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pyarrow as pa
 
 from uwbloc.core import hwstats
 from uwbloc.report.base import ReportSection, subplots
@@ -27,8 +28,9 @@ def streams(ranges):
         return None
     first = np.r_[True, si[1:] != si[:-1]]
     t = ranges.column("t_package").to_numpy()[first]
-    src = np.array(ranges.column("source").to_pylist(), dtype=object)[first]
-    tag = np.array(ranges.column("tag").to_pylist(), dtype=object)[first]
+    idx = pa.array(np.flatnonzero(first))   # one label per set: take the first rows in Arrow
+    src = ranges.column("source").take(idx).to_pylist()
+    tag = ranges.column("tag").take(idx).to_pylist()
     label = np.array([f"{a} [{b}]" for a, b in zip(src, tag)], dtype=object)
     nsl = ranges.column("n_slots").to_numpy()[first]
     valid = ranges.column("valid").to_numpy(zero_copy_only=False)

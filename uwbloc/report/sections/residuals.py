@@ -18,7 +18,7 @@ import json
 
 import numpy as np
 
-from uwbloc.report.base import ReportSection, read_parquet, subplots
+from uwbloc.report.base import ReportSection, read_columns, subplots
 
 MAX_POINTS = 20_000  # per anchor and figure (evenly subsampled; the table uses every range)
 
@@ -34,7 +34,7 @@ def _sub(idx: np.ndarray) -> np.ndarray:
 
 def _render(rc) -> None:
     d = rc.exp.stage_dir("score")
-    tab = read_parquet(d / "range_residuals.parquet").to_pydict()
+    tab = read_columns(d / "range_residuals.parquet", ["node", "tag", "t", "valid", "residual_m", "true_distance_m"])
     summary = json.loads((d / "summary.json").read_text()).get("range_residuals", {})
     rows = []
     for link, s in summary.items():
@@ -47,12 +47,8 @@ def _render(rc) -> None:
                  [None, None, None, ".4f", ".4f", ".4f", ".4f"],
                  note="residual = distance_m - ||true tag antenna - anchor||; robust sigma = 1.4826 MAD; "
                       "artifacts/score/range_residuals.parquet has every range.")
-    node = np.array(tab["node"], dtype=object)
-    tag = np.array(tab["tag"], dtype=object)
-    t = np.array(tab["t"], float)
-    valid = np.array(tab["valid"], bool)
-    r = np.array([np.nan if v is None else v for v in tab["residual_m"]], float)
-    td = np.array([np.nan if v is None else v for v in tab["true_distance_m"]], float)
+    node, tag, t, valid = tab["node"], tab["tag"], tab["t"], tab["valid"]
+    r, td = tab["residual_m"], tab["true_distance_m"]
     ok = np.isfinite(r)
     nodes = list(dict.fromkeys(node[ok].tolist()))
     if not nodes:

@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from uwbloc.report.base import ReportSection, estimator_rank, read_parquet, subplots
+from uwbloc.report.base import ReportSection, estimator_rank, read_columns, read_parquet, subplots
 
 PALETTE = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf", "#7f7f7f"]
 # the thesis' own numbers (7.2.2, real hall experiment in Freiburg: not among the datasets here)
@@ -42,21 +42,16 @@ def _load(rc):
     def has(name: str) -> bool:
         return name in listed and (d / name).exists()
 
-    err = read_parquet(d / "errors.parquet").to_pydict() if has("errors.parquet") else None
-    truth = read_parquet(d / "truth_track.parquet").to_pydict() if has("truth_track.parquet") else None
+    err = read_columns(d / "errors.parquet") if has("errors.parquet") else None
+    truth = read_columns(d / "truth_track.parquet") if has("truth_track.parquet") else None
     anchors = read_parquet(d / "anchor_errors.parquet").to_pylist() if has("anchor_errors.parquet") else []
     windows = json.loads((d / "windows.json").read_text()) if has("windows.json") else {}
     return scores, summary, err, truth, anchors, windows
 
 
-_COLS: dict[tuple[int, str], np.ndarray] = {}
-
-
 def _arr(d: dict, k: str, m=None) -> np.ndarray:
-    key = (id(d[k]), k)  # each column converted once per render (the lists live as long as the render)
-    a = _COLS.get(key)
-    if a is None:
-        a = _COLS[key] = np.array([np.nan if v is None else v for v in d[k]], dtype=float)
+    """A float column of read_columns' output (nulls are NaN), masked by ``m``."""
+    a = np.asarray(d[k], float)
     return a if m is None else a[m]
 
 
@@ -66,7 +61,6 @@ def _render(rc) -> None:
         rc.text("No scores yet (run `uwbloc score`).")
         return
     scores, summary, err, truth, anchors, windows = loaded
-    _COLS.clear()
 
     keys = sorted(scores, key=estimator_rank)
     colors = {k: PALETTE[i % len(PALETTE)] for i, k in enumerate(keys)}

@@ -20,7 +20,7 @@ import json
 import numpy as np
 
 from uwbloc.io.safe_names import safe_name
-from uwbloc.report.base import ReportSection, read_parquet
+from uwbloc.report.base import ReportSection, read_columns, read_parquet
 
 FIGS = (("ekf-normal", "ekf_normal_track_and_detail", "Figure 7.4: EKF in normal form (6.1) over the ground truth"),
         ("ekf-separated", "ekf_separated_track_and_detail", "Figure 7.5: EKF in separated form (6.2) over the ground truth"))
@@ -70,7 +70,7 @@ def _figures(rc, traj: dict, truth) -> None:
     t = np.array(traj["t"], float)
     x = np.array(traj["x"], float)
     y = np.array(traj["y"], float)
-    cov = {k: np.array([np.nan if v is None else v for v in traj[k]], float) for k in ("cov_xx", "cov_xy", "cov_yy")}
+    cov = {k: np.asarray(traj[k], float) for k in ("cov_xx", "cov_xy", "cov_yy")}
     for name, fig_name, caption in FIGS:
         tags = list(dict.fromkeys(tag[alg == name].tolist()))
         if not tags:
@@ -133,10 +133,10 @@ def _tuning_table(rc, tun: dict) -> None:
 def _render(rc) -> None:
     exp = rc.exp
     d = exp.stage_dir("localize")
-    traj = read_parquet(d / "trajectory.parquet").to_pydict()
     summary = json.loads((d / "summary.json").read_text())
     if rc.thesis_figures:
-        _figures(rc, traj, _truth(exp))
+        _figures(rc, read_columns(d / "trajectory.parquet", ["algorithm", "tag", "t", "x", "y", "cov_xx", "cov_xy",
+                                                             "cov_yy"]), _truth(exp))
     else:
         rc.thesis_figures_note("Figures 7.4 and 7.5 (EKF tracks with a detail and 2-sigma ellipses)")
     if (d / "tuning.parquet").exists():
