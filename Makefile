@@ -69,8 +69,12 @@ browser:
 # process, no public recordings, no browser, nothing slow (markers given by tests/conftest.py,
 # see docs/testing.md), about 2 minutes on 2 cores
 FAST_TESTS := not e2e and not real and not browser and not slow
+# the full suite runs on TEST_WORKERS processes (pytest-xdist), one test file per worker at a time
+# (--dist loadfile: a file's module fixtures, e.g. an imported public recording, are built once), in
+# the order tests/conftest.py gives (longest files first; --no-loadscope-reorder keeps it)
+TEST_WORKERS ?= 2
 test: $(UWBLOC_STAMP) browser
-	$(VENV)/bin/python -m pytest -q
+	$(VENV)/bin/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder
 
 test-fast: $(UWBLOC_STAMP)
 	$(VENV)/bin/python -m pytest -q -m "$(FAST_TESTS)"

@@ -126,6 +126,21 @@ NAMED_MARKS: dict[str, tuple[str, ...]] = {
     "test_fuzz::test_fuzz_every_format": ("slow",),                                  # 7.6 s, 297 logs
     "test_emulator::test_fit_recovers_parameters_from_their_rates": ("slow",),       # 7.3 s
 }
+# The test files that take longest (seconds of a 2-worker `make test` on the 2-core machine), longest
+# first: see pytest_collection_modifyitems. An order only; a file missing here runs after these.
+LONG_FILES_FIRST = (
+    "test_real_lias",          # ~170 s: LIAS imported and run through score (module fixture)
+    "test_report",             # ~75 s: make -j2 all against a serial run
+    "test_scale_resume",       # ~90 s: five SIGKILLs, serial and on a Dask cluster
+    "test_real_lias_selfloc",  # ~45 s
+    "test_scale_fanout",       # ~35 s
+    "test_hanyang",            # ~35 s
+    "test_selftune",
+    "test_filters",
+    "test_hostile",
+    "test_capture",
+    "test_localize",
+)
 _TESTS_DIR = str(Path(__file__).resolve().parent)
 
 
@@ -190,6 +205,12 @@ def pytest_collection_modifyitems(config, items):
         seen |= {module, f"{module}::{item.originalname}", f"{module}::{item.name}"}
         for m in sorted(layer_marks(item) - {m.name for m in item.iter_markers()}):
             item.add_marker(m)
+    # longest files first: `make test` hands whole files to its workers (pytest-xdist --dist loadfile) in
+    # this order, so the long ones start at once and the short ones fill in around them, instead of a
+    # long file starting last and running alone at the end
+    rank = {m: i for i, m in enumerate(LONG_FILES_FIRST)}
+    items.sort(key=lambda it: rank.get(it.module.__name__.rsplit(".", 1)[-1], len(rank)) if isinstance(
+        it, pytest.Function) else len(rank))
     whole_modules = not any("::" in a for a in config.args)   # not when single tests were named
     for key in NAMED_MARKS:   # a renamed test would silently leave its layer
         if whole_modules and key not in seen and key.split("::")[0] in seen:
