@@ -8,7 +8,7 @@ from __future__ import annotations
 import subprocess
 import sys
 
-from conftest import run_cli
+from conftest import run_cli, run_cli_inprocess
 
 
 def test_stage_command_table_matches_the_registry():
@@ -33,6 +33,29 @@ def test_help_imports_neither_the_pipeline_nor_scipy_nor_pyarrow():
     for stage in ("ingest", "stamp", "trim", "calibrate", "apply", "localize", "score", "report", "run"):
         assert stage in p.stdout
     assert "--debug" in p.stdout
+
+
+def test_the_command_never_imports_pandas(tmp_path):
+    """pyarrow imports pandas (when installed, as in a dev install) on its first pa.array() only to
+    test for pandas objects: 0.24 s of every stage's process. The command hides it (cli.app.entry);
+    a stage that writes Parquet and MCAP still runs, and pandas is never loaded."""
+    exp = tmp_path / "s"
+    p = subprocess.run([sys.executable, "-X", "importtime", "-m", "uwbloc", "simulate", exp, "--seed", "3",
+                        "--points", "30"], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr[-2000:]
+    p = subprocess.run([sys.executable, "-X", "importtime", "-m", "uwbloc", "ingest", exp, "-q"], capture_output=True,
+                       text=True)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert (exp / "artifacts" / "ingest" / "ranges.parquet").exists()
+    loaded = [ln for ln in p.stderr.splitlines() if ln.startswith("import time:") and ln.split("|")[-1].strip()
+              .startswith("pandas") and int(ln.split("|")[1]) > 1000]
+    assert not loaded, loaded
+    # only the command's own process: main() called from Python leaves the import system alone
+    from uwbloc.cli import app
+
+    run_cli_inprocess("--help")
+    assert app._NoPandas not in sys.meta_path
+    assert app._NoPandas.find_spec("numpy") is None
 
 
 def test_missing_folder_is_named_as_missing(tmp_path, cli_either):

@@ -1,3 +1,3 @@
-from uwbloc.cli.app import main
+from uwbloc.cli.app import entry
 
-main()
+entry()

@@ -179,6 +179,34 @@ _load_command_modules()
 _register_stage_commands()
 
 
+def entry() -> None:
+    """The ``uwbloc`` command (console script and ``python -m uwbloc``): :func:`main` in a
+    process of its own.
+
+    pyarrow imports pandas, when it is installed, on its first ``pa.array()`` only to ask
+    whether the argument is a pandas object (pyarrow's pandas-shim.pxi). uwbloc never hands it
+    one and never imports pandas, but a development install has it (evo depends on it), and that
+    import was 0.24 s of every stage's process (measured with ``python -X importtime``). So the
+    command's own process hides pandas (:class:`_NoPandas`) before anything imports pyarrow. Only here:
+    :func:`main` called from Python (tests, notebooks) and the ``uwbloc.api`` leave the
+    interpreter as it is."""
+    if "pandas" not in sys.modules:
+        sys.meta_path.insert(0, _NoPandas)
+    main()
+
+
+class _NoPandas:
+    """A meta-path finder under which ``import pandas`` raises ModuleNotFoundError, as it does
+    where pandas is not installed (pyarrow then goes on without it)."""
+
+    @staticmethod
+    def find_spec(name, path=None, target=None):
+        if name == "pandas" or name.startswith("pandas."):
+            raise ModuleNotFoundError(f"No module named {name!r} (hidden in the uwbloc command's process: "
+                                      "uwbloc.cli.app.entry)", name=name)
+        return None
+
+
 def main(argv: list[str] | None = None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv
