@@ -569,9 +569,8 @@ class _Outputs:
     def write(self, ctx: StageContext, tune_rows: dict, exp: Experiment, inputs: list) -> None:
         from uwbloc.schemas.trajectory import RANGES_USED, TRAJECTORY, TUNING
 
-        # every float column but t: NaN and inf are written as nulls
-        traj = parquet.columns(self.traj, [c for c in self.traj if c.startswith(("x", "y", "z", "v", "cov_", "nis"))
-                                           and c != "nis_dof"])
+        # the position, velocity, covariance and NIS columns: NaN and inf are written as nulls (not t)
+        traj = parquet.columns(self.traj, [c[0] for c in self._TRAJ_COLS + self._COV_COLS] + ["nis"])
         used = parquet.columns(self.used, ["t_node", "distance_m", "sigma_m", "innovation_m", "weight"])
         ctx.write_table("trajectory", parquet.to_table(traj, TRAJECTORY), TRAJECTORY, "trajectory")
         ctx.write_table("ranges_used", parquet.to_table(used, RANGES_USED), RANGES_USED, "ranges_used")
