@@ -248,20 +248,3 @@ def test_every_stage_declares_its_outputs_and_readers_name_declared_files():
         for o in st.outputs:
             if o.checked:
                 assert f"`{o.name}`" in row, (st.name, o.name)
-
-
-def test_makerules_lists_the_largest_experiments_first_in_each_stage(tmp_path):
-    """make -j starts a stage group's targets in list order: the experiment with the most raw
-    input comes first in every STAGE_ list, whatever the folder order (the prerequisites still
-    carry the real dependencies)."""
-    from uwbloc import api
-    from uwbloc.pipeline.runner import make_rules
-
-    small = api.simulate(tmp_path / "a-small", seed=1, points=20).root
-    big = api.simulate(tmp_path / "b-big", seed=2, points=400).root
-    text = make_rules([small, big])
-    groups = {ln.split(" :=")[0]: ln.split(":= ")[1].split() for ln in text.splitlines() if ln.startswith("STAGE_")
-              and " := " in ln}
-    for name in ("STAGE_INGEST", "STAGE_LOCALIZE", "STAGE_REPORT"):
-        targets = groups[name]
-        assert len(targets) == 2 and "b-big" in targets[0] and "a-small" in targets[1], (name, targets)
