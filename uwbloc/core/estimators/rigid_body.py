@@ -158,32 +158,53 @@ def _run(inputs: list[EstimatorInput], params: dict[str, Any], smooth: bool, nam
     ev_used = np.zeros(n_ev, int)
     ev_rej = np.zeros(n_ev, int)
 
+    # every usable range of every set, gathered once in event order (one flat array per quantity):
+    # event e's ranges are the slice [m_start[e], m_start[e + 1]), in the order the per-set loop
+    # built them before (sets of the event in t_all order, anchors ascending), so the values and
+    # their order in each update are exactly those of the per-event gathering
+    rows_of, cnt_of = [], []
+    for inp, (usable, lev_i, dz_i) in zip(inputs, prep):
+        ok = np.isfinite(inp.d) & (inp.d > 0) & np.isfinite(inp.sigma) & (inp.sigma > 0) & usable[None, :]
+        kk_i, jj_i = np.nonzero(ok)
+        rows_of.append((kk_i, jj_i, np.searchsorted(kk_i, np.arange(inp.n_sets))))
+        cnt_of.append(ok.sum(axis=1))
+    cnt = np.zeros(len(i_all), np.int64)   # usable ranges per (tag, set), in t_all order
+    for i in range(len(inputs)):
+        cnt[i_all == i] = cnt_of[i][k_all[i_all == i]]
+    pick_i = np.repeat(i_all, cnt)
+    within = np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    G_k = np.repeat(k_all, cnt)
+    G_j = np.zeros(len(G_k), np.int64)
+    G_d, G_sg, G_dz = np.zeros(len(G_k)), np.zeros(len(G_k)), np.zeros(len(G_k))
+    G_lev, G_A = np.zeros((len(G_k), 2)), np.zeros((len(G_k), 2))
+    for i, (inp, (_, lev_i, dz_i)) in enumerate(zip(inputs, prep)):
+        m = pick_i == i
+        if not m.any():
+            continue
+        kk_i, jj_i, first = rows_of[i]
+        src = first[G_k[m]] + within[m]
+        jj = jj_i[src]
+        G_j[m] = jj
+        G_d[m] = inp.d[G_k[m], jj]
+        G_sg[m] = inp.sigma[G_k[m], jj] * math.sqrt(rf)
+        G_lev[m] = lev_i[:2]
+        G_A[m] = inp.anchors[jj, :2]
+        G_dz[m] = dz_i[jj]
+    ev_cnt = np.add.reduceat(cnt, bounds[:-1]) if len(cnt) else np.zeros(0, np.int64)
+    m_start = np.r_[0, np.cumsum(ev_cnt)].astype(np.int64)
+    G_v = np.full(len(G_k), np.nan)          # innovation, filled when the event is processed
+    G_use = np.zeros(len(G_k), bool)
+    G_done = np.zeros(len(G_k), bool)
+
     x = None
     P = None
     t_prev = None
     n_upd = 0
     for e in range(n_ev):
-        sl = slice(bounds[e], bounds[e + 1])
-        parts = []
-        for i, k in zip(i_all[sl], k_all[sl]):
-            inp = inputs[i]
-            usable, lev_i, dz_i = prep[i]
-            dk, sk = inp.d[k], inp.sigma[k]
-            ok = np.isfinite(dk) & (dk > 0) & np.isfinite(sk) & (sk > 0) & usable
-            if ok.any():
-                js = np.nonzero(ok)[0]
-                parts.append((np.full(len(js), i), np.full(len(js), k), js, dk[js], sk[js], np.tile(lev_i[:2], (len(js), 1)),
-                              inp.anchors[js, :2], dz_i[js]))
-        if not parts:
+        sl = slice(int(m_start[e]), int(m_start[e + 1]))
+        if sl.start == sl.stop:
             continue
-        ii = np.concatenate([q[0] for q in parts])
-        kk = np.concatenate([q[1] for q in parts])
-        jj = np.concatenate([q[2] for q in parts])
-        d = np.concatenate([q[3] for q in parts])
-        sg = np.concatenate([q[4] for q in parts]) * math.sqrt(rf)
-        lev = np.concatenate([q[5] for q in parts])
-        A = np.concatenate([q[6] for q in parts])
-        dz = np.concatenate([q[7] for q in parts])
+        d, sg, lev, A, dz = G_d[sl], G_sg[sl], G_lev[sl], G_A[sl], G_dz[sl]
         if x is None:
             ini = _init_pose(d, sg, lev, A, dz)
             if ini is None:
@@ -205,10 +226,7 @@ def _run(inputs: list[EstimatorInput], params: dict[str, Any], smooth: bool, nam
         S_diag = np.einsum("ij,jk,ik->i", H, P, H) + sg ** 2
         nis_i = v * v / S_diag
         use = np.ones(len(v), bool) if n_upd < warmup else nis_i <= gate
-        for i in np.unique(ii):
-            m_i = ii == i
-            innov[i][kk[m_i], jj[m_i]] = v[m_i]
-            status[i][kk[m_i], jj[m_i]] = np.where(use[m_i], USED, GATED)
+        G_v[sl], G_use[sl], G_done[sl] = v, use, True
         ev_rej[e] = int((~use).sum())
         if use.any():
             Hu, vu = H[use], v[use]
@@ -226,6 +244,11 @@ def _run(inputs: list[EstimatorInput], params: dict[str, Any], smooth: bool, nam
             ev_used[e] = int(use.sum())
             n_upd += 1
         xs_f[e], Ps_f[e] = x, P
+
+    for i in range(len(inputs)):   # the innovations and statuses of the processed events
+        m = (pick_i == i) & G_done
+        innov[i][G_k[m], G_j[m]] = G_v[m]
+        status[i][G_k[m], G_j[m]] = np.where(G_use[m], USED, GATED)
 
     xs, Ps = xs_f.copy(), Ps_f.copy()
     if smooth:
