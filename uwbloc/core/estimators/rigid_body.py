@@ -158,40 +158,25 @@ def _run(inputs: list[EstimatorInput], params: dict[str, Any], smooth: bool, nam
     ev_used = np.zeros(n_ev, int)
     ev_rej = np.zeros(n_ev, int)
 
-    # every usable range of every set, gathered once in event order (one flat array per quantity):
-    # event e's ranges are the slice [m_start[e], m_start[e + 1]), in the order the per-set loop
-    # built them before (sets of the event in t_all order, anchors ascending), so the values and
-    # their order in each update are exactly those of the per-event gathering
-    rows_of, cnt_of = [], []
-    for inp, (usable, lev_i, dz_i) in zip(inputs, prep):
+    # every usable range of every set, gathered once into flat arrays in event order: per tag in
+    # (set, anchor) order, then stably sorted by the set's place in t_all, so each event's ranges
+    # (its slice [m_start[e], m_start[e + 1])) come in the order, and with the values, that
+    # gathering them event by event gave (sets of the event in t_all order, anchors ascending)
+    if not inputs:
+        return []
+    ev_of = np.repeat(np.arange(n_ev), np.diff(bounds))   # event of each t_all entry
+    pieces = []
+    for i, (inp, (usable, lev_i, dz_i)) in enumerate(zip(inputs, prep)):
         ok = np.isfinite(inp.d) & (inp.d > 0) & np.isfinite(inp.sigma) & (inp.sigma > 0) & usable[None, :]
-        kk_i, jj_i = np.nonzero(ok)
-        rows_of.append((kk_i, jj_i, np.searchsorted(kk_i, np.arange(inp.n_sets))))
-        cnt_of.append(ok.sum(axis=1))
-    cnt = np.zeros(len(i_all), np.int64)   # usable ranges per (tag, set), in t_all order
-    for i in range(len(inputs)):
-        cnt[i_all == i] = cnt_of[i][k_all[i_all == i]]
-    pick_i = np.repeat(i_all, cnt)
-    within = np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-    G_k = np.repeat(k_all, cnt)
-    G_j = np.zeros(len(G_k), np.int64)
-    G_d, G_sg, G_dz = np.zeros(len(G_k)), np.zeros(len(G_k)), np.zeros(len(G_k))
-    G_lev, G_A = np.zeros((len(G_k), 2)), np.zeros((len(G_k), 2))
-    for i, (inp, (_, lev_i, dz_i)) in enumerate(zip(inputs, prep)):
-        m = pick_i == i
-        if not m.any():
-            continue
-        kk_i, jj_i, first = rows_of[i]
-        src = first[G_k[m]] + within[m]
-        jj = jj_i[src]
-        G_j[m] = jj
-        G_d[m] = inp.d[G_k[m], jj]
-        G_sg[m] = inp.sigma[G_k[m], jj] * math.sqrt(rf)
-        G_lev[m] = lev_i[:2]
-        G_A[m] = inp.anchors[jj, :2]
-        G_dz[m] = dz_i[jj]
-    ev_cnt = np.add.reduceat(cnt, bounds[:-1]) if len(cnt) else np.zeros(0, np.int64)
-    m_start = np.r_[0, np.cumsum(ev_cnt)].astype(np.int64)
+        kk, jj = np.nonzero(ok)
+        place = np.empty(inp.n_sets, np.int64)
+        place[k_all[i_all == i]] = np.flatnonzero(i_all == i)
+        pieces.append((np.full(len(kk), i), kk, jj, inp.d[kk, jj], inp.sigma[kk, jj] * math.sqrt(rf),
+                       np.tile(lev_i[:2], (len(kk), 1)), inp.anchors[jj, :2], dz_i[jj], place[kk]))
+    G_i, G_k, G_j, G_d, G_sg, G_lev, G_A, G_dz, G_place = (np.concatenate(c) for c in zip(*pieces))
+    order = np.argsort(G_place, kind="stable")
+    G_i, G_k, G_j, G_d, G_sg, G_lev, G_A, G_dz = (c[order] for c in (G_i, G_k, G_j, G_d, G_sg, G_lev, G_A, G_dz))
+    m_start = np.searchsorted(ev_of[G_place[order]], np.arange(n_ev + 1))
     G_v = np.full(len(G_k), np.nan)          # innovation, filled when the event is processed
     G_use = np.zeros(len(G_k), bool)
     G_done = np.zeros(len(G_k), bool)
@@ -246,7 +231,7 @@ def _run(inputs: list[EstimatorInput], params: dict[str, Any], smooth: bool, nam
         xs_f[e], Ps_f[e] = x, P
 
     for i in range(len(inputs)):   # the innovations and statuses of the processed events
-        m = (pick_i == i) & G_done
+        m = (G_i == i) & G_done
         innov[i][G_k[m], G_j[m]] = G_v[m]
         status[i][G_k[m], G_j[m]] = np.where(G_use[m], USED, GATED)
 
@@ -270,9 +255,6 @@ def _run(inputs: list[EstimatorInput], params: dict[str, Any], smooth: bool, nam
             nxt = e
 
     # map the body track to each tag at its own sets
-    ev_of = np.empty(len(t_all), int)
-    for e in range(n_ev):
-        ev_of[bounds[e]:bounds[e + 1]] = e
     results = []
     for i, inp in enumerate(inputs):
         sel = np.nonzero(i_all == i)[0]
