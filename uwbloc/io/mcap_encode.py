@@ -28,7 +28,6 @@ from collections.abc import Sequence
 
 import numpy as np
 
-IDENTITY = (0.0, 0.0, 0.0, 1.0)   # x, y, z, w
 _NULL = "null"
 
 

@@ -399,8 +399,6 @@ class _McapSets:
                             "file": sname, "line": int(ln)})
 
 
-
-
 def _table(s: dict) -> list[tuple[str, object]]:
     rej = ", ".join(f"{k} {v}" for k, v in s.get("rejected_by_reason", {}).items()) or "-"
     skip = ", ".join(f"{k} {v}" for k, v in s.get("lines_skipped_by_kind", {}).items()) or "-"

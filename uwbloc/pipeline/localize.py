@@ -48,6 +48,10 @@ from uwbloc.pipeline.base import Output, Stage, StageContext, register
 DEFAULT_ALGORITHMS = list(_DEFAULT_ALGORITHMS)   # the list lives with the estimators' defaults (params.py)
 
 
+# status code -> name, as an array that a code array indexes (ranges_used's status column)
+_STATUS_BY_CODE = np.array([_STATUS_NAMES[c] for c in range(max(_STATUS_NAMES) + 1)], dtype=object)
+
+
 def _params(exp: Experiment) -> dict:
     from uwbloc.core.estimators import api, tuning
 
@@ -539,7 +543,7 @@ class _Outputs:
         U = self.used
         st = res.status[k, j]
         reason_codes = res.reasons()[k, j]
-        names = np.array([_STATUS_NAMES[int(c)] for c in range(max(_STATUS_NAMES) + 1)], dtype=object)[st]
+        names = _STATUS_BY_CODE[st]
         bad = ~self.valid_in[rows] | ~np.isfinite(self.d_in[rows])
         names[bad] = "missing"
         rin = self.reasons_in[rows]

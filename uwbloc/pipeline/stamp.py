@@ -11,7 +11,6 @@ overridable per stage with ``[stamp] slot_s`` (``uwbloc stamp EXP --set slot_s=0
 
 from __future__ import annotations
 
-
 import numpy as np
 import pyarrow as pa
 
@@ -21,8 +20,6 @@ from uwbloc.io import mcap_encode as menc
 from uwbloc.io.formats._rules import MAX_ABS_TIME_S
 from uwbloc.pipeline.base import Output, Stage, StageContext, register
 from uwbloc.schemas.ranges import STAMPED
-
-
 
 
 def _params(exp: Experiment) -> dict:

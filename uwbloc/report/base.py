@@ -122,14 +122,18 @@ def read_parquet(path, columns: Sequence[str] | None = None):
 
 
 def read_columns(path, columns: Sequence[str] | None = None) -> dict[str, Any]:
-    """A Parquet file as numpy columns, converted in Arrow (no Python object per number):
+    """A Parquet file as numpy columns (:func:`numpy_columns`)."""
+    return numpy_columns(read_parquet(path, columns))
+
+
+def numpy_columns(t) -> dict[str, Any]:
+    """A pyarrow Table as numpy columns, converted in Arrow (no Python object per number):
     floats, and integers with nulls, as float64 with NaN for null; other integers as int64;
     booleans as bool (null = False); text and dictionary columns as object arrays (null = None)."""
     import numpy as np
     import pyarrow as pa
     import pyarrow.compute as pc
 
-    t = read_parquet(path, columns)
     out: dict[str, Any] = {}
     for name in t.column_names:
         c = t[name]

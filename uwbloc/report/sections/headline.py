@@ -22,7 +22,7 @@ import json
 
 import numpy as np
 
-from uwbloc.report.base import ReportSection, estimator_rank, read_parquet, subplots
+from uwbloc.report.base import ReportSection, estimator_rank, numpy_columns, read_parquet, subplots
 
 PALETTE = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf", "#7f7f7f"]
 MAX_POINTS = 4000  # per series in the small multiples and the track view (evenly decimated; stated)
@@ -62,12 +62,9 @@ def load_errors(exp) -> dict | None:
             if c in t.column_names]
     t = t.select(want)
     key = pc.binary_join_element_wise(pc.cast(t["algorithm"], "string"), pc.cast(t["tag"], "string"), "/")
-    out = {"key": np.asarray(key.to_numpy(zero_copy_only=False), dtype=object),
-           "ok": np.asarray(pc.equal(pc.cast(t["status"], "string"), "ok").to_numpy(zero_copy_only=False), bool)}
-    for c in ("t", "error_m", "x", "y", "truth_x", "truth_y"):
-        if c in t.column_names:
-            out[c] = np.asarray(pc.fill_null(pc.cast(t[c], "float64"), float("nan")).to_numpy(zero_copy_only=False),
-                                dtype=float)
+    cols = numpy_columns(t.drop_columns(["algorithm", "tag"]))
+    out = {"key": np.asarray(key.to_numpy(zero_copy_only=False), dtype=object), "ok": cols.pop("status") == "ok"}
+    out.update(cols)   # t, error_m, x, y, truth_x, truth_y: float64, NaN for null
     return out
 
 
