@@ -1,6 +1,6 @@
 """Compiled fast path of the uwbloc-serial reader: one pass over a chunk's bytes (numba).
 
-The numpy fast path (:mod:`uwbloc.io.formats.uwbloc_serial`, SWAR on 8-byte windows) is
+The numpy fast path (:mod:`uwbloc.io.formats.uwbloc_serial.fast`, SWAR on 8-byte windows) is
 vectorised but touches every range ~60 times through numpy temporaries; this kernel
 parses each D line once, left to right, and reaches the ingest speed target. It has the
 same contract: it never rejects a line. A line is *accepted* only when it is a D record

@@ -27,8 +27,8 @@ import numpy as np
 from uwbloc.io.formats import ParsedLog, range_reader
 from uwbloc.io.formats import _rangelog as R
 from uwbloc.io.formats import _rules
-from uwbloc.io.formats.uwbloc_serial import DEFAULT_MAX_DISTANCE_M, Reject, _time, _uint
-from uwbloc.options.ingest import ingest_options
+from uwbloc.io.formats.uwbloc_serial.grammar import Reject, parse_time, parse_uint
+from uwbloc.options.ingest import DEFAULT_MAX_DISTANCE_M, ingest_options
 
 _RE_HEAD = re.compile(r"sample,time((?:,dist\d+)+)")
 _RE_NEG = re.compile(rb"-\s*\d+(?:\.\d*)?")
@@ -130,8 +130,8 @@ def _parse_row(content: bytes, n_nodes: int, has_eol: bool):
         raise Reject(R.BAD_FIELD_COUNT, f"{len(f)} fields, the header has {n_nodes + 2}")
     if not has_eol and not f[-1]:
         raise Reject(R.TRUNCATED, "ends inside a field")
-    sample = _uint(f[0], "sample")
-    t = _time(f[1])
+    sample = parse_uint(f[0], "sample")
+    t = parse_time(f[1])
     mm, neg = [], None
     for k, v in enumerate(f[2:], start=1):
         if v.lower() == b"nan":
@@ -140,7 +140,7 @@ def _parse_row(content: bytes, n_nodes: int, has_eol: bool):
             neg = neg or f"dist{k} = {v.decode()} mm"
             mm.append(-1)
         else:
-            mm.append(_uint(v, f"dist{k}", 9))
+            mm.append(parse_uint(v, f"dist{k}", 9))
     if neg:
         raise Reject(R.NEGATIVE, neg)
     return (sample, t, mm)
