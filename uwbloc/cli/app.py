@@ -13,6 +13,7 @@ import json
 import pkgutil
 import sys
 import tomllib
+from contextlib import nullcontext
 from pathlib import Path
 from typing import Annotated, Any, Optional
 
@@ -20,6 +21,8 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
+from uwbloc.cli import commands
+from uwbloc.cli.stages import STAGE_COMMANDS
 from uwbloc.errors import UwblocError
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
@@ -55,7 +58,7 @@ def parse_overrides(items: list[str] | None) -> dict[str, Any]:
 
 
 def expand_experiments(paths: list[Path]) -> list[Path]:
-    from uwbloc.config import find_experiments
+    from uwbloc.config import find_experiments  # lazy: --help imports uwbloc.cli and errors only
 
     found: list[Path] = []
     for p in paths:
@@ -71,9 +74,9 @@ def expand_experiments(paths: list[Path]) -> list[Path]:
 
 
 def print_summary(stage: str, exp: Path, result) -> None:
-    from rich.table import Table
+    from rich.table import Table  # lazy: rich.table (~0.02 s), only for the summary (not with -q)
 
-    from uwbloc.pipeline.base import REGISTRY
+    from uwbloc.pipeline.base import REGISTRY  # lazy: pyarrow (the pipeline), not for --help
 
     s = REGISTRY[stage]
     body = {k: v for k, v in result.summary.items() if k != "provenance"}
@@ -96,9 +99,7 @@ def load_stage_modules(name: str) -> None:
     ``uwbloc ingest`` need not import what localize and report import. The fingerprint
     sees the same registry entries (the stage and its upstream), so it is the one a full
     load gives; a stage whose module is not named after it falls back to loading all."""
-    import importlib
-
-    from uwbloc.pipeline.base import REGISTRY, load_stages
+    from uwbloc.pipeline.base import REGISTRY, load_stages  # lazy: pyarrow (the pipeline), not for --help
 
     todo, seen = [name], set()
     while todo:
@@ -121,11 +122,10 @@ def load_stage_modules(name: str) -> None:
 def stage_status(text: str, quiet: bool):
     """A spinner with the elapsed time while a stage runs, on a terminal only (not with -q,
     not when stdout is piped); a stage's own progress bars nest inside it."""
-    from contextlib import nullcontext
-
     if quiet or not out.is_terminal:
         return nullcontext()
-    from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+    from rich.progress import (Progress, SpinnerColumn, TextColumn,  # lazy: only for a spinner on a terminal
+                               TimeElapsedColumn)
 
     class _Status:
         def __enter__(self):
@@ -143,7 +143,7 @@ def stage_status(text: str, quiet: bool):
 
 def _stage_command(stage_name: str, help_text: str):
     def cmd(experiments: ExperimentsArg, force: ForceOpt = False, set_: SetOpt = None, quiet: QuietOpt = False):
-        from uwbloc.pipeline.base import run_stage
+        from uwbloc.pipeline.base import run_stage  # lazy: pyarrow (the pipeline), not for --help
 
         load_stage_modules(stage_name)
         overrides = parse_overrides(set_)
@@ -160,8 +160,6 @@ def _stage_command(stage_name: str, help_text: str):
 def _register_stage_commands() -> None:
     # from a static table, not the registry: importing the pipeline (pyarrow, the stage
     # modules) would make every command, --help included, pay for it (issue 12)
-    from uwbloc.cli.stages import STAGE_COMMANDS
-
     existing = {c.name for c in app.registered_commands}
     for name, help_text in STAGE_COMMANDS:
         if name not in existing:
@@ -169,9 +167,7 @@ def _register_stage_commands() -> None:
 
 
 def _load_command_modules() -> None:
-    import uwbloc.cli.commands as pkg
-
-    for m in sorted(pkgutil.iter_modules(pkg.__path__), key=lambda m: m.name):
+    for m in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
         importlib.import_module(f"uwbloc.cli.commands.{m.name}")
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import signal
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -21,7 +22,7 @@ def capture(port: Annotated[str, typer.Argument(help="serial port, e.g. /dev/tty
             out_dir: Annotated[Optional[Path], typer.Option("--out", help="capture folder (default EXPERIMENT/raw/capture-<UTC>)")] = None,
             quiet: Annotated[bool, typer.Option("--quiet", "-q")] = False):
     """Record the base station's serial output into the experiment (stop with Ctrl-C or SIGTERM)."""
-    from uwbloc.live.capture import Capture, raw_tables_toml
+    from uwbloc.live.capture import Capture, raw_tables_toml  # lazy: --help imports uwbloc.cli and errors only
 
     if not (experiment / "experiment.toml").exists():
         raise UwblocError(f"{experiment}: no experiment.toml (create the experiment folder first: anchors, tags)")
@@ -60,9 +61,7 @@ def emulate(link: Annotated[Path, typer.Argument(help="path of the port to creat
             seed: Annotated[int, typer.Option("--seed")] = 0,
             manifest: Annotated[Optional[Path], typer.Option("--manifest", help="write the emitted counts here (JSON)")] = None):
     """A base station on a pseudo-terminal: the chapter-4 protocol (or many tags), serial format."""
-    import signal
-
-    from uwbloc.live import emulator as E
+    from uwbloc.live import emulator as E  # lazy: --help imports uwbloc.cli and errors only
 
     if link.exists() and not link.is_symlink():
         raise UwblocError(f"{link}: exists and is not a symlink (the emulator will not overwrite it)")

@@ -8,6 +8,7 @@ from typing import Annotated, Optional
 import typer
 
 from uwbloc.cli.app import ExperimentsArg, QuietOpt, app, expand_experiments, out
+from uwbloc.errors import UwblocError
 
 export_app = typer.Typer(no_args_is_help=True, help="Write an experiment's results in other tools' formats.")
 app.add_typer(export_app, name="export")
@@ -21,8 +22,7 @@ def ros2(experiments: ExperimentsArg,
              "--path-updates", min=1, help="times each growing nav_msgs/Path is published")] = 10,
          quiet: QuietOpt = False):
     """ROS 2 MCAP (PoseStamped + Path, CDR): estimates, truth, anchors; evo_ape reads it."""
-    from uwbloc.errors import UwblocError
-    from uwbloc.io.ros2_export import export_ros2
+    from uwbloc.io.ros2_export import export_ros2  # lazy: pyarrow, not for --help
 
     exps = expand_experiments(experiments)
     if output is not None and len(exps) != 1:
@@ -45,8 +45,7 @@ def foxglove(experiments: ExperimentsArg,
                  "--max-path-points", min=2, help="points per path message at most (evenly decimated)")] = 1500,
              quiet: QuietOpt = False):
     """One Foxglove view MCAP: truth, every estimate, anchors, paths growing with time."""
-    from uwbloc.errors import UwblocError
-    from uwbloc.io.foxglove_view import export_view
+    from uwbloc.io.foxglove_view import export_view  # lazy: pyarrow and mcap, not for --help
 
     exps = expand_experiments(experiments)
     if output is not None and len(exps) != 1:

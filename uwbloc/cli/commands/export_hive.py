@@ -19,7 +19,7 @@ def export_hive(
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="print nothing on success")] = False,
 ):
     """Copy a stage's tables as Parquet partitioned by tag, so DuckDB/polars read one tag's file only (docs/scale.md)."""
-    from uwbloc.scale.export import export_stage
+    from uwbloc.scale.export import export_stage  # lazy: pyarrow.dataset (~0.4 s), not for --help
 
     res = export_stage(experiment, stage, out_dir, list(table) if table else None)
     if not quiet:

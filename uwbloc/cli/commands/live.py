@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import signal
 import threading
 from pathlib import Path
 from typing import Annotated, Optional
@@ -33,12 +34,10 @@ def live(source: Annotated[str, typer.Argument(help="serial port (e.g. /dev/ttyU
          set_: Annotated[Optional[list[str]], typer.Option("--set", help="filter parameter KEY=VALUE (e.g. accel_sigma=0.8)")] = None,
          summary: Annotated[Optional[Path], typer.Option("--summary", help="write the run's summary (JSON) here")] = None):
     """Localize online (per tag) and publish poses, anchors, ranges and innovations to Foxglove."""
-    import signal
-
-    from uwbloc.live.online import ALGORITHMS
-    from uwbloc.live.publish import Publisher
-    from uwbloc.live.run import FileSource, LiveRunner, SerialSource
-    from uwbloc.live.setup import load
+    from uwbloc.live.online import ALGORITHMS  # lazy: numba, foxglove, mcap: not for --help
+    from uwbloc.live.publish import Publisher  # lazy: numba, foxglove, mcap: not for --help
+    from uwbloc.live.run import FileSource, LiveRunner, SerialSource  # lazy: numba, foxglove, mcap: not for --help
+    from uwbloc.live.setup import load  # lazy: numba, foxglove, mcap: not for --help
 
     src_path = Path(source)
     is_file = src_path.is_file()
@@ -67,7 +66,7 @@ def live(source: Annotated[str, typer.Argument(help="serial port (e.g. /dev/ttyU
     finally:
         pub.close(ok)
     if summary is not None:
-        from uwbloc.io.atomic import write_text
+        from uwbloc.io.atomic import write_text  # lazy: --help imports uwbloc.cli and errors only
 
         write_text(summary, json.dumps(s, indent=2) + "\n")
     out.print(json.dumps({k: s[k] for k in ("lines_total", "lines_accepted", "lines_rejected", "lines_skipped", "poses")}

@@ -7,7 +7,8 @@ from typing import Annotated, Optional
 
 import typer
 
-from uwbloc.cli.app import ExperimentsArg, ForceOpt, QuietOpt, SetOpt, app, expand_experiments, parse_overrides, print_summary
+from uwbloc.cli.app import (ExperimentsArg, ForceOpt, QuietOpt, SetOpt, app, expand_experiments, load_stage_modules,
+                            parse_overrides, print_summary)
 
 
 @app.command(name="localize")
@@ -16,8 +17,7 @@ def localize(experiments: ExperimentsArg, force: ForceOpt = False, set_: SetOpt 
                  "--algorithm", "-a", help="run this algorithm (repeatable; overrides [localize] algorithms): "
                                            "ekf-normal, ekf-separated, ekf-robust, ekf-separated-robust, rts, ...")] = None):
     """Run the localization estimators (EKF normal/separated/robust, RTS, ...) per tag."""
-    from uwbloc.cli.app import load_stage_modules
-    from uwbloc.pipeline.base import run_stage
+    from uwbloc.pipeline.base import run_stage  # lazy: pyarrow (the pipeline), not for --help
 
     load_stage_modules("localize")
     overrides = parse_overrides(set_)

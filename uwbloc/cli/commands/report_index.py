@@ -21,6 +21,7 @@ from typing import Annotated
 import typer
 
 from uwbloc.cli.app import app, out
+from uwbloc.errors import UwblocError
 
 COLS = [("rmse_m", "RMSE (m)", ".4f"), ("min_m", "min (m)", ".4f"), ("max_m", "max (m)", ".4f"),
         ("median_m", "median (m)", ".4f"), ("p95_m", "p95 (m)", ".4f"), ("vel_rmse_mps", "vel. RMSE (m/s)", ".4f"),
@@ -37,8 +38,7 @@ def _fmt(v, f: str) -> str:
 
 def collect(data: Path) -> list[dict]:
     """One record per experiment folder: name, kind, description, scores, page, offset, error."""
-    from uwbloc.config import find_experiments, load_experiment
-    from uwbloc.errors import UwblocError
+    from uwbloc.config import find_experiments, load_experiment  # lazy: --help imports uwbloc.cli and errors only
 
     recs = []
     for folder in find_experiments(data):
@@ -98,7 +98,7 @@ def _matrix(recs: list[dict]) -> tuple[list[str], list[tuple[dict, str, dict[str
             by_tag.setdefault(g, {})[a] = v
         for g in sorted(by_tag):
             rows.append((r, g, by_tag[g]))
-    from uwbloc.report.base import estimator_rank   # the report's column order
+    from uwbloc.report.base import estimator_rank  # lazy: not for --help (the report's column order)
 
     algs.sort(key=estimator_rank)
     return algs, rows
@@ -106,15 +106,15 @@ def _matrix(recs: list[dict]) -> tuple[list[str], list[tuple[dict, str, dict[str
 
 def _chart(rows, algs, out_dir: Path) -> bool:
     os.environ.setdefault("MPLBACKEND", "Agg")
-    import matplotlib
+    import matplotlib  # lazy: matplotlib (~0.3 s), only for the chart
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
+    import matplotlib.pyplot as plt  # lazy: matplotlib (~0.7 s with pyplot), only for the chart
+    import numpy as np  # lazy: numpy, not for --help
 
-    from uwbloc.io import atomic
-    from uwbloc.report.base import figure_bytes
-    from uwbloc.report.sections.scores import PALETTE
+    from uwbloc.io import atomic  # lazy: --help imports uwbloc.cli and errors only
+    from uwbloc.report.base import figure_bytes  # lazy: --help imports uwbloc.cli and errors only
+    from uwbloc.report.sections.scores import PALETTE  # lazy: --help imports uwbloc.cli and errors only
 
     if not rows:
         return False
@@ -210,7 +210,7 @@ def build(data: Path, out_dir: Path) -> tuple[str, str]:
     text_md = "\n".join(md) + "\n"
 
     # --- html
-    from uwbloc.pipeline.report import CSS  # one stylesheet for all pages
+    from uwbloc.pipeline.report import CSS  # lazy: the pipeline, not for --help (one stylesheet for all pages)
 
     e = html.escape
     parts = [f"<p>{n_exp} experiments, {n_scored} scored against ground truth, {len(algs)} estimators. "
@@ -287,8 +287,7 @@ def report_index(data: Annotated[Path, typer.Argument(help="folder of experiment
                  out_dir: Annotated[Path, typer.Option("--out", "-o", help="where index.html/.md go")] = Path("reports"),
                  quiet: Annotated[bool, typer.Option("--quiet", "-q")] = False):
     """Write the index page over all experiments (every estimator on every experiment)."""
-    from uwbloc.errors import UwblocError
-    from uwbloc.io import atomic
+    from uwbloc.io import atomic  # lazy: --help imports uwbloc.cli and errors only
 
     if not data.is_dir():
         raise UwblocError(f"{data}: not a folder")

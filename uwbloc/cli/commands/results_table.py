@@ -150,7 +150,7 @@ def results_table(data: Annotated[Path, typer.Argument(help="folder of experimen
                   out_file: Annotated[Optional[Path], typer.Option(
                       "--out", help="write the table as its own Markdown file (what `make all` does: reports/results.md)")] = None):
     """Results table (estimator x recording) from data/real-*/artifacts/score; into a file or the README."""
-    from uwbloc.io import atomic
+    from uwbloc.io import atomic  # lazy: --help imports uwbloc.cli and errors only
 
     table = markdown(collect(data))
     if out_file is not None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -23,13 +24,11 @@ def run(experiments: ExperimentsArg, force: ForceOpt = False, quiet: QuietOpt = 
     """Run every stage that applies, in order, on each experiment; the experiments they read
     (a referenced calibration) are brought up to date first. The whole config is checked
     before any stage runs."""
-    import sys
-
-    from uwbloc.pipeline.plan import execute, parse_run_overrides, plan_run
+    from uwbloc.pipeline.plan import execute, parse_run_overrides, plan_run  # lazy: pyarrow (the pipeline), not for --help
 
     overrides = parse_run_overrides(parse_overrides(set_))
     if engine != "serial":  # issue 13: one Dask task per experiment, the same bytes
-        from uwbloc.scale.fanout import check_engine, executor
+        from uwbloc.scale.fanout import check_engine, executor  # lazy: pyarrow (the pipeline), not for --help
 
         check_engine(engine, address)
         execute = executor(engine, address, workers)  # noqa: F811 - same signature as plan.execute
@@ -48,7 +47,8 @@ def run(experiments: ExperimentsArg, force: ForceOpt = False, quiet: QuietOpt = 
             if not quiet:
                 print_summary(stage, step.root, result)
         return
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, SpinnerColumn,  # lazy: only for a bar on a terminal
+                               TextColumn, TimeElapsedColumn)
 
     with Progress(SpinnerColumn(), TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                   TimeElapsedColumn(), console=out, transient=True) as prog:
@@ -68,8 +68,8 @@ def run(experiments: ExperimentsArg, force: ForceOpt = False, quiet: QuietOpt = 
 def makerules(experiments: ExperimentsArg,
               output: Annotated[Optional[Path], typer.Option("-o", help="write to this file (atomically)")] = None):
     """Print make rules (one target per experiment and stage, with its real file dependencies)."""
-    from uwbloc.io.atomic import write_text
-    from uwbloc.pipeline.runner import make_rules
+    from uwbloc.io.atomic import write_text  # lazy: --help imports uwbloc.cli and errors only
+    from uwbloc.pipeline.runner import make_rules  # lazy: pyarrow (the pipeline), not for --help
 
     text = make_rules(expand_experiments(experiments))
     if output:

@@ -36,7 +36,7 @@ def simulate(
     max_speed: Annotated[Optional[float], typer.Option("--max-speed", min=0.0, help="condition the walk on its top speed (m/s)")] = None,
 ):
     """Write a complete simulated experiment: experiment.toml, raw/*.log, truth.csv."""
-    from uwbloc.io.sim_experiment import SimOptions, write_experiment
+    from uwbloc.io.sim_experiment import SimOptions, write_experiment  # lazy: numpy, not for --help
 
     if motion_model not in ("cwna", "dwna"):
         raise UwblocError(f"simulate: --motion-model {motion_model!r}: expected cwna or dwna")

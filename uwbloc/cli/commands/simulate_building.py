@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -29,9 +30,7 @@ def simulate_building(
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="print nothing on success")] = False,
 ):
     """Write a simulated building-day: rotated raw/*.log, truth/<tag>.csv, experiment.toml (docs/scale.md)."""
-    import sys
-
-    from uwbloc.io.building_experiment import BuildingOptions, write_building
+    from uwbloc.io.building_experiment import BuildingOptions, write_building  # lazy: numpy and pyarrow, not for --help
 
     opts = BuildingOptions(seed=seed, tags=tags, rate_hz=rate, hours=hours, anchors=anchors, poll=poll,
                            width_m=width, depth_m=depth, rotate_minutes=rotate_minutes, bias=bias,
@@ -39,7 +38,7 @@ def simulate_building(
     show = not quiet and sys.stderr.isatty()
     try:
         if show:
-            from rich.progress import Progress
+            from rich.progress import Progress  # lazy: rich.progress, only for a bar on a terminal
 
             with Progress(transient=True) as prog:
                 task = prog.add_task("simulate-building", total=None)

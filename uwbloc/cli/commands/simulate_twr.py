@@ -32,7 +32,7 @@ def simulate_twr(
                                                    help="write the true antenna delays into [twr] (localization)")] = True,
 ):
     """Write a simulated experiment (config, raw log of T records, truth) from drifting clocks."""
-    from uwbloc.io.twr_experiment import write_twr_experiment
+    from uwbloc.io.twr_experiment import write_twr_experiment  # lazy: numpy, not for --help
 
     if sets < 1:
         raise UwblocError("--sets: expected an integer >= 1")

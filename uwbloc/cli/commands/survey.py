@@ -18,7 +18,7 @@ def survey(experiments: ExperimentsArg,
                "--sigma", min=0.0, help="range standard deviation (m); default: estimated from the residuals")] = None,
            quiet: QuietOpt = False):
     """Anchor positions from the anchors' ranges to each other (after ingest)."""
-    from uwbloc.io.survey import run_survey
+    from uwbloc.io.survey import run_survey  # lazy: pyarrow, not for --help
 
     for exp in expand_experiments(experiments):
         s = run_survey(exp, known, sigma)
