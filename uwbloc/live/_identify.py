@@ -13,6 +13,8 @@ import pickle
 import subprocess
 import sys
 
+from uwbloc.live.online import identify
+
 
 def run_in_child(*args):
     p = subprocess.run([sys.executable, "-m", "uwbloc.live._identify"], input=pickle.dumps(args),
@@ -24,8 +26,6 @@ def run_in_child(*args):
 
 
 def main() -> None:
-    from uwbloc.live.online import identify
-
     args = pickle.loads(sys.stdin.buffer.read())
     res = identify(*args)
     sys.stdout.buffer.write(pickle.dumps(res))

@@ -40,6 +40,15 @@ import time
 from collections import Counter
 from pathlib import Path
 
+import numpy as np
+import serial
+
+from uwbloc.io.atomic import write_text
+from uwbloc.io.formats.uwbloc_serial import parse
+from uwbloc.io.parquet import to_table, write_table
+from uwbloc.live.setup import load
+from uwbloc.schemas.ranges import QUARANTINE
+
 DEFAULT_BAUD = 115200
 DEFAULT_ROTATE_BYTES = 64 << 20
 DEFAULT_ROTATE_S = 3600.0
@@ -75,8 +84,6 @@ class PortReader:
         self.ser = None
 
     def open(self) -> bool:
-        import serial
-
         try:
             self.ser = serial.Serial(self.port, self.baud, timeout=self.timeout_s)
             return True
@@ -85,8 +92,6 @@ class PortReader:
             return False
 
     def read(self) -> bytes:
-        import serial
-
         if self.ser is None:
             raise PortReader.Disconnected("port not open")
         try:
@@ -113,8 +118,6 @@ class Capture:
                  rotate_bytes: int = DEFAULT_ROTATE_BYTES, rotate_s: float = DEFAULT_ROTATE_S,
                  fsync_s: float = 1.0, summary_s: float = 5.0, reconnect_s: float = 0.1,
                  out_dir: str | Path | None = None, on_status=None):
-        from uwbloc.live.setup import load
-
         self.cfg = load(experiment)
         self.port = port
         self.reader = PortReader(port, baud)
@@ -292,8 +295,6 @@ class Capture:
         }
 
     def _write_summary(self, status: str, extra: dict | None = None) -> None:
-        from uwbloc.io.atomic import write_text
-
         s = self._base_summary(status)
         s.update(extra or {})
         self.dir.mkdir(parents=True, exist_ok=True)
@@ -301,12 +302,6 @@ class Capture:
 
     def finish(self) -> dict:
         """Parse every part with ingest's parser; write quarantine.parquet and summary.json."""
-        import numpy as np
-
-        from uwbloc.io.formats.uwbloc_serial import parse
-        from uwbloc.io.parquet import to_table, write_table
-        from uwbloc.schemas.ranges import QUARANTINE
-
         anchors = self.cfg.anchor_ids
         qrows = []
         totals: Counter = Counter()

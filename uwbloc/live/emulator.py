@@ -43,6 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
+from uwbloc.io.atomic import write_text
 from uwbloc.live.protocol import PRESETS, ProtocolParams, draw_sets, expected_obtained_rate
 
 DEFAULT_ANCHORS = np.array([[0.0, 0.0, 2.0], [8.0, 0.0, 2.0], [8.0, 6.0, 2.0], [0.0, 6.0, 2.0], [4.0, 3.0, 2.5]])
@@ -321,8 +322,6 @@ class Emulator:
               "other_lines": int(sum(c["other_lines"] for c in conns)), "connections": conns,
               "unplugs": unplugs, "drained_at_end": drained, "speed": self.speed, **self.info}
         if self.manifest is not None:
-            from uwbloc.io.atomic import write_text
-
             write_text(self.manifest, json.dumps(st, indent=2, default=float) + "\n")
         return st
 

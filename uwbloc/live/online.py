@@ -32,6 +32,12 @@ from typing import Any
 
 import numpy as np
 
+from uwbloc.core.estimators import kernels
+from uwbloc.core.estimators.api import EstimatorInput
+from uwbloc.core.estimators.filtering import chi2_ppf
+from uwbloc.core.estimators.motion import MODELS
+from uwbloc.core.estimators.ranging import multilaterate, vertical_offsets
+
 ALGORITHMS = ("ekf-separated", "ekf-separated-robust")
 
 
@@ -42,14 +48,14 @@ def variant_params(name: str, overrides: dict[str, Any] | None = None) -> dict[s
     if name not in ALGORITHMS:
         raise ValueError(f"online algorithm {name!r}: known {', '.join(ALGORITHMS)}")
     try:  # the parameter record of the estimators (one place for every default)
-        from uwbloc.core.estimators import losses
-        from uwbloc.core.estimators import params as P
+        from uwbloc.core.estimators import losses  # lazy: optional (an older estimators layout lacks it)
+        from uwbloc.core.estimators import params as P  # lazy: optional (an older estimators layout lacks it)
 
         p = P.variant(name, overrides).as_dict()
         p["loss_code"] = losses.CODES[p["loss"]]
     except ImportError:  # older layout: defaults in filtering.py and robust.py
-        from uwbloc.core.estimators.filtering import resolve_params
-        from uwbloc.core.estimators.robust import LOSSES, ROBUST_DEFAULTS
+        from uwbloc.core.estimators.filtering import resolve_params  # lazy: the older layout, only if the above fail
+        from uwbloc.core.estimators.robust import LOSSES, ROBUST_DEFAULTS  # lazy: the older layout, as above
 
         base = dict(ROBUST_DEFAULTS) if name.endswith("robust") else {"gate_prob": 0.0, "loss": "none"}
         p = resolve_params({**base, **overrides})
@@ -108,10 +114,6 @@ class OnlineFilter:
                  tag_height: float | None = None, slot_s: float = 0.03,
                  algorithms: tuple[str, ...] = ALGORITHMS, params: dict[str, Any] | None = None,
                  max_distance_m: float = 500.0):
-        from uwbloc.core.estimators import kernels
-        from uwbloc.core.estimators.motion import MODELS
-        from uwbloc.core.estimators.ranging import vertical_offsets
-
         self.k = kernels
         self.n_out = _n_outputs(kernels.update_nb)
         self.anchor_ids = list(anchor_ids)
@@ -184,9 +186,6 @@ class OnlineFilter:
         return out
 
     def _init(self, p, st: _State, t_set, cols, dist, off) -> tuple[list[int], float] | None:
-        from uwbloc.core.estimators.filtering import chi2_ppf
-        from uwbloc.core.estimators.ranging import multilaterate
-
         D = self.D
         N = len(self.anchor_ids)
         rs = np.sqrt(float(p["r_factor"]))
@@ -241,8 +240,6 @@ class OnlineFilter:
             p = self.params[alg]
             gate = np.inf
             if float(p["gate_prob"]) > 0:
-                from uwbloc.core.estimators.filtering import chi2_ppf
-
                 gate = chi2_ppf(float(p["gate_prob"]), 1)
             c = self._const[alg] = (
                 float(p["accel_sigma"]) * np.sqrt(float(p["q_factor"])), self.models[p["motion_model"]], gate,
@@ -419,8 +416,6 @@ class SetBuffer:
 
     def estimator_input(self, tag: str, anchors: np.ndarray, sigma, dimension: int = 2,
                         tag_height: float | None = None, slot_s: float = 0.03):
-        from uwbloc.core.estimators.api import EstimatorInput
-
         t = np.asarray(self.t)
         d = np.vstack(self.rows) if self.rows else np.zeros((0, len(self.anchor_ids)))
         off = np.vstack(self.slots) if self.slots else d.copy()
@@ -441,7 +436,7 @@ def identify(buf: SetBuffer, tag: str, anchors, sigma, dimension=2, tag_height=N
     accel_sigma), ``"no_result"`` when it could not identify (e.g. the filter could not be
     started on the data), or None when the function does not exist."""
     try:
-        from uwbloc.core.estimators.noise import identify_noise
+        from uwbloc.core.estimators.noise import identify_noise  # lazy: optional (the estimators may lack it)
     except ImportError:
         return None
     inp = buf.estimator_input(tag, anchors, sigma, dimension, tag_height, slot_s)

@@ -208,7 +208,7 @@ def expected_obtained_rate(p: ProtocolParams) -> np.ndarray:
 
 def clopper_pearson(k: np.ndarray, n: int, alpha: float) -> tuple[np.ndarray, np.ndarray]:
     """Exact (Clopper-Pearson) two-sided 1 - alpha intervals of binomial proportions k / n."""
-    from scipy.stats import beta  # lazy: scipy.stats is heavy
+    from scipy.stats import beta  # lazy: scipy.stats (~1.4 s); uwbloc emulate imports this module
 
     k = np.asarray(k, float)
     lo = np.where(k > 0, beta.ppf(alpha / 2, k, n - k + 1), 0.0)
@@ -234,7 +234,7 @@ def fit_failures(target: tuple[float, ...], base: ProtocolParams) -> ProtocolPar
     """Failure parameters (p_link per node, f_blink, p_storm, q_storm, p_end, p_no_wake) whose
     exact P(n) is closest to ``target`` (least squares on the N + 1 probabilities, several
     starts; a small ridge towards the start keeps the over-determined fit well posed)."""
-    from scipy.optimize import least_squares
+    from scipy.optimize import least_squares  # lazy: scipy.optimize (~0.6 s); uwbloc emulate imports this module
 
     tgt = np.asarray(target, float)
     N = len(base.nodes)

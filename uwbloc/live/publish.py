@@ -15,7 +15,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from uwbloc.io.mcap_io import encode, schema_for
+from uwbloc.io.mcap_io import Recording, encode, schema_for
 
 
 class Publisher:
@@ -27,15 +27,13 @@ class Publisher:
         self._schemas: dict[str, Any] = {}
         self.count = 0
         if ws_port is not None:
-            import foxglove
+            import foxglove  # lazy: the foxglove SDK, only when a WebSocket server is asked for
 
             self._fg = foxglove
             self.ctx = foxglove.Context()
             self.server = foxglove.start_server(name=name, host=host, port=int(ws_port), context=self.ctx)
         self.rec = None
         if mcap_path is not None:
-            from uwbloc.io.mcap_io import Recording
-
             self.rec = Recording(mcap_path, stage="live")
             self.rec.__enter__()
 

@@ -34,8 +34,14 @@ from pathlib import Path
 
 import numpy as np
 
+from uwbloc.io.formats import _rangelog as R
+from uwbloc.io.formats.uwbloc_serial import Reject, parse_line
+from uwbloc.io.mcap_io import to_ns
+from uwbloc.live._identify import run_in_child
+from uwbloc.live.capture import PortReader
 from uwbloc.live.online import ALGORITHMS, OnlineFilter, SetBuffer
 from uwbloc.live.setup import LiveConfig
+from uwbloc.schemas.foxglove import anchor_scene, time_msg
 
 
 def _num(v: float) -> str:
@@ -67,16 +73,12 @@ class SerialSource:
     """A serial port that reconnects (see :class:`uwbloc.live.capture.PortReader`)."""
 
     def __init__(self, port: str, baud: int = 115200, reconnect_s: float = 0.1):
-        from uwbloc.live.capture import PortReader
-
         self.r = PortReader(port, baud, timeout_s=0.02)
         self.reconnect_s = reconnect_s
         self.gaps = 0
         self.cut = False
 
     def read(self, stop: threading.Event) -> bytes | None:
-        from uwbloc.live.capture import PortReader
-
         if self.r.ser is None and not self.r.open():
             stop.wait(self.reconnect_s)
             return b""
@@ -94,8 +96,6 @@ class SerialSource:
 class LiveRunner:
     def __init__(self, cfg: LiveConfig, publisher, algorithms: tuple[str, ...] = ALGORITHMS,
                  params: dict | None = None, identify_after_s: float | None = 30.0, keep_latency: bool = True):
-        from uwbloc.io.formats import _rangelog as R
-
         self.R = R
         self.cfg = cfg
         self.pub = publisher
@@ -136,10 +136,8 @@ class LiveRunner:
         self.publish_anchors()
 
     def warm_up(self) -> None:
-        """Load what the first set needs (scipy.stats, the numba kernels from their cache, the
-        parser) before the first line is read: otherwise the first lines wait seconds."""
-        from uwbloc.io.formats.uwbloc_serial import parse_line  # noqa: F401
-
+        """Load what the first set needs (scipy.stats, the numba kernels from their cache)
+        before the first line is read: otherwise the first lines wait seconds."""
         A = self.cfg.anchors
         ok = np.all(np.isfinite(A[:, :2]), axis=1)
         if ok.sum() < self.cfg.dimension + 1:
@@ -155,9 +153,6 @@ class LiveRunner:
 
     # ------------------------------------------------------------------ messages
     def publish_anchors(self) -> None:
-        from uwbloc.io.mcap_io import to_ns
-        from uwbloc.schemas.foxglove import anchor_scene
-
         A = self.cfg.anchors
         pts = [(a, *map(float, np.nan_to_num(A[j]))) for j, a in enumerate(self.cfg.anchor_ids)
                if np.all(np.isfinite(A[j, :2]))]
@@ -166,9 +161,6 @@ class LiveRunner:
         self._last_anchor_pub = time.monotonic()
 
     def _reject(self, lineno: int, raw: bytes, reason: str, detail: str | None) -> None:
-        from uwbloc.io.mcap_io import to_ns
-        from uwbloc.schemas.foxglove import time_msg
-
         self.rejected[reason] += 1
         t = to_ns(self._last_t) if np.isfinite(self._last_t) else 0
         self.pub.publish("/live/quarantine", "foxglove.Log", t, {
@@ -204,8 +196,6 @@ class LiveRunner:
             self._noise_thread.join()
 
     def line(self, raw: bytes, t_arrival: float, has_eol: bool) -> None:
-        from uwbloc.io.formats.uwbloc_serial import Reject, parse_line
-
         R = self.R
         self.lines += 1
         n = self.lines
@@ -250,8 +240,6 @@ class LiveRunner:
             self.publish_anchors()
 
     def process_set(self, tag, t, nodes, mm, seq, lineno) -> None:
-        from uwbloc.io.mcap_io import to_ns
-
         tn = to_ns(t)
         # hand-built JSON (as ingest.mcap does): json.dumps per message would be most of the cost
         ts = f'{{"sec":{tn // 1_000_000_000},"nsec":{tn % 1_000_000_000}}}'
@@ -299,8 +287,6 @@ class LiveRunner:
         try:
             # in a separate process: the identification runs for seconds and would hold the
             # GIL against the line loop (latency)
-            from uwbloc.live._identify import run_in_child
-
             res = run_in_child(buf, tag, self.cfg.anchors, self.sigma, self.cfg.dimension,
                                self.cfg.tag_height.get(tag), self.cfg.slot_s, self.params)
         except Exception as e:  # noqa: BLE001 - the live run goes on with the configured values; reported

@@ -13,7 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
+from uwbloc.config import load_experiment
 from uwbloc.errors import ConfigError
+from uwbloc.options.ingest import ingest_options
 
 
 @dataclass
@@ -30,8 +32,6 @@ class LiveConfig:
 
 
 def load(folder: str | Path) -> LiveConfig:
-    from uwbloc.config import load_experiment
-
     root = Path(folder)
     try:
         exp = load_experiment(root)
@@ -39,7 +39,6 @@ def load(folder: str | Path) -> LiveConfig:
         if e.key != "raw":
             raise
         return _from_toml(root)
-    from uwbloc.options.ingest import ingest_options
 
     o = ingest_options(exp)
     A = np.array([[np.nan if v is None else float(v) for v in (a.x, a.y, a.z)] if a.known else [np.nan] * 3
