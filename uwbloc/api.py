@@ -18,27 +18,32 @@ fresh here and the other way round).
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pyarrow.parquet as pq
+
+from uwbloc.config import load_experiment
+from uwbloc.core.estimators import api as eapi
+from uwbloc.errors import StageInputError, UwblocError
+from uwbloc.io.ros2_export import export_ros2
+from uwbloc.io.sim_experiment import SimOptions, write_experiment
+from uwbloc.pipeline.base import REGISTRY, load_stages, run_stage, stages_in_order
 
 __all__ = ["Experiment", "load", "simulate", "algorithms", "stages", "estimate", "result_frame"]
 
 
 def stages() -> list[str]:
     """Every stage name, in pipeline order."""
-    from uwbloc.pipeline.base import load_stages, stages_in_order
-
     load_stages()
     return [s.name for s in stages_in_order()]
 
 
 def algorithms() -> dict[str, str]:
     """Registered localization algorithms: name -> one-line help."""
-    from uwbloc.core.estimators import api as eapi
-
     eapi.load_algorithms()
     return dict(sorted(eapi.ALGORITHM_HELP.items()))
 
@@ -52,8 +57,6 @@ class Experiment:
 
     @property
     def config(self):
-        from uwbloc.config import load_experiment
-
         return load_experiment(self.root)
 
     @property
@@ -62,8 +65,6 @@ class Experiment:
 
     def stages(self) -> list[str]:
         """The stages that apply to this experiment, in order."""
-        from uwbloc.pipeline.base import load_stages, stages_in_order
-
         load_stages()
         exp = self.config
         return [s.name for s in stages_in_order() if s.applies_to(exp)]
@@ -72,12 +73,8 @@ class Experiment:
         """Run one stage (skipped when fresh unless ``force``); keyword arguments override
         the stage's options like ``--set KEY=VALUE``. Returns its summary (a dict) with
         ``skipped`` and ``warnings`` added."""
-        from uwbloc.pipeline.base import REGISTRY, load_stages, run_stage
-
         load_stages()
         if stage not in REGISTRY:
-            from uwbloc.errors import UwblocError
-
             raise UwblocError(f"unknown stage {stage!r}; stages: {', '.join(stages())}")
         r = run_stage(self.root, stage, force=force, quiet=True, overrides=dict(overrides))
         return dict(r.summary, skipped=r.skipped, warnings=list(r.warnings))
@@ -89,8 +86,6 @@ class Experiment:
         out: dict[str, dict] = {}
         names = self.stages()
         if until is not None and until not in names:
-            from uwbloc.errors import UwblocError
-
             raise UwblocError(f"{self.root}: stage {until!r} does not apply here (stages: {', '.join(names)})")
         for s in names:
             out[s] = self.run(s, force=force)
@@ -111,13 +106,11 @@ class Experiment:
     def table(self, stage: str, name: str | None = None):
         """One table as a polars DataFrame: ``table("score", "errors")`` or ``table("score/errors")``.
         The schema's field metadata (unit, description) is in ``column_info(...)``."""
-        import polars as pl
+        import polars as pl  # lazy: polars (~0.4 s), only for the tables
 
         stage, name = _split(stage, name)
         p = self.root / "artifacts" / stage / f"{name}.parquet"
         if not p.exists():
-            from uwbloc.errors import StageInputError
-
             have = ", ".join(self.table_names()) or "none yet"
             raise StageInputError(f"{self.root}: no table {stage}/{name} (tables: {have}); run the {stage} stage first")
         return pl.read_parquet(p)
@@ -128,8 +121,6 @@ class Experiment:
 
     def column_info(self, stage: str, name: str | None = None) -> dict[str, dict[str, str]]:
         """``{column: {"unit": ..., "description": ...}}`` from the Parquet field metadata."""
-        import pyarrow.parquet as pq
-
         stage, name = _split(stage, name)
         sch = pq.read_schema(self.root / "artifacts" / stage / f"{name}.parquet")
         out = {}
@@ -139,29 +130,21 @@ class Experiment:
         return out
 
     def summary(self, stage: str) -> dict:
-        import json
-
         p = self.root / "artifacts" / stage / "summary.json"
         if not p.exists():
-            from uwbloc.errors import StageInputError
-
             raise StageInputError(f"{self.root}: stage {stage} has not run (no {p})")
         return json.loads(p.read_text())
 
     def scores(self) -> dict:
         """``score/scores.json``: per ``"<algorithm>/<tag>"`` rmse_m, median_m, p95_m, max_m, n, ..."""
-        import json
-
         p = self.root / "artifacts" / "score" / "scores.json"
         if not p.exists():
-            from uwbloc.errors import StageInputError
-
             raise StageInputError(f"{self.root}: not scored yet (run the score stage)")
         return json.loads(p.read_text())
 
     def trajectory(self, algorithm: str | None = None, tag: str | None = None):
         """``localize/trajectory`` filtered to one algorithm and/or tag."""
-        import polars as pl
+        import polars as pl  # lazy: polars (~0.4 s), only for the tables
 
         df = self.table("localize", "trajectory")
         if algorithm is not None:
@@ -172,14 +155,12 @@ class Experiment:
 
     def export_ros2(self, out: str | Path | None = None, path_updates: int = 10) -> dict:
         """The ROS 2 MCAP of :mod:`uwbloc.io.ros2_export` (default artifacts/export/ros2.mcap)."""
-        from uwbloc.io.ros2_export import export_ros2
-
         return export_ros2(self.root, out, path_updates=path_updates)
 
     def export_foxglove(self, out: str | Path | None = None, path_updates: int = 100,
                         max_path_points: int = 1500) -> dict:
         """The Foxglove view MCAP of :mod:`uwbloc.io.foxglove_view` (default artifacts/export/view.mcap)."""
-        from uwbloc.io.foxglove_view import export_view
+        from uwbloc.io.foxglove_view import export_view  # lazy: mcap (uwbloc.io.mcap_io), only for this export
 
         return export_view(self.root, out, path_updates=path_updates, max_path_points=max_path_points)
 
@@ -195,8 +176,6 @@ def _split(stage: str, name: str | None) -> tuple[str, str]:
 def load(folder: str | Path) -> Experiment:
     """An experiment folder (its ``experiment.toml`` is validated now: a bad key raises
     :class:`uwbloc.errors.ConfigError` naming the file and the key)."""
-    from uwbloc.config import load_experiment
-
     root = Path(folder)
     load_experiment(root)
     return Experiment(root)
@@ -206,8 +185,6 @@ def simulate(out_dir: str | Path, seed: int, points: int = 1000, **options: Any)
     """Write a simulated experiment folder (as ``uwbloc simulate OUT --seed S``; options:
     calibration, missing_rate, bias, nlos_rate, nlos_scale_m, calibration_ref,
     accel_sigma_mps2) and load it."""
-    from uwbloc.io.sim_experiment import SimOptions, write_experiment
-
     write_experiment(out_dir, SimOptions(seed=seed, points=points, **options))
     return load(out_dir)
 
@@ -229,8 +206,6 @@ def estimate(algorithm: str, t, d, anchors, sigma=0.1, *, dimension: int = 2, ta
     :data:`DEFAULT_PARAMS`). Returns a polars DataFrame (t, x, y, z, vx, vy, vz, n_used,
     n_rejected, nis) or, with ``raw=True``, the :class:`EstimatorResult` itself.
     """
-    from uwbloc.core.estimators import api as eapi
-
     t = np.asarray(t, float)
     d = np.atleast_2d(np.asarray(d, float))
     n, N = d.shape
@@ -253,8 +228,6 @@ def estimate(algorithm: str, t, d, anchors, sigma=0.1, *, dimension: int = 2, ta
     try:
         fn = eapi.get_algorithm(algorithm)
     except KeyError as e:
-        from uwbloc.errors import UwblocError
-
         raise UwblocError(str(e.args[0])) from None
     info = getattr(eapi, "INFO", {}).get(algorithm)
     p = dict(DEFAULT_PARAMS, **params)
@@ -268,7 +241,7 @@ def estimate(algorithm: str, t, d, anchors, sigma=0.1, *, dimension: int = 2, ta
 
 def result_frame(res):
     """An :class:`EstimatorResult` as a polars DataFrame (one row per estimate)."""
-    import polars as pl
+    import polars as pl  # lazy: polars (~0.4 s), only for the result frame
 
     return pl.DataFrame({"t": res.t, "x": res.pos[:, 0], "y": res.pos[:, 1], "z": res.pos[:, 2],
                          "vx": res.vel[:, 0], "vy": res.vel[:, 1], "vz": res.vel[:, 2],

@@ -14,13 +14,15 @@ from __future__ import annotations
 import glob
 import math
 import os
+import stat
 import tomllib
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 from uwbloc.errors import ConfigError, StageInputError
+from uwbloc.io.safe_names import safe_name
 
 CONFIG_NAME = "experiment.toml"
 KINDS = ("localization", "calibration")
@@ -195,7 +197,6 @@ class GroundTruth:
         the data never becomes a path on its own); the one file when there is no ``{tag}``."""
         if not self.per_tag:
             return self.file
-        from uwbloc.io.safe_names import safe_name
 
         return Path(str(self.file).replace("{tag}", safe_name(tag)))
 
@@ -207,8 +208,6 @@ class GroundTruth:
 
     def for_tag(self, tag: str) -> "GroundTruth":
         """This table with ``file`` = the tag's own file (what a truth reader is handed)."""
-        from dataclasses import replace
-
         return replace(self, file=self.file_for(tag)) if self.per_tag else self
 
 
@@ -399,8 +398,6 @@ def check_input_file(path: Path, what: str, cfg: Path | None = None) -> None:
     (a symlink to one is fine; a directory, device, FIFO or socket is refused, so that
     ``/dev/zero`` cannot hang a run). Absolute and outside-the-folder paths are allowed
     (ingest lists them in its summary). Raises :class:`ConfigError`."""
-    import stat
-
     cfg = cfg or path
     try:
         st = os.stat(path)
@@ -429,9 +426,8 @@ def validate_experiment(folder: str | Path | Experiment, stages: Sequence[Any]) 
     can get ranges; every stage that applies validates its own table (``params``, the same
     validators the stages use). Raises :class:`ConfigError` (one line) on the first problem.
     """
-    # local: uwbloc.io.formats imports numpy, and this module is on the CLI's start-up path
     from uwbloc.io.formats import (RANGE_READER_KEYS, TRUTH_READER_KEYS, known_range_formats,
-                                   known_truth_formats)
+                                   known_truth_formats)  # lazy: io.formats imports numpy; config is on every command's start-up path
 
     exp = folder if isinstance(folder, Experiment) else load_experiment(folder)
     path = exp.config_path

@@ -26,17 +26,25 @@ MCAP, summary), which must not crash and must report the same accounting.
 
 from __future__ import annotations
 
+import json
 import math
 import random
+import re
 import traceback
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import pyarrow.parquet as pq
 
+from uwbloc.config import load_experiment
 from uwbloc.errors import UwblocError
-from uwbloc.io.formats import _rules
+from uwbloc.io.formats import _rules, get_range_reader
+from uwbloc.io.formats.uwbloc_serial import parse
+from uwbloc.io.serial_writer import checksum, format_d_record, format_t_record, header
+from uwbloc.options.ingest import ingest_options
+from uwbloc.pipeline.base import load_stages, run_stage
 
 FORMATS = ("serial-d", "serial-t", "serial-mixed", "table43-csv", "long-csv", "lias", "hanyang-static",
            "hanyang-ros", "librsf")
@@ -57,8 +65,6 @@ _ANCHOR_IDS = {"serial": SERIAL_NODES, "table43-csv": ["1", "2", "3", "4", "5"],
 # ----------------------------------------------------------------------------- valid logs
 
 def _serial_d(rng: random.Random, n: int, t0: float) -> list[bytes]:
-    from uwbloc.io.serial_writer import format_d_record
-
     out = []
     for i in range(n):
         mm = [None if rng.random() < 0.05 else rng.randint(300, 40_000) for _ in SERIAL_NODES]
@@ -83,8 +89,6 @@ def _ts6(rng: random.Random, d_m: float) -> list[int]:
 
 
 def _serial_t(rng: random.Random, n: int, t0: float) -> list[bytes]:
-    from uwbloc.io.serial_writer import format_t_record
-
     out = []
     k = len(SERIAL_NODES)
     for i in range(max(1, n // k)):
@@ -96,8 +100,6 @@ def _serial_t(rng: random.Random, n: int, t0: float) -> list[bytes]:
 
 def base_log(fmt: str, rng: random.Random) -> bytes:
     """A valid log of ``fmt`` (5-40 data lines)."""
-    from uwbloc.io.serial_writer import header
-
     n = rng.randint(5, 40)
     t0 = rng.choice([0.0, 12.5, 1_765_500_000.0])
     if fmt == "serial-d":
@@ -225,8 +227,6 @@ def m_time_reversal(rng, data, fmt):
 
 def m_number(rng, data, fmt):
     """Replace a random numeric token by an absurd one (huge, tiny, NaN, inf, negative)."""
-    import re
-
     global _NUM
     if _NUM is None:
         _NUM = re.compile(rb"\d+(?:\.\d+)?")
@@ -269,8 +269,6 @@ def m_big_time(rng, data, fmt):
 
 
 def _rechecksum(line: bytes) -> bytes:
-    from uwbloc.io.serial_writer import checksum
-
     body = line.split(b"*")[0]
     return body + b"*" + checksum(body).encode()
 
@@ -387,8 +385,6 @@ def make_case(seed: int, fmt: str | None = None) -> tuple[str, list[str], bytes]
 # ----------------------------------------------------------------------------- running
 
 def _toml_value(v) -> str:
-    import json
-
     return json.dumps(v)
 
 
@@ -479,11 +475,7 @@ def _check_stream(path: Path, exp, whole) -> list[str]:
     """The serial reader's streaming mode (big logs: segments of lines, state carried across)
     must give what the whole-file mode gives; tiny segments and chunks put boundaries
     everywhere."""
-    from uwbloc.io.formats.uwbloc_serial import parse
-
     try:
-        from uwbloc.options.ingest import ingest_options
-
         o = ingest_options(exp, exp.raw[0])
         s = parse(path, exp.anchor_ids(), o["tags"], o["max_distance_m"], segment_lines=3, chunk_bytes=61)
         parts = list(s.iter_columns())
@@ -513,9 +505,6 @@ def _classify(probs: list[str], tally: Tally) -> None:
 
 def run(n_logs: int, folder: Path, seed0: int = 0, ingest_every: int = 0, formats=FORMATS) -> Tally:
     """Fuzz ``n_logs`` cases (seeds ``seed0..``) in ``folder`` (one experiment per format)."""
-    from uwbloc.config import load_experiment
-    from uwbloc.io.formats import get_range_reader
-
     tally = Tally()
     exps = {}
     for fmt in formats:
@@ -567,10 +556,6 @@ def run(n_logs: int, folder: Path, seed0: int = 0, ingest_every: int = 0, format
 
 def _ingest(root: Path, log) -> str | None:
     """Run the real ingest stage in-process; compare its summary with the reader's accounting."""
-    import json
-
-    from uwbloc.pipeline.base import load_stages, run_stage
-
     load_stages()
     try:
         r = run_stage(root, "ingest", force=True, quiet=True)
@@ -583,7 +568,6 @@ def _ingest(root: Path, log) -> str | None:
             or s["lines_accepted"] + s["lines_rejected"] + s["lines_skipped"] != s["lines_total"]):
         return "ingest summary accounting differs: " + json.dumps({k: s[k] for k in ("lines_total", "lines_accepted",
                                                                                       "lines_rejected", "lines_skipped")})
-    import pyarrow.parquet as pq
 
     t = pq.read_table(root / "artifacts" / "ingest" / "ranges.parquet")
     v = np.asarray(t.column("valid").to_numpy(zero_copy_only=False), bool)

@@ -161,7 +161,7 @@ def survey(ids: list[str], i, j, d, sigma: float | None = None, known: dict[str,
     (module docstring). ``guess``: rough positions of unknown anchors; with 2 known
     anchors they choose between the solution and its mirror image (instead of ``side``).
     """
-    from scipy.optimize import least_squares
+    from scipy.optimize import least_squares  # lazy: scipy.optimize (~0.6 s), only for this fit
 
     n = len(ids)
     idx = {a: k for k, a in enumerate(ids)}

@@ -93,7 +93,7 @@ def point_stats(x: np.ndarray, trim_fraction: float = 0.05, min_samples: int = 1
         # a constant sample: its mean is usable, its spread says nothing about the noise
         reason = "identical_samples (no spread: normality cannot be tested)"
     elif n >= MIN_NORMALITY_N:
-        from scipy import stats as _st
+        from scipy import stats as _st  # lazy: scipy.stats (~1.4 s), only for this test
 
         r = _st.normaltest(x)
         stat, p = float(r.statistic), float(r.pvalue)
@@ -108,7 +108,7 @@ def trimmed_std_factor(f: float) -> float:
     Dividing a trimmed sample's std by it estimates the untrimmed sigma (0.789 for 5 %)."""
     if f <= 0:
         return 1.0
-    from scipy import stats as _st
+    from scipy import stats as _st  # lazy: scipy.stats (~1.4 s), only for trimmed samples
 
     z = float(_st.norm.ppf(1.0 - f))
     return math.sqrt(1.0 - 2.0 * z * float(_st.norm.pdf(z)) / (1.0 - 2.0 * f))
@@ -239,7 +239,7 @@ def _factorize(labels) -> tuple[np.ndarray, list[str]]:
     Accepts a pyarrow (chunked) dictionary array (what the ranges tables hold: no work),
     any pyarrow string array, or a numpy array (hash-encoded by Arrow).
     """
-    import pyarrow as pa
+    import pyarrow as pa  # lazy: pyarrow, only for Arrow labels; core needs numpy only
 
     if isinstance(labels, pa.ChunkedArray):
         labels = labels.combine_chunks()

@@ -57,7 +57,7 @@ def normality(x: np.ndarray) -> dict[str, float | str]:
     Shapiro-Wilk for n <= 5000 (its validity range in scipy), D'Agostino-Pearson K^2
     above; the test name is returned with the p-value. NaN p-value when n < 8.
     """
-    from scipy import stats
+    from scipy import stats  # lazy: scipy.stats (~1.4 s), only for this test
 
     x = np.asarray(x, float)
     x = x[np.isfinite(x)]

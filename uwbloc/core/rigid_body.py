@@ -160,7 +160,7 @@ def fit_lever_arms(data: list[Poses], anchors: np.ndarray, levers: np.ndarray, *
     computed over the recordings of ``score_groups`` (default: all) -- a lever arm is
     only observable where the body rotates, so the comparison belongs on moving data.
     """
-    from scipy.optimize import least_squares
+    from scipy.optimize import least_squares  # lazy: scipy.optimize (~0.6 s), only for this fit
 
     groups = sorted({p.group for p in data})
     N = anchors.shape[0]

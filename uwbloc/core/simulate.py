@@ -66,6 +66,7 @@ missing model on or off leaves the walk and the Gaussian noise of a seed unchang
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from math import comb
 from typing import Any
 
 import numpy as np
@@ -631,8 +632,6 @@ def expected_valid_distribution(n_nodes: int, model: str | float = "table4.4") -
 
     Table 4.4 thinned to fewer than 5 nodes is hypergeometric:
     ``P_N(k) = sum_n P5(n) C(n, k) C(5 - n, N - k) / C(5, N)``; more nodes convolve groups of 5."""
-    from math import comb
-
     if not isinstance(model, str):
         q = 1.0 - float(model)
         return np.array([comb(n_nodes, k) * q ** k * (1 - q) ** (n_nodes - k) for k in range(n_nodes + 1)])

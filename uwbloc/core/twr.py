@@ -292,7 +292,7 @@ def truth_distances(t: np.ndarray, truth_t: np.ndarray, truth_pos: np.ndarray, t
     if truth_quat is None:
         pos = pos + lever[inside]
     else:
-        from scipy.spatial.transform import Rotation   # scipy is heavy: only for oriented truth
+        from scipy.spatial.transform import Rotation  # lazy: scipy.spatial.transform (~0.5 s), only for oriented truth
 
         q = truth_quat[np.clip(np.searchsorted(truth_t, t[inside]), 0, len(truth_t) - 1)]
         pos = pos + Rotation.from_quat(q).apply(lever[inside])

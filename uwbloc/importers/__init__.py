@@ -30,10 +30,8 @@ class Importer:
 
 
 def importers() -> dict[str, Importer]:
-    import uwbloc.importers as pkg
-
     out = {}
-    for m in sorted(pkgutil.iter_modules(pkg.__path__), key=lambda m: m.name):
+    for m in sorted(pkgutil.iter_modules(__path__), key=lambda m: m.name):
         mod = importlib.import_module(f"uwbloc.importers.{m.name}")
         imp = getattr(mod, "IMPORTER", None)
         if imp is not None:

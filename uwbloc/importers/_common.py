@@ -9,6 +9,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from uwbloc.config import CONFIG_NAME, load_experiment
+from uwbloc.errors import UwblocError
 from uwbloc.io.toml_writer import TomlDoc
 
 __all__ = ["TomlDoc", "finish", "ref"]
@@ -29,8 +31,6 @@ def ref(file: Path, exp_dir: Path) -> str:
 
 def finish(out: Path, doc: TomlDoc) -> Path:
     """Write ``out/experiment.toml`` and check it loads as an experiment."""
-    from uwbloc.config import CONFIG_NAME, load_experiment
-
     out.mkdir(parents=True, exist_ok=True)
     p = doc.write(out / CONFIG_NAME)
     load_experiment(out)
@@ -43,16 +43,12 @@ EXPERIMENT_KEYS = ("tag_height", "tag_heights", "lever_arm", "lever_arms", "wind
 
 
 def _number(v, what: str) -> float:
-    from uwbloc.errors import UwblocError
-
     if isinstance(v, bool) or not isinstance(v, (int, float)) or v != v:
         raise UwblocError(f"{what}: expected a number, got {v!r}")
     return float(v)
 
 
 def _vector(v, what: str) -> list[float]:
-    from uwbloc.errors import UwblocError
-
     if not isinstance(v, list) or len(v) not in (2, 3):
         raise UwblocError(f"{what}: expected [x, y] or [x, y, z] in metres, got {v!r}")
     out = [_number(x, what) for x in v]
@@ -63,8 +59,6 @@ def tag_tables(tags: list[str], o: dict) -> list[dict]:
     """``[[tags]]`` items: ``tag_height`` / ``lever_arm`` for every tag, ``tag_heights`` /
     ``lever_arms`` (tables keyed by tag id) per tag; a key naming a tag the log does not
     have is an error (a typo would otherwise be ignored)."""
-    from uwbloc.errors import UwblocError
-
     per_h = o.get("tag_heights", {}) or {}
     per_l = o.get("lever_arms", {}) or {}
     for what, d in (("tag_heights", per_h), ("lever_arms", per_l)):
@@ -96,8 +90,6 @@ def anchor_z(anchors: list[tuple], o: dict) -> list[tuple]:
 
 def score_table(o: dict) -> dict | None:
     """``[score]`` from ``windows`` ([[t0, t1], ...], UWB clock) and ``score_dimension``."""
-    from uwbloc.errors import UwblocError
-
     sc: dict = {}
     if "windows" in o:
         w = o["windows"]

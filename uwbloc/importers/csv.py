@@ -31,9 +31,13 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from uwbloc.config import GroundTruth
 from uwbloc.errors import UwblocError
 from uwbloc.importers import Importer
 from uwbloc.importers._common import EXPERIMENT_KEYS, TomlDoc, anchor_z, finish, ref, score_table, tag_tables, warn
+from uwbloc.io.formats import get_truth_reader
 from uwbloc.io.formats.long_csv import RANGE_UNITS, TIME_UNITS, column_index, split_rows
 
 RAW_KEYS = ("time", "tag", "tag_value", "anchor", "range", "range_unit", "time_unit", "delimiter", "header",
@@ -223,8 +227,6 @@ def _check_truth(gt: dict[str, Any], out: Path, anchors: list, t_span: tuple[flo
     extent of their centre) and its time span against the ranges' (they overlap, with the
     clock offset; with "estimate", within 10 s). A ``{tag}`` file name (one truth file per
     tag): every tag of the log must have its file, and each is checked."""
-    from uwbloc.config import GroundTruth
-
     opts = {k: v for k, v in gt.items() if k not in ("file", "format", "clock_offset_s") and v is not None}
     g = GroundTruth(Path(out, gt["file"]).resolve() if not Path(gt["file"]).is_absolute() else Path(gt["file"]),
                     "csv", gt["clock_offset_s"], opts)
@@ -238,10 +240,6 @@ def _check_truth(gt: dict[str, Any], out: Path, anchors: list, t_span: tuple[flo
 
 
 def _check_one_truth(g, anchors: list, t_span: tuple[float, float], o: dict[str, Any]) -> None:
-    import numpy as np
-
-    from uwbloc.io.formats import get_truth_reader
-
     off = g.clock_offset
     if not g.file.exists():
         raise UwblocError(f"ground truth file {g.file} does not exist")

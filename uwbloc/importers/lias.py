@@ -27,6 +27,7 @@ estimated, issue 6; default ``["a0", "a2", "a4"]``; ``[]`` leaves ``selfloc`` ou
 from __future__ import annotations
 
 import functools
+import json
 import math
 import re
 from pathlib import Path
@@ -39,6 +40,7 @@ from uwbloc.core.estimators.params import DEFAULT_ALGORITHMS
 from uwbloc.errors import UwblocError
 from uwbloc.importers import Importer
 from uwbloc.importers._common import TomlDoc, finish, ref
+from uwbloc.io import atomic
 from uwbloc.io.formats.lias import DEFAULT_ANCHORS, DEFAULT_TAGS, LiasMatrix, read_mocap
 
 RUNS = ("fast", "mid")
@@ -230,10 +232,6 @@ def analysis_json(src: Path) -> dict[str, Any]:
 
 
 def _write_analysis(out: Path, src: Path, mode: str) -> None:
-    import json
-
-    from uwbloc.io import atomic
-
     if mode == "readme":
         return
     out.mkdir(parents=True, exist_ok=True)

@@ -32,6 +32,8 @@ from typing import Any
 from uwbloc.errors import UwblocError
 from uwbloc.importers import Importer
 from uwbloc.importers._common import EXPERIMENT_KEYS, TomlDoc, anchor_z, finish, ref, score_table, tag_tables
+from uwbloc.importers.csv import read_anchors_file
+from uwbloc.io.formats.ros2_bag import scan_ranges, scan_truth
 
 KNOWN = {"range_topics", "tag_value", "time_source", "set_tolerance_s", "anchors", "anchor_unit", "anchor_positions",
          "truth_topic", "truth_child_frame", "truth_parent_frame", "truth", "clock_offset_s", "name", "description",
@@ -39,8 +41,6 @@ KNOWN = {"range_topics", "tag_value", "time_source", "set_tolerance_s", "anchors
 
 
 def _anchors(o: dict) -> list[tuple[str, float, float, float | None]]:
-    from uwbloc.importers.csv import read_anchors_file
-
     if "anchors" in o and "anchor_positions" in o:
         raise UwblocError("ros2 importer: give anchors (a file) or anchor_positions, not both")
     if "anchors" in o:
@@ -74,8 +74,6 @@ def storage_file(src: Path) -> Path:
 
 
 def run(src: Path, out: Path, opts: dict[str, Any]) -> list[Path]:
-    from uwbloc.io.formats.ros2_bag import scan_ranges, scan_truth
-
     src = storage_file(Path(src))
     o = dict(opts)
     unknown = sorted(set(o) - KNOWN)

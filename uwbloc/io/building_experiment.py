@@ -34,6 +34,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
 
 from uwbloc.core import building_sim as bs
 from uwbloc.errors import UwblocError
@@ -116,9 +118,6 @@ def _values(arr) -> tuple[np.ndarray, np.ndarray]:
 
 def _fixed(v: np.ndarray, decimals: int):
     """Floats as fixed-point text with ``decimals`` digits (no "-0.000000"), a pyarrow array."""
-    import pyarrow as pa
-    import pyarrow.compute as pc
-
     scale = 10 ** decimals
     iv = np.rint(np.asarray(v, float) * scale).astype(np.int64)
     neg = iv < 0
@@ -130,9 +129,6 @@ def _fixed(v: np.ndarray, decimals: int):
 
 
 def _time_ms(t_ms: np.ndarray, decimals: int):
-    import pyarrow as pa
-    import pyarrow.compute as pc
-
     t_ms = np.asarray(t_ms, np.int64)
     sec = pc.cast(pa.array(t_ms // 1000), pa.string())
     frac = pc.utf8_lpad(pc.cast(pa.array((t_ms % 1000) * 10 ** (decimals - 3)), pa.string()), width=decimals,
@@ -142,9 +138,6 @@ def _time_ms(t_ms: np.ndarray, decimals: int):
 
 def format_block_lines(block: bs.Block, tags: list[str], anchors: list[str]) -> bytes:
     """The block's ``D`` records (with checksums), one per line, in the block's order."""
-    import pyarrow as pa
-    import pyarrow.compute as pc
-
     n = len(block.t_ms)
     if n == 0:
         return b""
@@ -166,9 +159,6 @@ def format_block_lines(block: bs.Block, tags: list[str], anchors: list[str]) -> 
 
 
 def _truth_lines(t_ms: np.ndarray, pos: np.ndarray, vel: np.ndarray):
-    import pyarrow as pa
-    import pyarrow.compute as pc
-
     zero = pa.scalar("0.000000")
     rows = pc.binary_join_element_wise(_time_ms(t_ms, 6), _fixed(pos[:, 0], 6), _fixed(pos[:, 1], 6), zero,
                                        _fixed(vel[:, 0], 6), _fixed(vel[:, 1], 6), zero, ",")

@@ -27,8 +27,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 
+from uwbloc.config import load_experiment
 from uwbloc.errors import StageInputError
 from uwbloc.io import ros2
 from uwbloc.io.mcap_io import Recording, encode, to_ns
@@ -44,8 +46,6 @@ def _np(tab, name):
 
 
 def _str(tab, name):
-    import pyarrow as pa
-
     return np.asarray(tab.column(name).cast(pa.string()).to_pylist(), dtype=object)
 
 
@@ -101,8 +101,6 @@ def _track(rec: _Sorted, prefix: str, label: str, t, pos, quat, rgb, path_update
 def export_view(exp_root: str | Path, out: str | Path | None = None, path_updates: int = 100,
                 max_path_points: int = 1500, frame_id: str = "world") -> dict:
     """Write the view MCAP of one experiment; return a summary (topics and message counts)."""
-    from uwbloc.config import load_experiment
-
     exp = load_experiment(exp_root)
     out = Path(out) if out is not None else exp.artifacts / "export" / "view.mcap"
     traj_p = exp.stage_dir("localize") / "trajectory.parquet"

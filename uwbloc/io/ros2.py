@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from uwbloc.errors import UwblocError
 from uwbloc.io.atomic import temp_path_for
 
 POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
@@ -37,7 +38,7 @@ def typestore():
     """The rosbags type store of ROS 2 Humble (the standard message definitions), cached."""
     global _typestore
     if _typestore is None:
-        from rosbags.typesys import Stores, get_typestore
+        from rosbags.typesys import Stores, get_typestore  # lazy: rosbags (~0.1 s); ingest imports this module (the ros2 format reader)
 
         _typestore = get_typestore(Stores.ROS2_HUMBLE)
     return _typestore
@@ -110,8 +111,8 @@ class Ros2McapWriter:
         self.types: dict[str, str] = {}
 
     def __enter__(self) -> "Ros2McapWriter":
-        from rosbags.rosbag2 import StoragePlugin, Writer
-        from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
+        from rosbags.rosbag2 import StoragePlugin, Writer  # lazy: rosbags (~0.1 s); ingest imports this module (the ros2 format reader)
+        from rosbags.rosbag2.enums import CompressionFormat, CompressionMode  # lazy: rosbags, as above
 
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._writer = Writer(self._tmp, version=9, storage_plugin=StoragePlugin.MCAP)
@@ -262,9 +263,7 @@ def open_bag(path: str | Path) -> Iterator[object]:
     """Open a ROS 2 bag folder or a ``.mcap`` / ``.db3`` file with rosbags' AnyReader
     (message definitions stored in the bag are registered, so custom driver messages
     deserialize without their package installed)."""
-    from rosbags.highlevel import AnyReader
-
-    from uwbloc.errors import UwblocError
+    from rosbags.highlevel import AnyReader  # lazy: rosbags (~0.1 s); ingest imports this module (the ros2 format reader)
 
     path = Path(path)
     if not path.exists():

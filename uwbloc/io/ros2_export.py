@@ -31,8 +31,10 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 
+from uwbloc.config import load_experiment
 from uwbloc.errors import StageInputError
 from uwbloc.io import atomic
 from uwbloc.io import ros2
@@ -45,8 +47,6 @@ def _np(tab, name: str) -> np.ndarray:
 
 
 def _str(tab, name: str) -> np.ndarray:
-    import pyarrow as pa
-
     return np.asarray(tab.column(name).cast(pa.string()).to_pylist(), dtype=object)
 
 
@@ -58,8 +58,6 @@ def export_ros2(exp_root: str | Path, out: str | Path | None = None, path_update
                 frame_id: str = "world") -> dict:
     """Write the ROS 2 MCAP of one experiment; return the manifest (also written as
     ``<out stem>.json`` beside it). ``out`` defaults to ``EXP/artifacts/export/ros2.mcap``."""
-    from uwbloc.config import load_experiment
-
     exp = load_experiment(exp_root)
     out = Path(out) if out is not None else exp.artifacts / "export" / "ros2.mcap"
     traj_p = exp.stage_dir("localize") / "trajectory.parquet"

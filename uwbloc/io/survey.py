@@ -22,15 +22,14 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from uwbloc.config import load_experiment
+from uwbloc.core import anchor_survey as asv
 from uwbloc.errors import StageInputError, UwblocError
 from uwbloc.io import atomic
 from uwbloc.io.parquet import write_table
 from uwbloc.schemas.survey import SURVEY_ANCHORS, SURVEY_ROWS
 
 def run_survey(exp_root: str | Path, known: list[str] | None = None, sigma: float | None = None) -> dict:
-    from uwbloc.config import load_experiment
-    from uwbloc.core import anchor_survey as asv
-
     exp = load_experiment(exp_root)
     src = exp.stage_dir("ingest") / "ranges.parquet"
     if not src.exists():

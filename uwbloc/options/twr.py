@@ -61,7 +61,7 @@ def delays_file(exp: Experiment):
 
 
 def _fitted_delays(exp: Experiment, ref: str) -> dict[str, float]:
-    import pyarrow.parquet as pq   # heavy; only when the delays come from another experiment
+    import pyarrow.parquet as pq  # lazy: pyarrow.parquet, only when the delays come from another experiment
 
     path = delays_file(exp)
     source = path.parents[2]  # <experiment>/artifacts/calibrate/antenna_delays.parquet

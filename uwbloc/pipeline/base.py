@@ -207,7 +207,7 @@ class StageContext:
         return p
 
     def recording(self, name: str | None = None, metadata: dict[str, str] | None = None) -> Recording:
-        from uwbloc.io.mcap_io import Recording   # mcap: 0.03 s of every command's start-up
+        from uwbloc.io.mcap_io import Recording  # lazy: mcap (~0.05 s), only for the stages that write MCAP
 
         p = self.path(f"{name or self.name}.mcap")
         md = {"experiment": self.exp.name, "fingerprint": self.provenance["fingerprint"]}
@@ -232,7 +232,7 @@ class StageContext:
         if self.quiet or not _is_tty():
             yield from it
             return
-        from rich.progress import track   # ~0.15 s to import: only for a bar on a terminal
+        from rich.progress import track  # lazy: rich.progress (~0.04 s), only for a bar on a terminal
 
         yield from track(it, total=total, description=description or self.name, transient=True)
 

@@ -72,7 +72,7 @@ ul.artifacts { columns: 2; font-size: 13px; }
 
 
 def _md_to_html(md: str) -> str:
-    from markdown_it import MarkdownIt   # ~0.1 s to import: only when a page is written
+    from markdown_it import MarkdownIt  # lazy: markdown_it (~0.03 s), only when a page is written
 
     return MarkdownIt("commonmark", {"html": False}).enable("table").render(md)
 
@@ -156,7 +156,7 @@ def _md_escape(s: str) -> str:
 
 
 def _run(ctx: StageContext) -> dict:
-    import matplotlib   # heavy: only when the report is drawn
+    import matplotlib  # lazy: matplotlib (~0.3 s), only when the report is drawn
 
     matplotlib.use("Agg")
     exp = ctx.exp

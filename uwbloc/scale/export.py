@@ -20,6 +20,11 @@ import os
 import shutil
 from pathlib import Path
 
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.dataset as ds
+import pyarrow.parquet as pq
+
 from uwbloc.errors import UwblocError
 from uwbloc.io import atomic
 
@@ -29,11 +34,6 @@ PARTITION = "tag"
 def export_stage(exp_dir: str | Path, stage: str, out_dir: str | Path, tables: list[str] | None = None) -> dict:
     """Export the tables of ``exp_dir/artifacts/<stage>/`` that have a tag column; return
     ``{table: {tag: rows}}``."""
-    import pyarrow as pa
-    import pyarrow.compute as pc
-    import pyarrow.dataset as ds
-    import pyarrow.parquet as pq
-
     src = Path(exp_dir) / "artifacts" / stage
     if not (src / "summary.json").is_file():
         raise UwblocError(f"{src}: no complete '{stage}' artifacts (run 'uwbloc {stage} {exp_dir}' first)")

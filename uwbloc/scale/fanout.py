@@ -126,10 +126,10 @@ def client_for(engine: str, address: str | None = None, workers: int = 2):
     """A Dask client: a new loopback LocalCluster (``local``) or the scheduler at ``address`` (``dask``).
     Returns (client, cluster or None); close both."""
     check_engine(engine, address)
-    from distributed import Client, LocalCluster
+    from distributed import Client, LocalCluster  # lazy: dask/distributed (~0.6 s), only for --engine local/dask
 
     if engine == "local":
-        import dask
+        import dask  # lazy: dask/distributed (~0.6 s), only for --engine local/dask
 
         with dask.config.set(LOCAL_WORKER_CONFIG):   # read by the nannies (environment) and passed to the workers
             cluster = LocalCluster(n_workers=int(workers), threads_per_worker=1, processes=True, host="127.0.0.1",

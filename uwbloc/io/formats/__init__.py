@@ -109,9 +109,7 @@ def _load() -> None:
     global _loaded
     if _loaded:
         return
-    import uwbloc.io.formats as pkg
-
-    for m in pkgutil.iter_modules(pkg.__path__):
+    for m in pkgutil.iter_modules(__path__):
         importlib.import_module(f"uwbloc.io.formats.{m.name}")
     _loaded = True
 

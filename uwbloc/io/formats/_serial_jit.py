@@ -206,7 +206,7 @@ def get_kernel():
     global _KERNEL, _hexval, _ident
     if _KERNEL is None:
         try:
-            from numba import njit
+            from numba import njit  # lazy: numba (~0.35 s) and the kernel load, only for big files
         except ImportError:  # pragma: no cover - numba is a dependency; numpy engine then
             _KERNEL = False
             return None
