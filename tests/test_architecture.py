@@ -8,13 +8,18 @@ cli or the estimators).
 
 Thin stages: no function in ``uwbloc/pipeline/`` longer than ``MAX_FUNCTION_LINES``.
 
-Each ``KNOWN_*`` set lists what still breaks a rule, to be removed as it is fixed: a test
-fails on anything not listed *and* on a listed entry that is gone, so a list can only shrink.
+Imports at module level: a function-local import says why on its line (``LAZY_MARK``: a heavy
+module the CLI's start-up must not pay, an optional one, a cycle).
+
+Each ``KNOWN_*`` set (and ``PENDING``) lists what still breaks a rule, to be removed as it is
+fixed: a test fails on anything not listed *and* on a listed entry that is gone, so a list can
+only shrink.
 """
 
 from __future__ import annotations
 
 import ast
+import re
 import sys
 from pathlib import Path
 
@@ -28,6 +33,31 @@ KNOWN_CYCLES: set[frozenset[str]] = set()
 MAX_FUNCTION_LINES = 60
 # (module file under uwbloc/pipeline/, function name): functions still longer than that
 KNOWN_LONG: set[tuple[str, str]] = set()
+
+# "Module-level imports except where an import is heavy and the reason is written beside it":
+# an import inside a function (or class body) carries LAZY_MARK and its reason on its line, e.g.
+# ``import polars as pl  # lazy: polars (~0.4 s), only for the tables``
+LAZY_MARK = "# lazy:"
+# files (relative to the repository) whose function-local imports are not all annotated yet
+PENDING: set[str] = {
+    "uwbloc/core/estimators/api.py",
+    "uwbloc/core/estimators/filtering.py",
+    "uwbloc/core/estimators/noise.py",
+    "uwbloc/core/estimators/pcrlb.py",
+    "uwbloc/core/estimators/rigid_body.py",
+    "uwbloc/core/estimators/selfloc.py",
+    "uwbloc/io/mcap_io.py",
+    "uwbloc/pipeline/localize.py",
+    "uwbloc/pipeline/score.py",
+    "uwbloc/report/base.py",
+    "uwbloc/report/sections/calibration.py",
+    "uwbloc/report/sections/headline.py",
+    "uwbloc/report/sections/residuals.py",
+    "uwbloc/report/sections/selfloc.py",
+    "uwbloc/report/sections/simulation.py",
+    "uwbloc/report/sections/tracks.py",
+    "uwbloc/report/sections/twr.py",
+}
 
 
 def _modules() -> dict[str, Path]:
@@ -191,3 +221,45 @@ def test_no_long_functions_in_the_pipeline():
     assert not new, f"functions over {MAX_FUNCTION_LINES} lines in uwbloc/pipeline/: {new}"
     gone = KNOWN_LONG - set(found)
     assert not gone, f"shortened (remove from KNOWN_LONG): {sorted(gone)}"
+
+
+def unannotated_local_imports(source: str) -> list[tuple[int, str]]:
+    """(line, statement) of every import inside a function or class body (nested ones too)
+    without ``LAZY_MARK`` and a reason on one of its lines."""
+    lines = source.splitlines()
+    out: list[tuple[int, str]] = []
+
+    def walk(node: ast.AST, local: bool) -> None:
+        for ch in ast.iter_child_nodes(node):
+            if local and isinstance(ch, (ast.Import, ast.ImportFrom)):
+                text = lines[ch.lineno - 1: ch.end_lineno]
+                if not any(re.search(re.escape(LAZY_MARK) + r" *\S", t) for t in text):
+                    out.append((ch.lineno, text[0].strip()))
+            walk(ch, local or isinstance(ch, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)))
+
+    walk(ast.parse(source), False)
+    return out
+
+
+def test_the_import_checker_sees_local_imports_and_their_reasons():
+    src = ("import json\ntry:\n    import tomllib\nexcept ImportError:\n    tomllib = None\n\n"
+           "def f():\n    import re\n    from os import (path,  # lazy: a reason\n                    sep)\n"
+           "    import polars as pl  # lazy:\n    def g():\n        import csv  # lazy: heavy\n"
+           "        from x import y  # heavy: another convention\n    return re\n\n"
+           "class C:\n    def m(self):\n        import abc\n")
+    assert unannotated_local_imports(src) == [(8, "import re"), (11, "import polars as pl  # lazy:"),
+                                              (14, "from x import y  # heavy: another convention"),
+                                              (19, "import abc")]
+
+
+def test_every_function_local_import_says_why():
+    found: dict[str, list[tuple[int, str]]] = {}
+    for p in sorted(PKG.rglob("*.py")):
+        bad = unannotated_local_imports(p.read_text(encoding="utf-8"))
+        if bad:
+            found[p.relative_to(PKG.parent).as_posix()] = bad
+    new = {f: v for f, v in found.items() if f not in PENDING}
+    assert not new, ("function-local imports without a '# lazy: <reason>' comment (hoist them to module "
+                     f"level, or say why they stay): {new}")
+    done = PENDING - set(found)
+    assert not done, f"annotated (remove from PENDING): {sorted(done)}"
