@@ -97,3 +97,19 @@ def test_range_messages_equal_json_dumps():
         got = menc.range_msg(ts, 3, menc.jstr("T1"), menc.jstr("A\u00e9"), x, v, "null" if r is None else menc.jstr(r))
         assert got == encode({"timestamp": time_msg(123_456_789_012), "set_index": 3, "tag": "T1", "node": "A\u00e9",
                               "distance_m": x, "valid": v, "reason": r})
+
+
+@pytest.mark.parametrize("threshold", [1000, 10 ** 9])   # polars, repr (unless polars is loaded)
+def test_long_columns_format_as_repr_on_both_paths(monkeypatch, threshold):
+    """nums() hands long columns to polars (positional range only) and keeps repr for the rest;
+    both paths give json.dumps' text for every value, the range edges included."""
+    rng = np.random.default_rng(7)
+    v = rng.normal(size=60_000) * 10.0 ** rng.integers(-30, 31, size=60_000)
+    edges = [1e-4, np.nextafter(1e-4, 0), np.nextafter(1e-4, 1), 1e16, np.nextafter(1e16, 0), -0.0, 0.0,
+             5e-324, 2.2250738585072014e-308, 1.7976931348623157e308, np.nan, np.inf, -np.inf, 0.1, 100.0,
+             123456789.123, -1e-05, 2.0 ** 53, 1.5]
+    v[:len(edges)] = edges
+    monkeypatch.setattr(menc, "_POLARS_MIN", threshold)
+    monkeypatch.setattr(menc, "_repr_count", 0)
+    want = [json.dumps(x) if np.isfinite(x) else "null" for x in v.tolist()]
+    assert menc.nums(v) == want

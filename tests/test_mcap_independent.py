@@ -22,6 +22,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from conftest import ROOT, run_cli
+from uwbloc import __version__
 from uwbloc.io.mcap_io import read_messages, to_ns
 
 TOOL_SRC = ROOT / "tools" / "mcapcheck"
@@ -80,7 +81,10 @@ def test_every_mcap_reads_identically_in_go_and_python(pipeline, mcapcheck):
         code, rep = check(mcapcheck, path)
         assert code == 0 and rep["ok"], f"{path}: {rep['errors']}"
         assert rep["metadata"]["uwbloc"]["stage"] == path.parts[-2]
-        assert rep["statistics"]["chunk_count"] >= 1 and rep["library"].startswith("uwbloc")
+        # the header names the writer library (the Foxglove SDK's Rust writer); uwbloc's own
+        # version is in the metadata record
+        assert rep["statistics"]["chunk_count"] >= 1 and "mcap-rust" in rep["library"]
+        assert rep["metadata"]["uwbloc"]["uwbloc_version"] == __version__
 
         py = defaultdict(list)
         schemas = {}
@@ -96,7 +100,7 @@ def test_every_mcap_reads_identically_in_go_and_python(pipeline, mcapcheck):
             assert c["decoded"] == c["count"] and c["invalid"] == 0
             times = [t for t, _ in py[topic]]
             assert c["first_log_time"] == min(times) and c["last_log_time"] == max(times)
-            assert c["sequence_ok"], f"{path} {topic}: sequence numbers not 0, 1, 2, ..."
+            assert c["sequence_ok"], f"{path} {topic}: sequence numbers not n, n + 1, ... from 0 or 1"
             assert c["timestamp_differs"] == 0, f"{path} {topic}: message timestamp != log time"
         assert rep["statistics"]["message_count"] == sum(map(len, py.values()))
         go_msgs = defaultdict(list)

@@ -290,7 +290,9 @@ func run(path string, dump bool) (*report, int) {
 		if cr.Count > 0 && m.LogTime < cr.lastTime {
 			cr.LogTimeOrdered = false
 		}
-		if int64(m.Sequence) != cr.lastSeq+1 {
+		// a channel's sequence numbers count up by one from its first message's (0 or 1:
+		// writers differ; the Foxglove SDK's numbers from 1)
+		if cr.Count == 0 && m.Sequence > 1 || cr.Count > 0 && int64(m.Sequence) != cr.lastSeq+1 {
 			cr.SequenceOK = false
 		}
 		cr.lastSeq = int64(m.Sequence)

@@ -24,11 +24,14 @@ The schemas are in :mod:`uwbloc.schemas.foxglove` (Foxglove's well-known ones) a
 from __future__ import annotations
 
 import json
+import sys
 from collections.abc import Sequence
 
 import numpy as np
 
 _NULL = "null"
+_POLARS_MIN = 170_000   # values from which nums() formats with polars (see nums)
+_repr_count = 0         # values this process has formatted with repr
 
 
 def jstr(s: str) -> str:
@@ -42,8 +45,29 @@ def num(v: float) -> str:
 
 
 def nums(a) -> list[str]:
-    """A float column as JSON texts (NaN and inf as null)."""
-    a = np.asarray(a, dtype=float)
+    """A float column as JSON texts (NaN and inf as null).
+
+    Bulk columns are formatted by polars (Rust, about 4x faster than ``repr`` per value): its
+    float-to-text is the shortest round-trip text, as ``repr``, in the same positional form for
+    1e-4 <= |x| < 1e16 and zero; outside that range polars writes positional or ``e-6`` forms
+    where Python writes ``e-06``, so those values keep ``repr``. Importing polars costs about
+    0.15 s, what ``repr`` spends on about 170 000 values (``_POLARS_MIN``), so a process uses
+    ``repr`` until it has formatted that many values (or is handed a column that long), then
+    polars: a bulk writer pays at most twice the best choice's cost, a small one nothing."""
+    global _repr_count
+    a = np.asarray(a, dtype=float).ravel()
+    if len(a) >= 256 and (_repr_count >= _POLARS_MIN or len(a) >= _POLARS_MIN or "polars" in sys.modules):
+        import polars as pl   # lazy: only for bulk columns (see above)
+
+        out = pl.Series(a).cast(pl.Utf8).to_list()
+        with np.errstate(invalid="ignore"):
+            m = np.abs(a)
+            other = ~((m >= 1e-4) & (m < 1e16) | (a == 0.0))
+        for i in np.flatnonzero(other).tolist():
+            v = float(a[i])
+            out[i] = repr(v) if v - v == 0.0 else _NULL
+        return out
+    _repr_count += len(a)
     out = list(map(repr, a.tolist()))
     for i in np.flatnonzero(~np.isfinite(a)).tolist():
         out[i] = _NULL
@@ -96,14 +120,14 @@ def innovations(ts: Sequence[str], algorithm: str, tag: str, set_index, nis, nis
     head = f'"algorithm":{jstr(algorithm)},"tag":{jstr(tag)}'
     node_list = ",".join(jstr(a) for a in nodes)
     inn = np.asarray(innovation_m, float)
-    inn_texts = [",".join(row) for row in _rows(nums(inn.ravel()), inn.shape[1] if inn.ndim == 2 else 0, len(inn))]
-    st_cache: dict[tuple, str] = {}
-    st_texts = []
-    for key in map(tuple, np.asarray(status).tolist()):
-        s = st_cache.get(key)
-        if s is None:
-            s = st_cache[key] = ",".join(jstr(status_names[c]) for c in key)
-        st_texts.append(s)
+    inn_texts = _joined_rows(nums(inn.ravel()), inn.shape[1] if inn.ndim == 2 else 0, len(inn))
+    status = np.asarray(status)
+    if len(status):   # one text per distinct row of status codes
+        rows, which = np.unique(status.reshape(len(status), -1), axis=0, return_inverse=True)
+        texts = [",".join(jstr(status_names[c]) for c in row) for row in rows.tolist()]
+        st_texts = [texts[i] for i in which.ravel().tolist()]
+    else:
+        st_texts = []
     return [(f'{{"timestamp":{t},{head},"set_index":{k},"nis":{e},"nis_dof":{d},"n_used":{u},"n_rejected":{r},'
              f'"nodes":[{node_list}],"innovation_m":[{i}],"status":[{s}],"sigma_pos_m":{sp}}}').encode()
             for t, k, e, d, u, r, i, s, sp in zip(ts, np.asarray(set_index).tolist(), nums(nis),
@@ -136,5 +160,9 @@ def range_msg(ts: str, set_index: int, tag_json: str, node_json: str, distance: 
             f'"distance_m":{num(distance)},"valid":{"true" if valid else "false"},"reason":{reason_json}}}').encode()
 
 
-def _rows(flat: list[str], width: int, n: int) -> list[list[str]]:
-    return [flat[i * width:(i + 1) * width] for i in range(n)]
+def _joined_rows(flat: list[str], width: int, n: int) -> list[str]:
+    """Row texts ``"a,b,c"`` of a row-major flat list of ``n`` rows of ``width`` texts."""
+    if width == 0:
+        return [""] * n
+    it = iter(flat)
+    return [",".join(row) for row in zip(*[it] * width)]

@@ -9,6 +9,21 @@ Every stage writes its MCAP through :class:`Recording`, which
 
 Time: ``log_time`` in integer nanoseconds. MCAP times are unsigned, so stage times in
 seconds (which may be relative) are mapped with :func:`to_ns` (negative times clamp to 0).
+
+The writer is the Foxglove SDK's (``foxglove.open_mcap``: the Rust ``mcap`` crate behind a thin
+Python binding), reading stays with the ``mcap`` package. The stages write up to 800 000
+messages per recording (LIAS fast: localize 745 000, score 797 000); the pure-Python
+``mcap.writer.Writer`` spends about 5-8 us per message in Python (a Message dataclass, the
+chunk builder's index, eight struct.pack calls), which was 10-15 s of each LIAS chain. The
+SDK writer takes about 0.9 us per message from Python. It is run so that a file's bytes
+depend only on what was written:
+
+- one private ``foxglove.Context`` per recording, so no other sink (a live WebSocket server
+  in the same process) sees its channels, and no other recording's channels reach this file;
+- single-threaded zstd (``compression_threads=0``): multi-threaded zstd frames depend on the
+  thread count, which differs between machines;
+- channel and schema ids are numbered per file by the writer (1, 2, ... in registration
+  order), sequence numbers per channel from 1, publish time = log time.
 """
 
 from __future__ import annotations
@@ -18,7 +33,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from mcap.writer import CompressionType, Writer
+import numpy as np
 
 from uwbloc import __version__
 from uwbloc.io.atomic import atomic_path
@@ -61,6 +76,7 @@ class Recording:
 
     >>> with Recording(path, stage="ingest") as rec:
     ...     rec.write("/ranges/T1", "uwbloc.RangeSet", t_ns, msg)
+    ...     rec.write_many(t_ns_list, ("/ranges/T2", "uwbloc.RangeSet", encoded_msgs))
     """
 
     def __init__(self, path: str | Path, stage: str, metadata: dict[str, str] | None = None):
@@ -68,51 +84,110 @@ class Recording:
         self.stage = stage
         self.metadata = {"uwbloc_version": __version__, "schema_version": SCHEMA_VERSION, "stage": stage}
         self.metadata.update({k: str(v) for k, v in (metadata or {}).items()})
-        self._schemas: dict[str, int] = {}
-        self._channels: dict[str, int] = {}
-        self._seq: dict[int, int] = {}
+        self._schemas: dict[str, Any] = {}
+        self._channels: dict[str, Any] = {}
         self.count = 0
 
     def __enter__(self) -> "Recording":
+        import foxglove   # lazy: the SDK's native module (0.03 s) is paid only by commands that record
+        from foxglove.mcap import MCAPCompression, MCAPWriteOptions
+
         self._ctx = atomic_path(self.path)
         tmp = self._ctx.__enter__()
-        self._fh = open(tmp, "wb")
-        self._w = Writer(self._fh, compression=CompressionType.ZSTD)
-        self._w.start(profile="", library=f"uwbloc {__version__}")
+        self._context = foxglove.Context()
+        opts = MCAPWriteOptions(compression=MCAPCompression.Zstd, compression_threads=0, profile="")
+        self._w = foxglove.open_mcap(str(tmp), allow_overwrite=True, context=self._context, writer_options=opts)
         return self
 
-    def channel(self, topic: str, schema_name: str) -> int:
-        if topic in self._channels:
-            return self._channels[topic]
-        if schema_name not in self._schemas:
-            self._schemas[schema_name] = self._w.register_schema(
-                name=schema_name, encoding="jsonschema",
-                data=json.dumps(schema_for(schema_name)).encode())
-        cid = self._w.register_channel(topic=topic, message_encoding="json", schema_id=self._schemas[schema_name])
-        self._channels[topic] = cid
-        self._seq[cid] = 0
-        return cid
+    def channel(self, topic: str, schema_name: str):
+        """The native channel's ``log(data, log_time_ns, None)`` for ``topic`` (created on first use)."""
+        log = self._channels.get(topic)
+        if log is not None:
+            return log
+        from foxglove import Channel, Schema
 
-    def write(self, topic: str, schema_name: str, log_time_ns: int, msg: dict[str, Any] | bytes,
-              publish_time_ns: int | None = None) -> None:
-        cid = self._channels.get(topic)
-        if cid is None:
-            cid = self.channel(topic, schema_name)
-        data = msg if isinstance(msg, bytes) else encode(msg)
-        self._w.add_message(channel_id=cid, log_time=int(log_time_ns), data=data,
-                            publish_time=int(publish_time_ns if publish_time_ns is not None else log_time_ns),
-                            sequence=self._seq[cid])
-        self._seq[cid] += 1
+        if schema_name not in self._schemas:
+            self._schemas[schema_name] = Schema(name=schema_name, encoding="jsonschema",
+                                                data=json.dumps(schema_for(schema_name)).encode())
+        ch = Channel(topic, schema=self._schemas[schema_name], message_encoding="json", context=self._context)
+        log = self._channels[topic] = ch.base.log
+        return log
+
+    def write(self, topic: str, schema_name: str, log_time_ns: int, msg: dict[str, Any] | bytes) -> None:
+        log = self._channels.get(topic) or self.channel(topic, schema_name)
+        log(msg if isinstance(msg, bytes) else encode(msg), int(log_time_ns), None)
         self.count += 1
+
+    def write_many(self, log_times_ns, *streams: tuple[str, str, Any]) -> None:
+        """Pre-encoded messages in bulk: each stream is ``(topic, schema_name, msgs)`` with one
+        ``bytes`` per entry of ``log_times_ns`` (ints); entry i of every stream is written at
+        ``log_times_ns[i]``, stream by stream, before entry i + 1."""
+        logs = [self.channel(topic, schema) for topic, schema, _ in streams]
+        n = 0
+        if len(logs) == 1:
+            log = logs[0]
+            for t, m in zip(log_times_ns, streams[0][2], strict=True):
+                log(m, t, None)
+                n += 1
+        else:
+            for t, *ms in zip(log_times_ns, *(m for _, _, m in streams), strict=True):
+                for log, m in zip(logs, ms):
+                    log(m, t, None)
+                n += len(ms)
+        self.count += n
 
     def __exit__(self, et, ev, tb) -> None:
         try:
             if et is None:
-                self._w.add_metadata("uwbloc", self.metadata)
-                self._w.finish()
-            self._fh.close()
+                self._w.write_metadata("uwbloc", self.metadata)
+            self._w.close()
         finally:
             self._ctx.__exit__(et, ev, tb)
+
+
+class MessageBuffer:
+    """Pre-encoded messages of many channels, collected in bulk and written in (log time,
+    group, topic) order, ties in the order they were added (a stable sort on columns: the
+    same order as sorting (time, group, topic, ...) tuples, without a tuple per message)."""
+
+    def __init__(self) -> None:
+        self._topics: dict[str, int] = {}
+        self._schemas: list[str] = []
+        self._names: list[str] = []
+        self._t: list[np.ndarray] = []
+        self._g: list[np.ndarray] = []
+        self._k: list[np.ndarray] = []
+        self._data: list[bytes] = []
+
+    def add(self, group: int, topic: str, schema_name: str, log_times_ns, msgs: list[bytes]) -> None:
+        k = self._topics.get(topic)
+        if k is None:
+            k = self._topics[topic] = len(self._names)
+            self._names.append(topic)
+            self._schemas.append(schema_name)
+        t = np.asarray(log_times_ns, np.int64)
+        if len(t) != len(msgs):
+            raise ValueError(f"{topic}: {len(t)} times for {len(msgs)} messages")
+        self._t.append(t)
+        self._g.append(np.full(len(t), group, np.int64))
+        self._k.append(np.full(len(t), k, np.int64))
+        self._data.extend(msgs)
+
+    def __len__(self) -> int:
+        return len(self._data)
+
+    def write(self, rec: "Recording") -> None:
+        if not self._data:
+            return
+        t, g, k = (np.concatenate(x) for x in (self._t, self._g, self._k))
+        rank = np.empty(len(self._names), np.int64)
+        rank[sorted(range(len(self._names)), key=self._names.__getitem__)] = np.arange(len(self._names))
+        order = np.lexsort((rank[k], g, t)).tolist()   # last key first; lexsort is stable
+        logs = [rec.channel(n, s) for n, s in zip(self._names, self._schemas)]
+        data, tl, kl = self._data, t.tolist(), k.tolist()
+        for i in order:
+            logs[kl[i]](data[i], tl[i], None)
+        rec.count += len(order)
 
 
 def read_messages(path: str | Path, topics: list[str] | None = None):

@@ -690,9 +690,8 @@ def _write_mcap(ctx: StageContext, exp: Experiment, results, ids, A, anchor_est,
                 sig = np.where(np.isfinite(tr), np.sqrt(tr), np.nan)
             inno = menc.innovations(ts, alg, inp.tag, inp.set_index[k], r.nis, r.nis_dof, r.n_used, r.n_rejected,
                                     inp.anchor_ids, r.innovation[k], r.status[k], _STATUS_NAMES, sig)
-            for tn, pm, im in zip(t_ns.tolist(), menc.pose_in_frame(ts, pose_texts), inno):
-                rec.write(f"{base}/pose", "foxglove.PoseInFrame", tn, pm)
-                rec.write(f"{base}/innovation", "uwbloc.Innovation", tn, im)
+            rec.write_many(t_ns.tolist(), (f"{base}/pose", "foxglove.PoseInFrame", menc.pose_in_frame(ts, pose_texts)),
+                           (f"{base}/innovation", "uwbloc.Innovation", inno))
             rec.write(f"{base}/path", "foxglove.PosesInFrame", int(t_ns[-1]), menc.poses_in_frame(ts[-1], pose_texts))
         for name, tag, t_e, pos_e in ext_tracks:  # [[localize.external]]: poses and path, no innovations
             if not len(t_e):
@@ -701,8 +700,7 @@ def _write_mcap(ctx: StageContext, exp: Experiment, results, ids, A, anchor_est,
             t_ns = menc.ns(t_e)
             ts = menc.times(t_ns)
             pose_texts = menc.poses(pos_e)
-            for tn, pm in zip(t_ns.tolist(), menc.pose_in_frame(ts, pose_texts)):
-                rec.write(f"{base}/pose", "foxglove.PoseInFrame", tn, pm)
+            rec.write_many(t_ns.tolist(), (f"{base}/pose", "foxglove.PoseInFrame", menc.pose_in_frame(ts, pose_texts)))
             rec.write(f"{base}/path", "foxglove.PosesInFrame", int(t_ns[-1]), menc.poses_in_frame(ts[-1], pose_texts))
 
 

@@ -41,6 +41,7 @@ from uwbloc.config import Experiment
 from uwbloc.errors import ConfigError, StageInputError, UwblocError
 from uwbloc.io import mcap_encode as menc
 from uwbloc.io import parquet
+from uwbloc.io.mcap_io import MessageBuffer
 from uwbloc.io.safe_names import safe_name
 from uwbloc.pipeline.base import Output, Stage, StageContext, register
 
@@ -364,7 +365,7 @@ class _Scoring:
         self.windows: dict[str, list] = {}
         self.err: dict[str, list] = {k: [] for k in ERRORS.names}
         self.truth_cols: dict[str, list] = {k: [] for k in TRUTH_TRACK.names}
-        self.msgs: list[tuple[int, int, str, str, bytes]] = []
+        self.msgs = MessageBuffer()   # written in (time, group, topic) order
         self.tum_files: list[str] = []
 
     def add(self, ti: int, tr: dict, truth: _Truth) -> None:
@@ -427,9 +428,8 @@ class _Scoring:
         ts = menc.times(t_ns)
         errs = menc.position_errors(ts, tr["algorithm"], tr["tag"], en[idx], ev[idx, 0], ev[idx, 1], ev[idx, 2], vn[idx])
         poses = menc.pose_in_frame(ts, menc.poses(tr["pos"][idx]))
-        for tn, em, pm in zip(t_ns.tolist(), errs, poses):
-            self.msgs.append((tn, ti, f"{topic}/error", "uwbloc.PositionError", em))
-            self.msgs.append((tn, ti, f"{topic}/pose", "foxglove.PoseInFrame", pm))
+        self.msgs.add(ti, f"{topic}/error", "uwbloc.PositionError", t_ns, errs)
+        self.msgs.add(ti, f"{topic}/pose", "foxglove.PoseInFrame", t_ns, poses)
 
     def write_errors(self) -> None:
         from uwbloc.schemas.score import ERRORS
@@ -459,15 +459,13 @@ class _Scoring:
             idx = np.nonzero(m)[0]
             q = a.quat[idx] if a.quat is not None else None
             t_ns = menc.ns(t_uwb[idx])
-            for tn, pm in zip(t_ns.tolist(), menc.pose_in_frame(menc.times(t_ns), menc.poses(a.pos[idx], q))):
-                self.msgs.append((tn, channel, f"/score/truth/{g}/pose", "foxglove.PoseInFrame", pm))
+            self.msgs.add(channel, f"/score/truth/{g}/pose", "foxglove.PoseInFrame", t_ns,
+                          menc.pose_in_frame(menc.times(t_ns), menc.poses(a.pos[idx], q)))
         self.ctx.write_table("truth_track", _masked(T, ("vx", "vy", "vz")), TRUTH_TRACK)
 
     def write_recording(self) -> None:
-        self.msgs.sort(key=lambda m: (m[0], m[1], m[2]))
         with self.ctx.recording("score") as rec:
-            for tn, _, topic, schema, msg in self.msgs:
-                rec.write(topic, schema, tn, msg)
+            self.msgs.write(rec)
 
 
 def _masked(cols: dict[str, list], float_cols: tuple[str, ...]) -> pa.Table:

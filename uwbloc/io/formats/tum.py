@@ -98,12 +98,17 @@ def read_tum(gt, exp=None) -> Truth:
 
 
 def format_tum(t: np.ndarray, pos: np.ndarray, quat: np.ndarray | None = None) -> str:
-    """TUM text; numbers with 17 significant digits (round-trips float64 exactly)."""
+    """TUM text; numbers with 17 significant digits (round-trips float64 exactly). Without
+    ``quat`` every row ends in the identity quaternion, written once as text ("0 0 0 1", what
+    %.17g gives for 0.0 and 1.0)."""
     t = np.asarray(t, float)
     pos = np.asarray(pos, float).reshape(-1, 3)
-    q = np.tile([0.0, 0.0, 0.0, 1.0], (len(t), 1)) if quat is None else np.asarray(quat, float)
-    rows = np.column_stack([t, pos, q]).tolist()
-    fmt = " ".join(["%.17g"] * 8)  # 17 significant digits round-trip float64 exactly
+    if quat is None:
+        rows = np.column_stack([t, pos]).tolist()
+        fmt = " ".join(["%.17g"] * 4) + " 0 0 0 1"
+    else:
+        rows = np.column_stack([t, pos, np.asarray(quat, float)]).tolist()
+        fmt = " ".join(["%.17g"] * 8)  # 17 significant digits round-trip float64 exactly
     return "\n".join(["# timestamp tx ty tz qx qy qz qw"] + [fmt % tuple(r) for r in rows]) + "\n"
 
 
