@@ -18,7 +18,8 @@ trolley); with one tag it is an ordinary CV filter with an unobservable heading.
 Why hand-written: no library filter handles a varying number of ranges per update with a
 rigid-body range model (filterpy needs an R of matching size each call and has no RTS
 for an EKF; see DEVELOPERS.md); the loop is plain numpy (6x6 states, ~40k updates in a
-few seconds), not numba, because it runs once per experiment.
+few seconds), not numba, because it runs once per experiment: ``rigid-rts`` reuses the
+forward pass ``rigid-ekf`` ran on the same inputs and settings.
 
 Robustness: a range whose normalised innovation exceeds ``chi2.ppf(gate_prob, 1)`` is
 gated (status GATED), except during the first ``warmup`` updates.
@@ -31,6 +32,7 @@ tag's :class:`EstimatorInput` (registered ``multi_tag=True``) and ``params["leve
 from __future__ import annotations
 
 import math
+import pickle
 from typing import Any
 
 import numpy as np
@@ -110,17 +112,41 @@ def _init_pose(d, sig, lev, A, dz) -> tuple[np.ndarray, np.ndarray] | None:
     return best[1], best[2]
 
 
-def _run(inputs: list[EstimatorInput], params: dict[str, Any], smooth: bool, name: str) -> list[EstimatorResult]:
-    from uwbloc.core.estimators.filtering import chi2_ppf
-
+def _settings(params: dict[str, Any]) -> tuple[dict, dict, float, float, float, float, int]:
     p = dict(DEFAULTS)
     p.update({k: v for k, v in params.items() if k in DEFAULTS})
     levers = params.get("lever_arms", {}) or {}
     qa = (float(p["accel_sigma"]) ** 2) * float(p["q_factor"])
     qy = (float(p["yaw_accel_sigma"]) ** 2) * float(p["q_factor"])
     rf = float(p["r_factor"])
+    from uwbloc.core.estimators.filtering import chi2_ppf   # lazy: filtering loads the numba kernels
+
     gate = chi2_ppf(float(p["gate_prob"]), 1) if float(p["gate_prob"]) < 1 else np.inf
-    warmup = int(p["warmup"])
+    return p, levers, qa, qy, rf, gate, int(p["warmup"])
+
+
+# The forward pass of the last call, with the inputs it ran on (held, so the identity test
+# below is sound): ``rigid-rts`` is ``rigid-ekf``'s forward pass plus a smoother, and the
+# localize stage runs both on the same inputs and settings, so the second call reuses the
+# first's pass instead of repeating the ~40 000-event loop.
+_LAST: tuple[tuple, bytes, Any] | None = None
+
+
+def _forward_cached(inputs: list[EstimatorInput], params: dict[str, Any]):
+    global _LAST
+    key = pickle.dumps(sorted(params.items()))   # equal bytes: equal settings (else only a miss)
+    if _LAST is not None and _LAST[1] == key and len(_LAST[0]) == len(inputs) and all(
+            a is b for a, b in zip(_LAST[0], inputs)):
+        return _LAST[2]
+    fw = _forward(inputs, params)
+    _LAST = (tuple(inputs), key, fw)
+    return fw
+
+
+def _forward(inputs: list[EstimatorInput], params: dict[str, Any]) -> dict[str, Any]:
+    """The EKF over every tag's sets (one body state): per event the filtered state and
+    covariance, NIS and counts; per tag the statuses and innovations of its ranges."""
+    p, levers, qa, qy, rf, gate, warmup = _settings(params)
 
     # events: unique set times over all tags; each holds (input index, set row) pairs
     ev_t, ev_i, ev_k = [], [], []
@@ -162,8 +188,6 @@ def _run(inputs: list[EstimatorInput], params: dict[str, Any], smooth: bool, nam
     # (set, anchor) order, then stably sorted by the set's place in t_all, so each event's ranges
     # (its slice [m_start[e], m_start[e + 1])) come in the order, and with the values, that
     # gathering them event by event gave (sets of the event in t_all order, anchors ascending)
-    if not inputs:
-        return []
     ev_of = np.repeat(np.arange(n_ev), np.diff(bounds))   # event of each t_all entry
     pieces = []
     for i, (inp, (usable, lev_i, dz_i)) in enumerate(zip(inputs, prep)):
@@ -234,6 +258,18 @@ def _run(inputs: list[EstimatorInput], params: dict[str, Any], smooth: bool, nam
         m = (G_i == i) & G_done
         innov[i][G_k[m], G_j[m]] = G_v[m]
         status[i][G_k[m], G_j[m]] = np.where(G_use[m], USED, GATED)
+    return dict(uniq_t=uniq_t, xs_f=xs_f, Ps_f=Ps_f, status=status, innov=innov, ev_nis=ev_nis, ev_dof=ev_dof,
+                i_all=i_all, k_all=k_all, ev_of=ev_of, prep=prep, n_upd=n_upd)
+
+
+def _run(inputs: list[EstimatorInput], params: dict[str, Any], smooth: bool, name: str) -> list[EstimatorResult]:
+    if not inputs:
+        return []
+    p, _, qa, qy, _, _, _ = _settings(params)
+    fw = _forward_cached(inputs, params)
+    uniq_t, xs_f, Ps_f, ev_nis, ev_dof = fw["uniq_t"], fw["xs_f"], fw["Ps_f"], fw["ev_nis"], fw["ev_dof"]
+    i_all, k_all, ev_of, prep, n_upd = fw["i_all"], fw["k_all"], fw["ev_of"], fw["prep"], fw["n_upd"]
+    n_ev = len(uniq_t)
 
     xs, Ps = xs_f.copy(), Ps_f.copy()
     if smooth:
@@ -282,7 +318,7 @@ def _run(inputs: list[EstimatorInput], params: dict[str, Any], smooth: bool, nam
             cov[q, :2, :2] = J @ Ps[e][:3, :3] @ J.T
             Jv = np.array([[1, 0, -ry], [0, 1, rx]])
             covv[q, :2, :2] = Jv @ Ps[e][3:, 3:] @ Jv.T
-        st = status[i]
+        st = fw["status"][i].copy()   # each result owns its arrays (the pass is shared)
         nis = np.full(m, np.nan)
         dof = np.zeros(m, int)
         nu = np.zeros(m, int)
@@ -296,7 +332,7 @@ def _run(inputs: list[EstimatorInput], params: dict[str, Any], smooth: bool, nam
         results.append(EstimatorResult(
             algorithm=name, tag=inp.tag, t=inp.t_set[kk].astype(float), set_row=kk.astype(np.int64), pos=pos,
             vel=vel, cov_pos=cov, cov_vel=covv, nis=nis, nis_dof=dof, n_used=nu, n_rejected=nr, status=st,
-            innovation=innov[i], smoothed=smooth,
+            innovation=fw["innov"][i].copy(), smoothed=smooth,
             params={k: p[k] for k in DEFAULTS},
             extras={"body_updates": int(n_upd), "n_gated": int((st == GATED).sum()), "n_downweighted": 0,
                     "mean_nis_per_dof": round(float(np.nansum(ev_nis) / max(1, ev_dof.sum())), 4)}))
