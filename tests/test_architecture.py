@@ -40,12 +40,7 @@ KNOWN_LONG: set[tuple[str, str]] = set()
 LAZY_MARK = "# lazy:"
 # files (relative to the repository) whose function-local imports are not all annotated yet
 PENDING: set[str] = {
-    "uwbloc/core/estimators/api.py",
-    "uwbloc/core/estimators/filtering.py",
-    "uwbloc/core/estimators/noise.py",
-    "uwbloc/core/estimators/pcrlb.py",
     "uwbloc/core/estimators/rigid_body.py",
-    "uwbloc/core/estimators/selfloc.py",
     "uwbloc/io/mcap_io.py",
     "uwbloc/pipeline/localize.py",
     "uwbloc/pipeline/score.py",

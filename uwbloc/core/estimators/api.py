@@ -34,11 +34,15 @@ documented in :class:`EstimatorResult` (``validate()`` checks them; the stage ca
 
 from __future__ import annotations
 
+import importlib
+import pkgutil
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+
+import uwbloc.core.estimators as _estimators
 
 # ---------------------------------------------------------------------------- statuses
 USED = 0            # range entered the update with full weight
@@ -213,12 +217,7 @@ def info(name: str) -> AlgorithmInfo:
 
 def load_algorithms() -> None:
     """Import every module of ``uwbloc.core.estimators`` so their algorithms register."""
-    import importlib
-    import pkgutil
-
-    import uwbloc.core.estimators as pkg
-
-    for m in pkgutil.iter_modules(pkg.__path__):
+    for m in pkgutil.iter_modules(_estimators.__path__):
         if not m.name.startswith("_") and m.name != "api":
             importlib.import_module(f"uwbloc.core.estimators.{m.name}")
 

@@ -53,7 +53,7 @@ def chi2_ppf(prob: float, dof: int) -> float:
     """The chi-square quantile, computed as scipy.stats' ``chi2.ppf`` computes it (its
     ``chi2_gen._ppf`` is ``2 gammaincinv(dof / 2, prob)``), from scipy.special: importing
     scipy.stats costs 0.5-0.6 s more (seconds under load) and localize paid it on every run."""
-    from scipy.special import gammaincinv
+    from scipy.special import gammaincinv  # lazy: scipy.special (~0.2 s), only when a quantile is computed
 
     return float(2.0 * gammaincinv(dof / 2.0, prob))
 

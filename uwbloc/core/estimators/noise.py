@@ -274,7 +274,7 @@ def _colored(inp: EstimatorInput, s: np.ndarray, rho: np.ndarray, cnt: np.ndarra
 
 def _brent(f, x0: float, span: float, xatol: float) -> tuple[float, float]:
     """Maximise f(log x) over [log x0 - span, log x0 + span]: -> (x, f)."""
-    from scipy.optimize import minimize_scalar
+    from scipy.optimize import minimize_scalar  # lazy: scipy.optimize (~0.2-0.4 s), only for the accel search
 
     lo, hi = math.log(x0) - span, math.log(x0) + span
     r = minimize_scalar(lambda v: -f(math.exp(v)), bounds=(lo, hi), method="bounded", options={"xatol": xatol})

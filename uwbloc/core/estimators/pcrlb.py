@@ -33,8 +33,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from uwbloc.core.estimators.motion import process_noise, transition
-from uwbloc.core.estimators.ranging import predicted_ranges
+from uwbloc.core.estimators.motion import CONTINUOUS, PIECEWISE, process_noise, transition
+from uwbloc.core.estimators.ranging import predicted_ranges, vertical_offsets
 
 
 def pcrlb(t_set: np.ndarray, truth_at: "callable", present: np.ndarray, sigma: np.ndarray, anchors: np.ndarray,
@@ -115,8 +115,6 @@ def bound_for_input(inp, truth_at, sim: dict, fparams: dict, form: str) -> np.nd
     J_0 = the information of that set's ranges about the position at the truth plus the
     velocity prior ``init_vel_sigma``; earlier sets get NaN.
     """
-    from uwbloc.core.estimators.ranging import vertical_offsets
-
     D = inp.dimension
     S = 2 * D
     valid = inp.valid()
@@ -166,9 +164,6 @@ def kind_bounds(inp, truth_at, sim: dict, fparams: dict) -> dict[str, np.ndarray
     which is the inverse of the whole trajectory's Fisher information restricted to the step
     (the Bayesian CRLB of a smoother for a linear-Gaussian model with H at the truth).
     """
-    from uwbloc.core.estimators.motion import CONTINUOUS, PIECEWISE
-    from uwbloc.core.estimators.ranging import vertical_offsets
-
     D = inp.dimension
     S = 2 * D
     n = inp.n_sets
@@ -251,7 +246,7 @@ def truth_interpolator(sim: dict, t: np.ndarray, pos: np.ndarray, vel: np.ndarra
     """The true position at any time from the truth's samples: exact on the dwna path; the
     cubic Hermite (the conditional mean, within millimetres over 0.5 s) for the cwna walk."""
     if sim.get("motion_model") == "cwna":
-        from uwbloc.core.simulate import hermite_at
+        from uwbloc.core.simulate import hermite_at  # lazy: ~15 ms, cwna only (every localize imports pcrlb)
 
         t = np.asarray(t, float)
         pos = np.asarray(pos, float)

@@ -83,6 +83,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -458,7 +459,6 @@ def complete_distances(R: np.ndarray) -> np.ndarray:
         return lo, hi
 
     with np.errstate(all="ignore"):
-        import warnings
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             lo, hi = bounds(Rf)                 # anchor-anchor through points
