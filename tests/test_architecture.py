@@ -41,7 +41,6 @@ LAZY_MARK = "# lazy:"
 # files (relative to the repository) whose function-local imports are not all annotated yet
 PENDING: set[str] = {
     "uwbloc/core/estimators/rigid_body.py",
-    "uwbloc/io/mcap_io.py",
     "uwbloc/pipeline/localize.py",
     "uwbloc/pipeline/score.py",
     "uwbloc/report/base.py",

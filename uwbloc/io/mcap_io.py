@@ -90,7 +90,7 @@ class Recording:
 
     def __enter__(self) -> "Recording":
         import foxglove   # lazy: the SDK's native module (0.03 s) is paid only by commands that record
-        from foxglove.mcap import MCAPCompression, MCAPWriteOptions
+        from foxglove.mcap import MCAPCompression, MCAPWriteOptions  # lazy: the SDK, only for commands that record
 
         self._ctx = atomic_path(self.path)
         tmp = self._ctx.__enter__()
@@ -104,7 +104,7 @@ class Recording:
         log = self._channels.get(topic)
         if log is not None:
             return log
-        from foxglove import Channel, Schema
+        from foxglove import Channel, Schema  # lazy: the SDK, only for commands that record (__enter__ loaded it)
 
         if schema_name not in self._schemas:
             self._schemas[schema_name] = Schema(name=schema_name, encoding="jsonschema",
@@ -192,7 +192,7 @@ class MessageBuffer:
 
 def read_messages(path: str | Path, topics: list[str] | None = None):
     """Yield (topic, schema_name, log_time_ns, decoded dict) with the Python reader."""
-    from mcap.reader import make_reader
+    from mcap.reader import make_reader  # lazy: mcap's reader (~0.02 s), only to read back; ingest imports to_ns
 
     with open(path, "rb") as f:
         r = make_reader(f)
