@@ -41,8 +41,6 @@ LAZY_MARK = "# lazy:"
 # files (relative to the repository) whose function-local imports are not all annotated yet
 PENDING: set[str] = {
     "uwbloc/core/estimators/rigid_body.py",
-    "uwbloc/pipeline/localize.py",
-    "uwbloc/pipeline/score.py",
     "uwbloc/report/base.py",
     "uwbloc/report/sections/calibration.py",
     "uwbloc/report/sections/headline.py",

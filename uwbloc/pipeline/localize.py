@@ -35,15 +35,20 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from uwbloc.config import Experiment
-from uwbloc.core.estimators import losses
+from uwbloc.config import Experiment, GroundTruth
+from uwbloc.core.estimators import api, losses
 from uwbloc.core.estimators.api import STATUS as _STATUS_NAMES
+from uwbloc.core.estimators.api import EstimatorInput
 from uwbloc.core.estimators.params import DEFAULT_ALGORITHMS as _DEFAULT_ALGORITHMS
+from uwbloc.core.estimators.params import DEFAULTS
 from uwbloc.errors import ConfigError, StageInputError
 from uwbloc.io import parquet
 from uwbloc.io import mcap_encode as menc
+from uwbloc.io.formats import get_truth_reader
 from uwbloc.io.mcap_io import to_ns
 from uwbloc.pipeline.base import Output, Stage, StageContext, register
+from uwbloc.schemas.foxglove import anchor_scene
+from uwbloc.schemas.trajectory import ANCHORS, PCRLB, RANGES_USED, TRAJECTORY, TUNING
 
 DEFAULT_ALGORITHMS = list(_DEFAULT_ALGORITHMS)   # the list lives with the estimators' defaults (params.py)
 
@@ -53,7 +58,7 @@ _STATUS_BY_CODE = np.array([_STATUS_NAMES[c] for c in range(max(_STATUS_NAMES) +
 
 
 def _params(exp: Experiment) -> dict:
-    from uwbloc.core.estimators import api, tuning
+    from uwbloc.core.estimators import tuning  # lazy: the numba kernels (~0.2 s): score and report import this module
 
     api.load_algorithms()
     s = exp.section("localize")
@@ -148,9 +153,6 @@ def _external_entries(exp: Experiment) -> Any:
 
 def _read_external(exp: Experiment, e: dict):
     """-> (t (UWB clock), pos (n, 3)) of one external trajectory, via the truth readers."""
-    from uwbloc.config import GroundTruth
-    from uwbloc.io.formats import get_truth_reader
-
     gt = GroundTruth(file=Path(e["file"]), format=e["format"], clock_offset=0.0, options=dict(e["options"]))
     if not gt.file.exists():
         raise StageInputError(f"{exp.config_path}: [[localize.external]] {e['name']}: {gt.file} does not exist")
@@ -197,8 +199,6 @@ def range_times(tab: pa.Table, slot_s: float) -> np.ndarray:
 
 def build_inputs(exp: Experiment, tab: pa.Table) -> list[tuple[Any, np.ndarray, np.ndarray, np.ndarray]]:
     """-> per tag: (EstimatorInput, row indices of the tag's table rows, their set row k, node column j)."""
-    from uwbloc.core.estimators.api import EstimatorInput
-
     for c in ("set_index", "t_package", "tag", "node", "distance_m", "valid", "sigma_m"):
         if c not in tab.column_names:
             raise StageInputError(f"apply/ranges.parquet has no column {c!r} (columns: {tab.column_names})")
@@ -279,8 +279,6 @@ def truth_positions(exp: Experiment, t: np.ndarray, dim: int, tag: str) -> np.nd
     if gt is None or isinstance(gt.clock_offset, str) or not gt.file_for(tag).is_file():
         return None
     gt = gt.for_tag(tag)
-    from uwbloc.io.formats import get_truth_reader
-
     truth = get_truth_reader(gt.format, f"{exp.config_path}: ")(gt, exp)
     tt = np.asarray(truth.t, float)
     tq = np.asarray(t, float) + float(gt.clock_offset)
@@ -294,8 +292,6 @@ def truth_positions(exp: Experiment, t: np.ndarray, dim: int, tag: str) -> np.nd
 # ------------------------------------------------------------------------------ run
 def _run(ctx: StageContext) -> dict:
     """Load apply/ranges.parquet -> per tag: noise identification, every estimator -> write."""
-    from uwbloc.core.estimators import api
-
     exp, p = ctx.exp, ctx.params
     tab = ctx.read_table("apply", "ranges")
     per_tag = build_inputs(exp, tab)
@@ -340,7 +336,7 @@ def _run(ctx: StageContext) -> dict:
 def _tag_setup(ctx: StageContext, exp: Experiment, p: dict, inp, summary: dict, tune_rows: dict):
     """One tag: identify its noise (unless the user fixed it), then the tuning grid when asked.
     -> (the input with the identified sigma, the filter parameters, the NoiseEstimate or None)."""
-    from uwbloc.core.estimators.noise import identify_noise
+    from uwbloc.core.estimators.noise import identify_noise  # lazy: the numba kernels (~0.2 s): score and report import this module
 
     fprm = dict(p["filter"])
     noise = None
@@ -374,7 +370,7 @@ def _noise_warnings(ctx: StageContext, exp: Experiment, p: dict, tag: str, noise
 
 def _tune(exp: Experiment, p: dict, inp, fprm: dict, summary: dict, tune_rows: dict) -> None:
     """The Q/R grid (thesis 7.2) around the current parameters; its best point is applied."""
-    from uwbloc.core.estimators import tuning
+    from uwbloc.core.estimators import tuning  # lazy: the numba kernels (~0.2 s): score and report import this module
 
     crit = p["tune"]
     truth = truth_positions(exp, inp.t_set, inp.dimension, inp.tag) if crit == "rmse" else None
@@ -394,8 +390,6 @@ def _tune(exp: Experiment, p: dict, inp, fprm: dict, summary: dict, tune_rows: d
 def _algorithm_params(p: dict, alg: str, fprm: dict, noise) -> dict:
     """The parameters of one algorithm: the common ones it declares (api registry), the
     identified process noise in its own motion model, then its ``[localize.<alg>]`` table."""
-    from uwbloc.core.estimators import api
-
     inf = api.info(alg)
     if inf.params == "filter":
         prm = dict(fprm)
@@ -408,8 +402,6 @@ def _algorithm_params(p: dict, alg: str, fprm: dict, noise) -> dict:
 
 
 def _estimate(exp: Experiment, p: dict, alg: str, inp, fprm: dict, noise):
-    from uwbloc.core.estimators import api
-
     try:
         return api.get_algorithm(alg)(inp, _algorithm_params(p, alg, fprm, noise))
     except ValueError as e:
@@ -419,8 +411,6 @@ def _estimate(exp: Experiment, p: dict, alg: str, inp, fprm: dict, noise):
 def _run_joint(exp: Experiment, p: dict, inputs: list, fprms: list[dict]) -> dict:
     """Multi-tag algorithms (registered ``multi_tag``, e.g. rigid-rts, selfloc): one call with
     every tag's input (and the lever arms where declared); their per-tag results by (alg, tag)."""
-    from uwbloc.core.estimators import api
-
     joint: dict[tuple[str, str], Any] = {}
     for alg in p["algorithms"]:
         inf = api.info(alg)
@@ -442,8 +432,6 @@ def _check_result(ctx: StageContext, alg: str, inp, res, summary: dict, noise=No
     that did not converge, a filter whose NIS is outside its chi-square interval, with its
     likely cause: a low NIS after the identification inflated R for correlated range errors is
     that inflation, not a written value)."""
-    from uwbloc.core.estimators import api
-
     ex = {kk: v for kk, v in res.extras.items()
           if _json_scalar(v) or (isinstance(v, dict) and all(_json_scalar(vv) for vv in v.values()))}
     summary["estimates"][f"{alg}/{inp.tag}"] = {"n": len(res.t), "bound": api.info(alg).bound, **ex}
@@ -495,8 +483,6 @@ class _Outputs:
                  ("cov_vxvx", "cov_vel", 0, 0), ("cov_vyvy", "cov_vel", 1, 1), ("cov_vzvz", "cov_vel", 2, 2))
 
     def __init__(self, tab: pa.Table, slot_s: float):
-        from uwbloc.schemas.trajectory import RANGES_USED, TRAJECTORY
-
         self.traj: dict[str, list] = {f.name: [] for f in TRAJECTORY}
         self.used: dict[str, list] = {f.name: [] for f in RANGES_USED}
         self.results: list[tuple[str, Any, Any]] = []
@@ -571,8 +557,6 @@ class _Outputs:
         return counts
 
     def write(self, ctx: StageContext, tune_rows: dict, exp: Experiment, inputs: list) -> None:
-        from uwbloc.schemas.trajectory import RANGES_USED, TRAJECTORY, TUNING
-
         # the position, velocity, covariance and NIS columns: NaN and inf are written as nulls (not t)
         traj = parquet.columns(self.traj, [c[0] for c in self._TRAJ_COLS + self._COV_COLS] + ["nis"])
         used = parquet.columns(self.used, ["t_node", "distance_m", "sigma_m", "innovation_m", "weight"])
@@ -585,8 +569,6 @@ class _Outputs:
 
 def _write_anchors(ctx: StageContext, exp: Experiment, inp, anchor_est: dict) -> None:
     """anchors.parquet: the configured positions, plus each estimating algorithm's estimate."""
-    from uwbloc.schemas.trajectory import ANCHORS
-
     ids, A, known = inp.anchor_ids, inp.anchors, inp.anchor_known
     D = exp.dimension
     an: dict[str, list] = {f.name: [] for f in ANCHORS}
@@ -609,14 +591,11 @@ def _pcrlb_table(ctx: StageContext, exp: Experiment, inputs: list, p: dict) -> d
     """Simulated experiments: the bound of each estimator kind per set along the true path
     (``filter``: causal PCRLB; ``smoother``: fixed-interval bound), with the simulation's own
     process and noise (uwbloc.core.estimators.pcrlb.kind_bounds)."""
-    from uwbloc.core.estimators import pcrlb
+    from uwbloc.core.estimators import pcrlb  # lazy: the numba kernels (~0.2 s): score and report import this module
 
     sim = exp.data.get("simulation")
     if not isinstance(sim, dict) or exp.ground_truth is None:
         return {}
-    from uwbloc.core.estimators.params import DEFAULTS
-    from uwbloc.schemas.trajectory import PCRLB
-
     cols: dict[str, list] = {f.name: [] for f in PCRLB}
     out = {}
     paths: dict[Path, Any] = {}   # one read per truth file (one file may serve every tag)
@@ -645,8 +624,7 @@ def _pcrlb_table(ctx: StageContext, exp: Experiment, inputs: list, p: dict) -> d
 
 def _sim_truth(ctx: StageContext, exp: Experiment, sim: dict, tag: str):
     """The simulation's exact path of ``tag`` (pcrlb.truth_interpolator), or None with a warning."""
-    from uwbloc.core.estimators import pcrlb
-    from uwbloc.io.formats import get_truth_reader
+    from uwbloc.core.estimators import pcrlb  # lazy: the numba kernels (~0.2 s): score and report import this module
 
     try:
         gt = exp.ground_truth.for_tag(tag)
@@ -663,8 +641,6 @@ def _sim_truth(ctx: StageContext, exp: Experiment, sim: dict, tag: str):
 
 
 def _write_mcap(ctx: StageContext, exp: Experiment, results, ids, A, anchor_est, ext_tracks=()) -> None:
-    from uwbloc.schemas.foxglove import anchor_scene
-
     t_all = [r.t for _, _, r in results if len(r.t)]
     t0 = min(float(np.min(t)) for t in t_all) if t_all else 0.0
     names = sorted({a for a, _, _ in results} | {x[0] for x in ext_tracks})

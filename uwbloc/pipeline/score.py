@@ -38,12 +38,18 @@ import numpy as np
 import pyarrow as pa
 
 from uwbloc.config import Experiment
+from uwbloc.core import association as asc
+from uwbloc.core import metrics
+from uwbloc.core.association import OffsetEstimate, TruthSeries
 from uwbloc.errors import ConfigError, StageInputError, UwblocError
 from uwbloc.io import mcap_encode as menc
 from uwbloc.io import parquet
+from uwbloc.io.formats import get_truth_reader
+from uwbloc.io.formats.tum import write_tum
 from uwbloc.io.mcap_io import MessageBuffer
 from uwbloc.io.safe_names import safe_name
 from uwbloc.pipeline.base import Output, Stage, StageContext, register
+from uwbloc.schemas.score import ANCHOR_ERRORS, ERRORS, RANGE_RESIDUALS, TRUTH_TRACK
 
 STAGE = "score"
 
@@ -92,9 +98,6 @@ def _inputs(exp: Experiment) -> list[Path]:
 def load_truth(exp: Experiment, tag: str | None = None):
     """Read the experiment's ground truth (``tag``'s own file when there is one per tag) with
     its registered reader -> (Truth, TruthSeries)."""
-    from uwbloc.core.association import TruthSeries
-    from uwbloc.io.formats import get_truth_reader
-
     gt = exp.ground_truth if tag is None else exp.ground_truth.for_tag(tag)
     reader = get_truth_reader(gt.format, f"{exp.config_path}: ground_truth.format: ")
     truth = reader(gt, exp)
@@ -196,8 +199,6 @@ def _truths(exp: Experiment, p: dict, tags: list[str]) -> dict[str, _Truth]:
     """{tag: its truth}. One ``[ground_truth] file`` serves every tag; a file name holding
     ``{tag}`` (``"truth/{tag}.csv"``) is one file per tag, with the tag's safe file name put in
     (an id from the data never becomes a path on its own). Tags without a file are left out."""
-    from uwbloc.core import association as asc
-
     out: dict[str, _Truth] = {}
     shared = None
     for g in tags:
@@ -216,8 +217,6 @@ def _truths(exp: Experiment, p: dict, tags: list[str]) -> dict[str, _Truth]:
 
 def _run(ctx: StageContext) -> dict:
     """apply/ranges + localize/trajectory + the truth -> clock offset -> per track metrics -> write."""
-    from uwbloc.schemas.score import ANCHOR_ERRORS, RANGE_RESIDUALS
-
     exp, p = ctx.exp, ctx.params
     levers = {t.id: np.asarray(t.lever_arm, float) for t in exp.tags}
     tracks = _tracks(ctx.read_table("localize", "trajectory"), p["algorithms"])
@@ -260,8 +259,6 @@ def _run(ctx: StageContext) -> dict:
 
 
 def _truth_summary(t: _Truth) -> dict:
-    from uwbloc.core import association as asc
-
     s = t.series
     rej = t.truth.extras.get("rejected", []) if t.truth.extras else []
     gaps = asc.find_gaps(s.t, t.gap)
@@ -317,8 +314,6 @@ def _by_truth(truths: dict[str, _Truth], tags) -> list[tuple[_Truth, list[str]]]
 def _pooled(ests: list):
     """One clock for every truth file: per-file offset estimates pooled by inverse variance
     (their bootstrap std); a single estimate is returned as it is."""
-    from uwbloc.core.association import OffsetEstimate
-
     if len(ests) == 1:
         return ests[0]
     w = np.array([1.0 / max(e.std_s, 1e-9) ** 2 for e in ests])
@@ -332,8 +327,6 @@ def _pooled(ests: list):
 
 
 def _offset_from_tracks(exp: Experiment, p: dict, src: list[dict], truths: dict[str, _Truth], levers: dict):
-    from uwbloc.core import association as asc
-
     ests = []
     for truth, tags in _by_truth(truths, [tr["tag"] for tr in src]):
         mine = [tr for tr in src if tr["tag"] in tags]
@@ -357,8 +350,6 @@ class _Scoring:
     scores.json, windows.json, errors.parquet, truth_track.parquet, tum/ pairs, score.mcap."""
 
     def __init__(self, ctx: StageContext, p: dict, offset: float, levers: dict):
-        from uwbloc.schemas.score import ERRORS, TRUTH_TRACK
-
         self.ctx, self.p, self.offset, self.levers, self.dims = ctx, p, offset, levers, p["dimension"]
         self.bounds, self.loc_estimates = _bound_tables(ctx, ctx.exp)
         self.scores: dict[str, dict] = {}
@@ -369,9 +360,6 @@ class _Scoring:
         self.tum_files: list[str] = []
 
     def add(self, ti: int, tr: dict, truth: _Truth) -> None:
-        from uwbloc.core import association as asc
-        from uwbloc.core import metrics
-
         key = f"{tr['algorithm']}/{tr['tag']}"
         a = asc.associate(truth.series, tr["t"], offset_s=self.offset, max_gap_s=truth.gap,
                           lever=self.levers.get(tr["tag"], np.zeros(3)))
@@ -409,8 +397,6 @@ class _Scoring:
 
     def _tum(self, tr: dict, a) -> None:
         """The associated pairs for evo (2D: z = 0 in both, so evo's 3D APE is the 2D error)."""
-        from uwbloc.io.formats.tum import write_tum
-
         ok = a.ok
         est_p, ref_p = tr["pos"][ok].copy(), a.pos[ok].copy()
         if self.dims == 2:
@@ -432,16 +418,11 @@ class _Scoring:
         self.msgs.add(ti, f"{topic}/pose", "foxglove.PoseInFrame", t_ns, poses)
 
     def write_errors(self) -> None:
-        from uwbloc.schemas.score import ERRORS
-
         self.ctx.write_table("errors", _masked(self.err, ("error_m", "ex", "ey", "ez", "vel_error_mps", "z",
                                                           "truth_x", "truth_y", "truth_z")), ERRORS)
 
     def truth_tracks(self, truths: dict[str, _Truth], tags: list[str], channel: int) -> None:
         """truth_track.parquet: each tag's truth at the truth's own rate, on the UWB clock."""
-        from uwbloc.core import association as asc
-        from uwbloc.schemas.score import TRUTH_TRACK
-
         T = self.truth_cols
         for g in tags:
             series = truths[g].series
@@ -494,8 +475,6 @@ def _offset_from_ranges(ctx: StageContext, exp: Experiment, applied: dict | None
     """Clock offset from the valid ranges of apply/ranges.parquet against the true path
     (anchors with known positions only; at most ``offset_max_ranges`` ranges, evenly spaced;
     with one truth file per tag, per file and pooled)."""
-    from uwbloc.core import association as asc
-
     if applied is None:
         if required:
             raise StageInputError(f"{exp.root}: [score] offset_method = \"ranges\" needs apply/ranges.parquet")
@@ -539,8 +518,6 @@ def _range_residuals(ctx: StageContext, applied: dict | None, truths: dict, leve
     truth's z (lever arm included), or, in a 2D experiment, the tag's configured ``height``
     (what the estimators assume); planar otherwise. A 2D truth whose z is 0 throughout, with
     anchors above the floor and no tag height, is warned about (the z is likely missing)."""
-    from uwbloc.core import association as asc
-
     if applied is None:
         return {}
     exp = ctx.exp
