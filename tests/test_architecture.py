@@ -41,14 +41,6 @@ LAZY_MARK = "# lazy:"
 # files (relative to the repository) whose function-local imports are not all annotated yet
 PENDING: set[str] = {
     "uwbloc/core/estimators/rigid_body.py",
-    "uwbloc/report/base.py",
-    "uwbloc/report/sections/calibration.py",
-    "uwbloc/report/sections/headline.py",
-    "uwbloc/report/sections/residuals.py",
-    "uwbloc/report/sections/selfloc.py",
-    "uwbloc/report/sections/simulation.py",
-    "uwbloc/report/sections/tracks.py",
-    "uwbloc/report/sections/twr.py",
 }
 
 

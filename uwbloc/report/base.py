@@ -16,6 +16,10 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+import pyarrow as pa
+
+import uwbloc.report.sections as _sections
 from uwbloc.config import Experiment
 from uwbloc.io import atomic
 
@@ -105,7 +109,7 @@ def subplots(nrows: int = 1, ncols: int = 1, *, figsize=None, **kw):
     """``pyplot.subplots`` without pyplot: a bare ``matplotlib.figure.Figure`` (saved through
     the Agg canvas by ``savefig``). Importing pyplot costs 0.3-0.6 s, a tenth of a report;
     these figures need no window manager and no global state."""
-    from matplotlib.figure import Figure   # matplotlib is heavy: only when a figure is drawn
+    from matplotlib.figure import Figure   # lazy: matplotlib is heavy, only when a figure is drawn
 
     fig = Figure(figsize=figsize)
     return fig, fig.subplots(nrows, ncols, **kw)
@@ -115,7 +119,7 @@ def read_parquet(path, columns: Sequence[str] | None = None):
     """A Parquet file as a pyarrow Table, through ``ParquetFile`` rather than
     ``pq.read_table``: the latter imports ``pyarrow.dataset`` (0.4-0.6 s), a quarter of a
     small report's time."""
-    import pyarrow.parquet as pq   # ~0.08 s on top of pyarrow: only when a table is read
+    import pyarrow.parquet as pq   # lazy: ~0.08 s on top of pyarrow, only when a table is read
 
     with pq.ParquetFile(path) as f:
         return f.read(columns=list(columns) if columns is not None else None)
@@ -130,9 +134,7 @@ def numpy_columns(t) -> dict[str, Any]:
     """A pyarrow Table as numpy columns, converted in Arrow (no Python object per number):
     floats, and integers with nulls, as float64 with NaN for null; other integers as int64;
     booleans as bool (null = False); text and dictionary columns as object arrays (null = None)."""
-    import numpy as np
-    import pyarrow as pa
-    import pyarrow.compute as pc
+    import pyarrow.compute as pc   # lazy: ~0.04 s, only when a table is converted (not for a fresh report)
 
     out: dict[str, Any] = {}
     for name in t.column_names:
@@ -203,7 +205,7 @@ class ReportContext:
                 out[fmt] = f"figures/{name}.{fmt}"
                 atomic.write_bytes(self.stage.path(out[fmt]), figure_bytes(fig, fmt))
         if getattr(fig.canvas, "manager", None) is not None:  # a pyplot figure: release it
-            import matplotlib.pyplot as plt   # only a pyplot figure (already imported) gets here
+            import matplotlib.pyplot as plt   # lazy: pyplot is heavy; only pyplot figures (pyplot loaded already) get here
 
             plt.close(fig)
         self.blocks.append(Block("figure", self.section.name, {"name": name, "caption": caption,
@@ -211,10 +213,8 @@ class ReportContext:
 
 
 def load_sections() -> list[ReportSection]:
-    import uwbloc.report.sections as pkg   # local: the section modules import this module
-
     secs = []
-    for m in sorted(pkgutil.iter_modules(pkg.__path__), key=lambda m: m.name):
+    for m in sorted(pkgutil.iter_modules(_sections.__path__), key=lambda m: m.name):
         mod = importlib.import_module(f"uwbloc.report.sections.{m.name}")
         if hasattr(mod, "SECTION"):
             secs.append(mod.SECTION)

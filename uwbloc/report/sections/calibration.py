@@ -57,7 +57,7 @@ def _render_apply(rc) -> None:
 
 
 def _render_calibration(rc) -> None:
-    import matplotlib.pyplot as plt   # heavy: only when the section is drawn
+    import matplotlib.pyplot as plt   # lazy: pyplot is heavy, only when the section is drawn
 
     cal = rc.read_table("calibrate", "calibration").to_pydict()
     pts = rc.read_table("calibrate", "points").to_pydict()

@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pyarrow.compute as pc
 
 from uwbloc.report.base import ReportSection, estimator_rank, numpy_columns, read_parquet, subplots
 
@@ -55,8 +56,6 @@ def load_errors(exp) -> dict | None:
         return None
     if "errors.parquet" not in listed or not (d / "errors.parquet").exists():
         return None
-    import pyarrow.compute as pc
-
     t = read_parquet(d / "errors.parquet")
     want = [c for c in ("algorithm", "tag", "t", "status", "error_m", "x", "y", "truth_x", "truth_y")
             if c in t.column_names]
@@ -177,7 +176,7 @@ def _over_time(rc, err, keys, cols, rmse) -> None:
 
 
 def _track(rc, err, keys, rmse) -> None:
-    from mpl_toolkits.axes_grid1.inset_locator import mark_inset
+    from mpl_toolkits.axes_grid1.inset_locator import mark_inset   # lazy: matplotlib is heavy, only when the track is drawn
 
     ranked = sorted((k for k in keys if rmse.get(k) is not None), key=lambda k: rmse[k])
     if not ranked:

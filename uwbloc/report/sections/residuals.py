@@ -57,7 +57,7 @@ def _render(rc) -> None:
     t0 = float(np.min(t[ok]))
     lim = np.nanpercentile(np.abs(r[ok & valid]), 99.5) if np.any(ok & valid) else 1.0
     lim = float(max(min(lim * 1.3, 5.0), 0.05))
-    import matplotlib
+    import matplotlib   # lazy: matplotlib is heavy, only when a figure is drawn
 
     colors = matplotlib.rcParams["axes.prop_cycle"].by_key()["color"]
     for name, xs, xlabel, caption in (

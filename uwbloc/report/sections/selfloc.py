@@ -77,7 +77,7 @@ def _render(rc) -> None:
 
 
 def _cost_figure(rc, hist: str) -> None:
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt   # lazy: pyplot is heavy, only when a figure is drawn
 
     phases = []
     for part in hist.split(";"):
@@ -108,7 +108,7 @@ SUBSETS = "selfloc_subsets.parquet"
 
 def _figures(rc, known_ids) -> None:
     """Figures 7.6 / 7.7 from the subset solutions the localize stage wrote, if it did."""
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt   # lazy: pyplot is heavy, only when a figure is drawn
 
     d = rc.exp.stage_dir("localize")
     try:

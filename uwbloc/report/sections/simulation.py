@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from uwbloc.core.simulate import expected_valid_distribution
 from uwbloc.report.base import ReportSection
 
 
@@ -24,8 +25,6 @@ def _applies(exp) -> bool:
 
 
 def _render(rc) -> None:
-    from uwbloc.core.simulate import expected_valid_distribution
-
     s = _sim(rc.exp)
     args = " ".join(str(a) for a in s.get("args", []))
     rc.text(f"Made by `uwbloc simulate <folder> {args}` (model: docs/simulation.md).")

@@ -19,6 +19,7 @@ import json
 
 import numpy as np
 
+from uwbloc.io.formats import get_truth_reader
 from uwbloc.io.safe_names import safe_name
 from uwbloc.report.base import ReportSection, read_columns, read_parquet
 
@@ -36,8 +37,6 @@ def _truth(exp):
     gt = exp.ground_truth
     if gt is None:
         return None
-    from uwbloc.io.formats import get_truth_reader
-
     off = gt.clock_offset
     if isinstance(off, str):
         s = exp.stage_dir("score") / "summary.json"
@@ -63,7 +62,7 @@ def _ellipse(ax, x, y, cxx, cxy, cyy, color):
 
 
 def _figures(rc, traj: dict, truth) -> None:
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt   # lazy: pyplot is heavy, only when a figure is drawn
 
     alg = np.array(traj["algorithm"], dtype=object)
     tag = np.array(traj["tag"], dtype=object)

@@ -193,7 +193,7 @@ def _render(rc) -> None:
                "method, whose bias they absorb)", rows, sim)
     errs = [(r["name"], r["errors"]) for r in rows if r["errors"].size]
     if errs:
-        import matplotlib.pyplot as plt   # heavy: only when a figure is drawn
+        import matplotlib.pyplot as plt   # lazy: pyplot is heavy, only when a figure is drawn
 
         fig, ax = plt.subplots(figsize=(6.5, 3.2))
         ax.boxplot([1e3 * e for _, e in errs], whis=(2.5, 97.5), showfliers=False)
