@@ -220,17 +220,36 @@ class OffsetEstimate:
     at_bound: bool               # optimum on the edge of the search range (not trustworthy)
 
 
-def _interp_pos(tt: np.ndarray, track: np.ndarray, tq: np.ndarray, gap: float) -> np.ndarray:
-    """Linear interpolation of ``track`` at ``tq``; NaN outside the span or in a gap
-    (the same rules as :func:`associate`, position only: the offset search's inner loop)."""
-    outside = (tq < tt[0]) | (tq > tt[-1])
-    k = np.clip(np.searchsorted(tt, np.where(outside, tt[0], tq), side="right"), 1, len(tt) - 1)
-    dt = tt[k] - tt[k - 1]
-    bad = outside | ((dt > gap) & (tq != tt[k - 1]) & (tq != tt[k]))
-    u = ((tq - tt[k - 1]) / dt)[:, None]
-    out = track[k - 1] + u * (track[k] - track[k - 1])
-    out[bad] = np.nan
-    return out
+class _Interp:
+    """Linear interpolation of a track (truth times ``tt``, positions ``track``) at query
+    times; NaN outside the span or in a gap (the same rules as :func:`associate`, position
+    only: the offset search's inner loop, called once per offset). The differences of the
+    times and positions and the gap flags are computed once, so each call gathers one time
+    and one position row per query (the same floats as ``tt[k] - tt[k-1]`` and
+    ``track[k] - track[k-1]`` taken per call)."""
+
+    def __init__(self, tt: np.ndarray, track: np.ndarray, gap: float):
+        self.tt, self.track = tt, track
+        self.dtt = np.diff(tt)
+        self.dtrack = np.diff(track, axis=0)
+        self.big = self.dtt > gap
+        self.any_big = bool(self.big.any())
+
+    def __call__(self, tq: np.ndarray) -> np.ndarray:
+        tt = self.tt
+        if len(tt) < 2:   # no interval to interpolate in
+            return np.full((len(tq), self.track.shape[1]), np.nan)
+        outside = (tq < tt[0]) | (tq > tt[-1])
+        k1 = np.clip(np.searchsorted(tt, np.where(outside, tt[0], tq), side="right"), 1, len(tt) - 1) - 1
+        t1 = tt[k1]
+        if self.any_big:
+            bad = outside | (self.big[k1] & (tq != t1) & (tq != tt[k1 + 1]))
+        else:
+            bad = outside
+        u = ((tq - t1) / self.dtt[k1])[:, None]
+        out = self.track[k1] + u * self.dtrack[k1]
+        out[bad] = np.nan
+        return out
 
 
 def _sq_err_matrix(truth: TruthSeries, tracks: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
@@ -244,11 +263,10 @@ def _sq_err_matrix(truth: TruthSeries, tracks: list[tuple[np.ndarray, np.ndarray
             track = truth.pos + quat_rotate(truth.quat, lever)
         else:
             track = truth.pos + lever
-        prepared.append((np.asarray(t, float), np.asarray(p, float), track[:, :dims]))
+        prepared.append((np.asarray(t, float), np.asarray(p, float)[:, :dims], _Interp(truth.t, track[:, :dims], gap)))
     rows = []
     for tau in offsets:
-        parts = [np.sum((p[:, :dims] - _interp_pos(truth.t, tr, t + float(tau), gap)) ** 2, axis=1)
-                 for t, p, tr in prepared]
+        parts = [np.sum((p - at(t + float(tau))) ** 2, axis=1) for t, p, at in prepared]
         rows.append(np.concatenate(parts))
     return np.vstack(rows)
 
@@ -319,13 +337,13 @@ def estimate_offset_from_ranges(truth: TruthSeries, t: np.ndarray, d: np.ndarray
             track = truth.pos + quat_rotate(truth.quat, lv)
         else:
             track = truth.pos + lv
-        groups.append((rows, track))
+        groups.append((rows, _Interp(truth.t, track, gap)))
     links = [np.nonzero(link == u)[0] for u in np.unique(link)]
 
     def residuals(tau: float) -> np.ndarray:
         r = np.empty(len(t))
-        for rows, track in groups:
-            p = _interp_pos(truth.t, track, t[rows] + float(tau), gap)
+        for rows, at in groups:
+            p = at(t[rows] + float(tau))
             r[rows] = d[rows] - np.linalg.norm((p - A[rows])[:, :dims], axis=1)
         return r
 
