@@ -29,6 +29,7 @@ experiments: the bound per set along the true path), ``localize.mcap``:
 
 from __future__ import annotations
 
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -485,6 +486,7 @@ class _Outputs:
     def __init__(self, tab: pa.Table, slot_s: float):
         self.traj: dict[str, list] = {f.name: [] for f in TRAJECTORY}
         self.used: dict[str, list] = {f.name: [] for f in RANGES_USED}
+        self.counts: dict[str, dict[str, int]] = {}
         self.results: list[tuple[str, Any, Any]] = []
         self.anchor_est: dict[str, np.ndarray] = {}
         self.reasons_in = _strs(tab, "reason") if "reason" in tab.column_names else np.full(tab.num_rows, None, object)
@@ -543,18 +545,19 @@ class _Outputs:
         U["node"] += self.nodes_in[rows].tolist()
         for c, a in (("t_node", self.tnode_in), ("distance_m", self.d_in), ("sigma_m", self.sig_in)):
             U[c].append(a[rows])
-        U["status"] += names.tolist()
+        status_list = names.tolist()
+        U["status"] += status_list
+        counts = self.counts.setdefault(alg, {})
+        for s_, c in Counter(status_list).items():   # in first-seen order, as the table has them
+            counts[s_] = counts.get(s_, 0) + c
         U["used"] += (names == "used").tolist()
         U["reason"] += [None if r is None else str(r) for r in rs]
         U["innovation_m"].append(np.where(~bad & ~dup, res.innovation[k, j], np.nan))
         U["weight"].append(res.weight[k, j] if res.weight is not None else np.full(n, np.nan))
 
     def status_counts(self) -> dict:
-        counts: dict[str, dict[str, int]] = {}
-        for s_, u in zip(self.used["status"], self.used["algorithm"]):
-            counts.setdefault(u, {}).setdefault(s_, 0)
-            counts[u][s_] += 1
-        return counts
+        """{algorithm: {status: ranges}} over ranges_used (counted as the rows were added)."""
+        return self.counts
 
     def write(self, ctx: StageContext, tune_rows: dict, exp: Experiment, inputs: list) -> None:
         # the position, velocity, covariance and NIS columns: NaN and inf are written as nulls (not t)
