@@ -39,9 +39,7 @@ KNOWN_LONG: set[tuple[str, str]] = set()
 # ``import polars as pl  # lazy: polars (~0.4 s), only for the tables``
 LAZY_MARK = "# lazy:"
 # files (relative to the repository) whose function-local imports are not all annotated yet
-PENDING: set[str] = {
-    "uwbloc/core/estimators/rigid_body.py",
-}
+PENDING: set[str] = set()
 
 
 def _modules() -> dict[str, Path]:
