@@ -265,3 +265,42 @@ def test_chi2_quantile_equals_scipy_stats_without_importing_it():
     for p in (0.0, 0.025, 0.5, 0.9, 0.95, 0.975, 0.99, 0.999, 0.9999, 1 - 1e-9):
         for k in (1, 2, 3, 4, 7, 100, 9354):
             assert chi2_ppf(p, k) == float(chi2.ppf(p, k)), (p, k)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_rts_kernel_equals_filterpy_rts_smoother(dim):
+    """The RTS backward pass (kernels.rts_nb, loops and an eliminated solve) against filterpy's
+    KalmanFilter.rts_smoother on the same filtered states: uneven steps, one zero step."""
+    from filterpy.kalman import KalmanFilter
+
+    from uwbloc.core.estimators.kernels import rts_nb
+
+    rng = np.random.default_rng(dim)
+    S, E = 2 * dim, 300
+    t = np.cumsum(rng.uniform(0.02, 0.3, E))
+    t[120] = t[119]                      # two epochs at one time: F = I, Q = 0
+    xf = rng.normal(size=(E, S))
+    Pf = np.empty((E, S, S))
+    for e in range(E):
+        G = rng.normal(size=(S, S))
+        Pf[e] = G @ G.T * 0.01 + np.eye(S) * 1e-3
+    Fs = np.empty((E, S, S))
+    Qs = np.empty((E, S, S))
+    xp = np.empty((E, S))
+    Pp = np.empty((E, S, S))
+    xp[0], Pp[0], Fs[0], Qs[0] = xf[0], Pf[0], np.eye(S), np.zeros((S, S))
+    for e in range(1, E):
+        dt = t[e] - t[e - 1]
+        Fs[e] = transition(dt, dim)
+        Qs[e] = process_noise(dt, dim, 0.7, MODELS[DEFAULTS.motion_model]) if dt > 0 else np.zeros((S, S))
+        xp[e] = Fs[e] @ xf[e - 1]
+        Pp[e] = Fs[e] @ Pf[e - 1] @ Fs[e].T + Qs[e]
+    xs, Ps = rts_nb(t, xf, Pf, xp, Pp, 0, dim, 0.7, 0)
+    kf = KalmanFilter(dim_x=S, dim_z=1)
+    xs_ref, Ps_ref, _, _ = kf.rts_smoother(xf.copy(), Pf.copy(), Fs, Qs)
+    assert np.allclose(xs, xs_ref, rtol=1e-10, atol=1e-12)
+    assert np.allclose(Ps, Ps_ref, rtol=1e-10, atol=1e-12)
+    assert not np.allclose(xs[:-1], xf[:-1])     # it smoothed
+    # e_first: epochs before it are left as filtered
+    xs2, _ = rts_nb(t, xf, Pf, xp, Pp, 50, dim, 0.7, 0)
+    assert np.array_equal(xs2[:50], xf[:50]) and np.allclose(xs2[50:], xs[50:])

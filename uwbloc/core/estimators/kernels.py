@@ -420,19 +420,91 @@ def run_filter(*, t_ep, ep_ptr, r_anchor, r_d, r_var, anchors, dz, dim, x0, P0, 
 
 @nb.njit(cache=True)
 def rts_nb(t_ep, xf, Pf, xp, Pp, e_first, dim, sigma_a, model):
+    """Rauch-Tung-Striebel backward pass over the filter's stored epochs:
+
+        C_e  = P_f[e] F^T P_p[e+1]^-1
+        x_s[e] = x_f[e] + C_e (x_s[e+1] - x_p[e+1])
+        P_s[e] = P_f[e] + C_e (P_s[e+1] - P_p[e+1]) C_e^T
+
+    with F = [[I, dt I], [0, I]] (dt = t[e+1] - t[e], >= 0). Written as loops over the
+    (2 dim)^2 entries into buffers allocated once: F^T is applied by its structure (column c
+    of P_f F^T is P_f[:, c] + dt P_f[:, c + dim] for a position column), and C_e comes from
+    solving P_p[e+1] C_e^T = (P_f[e] F^T)^T by Gaussian elimination with partial pivoting (no
+    explicit inverse). With small matrix products through BLAS and LAPACK's inverse, each
+    epoch paid ~5 us of call and allocation overhead (noise identification runs this pass
+    dozens of times per tag)."""
     E, S_ = xf.shape
     xs = xf.copy()
     Ps = Pf.copy()
-    F = np.eye(S_)
+    A = np.empty((S_, S_))     # P_f[e] F^T, then C_e
+    M = np.empty((S_, S_))     # P_p[e+1], eliminated in place
+    B = np.empty((S_, S_))     # (P_f[e] F^T)^T, solved in place into C_e^T
+    D = np.empty((S_, S_))     # P_s[e+1] - P_p[e+1], then C_e D
+    dx = np.empty(S_)
     for e in range(E - 2, e_first - 1, -1):
         dt = t_ep[e + 1] - t_ep[e]
         if dt < 0.0:
             dt = 0.0
-        for i in range(dim):
-            F[i, dim + i] = dt
-        C = Pf[e] @ F.T @ np.linalg.inv(Pp[e + 1])
-        xs[e] = xf[e] + C @ (xs[e + 1] - xp[e + 1])
-        Ps[e] = Pf[e] + C @ (Ps[e + 1] - Pp[e + 1]) @ C.T
+        for r in range(S_):
+            for c in range(S_):
+                v = Pf[e, r, c]
+                if c < dim:
+                    v += dt * Pf[e, r, c + dim]
+                B[c, r] = v
+                M[r, c] = Pp[e + 1, r, c]
+        # solve M X = B (X = C_e^T): forward elimination with partial pivoting, back substitution
+        for k in range(S_):
+            piv = k
+            big = abs(M[k, k])
+            for r in range(k + 1, S_):
+                if abs(M[r, k]) > big:
+                    big = abs(M[r, k])
+                    piv = r
+            if big == 0.0:
+                raise ValueError("RTS: singular predicted covariance")
+            if piv != k:
+                for c in range(S_):
+                    tmp = M[k, c]
+                    M[k, c] = M[piv, c]
+                    M[piv, c] = tmp
+                    tmp = B[k, c]
+                    B[k, c] = B[piv, c]
+                    B[piv, c] = tmp
+            for r in range(k + 1, S_):
+                f = M[r, k] / M[k, k]
+                if f != 0.0:
+                    for c in range(k, S_):
+                        M[r, c] -= f * M[k, c]
+                    for c in range(S_):
+                        B[r, c] -= f * B[k, c]
+        for k in range(S_ - 1, -1, -1):
+            for c in range(S_):
+                v = B[k, c]
+                for j in range(k + 1, S_):
+                    v -= M[k, j] * B[j, c]
+                B[k, c] = v / M[k, k]
+        for r in range(S_):          # C_e = X^T
+            for c in range(S_):
+                A[r, c] = B[c, r]
+        for i in range(S_):
+            dx[i] = xs[e + 1, i] - xp[e + 1, i]
+        for r in range(S_):
+            v = xf[e, r]
+            for c in range(S_):
+                v += A[r, c] * dx[c]
+            xs[e, r] = v
+        for r in range(S_):          # D = C_e (P_s[e+1] - P_p[e+1])
+            for c in range(S_):
+                v = 0.0
+                for k in range(S_):
+                    v += A[r, k] * (Ps[e + 1, k, c] - Pp[e + 1, k, c])
+                D[r, c] = v
+        for r in range(S_):          # P_s[e] = P_f[e] + D C_e^T
+            for c in range(S_):
+                v = Pf[e, r, c]
+                for k in range(S_):
+                    v += D[r, k] * A[c, k]
+                Ps[e, r, c] = v
     return xs, Ps
 
 
