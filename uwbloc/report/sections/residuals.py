@@ -60,6 +60,10 @@ def _render(rc) -> None:
     import matplotlib   # lazy: matplotlib is heavy, only when a figure is drawn
 
     colors = matplotlib.rcParams["axes.prop_cycle"].by_key()["color"]
+    # each anchor's and each tag's rows once (string columns: one comparison pass per value,
+    # not one per panel and figure)
+    at = {k: node == k for k in nodes}
+    of = {g: tag == g for g in tags}
     for name, xs, xlabel, caption in (
             ("range_residuals_time", t - t0, "time since first scored range (s)",
              "Range residual against the true distance over time, per anchor (grey: rejected by trim)"),
@@ -68,11 +72,11 @@ def _render(rc) -> None:
         fig, axs = subplots(len(nodes), 1, figsize=(10, 1.9 * len(nodes) + 0.8), sharex=True, squeeze=False)
         for i, k in enumerate(nodes):
             ax = axs[i, 0]
-            bad = _sub(np.nonzero(ok & (node == k) & ~valid)[0])
+            bad = _sub(np.nonzero(ok & at[k] & ~valid)[0])
             if len(bad):
                 ax.plot(xs[bad], np.clip(r[bad], -lim, lim), ".", ms=1.5, color="0.7")
             for j, g in enumerate(tags):
-                m = _sub(np.nonzero(ok & valid & (node == k) & (tag == g))[0])
+                m = _sub(np.nonzero(ok & valid & at[k] & of[g])[0])
                 if len(m):
                     ax.plot(xs[m], r[m], ".", ms=1.5, color=colors[j % len(colors)], label=g if i == 0 else None)
             ax.axhline(0.0, color="k", lw=0.6)
