@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.compute as pc
 
 from uwbloc.report.base import ReportSection, estimator_rank, numpy_columns, read_parquet, subplots
@@ -47,6 +48,11 @@ def _dec(idx: np.ndarray, n: int = MAX_POINTS) -> np.ndarray:
     return idx if len(idx) <= n else idx[np.linspace(0, len(idx) - 1, n).astype(int)]
 
 
+def _is(err: dict, k: str) -> np.ndarray:
+    """The rows of estimator key ``k`` ("algorithm/tag")."""
+    return err["code"] == err["codes"].get(k, -1)
+
+
 def load_errors(exp) -> dict | None:
     """errors.parquet as numpy columns (only when the score stage listed it), or None."""
     d = exp.stage_dir("score")
@@ -62,7 +68,10 @@ def load_errors(exp) -> dict | None:
     t = t.select(want)
     key = pc.binary_join_element_wise(pc.cast(t["algorithm"], "string"), pc.cast(t["tag"], "string"), "/")
     cols = numpy_columns(t.drop_columns(["algorithm", "tag"]))
-    out = {"key": np.asarray(key.to_numpy(zero_copy_only=False), dtype=object), "ok": cols.pop("status") == "ok"}
+    enc = pa.chunked_array(key).combine_chunks().dictionary_encode()   # integer codes: one mask per estimator is an int comparison
+    codes = {v: i for i, v in enumerate(enc.dictionary.to_pylist())}
+    out = {"code": np.asarray(enc.indices.fill_null(-1).to_numpy(zero_copy_only=False), np.int64), "codes": codes,
+           "ok": cols.pop("status") == "ok"}
     out.update(cols)   # t, error_m, x, y, truth_x, truth_y: float64, NaN for null
     return out
 
@@ -123,7 +132,7 @@ def _cdf(rc, err, keys, cols, rmse) -> None:
     fig, ax = subplots(figsize=(8.0, 3.6))
     hi = 0.0
     for k in keys:
-        e = err["error_m"][(err["key"] == k) & err["ok"]]
+        e = err["error_m"][_is(err, k) & err["ok"]]
         e = np.sort(e[np.isfinite(e)])
         if not len(e):
             continue
@@ -150,13 +159,13 @@ def _over_time(rc, err, keys, cols, rmse) -> None:
         shown = sorted(keys, key=lambda k: (rmse.get(k) is None, rmse.get(k) or 0.0))[:MAX_PANELS]
         shown = [k for k in keys if k in shown]
     n = len(shown)
-    allerr = err["error_m"][err["ok"] & np.isin(err["key"], shown)]
+    allerr = err["error_m"][err["ok"] & np.isin(err["code"], [err["codes"].get(k, -1) for k in shown])]
     allerr = allerr[np.isfinite(allerr)]
     top = float(np.percentile(allerr, 99.5)) * 1.1 if len(allerr) else 1.0
     fig, axs = subplots(n, 1, figsize=(9.0, 0.55 + 0.95 * n), sharex=True, sharey=True, squeeze=False)
     clipped = False
     for ax, k in zip(axs[:, 0], shown):
-        m = np.flatnonzero((err["key"] == k) & err["ok"])
+        m = np.flatnonzero(_is(err, k) & err["ok"])
         i = _dec(m)
         e = err["error_m"][i]
         clipped |= bool(np.any(e > top))
@@ -183,7 +192,7 @@ def _track(rc, err, keys, rmse) -> None:
         return
     best, worst = ranked[0], ranked[-1]
     tag = best.split("/", 1)[1] if "/" in best else ""
-    mb = np.flatnonzero((err["key"] == best) & err["ok"] & np.isfinite(err["truth_x"]))
+    mb = np.flatnonzero(_is(err, best) & err["ok"] & np.isfinite(err["truth_x"]))
     if not len(mb):
         return
     tx, ty = err["truth_x"][mb], err["truth_y"][mb]
@@ -214,7 +223,7 @@ def _track(rc, err, keys, rmse) -> None:
     cx, cy = tx[j], ty[j]
     ins = ax.inset_axes([0.62, 0.02, 0.36, 0.36])
     for k, style, c in (((worst, "-", "#d62728"),) if worst != best else ()) + ((best, "-", "#1f77b4"),):
-        m = np.flatnonzero((err["key"] == k) & err["ok"])
+        m = np.flatnonzero(_is(err, k) & err["ok"])
         w = m[(np.abs(err["x"][m] - cx) < half) & (np.abs(err["y"][m] - cy) < half)]
         if len(w):
             ins.plot(err["x"][w], err["y"][w], style, marker=".", ms=3, lw=0.6, color=c, label=k)
