@@ -88,3 +88,26 @@ def test_lever_arm_fit_recovers_a_wrong_lever_arm():
     assert np.allclose(fits[0].estimate[:2], LEVERS[0, :2], atol=0.01)
     assert fits[0].improvement > 0.1
     assert fits[1].shift_m < 0.01 and abs(fits[1].improvement) < 0.02
+
+
+def test_shared_forward_pass_gives_what_a_fresh_pass_gives():
+    """rigid-rts after rigid-ekf on the same inputs reuses the forward pass (rigid_body._LAST):
+    its results equal a run with the memo cleared, and an input changed in place in between
+    is a new pass, not a stale one."""
+    from uwbloc.core.estimators import rigid_body as erb
+
+    api.load_algorithms()
+    inputs, _, _ = _scene(seed=5, n=600)
+    prm = {"accel_sigma": 0.5, "lever_arms": {f"t{j}": list(LEVERS[j]) for j in range(3)}}
+    ekf, rts = api.get_algorithm("rigid-ekf"), api.get_algorithm("rigid-rts")
+    ekf(inputs, prm)
+    shared = rts(inputs, prm)
+    erb._LAST = None
+    fresh = rts(inputs, prm)
+    for a, b in zip(shared, fresh):
+        assert np.array_equal(a.pos, b.pos, equal_nan=True) and np.array_equal(a.status, b.status)
+        assert a.status is not b.status
+    before = ekf(inputs, prm)[0].pos.copy()
+    inputs[0].d[:, 0] += 0.5          # in place: the same objects, other ranges
+    after = ekf(inputs, prm)[0].pos
+    assert not np.allclose(before[100:], after[100:])

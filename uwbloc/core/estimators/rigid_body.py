@@ -31,6 +31,7 @@ tag's :class:`EstimatorInput` (registered ``multi_tag=True``) and ``params["leve
 
 from __future__ import annotations
 
+import hashlib
 import math
 import pickle
 from typing import Any
@@ -125,21 +126,32 @@ def _settings(params: dict[str, Any]) -> tuple[dict, dict, float, float, float, 
     return p, levers, qa, qy, rf, gate, int(p["warmup"])
 
 
-# The forward pass of the last call, with the inputs it ran on (held, so the identity test
-# below is sound): ``rigid-rts`` is ``rigid-ekf``'s forward pass plus a smoother, and the
-# localize stage runs both on the same inputs and settings, so the second call reuses the
-# first's pass instead of repeating the ~40 000-event loop.
-_LAST: tuple[tuple, bytes, Any] | None = None
+# The forward pass of the last call and its key: ``rigid-rts`` is ``rigid-ekf``'s forward pass
+# plus a smoother, and the localize stage runs both on the same inputs and settings, so the
+# second call reuses the first's pass instead of repeating the ~40 000-event loop. The key is
+# the settings and a digest of every input array the pass reads (so an input changed in place
+# between two calls is a miss, not a stale result); hashing them costs ~10 ms on LIAS.
+_LAST: tuple[bytes, Any] | None = None
+
+
+def _forward_key(inputs: list[EstimatorInput], params: dict[str, Any]) -> bytes:
+    h = hashlib.blake2b(pickle.dumps(sorted(params.items())), digest_size=20)
+    for inp in inputs:
+        h.update(pickle.dumps((inp.tag, inp.tag_height, inp.n_sets, inp.n_anchors)))
+        for a in (inp.t_set, inp.d, inp.sigma, inp.anchors, inp.anchor_known):
+            a = np.ascontiguousarray(a)
+            h.update(pickle.dumps((a.dtype.str, a.shape)))
+            h.update(a.tobytes())
+    return h.digest()
 
 
 def _forward_cached(inputs: list[EstimatorInput], params: dict[str, Any]):
     global _LAST
-    key = pickle.dumps(sorted(params.items()))   # equal bytes: equal settings (else only a miss)
-    if _LAST is not None and _LAST[1] == key and len(_LAST[0]) == len(inputs) and all(
-            a is b for a, b in zip(_LAST[0], inputs)):
-        return _LAST[2]
+    key = _forward_key(inputs, params)
+    if _LAST is not None and _LAST[0] == key:
+        return _LAST[1]
     fw = _forward(inputs, params)
-    _LAST = (tuple(inputs), key, fw)
+    _LAST = (key, fw)
     return fw
 
 
