@@ -42,44 +42,10 @@ def parse(path: str | Path, anchors: list[str], tags: list[str] | None = None,
     if segment_lines is not None:
         return _parse_stream(path, anchors, tags, max_distance_m, twr, fast, chunk_bytes, engine, segment_lines)
     ch = Chunker(fast, engine)
-    lineno = 1
-    offset = 0
     with open(path, "rb") as fh:
-        rest = b""
-        pending: list[bytes] = []   # blocks of one long line without LF (joined once: no quadratic copying)
-        while True:
-            block = fh.read(chunk_bytes)
-            if not block:
-                break
-            cut = block.rfind(b"\n")
-            if cut < 0:
-                pending.append(block)
-                continue
-            data = b"".join([rest, *pending, block]) if pending else rest + block
-            pending = []
-            cut += len(data) - len(block)
-            complete, rest = data[:cut + 1], data[cut + 1:]
-            if ch.header_state is None:
-                # line 1 goes through the exact path (header check) before the fast path runs
-                e = complete.find(b"\n")
-                recs: list = []
-                ch.exact(1, 0, complete[:e], True, recs)
-                lineno, offset = 2, e + 1
-                complete = complete[e + 1:]
-                if not complete:
-                    continue
-            nlines = ch.chunk(complete, offset, lineno)
-            lineno += nlines
-            offset += len(complete)
-        if pending:
-            rest = b"".join([rest, *pending])
-        if rest:
-            recs = []
-            ch.exact(lineno, offset, rest, False, recs)
-            if recs:
-                ch.exact_batches.append(ch.exact_batch(recs))
-            lineno += 1
-    lines_total = lineno - 1
+        for _, next_line in _feed(ch, fh, chunk_bytes):
+            pass
+    lines_total = next_line - 1
 
     with open(path, "rb") as fh:
         def read_line(off: int, length: int) -> bytes:
@@ -87,6 +53,53 @@ def parse(path: str | Path, anchors: list[str], tags: list[str] | None = None,
             return fh.read(length)
 
         return _finish(ch, lines_total, anchors, tags, max_distance_m, twr, read_line, segment_lines)
+
+
+def _feed(ch: Chunker, fh, chunk_bytes: int):
+    """Read the open file in blocks of whole lines and hand them to ``ch``: line 1 through the
+    exact path first (the header check), then each block's lines (fast or exact path), and a
+    last line without LF at the end. Yields (lines the block added, number of the next line)
+    after each block and once more at the end, so :func:`parse` reads the line count off the
+    last item and :func:`_parse_stream` cuts segments on the counts. Blocks are dropped before
+    each yield: a caller that works between blocks does not hold one."""
+    lineno, offset = 1, 0
+    rest = b""
+    pending: list[bytes] = []   # blocks of one long line without LF (joined once: no quadratic copying)
+    while True:
+        block = fh.read(chunk_bytes)
+        if not block:
+            break
+        cut = block.rfind(b"\n")
+        if cut < 0:
+            pending.append(block)
+            continue
+        data = b"".join([rest, *pending, block]) if pending else rest + block
+        pending = []
+        cut += len(data) - len(block)
+        complete, rest = data[:cut + 1], data[cut + 1:]
+        del data, block
+        if ch.header_state is None:
+            # line 1 goes through the exact path (header check) before the fast path runs
+            e = complete.find(b"\n")
+            ch.exact(1, 0, complete[:e], True, [])
+            lineno, offset = 2, e + 1
+            complete = complete[e + 1:]
+            if not complete:
+                continue
+        nlines = ch.chunk(complete, offset, lineno)
+        lineno += nlines
+        offset += len(complete)
+        del complete
+        yield nlines, lineno
+    if pending:
+        rest = b"".join([rest, *pending])
+    if rest:
+        recs: list = []
+        ch.exact(lineno, offset, rest, False, recs)
+        if recs:
+            ch.exact_batches.append(ch.exact_batch(recs))
+        lineno += 1
+    yield 0, lineno
 
 
 def _trim_heap() -> None:
@@ -227,46 +240,13 @@ def _parse_stream(path: Path, anchors, tags, max_distance_m, twr, fast, chunk_by
                 _trim_heap()
                 return cols
 
-            lineno, offset, pending_lines = 1, 0, 0
-            rest = b""
-            pending: list[bytes] = []
-            while True:
-                block = fh.read(chunk_bytes)
-                if not block:
-                    break
-                cut = block.rfind(b"\n")
-                if cut < 0:
-                    pending.append(block)
-                    continue
-                data = b"".join([rest, *pending, block]) if pending else rest + block
-                pending = []
-                cut += len(data) - len(block)
-                complete, rest = data[:cut + 1], data[cut + 1:]
-                del data
-                if ch.header_state is None:
-                    e = complete.find(b"\n")
-                    ch.exact(1, 0, complete[:e], True, [])
-                    lineno, offset = 2, e + 1
-                    complete = complete[e + 1:]
-                    if not complete:
-                        continue
-                nlines = ch.chunk(complete, offset, lineno)
-                lineno += nlines
-                offset += len(complete)
+            pending_lines = 0
+            for nlines, next_line in _feed(ch, fh, chunk_bytes):
                 pending_lines += nlines
-                del complete
                 if pending_lines >= segment_lines:
                     pending_lines = 0
                     yield segment(False)
-            if pending:
-                rest = b"".join([rest, *pending])
-            if rest:
-                recs: list = []
-                ch.exact(lineno, offset, rest, False, recs)
-                if recs:
-                    ch.exact_batches.append(ch.exact_batch(recs))
-                lineno += 1
-            log.lines_total = lineno - 1
+            log.lines_total = next_line - 1
             yield segment(True)
         log.extras["fast_path_lines"] = ch.fast_lines
         if twr_parts:
