@@ -124,16 +124,10 @@ class Recording:
         ``log_times_ns[i]``, stream by stream, before entry i + 1."""
         logs = [self.channel(topic, schema) for topic, schema, _ in streams]
         n = 0
-        if len(logs) == 1:
-            log = logs[0]
-            for t, m in zip(log_times_ns, streams[0][2], strict=True):
+        for t, *ms in zip(log_times_ns, *(m for _, _, m in streams), strict=True):
+            for log, m in zip(logs, ms):
                 log(m, t, None)
-                n += 1
-        else:
-            for t, *ms in zip(log_times_ns, *(m for _, _, m in streams), strict=True):
-                for log, m in zip(logs, ms):
-                    log(m, t, None)
-                n += len(ms)
+            n += len(ms)
         self.count += n
 
     def __exit__(self, et, ev, tb) -> None:
