@@ -129,13 +129,16 @@ def _settings(params: dict[str, Any]) -> tuple[dict, dict, float, float, float, 
 # The forward pass of the last call and its key: ``rigid-rts`` is ``rigid-ekf``'s forward pass
 # plus a smoother, and the localize stage runs both on the same inputs and settings, so the
 # second call reuses the first's pass instead of repeating the ~40 000-event loop. The key is
-# the settings and a digest of every input array the pass reads (so an input changed in place
-# between two calls is a miss, not a stale result); hashing them costs ~10 ms on LIAS.
+# the settings the pass reads (the DEFAULTS keys and the lever arms) and a digest of every
+# input array it reads, so an input changed in place between two calls is a miss, not a stale
+# result; hashing them costs ~10 ms on LIAS.
 _LAST: tuple[bytes, Any] | None = None
 
 
 def _forward_key(inputs: list[EstimatorInput], params: dict[str, Any]) -> bytes:
-    h = hashlib.blake2b(pickle.dumps(sorted(params.items())), digest_size=20)
+    p, levers = _settings(params)[:2]
+    h = hashlib.blake2b(pickle.dumps((sorted(p.items()), sorted((str(k), np.asarray(v, float).tolist())
+                                                                 for k, v in levers.items()))), digest_size=20)
     for inp in inputs:
         h.update(pickle.dumps((inp.tag, inp.tag_height, inp.n_sets, inp.n_anchors)))
         for a in (inp.t_set, inp.d, inp.sigma, inp.anchors, inp.anchor_known):
