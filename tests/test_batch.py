@@ -408,7 +408,10 @@ def test_selfcal_recovers_bias_and_scale(name, anchors, path, duration, max_rati
                                  tag_height=1.0)
     clean, _ = input_from_path(path, t_set, anchors, np.random.default_rng(0), sigma=0.05, tag_height=1.0)
     prm = {"accel_sigma": 0.5, "sigma_floor_m": 0.0}
-    rs = SELFCAL(inp, prm)
+    # the posterior under the fixed prior (the model and its stds); the default, whose prior
+    # the evidence sizes, is held to the same trajectory figures below
+    rs = SELFCAL(inp, {**prm, "nuisance_prior": "fixed"})
+    rd = SELFCAL(inp, prm)
     rb = BATCH(inp, prm)
     r0 = BATCH(clean, prm)
     rs.validate(inp)
@@ -436,7 +439,67 @@ def test_selfcal_recovers_bias_and_scale(name, anchors, path, duration, max_rati
     # to what the batch achieves on the same data without them
     assert e_s < max_ratio * e_b
     assert e_s < 1.2 * e_0
+    e_d = rmse(rd, truth)
+    print(f"{name}: default (evidence) RMSE {e_d:.4f} m, prior {rd.extras['nuisance_prior']}")
+    assert e_d < max_ratio * e_b and e_d < 1.2 * e_0
 
+
+
+def test_log_evidence_is_the_marginal_likelihood():
+    """log_evidence against the Gaussian integral done by quadrature, in 2-D, with a singular
+    data information (one direction unobserved)."""
+    H = np.array([[4.0, 0.0], [0.0, 0.0]])
+    g = np.array([1.5, 0.0])
+    Lam = np.diag([1 / 0.3 ** 2, 1 / 0.7 ** 2])
+    u = np.linspace(-6, 6, 1201)
+    T1, T2 = np.meshgrid(u, u, indexing="ij")
+    th = np.stack([T1, T2], -1)
+    lik = np.exp(-0.5 * np.einsum("...i,ij,...j", th, H, th) + th @ g)
+    prior = np.exp(-0.5 * np.einsum("...i,ij,...j", th, Lam, th)) * np.sqrt(np.linalg.det(Lam)) / (2 * np.pi)
+    Z = float(np.sum(lik * prior) * (u[1] - u[0]) ** 2)
+    assert batch.log_evidence(H, g, Lam) == pytest.approx(np.log(Z), abs=1e-6)
+
+
+def test_evidence_sizes_the_nuisance_prior_from_the_data():
+    """The default (nuisance_prior = "evidence") picks each prior std from the data: planted
+    differential offsets (10 cm peak to peak) and scales (2000 ppm), observable with the
+    clustered anchors and a path from 3 to 40 m (with the square geometry the scale is barely
+    separable from the offset, and the evidence rightly drops it), give stds of their size,
+    bias-free ranges give stds far below the fixed defaults; a std the user writes is kept; "fixed"
+    keeps the defaults. The trajectory on bias-free data is then no worse than with the
+    fixed prior (the point of the identification)."""
+    t_set = 1.0 + np.arange(0, 180.0, 0.2)
+    prm = {"accel_sigma": 0.5, "sigma_floor_m": 0.0}
+    biased, truth = input_from_path(rosette, t_set, CLUSTER, np.random.default_rng(3), sigma=0.05, bias=BIAS,
+                                    scale=SCALE, tag_height=1.0)
+    clean, _ = input_from_path(rosette, t_set, CLUSTER, np.random.default_rng(3), sigma=0.05, tag_height=1.0)
+    rb, rc = SELFCAL(biased, prm), SELFCAL(clean, prm)
+    eb, ec = rb.extras["nuisance_prior"], rc.extras["nuisance_prior"]
+    assert eb["rounds"] >= 1
+    assert eb["identified"] == "anchor_bias_sigma, anchor_scale_sigma"
+    # the common parts' stds are one number seen once each: kept at their a-priori size
+    for r in (eb, ec):
+        assert r["anchor_bias_common_sigma"] == SELFCAL_PRIOR["anchor_bias_common_sigma"]
+        assert r["anchor_scale_common_sigma"] == SELFCAL_PRIOR["anchor_scale_sigma"]
+    d_rms, s_rms = float(np.std(BIAS)), float(np.std(SCALE))
+    print("biased:", eb, "clean:", ec)
+    assert 0.3 * d_rms < eb["anchor_bias_sigma"] < 3 * d_rms
+    assert 0.3 * s_rms < eb["anchor_scale_sigma"] < 3 * s_rms
+    assert ec["anchor_bias_sigma"] < 0.2 * d_rms and ec["anchor_scale_sigma"] < 0.2 * s_rms
+    # the estimates follow: bias-free ranges get (nearly) equal offsets and scales across anchors,
+    # planted ones their differential part
+    for key, planted in (("anchor_bias_m", BIAS), ("anchor_scale", SCALE)):
+        assert np.ptp(list(rc.extras[key].values())) < 0.1 * np.ptp(planted)
+        assert np.ptp(list(rb.extras[key].values())) > 0.5 * np.ptp(planted)
+    fixed = SELFCAL(clean, {**prm, "nuisance_prior": "fixed"})
+    assert "nuisance_prior" not in fixed.extras
+    assert rmse(rc, truth) <= rmse(fixed, truth) * 1.01
+    # a written std is not identified
+    kept = SELFCAL(clean, {**prm, "anchor_bias_sigma": 0.08})
+    assert "anchor_bias_sigma" not in kept.extras["nuisance_prior"]["identified"]
+    assert kept.extras["nuisance_prior"]["anchor_bias_sigma"] == 0.08
+    with pytest.raises(ValueError, match="nuisance_prior"):
+        SELFCAL(clean, {**prm, "nuisance_prior": "guess"})
 
 
 # ------------------------------------------------------------------------- outliers
@@ -520,7 +583,9 @@ def test_result_contract(alg):
     # cost non-increasing, converged, finite symmetric positive-definite covariances
     h = np.asarray(res.cost_history)
     assert len(h) >= 2 and np.all(np.diff(h) <= 1e-9 * np.abs(h[:-1]))
-    assert h[-1] < h[0]
+    # (batch-selfcal: the last solve's history, under the prior the evidence chose, starts from
+    # the previous round's solution, so it may be flat)
+    assert h[-1] < h[0] if alg == "batch" else h[-1] <= h[0]
     assert res.extras["converged"] and res.extras["final_cost"] == pytest.approx(h[-1])
     C = res.cov_pos[:, :2, :2]
     np.testing.assert_allclose(C, np.transpose(C, (0, 2, 1)), atol=1e-12)

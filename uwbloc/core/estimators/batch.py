@@ -47,6 +47,20 @@ the anchors at 2-7 m and moves laterally far away), while a *common* offset only
 tag radially and is mostly fixed by the upstream calibration. These are estimator states,
 not a calibration fitted against ground truth: nothing here sees the truth.
 
+The four stds are not fixed constants either (``nuisance_prior = "evidence"``, the default):
+a fixed prior far wider than the actual residual bias lets the estimator trade trajectory
+error for spurious nuisance (a 0.1 m prior after a calibration good to 0.2 mm costs 5-10 %
+of RMSE on the simulations). After a first solve with the defaults above as a generous
+start, each std the user did not write is chosen by type-II maximum likelihood (empirical
+Bayes, MacKay 1992): the data's information on theta with the trajectory eliminated (Schur
+complement, ``H``) and theta's estimate give the Laplace evidence of the prior,
+:func:`log_evidence`, maximised over the log stds within ``HYPER_RANGE`` of their defaults;
+the problem is solved again with that prior, until the stds move by < 5 % (at most 4
+rounds). A bias present in the data makes its std large (the prior gets out of the way), a
+calibrated set makes it small (the estimator stops spending data on it). The chosen stds,
+the rounds and which keys were identified are in ``extras["nuisance_prior"]`` (the localize
+summary). ``nuisance_prior = "fixed"`` keeps the written/default stds.
+
 Solver
 ------
 Iteratively reweighted Gauss-Newton with Levenberg damping on the sparse normal equations.
@@ -86,7 +100,7 @@ BATCH_DEFAULTS: dict[str, Any] = {
     "max_iters": 50, "tol_m": 1e-4,
     "anchor_bias_sigma": 0.0, "anchor_bias_common_sigma": 0.05,
     "anchor_scale_sigma": 0.0, "anchor_scale_common_sigma": None,
-    "init_vel_sigma": 10.0,
+    "init_vel_sigma": 10.0, "nuisance_prior": "evidence",
 }
 SELFCAL_DEFAULTS = {"anchor_bias_sigma": 0.1, "anchor_bias_common_sigma": 0.05, "anchor_scale_sigma": 0.001}
 # the common filter parameters of [localize] this estimator takes (the localize stage
@@ -113,6 +127,8 @@ def resolve_params(params: dict[str, Any], defaults: dict[str, Any] | None = Non
     for k, on in (("anchor_bias_common_sigma", "anchor_bias_sigma"), ("anchor_scale_common_sigma", "anchor_scale_sigma")):
         if float(p[on]) > 0 and not float(p[k]) > 0:
             raise ValueError(f"{k}: expected > 0 when {on} > 0, got {p[k]}")
+    if p["nuisance_prior"] not in ("evidence", "fixed"):
+        raise ValueError(f"nuisance_prior: expected 'evidence' or 'fixed', got {p['nuisance_prior']!r}")
     if int(p["max_iters"]) < 1:
         raise ValueError(f"max_iters: expected >= 1, got {p['max_iters']}")
     return p
@@ -384,6 +400,20 @@ def run_batch(inp: EstimatorInput, params: dict, algorithm: str, defaults: dict 
         res.extras = {"initialised": False}
         return res
     x = np.concatenate([X0.reshape(-1), np.zeros(prob.nth)])
+    x, hist, converged, it = _gauss_newton(prob, x, p)
+    evidence = None
+    if prob.nth and p["nuisance_prior"] == "evidence":
+        free = _free_hyper(prob, params)
+        if free:
+            x, hist, converged, it, evidence = _evidence_rounds(prob, x, p, free, hist, converged, it)
+    res = _result(inp, p, prob, x, hist, converged, it, algorithm, res)
+    if evidence is not None:
+        res.extras["nuisance_prior"] = evidence
+    return res
+
+
+def _gauss_newton(prob: _Problem, x: np.ndarray, p: dict):
+    """Iteratively reweighted Gauss-Newton from ``x`` -> (x, cost history, converged, iterations)."""
     cost = prob.cost(x)
     hist = [cost]
     converged, it = False, 0
@@ -407,7 +437,100 @@ def run_batch(inp: EstimatorInput, params: dict, algorithm: str, defaults: dict 
         if float(np.max(np.abs(dx))) < float(p["tol_m"]) or decrease <= 1e-10 * max(cost, 1.0):
             converged = True
             break
-    return _result(inp, p, prob, x, hist, converged, it, algorithm, res)
+    return x, hist, converged, it
+
+
+# ------------------------------------------------------------- nuisance prior by evidence
+# The prior's four standard deviations (bias and scale, differential and common), in the
+# order of _Problem.hyper; a key the user writes is kept as written.
+HYPER = ("anchor_bias_sigma", "anchor_bias_common_sigma", "anchor_scale_sigma", "anchor_scale_common_sigma")
+# search range of each identified std, as factors of its default (the default is a generous
+# a-priori size, not a value fitted to any recording): 1e-3 of it is zero in practice (0.1 mm,
+# 1 ppm) and keeps the prior's information finite; 100x is far beyond any UWB link's error
+HYPER_RANGE = (1e-3, 1e2)
+
+
+def _free_hyper(prob: _Problem, params: dict) -> tuple[int, ...]:
+    """Indices (into HYPER) the evidence identifies: the *differential* stds of the parameters
+    the problem has, where the caller did not write them. The common parts stay as written or
+    defaulted: each is one number seen once, whose evidence is a single-sample variance estimate
+    (and with clustered anchors nearly confounded with the tag's range), so its type-II ML is no
+    better than the a-priori size (docs/batch.md). A common scale std left unset is the
+    differential one's starting value, as resolve_params sets it, and stays there: tying it to
+    the identified differential std lets a large differential scale (LIAS: ~1 %, the link
+    errors are not linear in range) rescale the whole geometry (0.038 -> 0.056 m there)."""
+    have = (prob.nb > 0, False, prob.ns > 0, False)
+    return tuple(i for i, k in enumerate(HYPER) if have[i] and params.get(k) is None)
+
+
+def _lam_of(prob: _Problem, sig: np.ndarray) -> np.ndarray:
+    Lam = np.zeros((prob.nth, prob.nth))
+    if prob.nb:
+        Lam[:prob.nb, :prob.nb] = nuisance_prior(prob.N, sig[0], sig[1])
+    if prob.ns:
+        Lam[prob.nb:, prob.nb:] = nuisance_prior(prob.N, sig[2], sig[3])
+    return Lam
+
+
+def log_evidence(H: np.ndarray, g: np.ndarray, Lam: np.ndarray) -> float:
+    """Laplace (linear-Gaussian) log marginal likelihood of the nuisance prior ``Lam``, up to a
+    constant: the data's information ``H`` on theta (trajectory eliminated) and its gradient
+    at theta = 0, ``g``, give exp(-theta^T H theta / 2 + g^T theta) as the data's likelihood of
+    theta, and its integral against N(0, Lam^-1) is
+
+        log Z = 1/2 log|Lam| - 1/2 log|H + Lam| + 1/2 g^T (H + Lam)^-1 g
+
+    (MacKay, "Bayesian interpolation", 1992: the evidence for a regulariser). Defined for a
+    singular H (a parameter the data do not see costs nothing and gains nothing)."""
+    P = H + Lam
+    c = np.linalg.cholesky(P)
+    y = np.linalg.solve(c, g)
+    l_lam = np.linalg.slogdet(Lam)[1]
+    return float(0.5 * l_lam - np.sum(np.log(np.diag(c))) + 0.5 * y @ y)
+
+
+def _evidence_rounds(prob: _Problem, x, p, free, hist, converged, it, rounds: int = 4):
+    """Type-II maximum likelihood of the nuisance prior's free stds (empirical Bayes): at the
+    solution, the data's information on theta is the Schur complement of the trajectory block,
+    H = C - Lam - B^T A^-1 B, and its gradient at theta = 0 is g = (H + Lam) theta*; the free
+    log stds maximise :func:`log_evidence` within HYPER_RANGE of their defaults; the problem
+    is solved again from the current solution with that prior, until the stds move by < 5 %."""
+    from scipy.optimize import minimize   # lazy: scipy.optimize costs ~0.3 s and only batch-selfcal needs it
+
+    sig0 = np.array([float(p[k]) for k in HYPER])
+    sig = sig0.copy()
+    free = np.asarray(free)
+    lo, hi = np.log(sig0[free] * HYPER_RANGE[0]), np.log(sig0[free] * HYPER_RANGE[1])
+    n_rounds, moved = 0, np.inf
+    while n_rounds < rounds and moved > 0.05:
+        A, B, C, g, _ = prob.normal_equations(x)
+        lu = splu((A + sp.diags(np.full(A.shape[0], 1e-12))).tocsc())
+        H = C - prob.Lam - B.T @ lu.solve(B)
+        H = 0.5 * (H + H.T)
+        gd = (H + prob.Lam) @ x[prob.nt:]
+
+        def with_(z):
+            s = sig.copy()
+            s[free] = np.exp(z)
+            return s
+
+        def neg(z):
+            return -log_evidence(H, gd, _lam_of(prob, with_(z)))
+
+        z0 = np.clip(np.log(sig[free]), lo, hi)
+        opt = minimize(neg, z0, method="L-BFGS-B", bounds=list(zip(lo, hi)))
+        new = with_(opt.x)
+        moved = float(np.max(np.abs(np.log(new[free] / sig[free]))))
+        sig = new
+        prob.Lam = _lam_of(prob, sig)
+        # the history kept is the last solve's: the objective (its prior) changes per round
+        x, hist, converged, it2 = _gauss_newton(prob, x, p)
+        it += it2
+        n_rounds += 1
+    ev = {"method": "evidence (type-II ML, Laplace)", "rounds": n_rounds,
+          "identified": ", ".join(HYPER[i] for i in free)}
+    ev.update({k: float(sig[i]) for i, k in enumerate(HYPER) if (i < 2 and prob.nb) or (i >= 2 and prob.ns)})
+    return x, hist, converged, it, ev
 
 
 def _result(inp, p, prob: _Problem, x, hist, converged, iters, algorithm, res) -> EstimatorResult:
