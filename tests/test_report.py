@@ -177,6 +177,23 @@ def test_experiment_pages_show_every_estimator_with_figures(runs):
                 kind = "smoother" if key.startswith(("batch/", "batch-selfcal/", "rts/")) else "filter"
                 assert v["pcrlb_kind"] == kind
                 assert "pcrlb_rmse_m" in v and v["ratio"] == pytest.approx(v["rmse_bound_sets_m"] / v["pcrlb_rmse_m"])
+        # what localize identified from the run is on the page, as summary.json says
+        loc = json.loads((a / "data" / name / "artifacts" / "localize" / "summary.json").read_text())
+        nt = (rep / "tables" / "noise_identified.md").read_text()
+        for tag, n in loc["noise"].items():
+            for anc, e in n["anchors"].items():
+                row = next(line for line in nt.splitlines() if line.startswith(f"| {tag} | {anc} |"))
+                assert f"{e['sigma_m']:.4f}" in row and f"{n['accel_sigma']:.4f}" in row
+        sc_rows = (rep / "tables" / "self_calibration.md").read_text().splitlines()
+        pr_rows = (rep / "tables" / "self_calibration_prior.md").read_text().splitlines()
+        for key, e in loc["estimates"].items():
+            if key.startswith("batch-selfcal/"):
+                for anc, b in e["anchor_bias_m"].items():
+                    row = next(line for line in sc_rows if line.startswith(f"| {key} | {anc} |"))
+                    assert f"{1e3 * b:.1f}" in row
+                row = next(line for line in pr_rows if line.startswith(f"| {key} |"))
+                assert e["nuisance_prior"]["identified"] in row
+                assert f"{1e3 * e['nuisance_prior']['anchor_bias_sigma']:.2f}" in row
         if everything:
             assert "\\begin{tabular}" in (rep / "tables" / "position_errors.tex").read_text()
         assert (rep / "index.md").read_text().count("![") >= 4

@@ -6,6 +6,8 @@
   when there is no ground truth), from ``localize/tuning.parquet``;
 - the PCRLB ratio table for simulated experiments (RMSE / bound per estimator, from
   ``score/scores.json``, bound from ``localize/pcrlb.parquet``);
+- the noise identified from the run (range sigma per anchor, acceleration sigma, their
+  standard errors) and the self-calibration's offsets, scales and chosen prior;
 - outlier handling and consistency per estimator (gated, down-weighted, re-acquisitions,
   NIS per degree of freedom), from ``localize/summary.json``.
 
@@ -152,6 +154,7 @@ def _render(rc) -> None:
                      ["Estimator", "RMSE (m)", "PCRLB (m)", "RMSE / bound"], rows, [None, ".4f", ".4f", ".3f"],
                      note="Bound: Tichavsky et al. recursion with the simulation's Q (accel_sigma_mps2), R "
                           "(sigma_m per node) and missing pattern; the tests check the EKF against it on 20 seeds.")
+    _noise_tables(rc, summary)
     rows = []
     for key, e in summary.get("estimates", {}).items():
         rows.append([key, e.get("n"), e.get("n_ranges_used"), e.get("n_gated"), e.get("n_downweighted"),
@@ -161,6 +164,57 @@ def _render(rc) -> None:
                  "per degree of freedom (1 when the noise model is right)",
                  ["Estimator", "estimates", "ranges used", "gated", "down-weighted", "re-acquisitions", "NIS/dof"],
                  rows, [None, None, None, None, None, None, ".3f"])
+
+
+def _noise_tables(rc, summary: dict) -> None:
+    """What the localize stage identified from the run (no ground truth): each tag's range
+    sigma per anchor and acceleration sigma with their standard errors (``summary["noise"]``),
+    and each self-calibrating estimator's offsets and scales with the prior the evidence chose
+    (``estimates[...]["anchor_bias_m"]``, ``["nuisance_prior"]``)."""
+    noise = summary.get("noise") or {}
+    rows, methods = [], set()
+    for tag, n in noise.items():
+        if not isinstance(n, dict):
+            continue
+        methods.add(str(n.get("method", "")))
+        for a, e in (n.get("anchors") or {}).items():
+            rows.append([tag, a, e.get("sigma_m"), e.get("sigma_se_m"), e.get("outlier_fraction"),
+                         e.get("innovation_autocorrelation"), e.get("colored_inflation"), n.get("accel_sigma"),
+                         n.get("accel_sigma_se")])
+    if rows:
+        rc.table("noise_identified", "Noise identified from the run (no ground truth): range sigma per anchor and "
+                 "the tag's acceleration sigma, each with its standard error",
+                 ["Tag", "Anchor", "sigma (m)", "se (m)", "outliers", "lag-1 autocorr.", "R inflation",
+                  "accel sigma (m/s^2)", "se"], rows, [None, None, ".4f", ".4f", ".3f", ".2f", ".2f", ".4f", ".4f"],
+                 note="Method: " + "; ".join(sorted(m for m in methods if m)) + ". Settings written in the "
+                      "experiment file are used as written (docs/localization.md, noise identification).")
+    rows, priors = [], []
+    for key, e in summary.get("estimates", {}).items():
+        bias, scale = e.get("anchor_bias_m"), e.get("anchor_scale")
+        if not isinstance(bias, dict) and not isinstance(scale, dict):
+            continue
+        bias, scale = bias or {}, scale or {}
+        bs, ss = e.get("anchor_bias_std_m") or {}, e.get("anchor_scale_std") or {}
+        for a in dict.fromkeys([*bias, *scale]):
+            mm = lambda v: None if v is None else 1e3 * v   # noqa: E731
+            ppm = lambda v: None if v is None else 1e6 * v  # noqa: E731
+            rows.append([key, a, mm(bias.get(a)), mm(bs.get(a)), ppm(scale.get(a)), ppm(ss.get(a))])
+        pr = e.get("nuisance_prior")
+        if isinstance(pr, dict):
+            priors.append([key, pr.get("method"), pr.get("rounds"), pr.get("identified"),
+                           *(None if pr.get(k) is None else f * pr[k] for k, f in
+                             (("anchor_bias_sigma", 1e3), ("anchor_bias_common_sigma", 1e3),
+                              ("anchor_scale_sigma", 1e6), ("anchor_scale_common_sigma", 1e6)))])
+    if rows:
+        rc.table("self_calibration", "Per-anchor range offset and scale estimated with the trajectory "
+                 "(batch-selfcal; posterior mean and std given the prior below)",
+                 ["Estimator", "Anchor", "offset (mm)", "std (mm)", "scale (ppm)", "std (ppm)"], rows,
+                 [None, None, ".1f", ".1f", ".0f", ".0f"])
+    if priors:
+        rc.table("self_calibration_prior", "The offset/scale prior's stds: those not written in the experiment "
+                 "file chosen from the run by the evidence (docs/batch.md)",
+                 ["Estimator", "method", "rounds", "identified", "offset diff. (mm)", "offset common (mm)",
+                  "scale diff. (ppm)", "scale common (ppm)"], priors, [None, None, None, None, ".2f", ".1f", ".1f", ".0f"])
 
 
 SECTION = ReportSection(name="tracks", title="Localization filters: tracks, tuning, bound", render=_render,
