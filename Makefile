@@ -52,9 +52,17 @@ ifeq ($(filter clean venv test test-fast bench fuzz rules browser,$(MAKECMDGOALS
 include $(RULES)
 endif
 
-all: $(ALL_STAGES)
+all: $(REPORTS)/index.html $(REPORTS)/results.md
+
+# the index page and the results table are rebuilt only when a stage output, the set of
+# experiments (the rules) or the code changed, so `make all` with nothing stale starts no
+# process (report-index rewrites index.html every time it runs; without the public
+# recordings results.md is not written and the recipe is only the test)
+$(REPORTS)/index.html: $(ALL_STAGES) $(RULES) $(CODE_STAMP)
 	$(UWBLOC) report-index $(DATA) --out $(REPORTS)
-	@if [ -d "$(DATASETS)" ]; then $(UWBLOC) results-table $(DATA) --out $(REPORTS)/results.md; fi
+
+$(REPORTS)/results.md: $(ALL_STAGES) $(RULES) $(CODE_STAMP)
+	@if [ -d "$(DATASETS)" ]; then $(UWBLOC) results-table $(DATA) --out $@; fi
 
 # tracked files are left alone by `make all` (the table goes to $(REPORTS)/results.md);
 # `make readme` copies it into the results block of docs/results.md (linked from README.md)
