@@ -129,10 +129,9 @@ NAMED_MARKS: dict[str, tuple[str, ...]] = {
 # The test files that take longest (seconds of a 2-worker `make test` on the 2-core machine), longest
 # first: see pytest_collection_modifyitems. An order only; a file missing here runs after these.
 LONG_FILES_FIRST = (
-    "test_real_lias",          # ~170 s: LIAS imported and run through score (module fixture)
+    "test_real_lias",          # ~170 s: LIAS imported and run through score, selfloc included (session fixture)
     "test_report",             # ~75 s: make -j2 all against a serial run
     "test_scale_resume",       # ~90 s: five SIGKILLs, serial and on a Dask cluster
-    "test_real_lias_selfloc",  # ~45 s
     "test_scale_fanout",       # ~35 s
     "test_hanyang",            # ~35 s
     "test_selftune",

@@ -1,6 +1,16 @@
 """LIAS planar recordings end to end (issue 6): reader traps, orientation convention and
 lever arms from the data, and the whole chain through the real CLI with the accuracy goal
-as a regression bound. Needs ../shared/datasets (fixture ``datasets``)."""
+as a regression bound; self-localization on the same runs (only 3 anchors' positions given,
+a0, a2, a4, the importer's default; the other 5 estimated from the ranges, each within
+0.10 m; the thesis reports 0.14-0.40 m, Table 7.1). Needs ../shared/datasets (fixture
+``datasets``).
+
+The self-localization tests share the chain's import, calibration and apply stages (one
+session fixture, ``lias``) instead of repeating them in a file of their own (issue 16):
+fast's ``uwbloc localize`` runs every configured estimator, selfloc among them, and mid's
+runs ``-a rigid-rts -a selfloc`` (selfloc's results equal a ``-a selfloc`` run's, and the
+other estimators' are not changed by it). The importer option ``selfloc_known_anchors`` is
+tested in tests/test_real_lias_selfloc.py."""
 
 from __future__ import annotations
 
@@ -20,6 +30,13 @@ GOAL_M = 0.040
 # run instead of the hand-set r_factor = 25: measured 0.0401 fast, 0.0372 mid; batch-selfcal 0.0379
 # fast, so the goal is met by the best estimator)
 BOUND_RIGID_RTS = {"fast": 0.0410, "mid": 0.0395}
+# self-localization (docs/selfloc.md "LIAS planar"): largest error of the 5 other anchors fast
+# 0.086 m (a6; 0.087 with the full static calibration), mid 0.073 m (a6; 0.074); bounds =
+# measured + ~0.01 m, never looser than the goal: regression pins
+SELFLOC_GOAL_M = 0.10
+SELFLOC_GIVEN = ["a0", "a2", "a4"]
+SELFLOC_BOUND_MAX_M = {"fast": 0.095, "mid": 0.085}
+SELFLOC_BOUND_RMS_M = {"fast": 0.065, "mid": 0.060}   # measured 0.057, 0.049
 FILES = {"Dynamic/UWB_dynamic_exp_fast.csv": 10, "Dynamic/UWB_dynamic_exp_mid.csv": 2,
          **{f"Static/8.14/UWB_static_exp_8_14_pos{i}_deg_0.csv": n for i, n in zip(range(1, 6), (5, 7, 1, 6, 4))}}
 
@@ -28,9 +45,10 @@ FILES = {"Dynamic/UWB_dynamic_exp_fast.csv": 10, "Dynamic/UWB_dynamic_exp_mid.cs
 def lias(datasets, tmp_path_factory):
     """Import LIAS once (static calibration from every 5th line, for speed) and run the
     chain through the real CLI: static through calibrate; fast with every configured
-    estimator; mid and the uncalibrated fast run with the rigid-body smoother only (the
-    test's runtime; `make all` runs every estimator everywhere). Fewer bootstrap
-    replicates for the clock offset's uncertainty (not asserted here)."""
+    estimator (selfloc among them); mid with the rigid-body smoother and selfloc, the
+    uncalibrated fast run with the rigid-body smoother and batch-selfcal only (the test's
+    runtime; `make all` runs every estimator everywhere). Fewer bootstrap replicates for the
+    clock offset's uncertainty (not asserted here)."""
     out = tmp_path_factory.mktemp("lias")
     run_cli("import", "lias", datasets / "lias-planar", out, "--set", "static_every=5")
     run_cli("run", out / "lias-static", "--until", "calibrate", "-q")
@@ -38,8 +56,8 @@ def lias(datasets, tmp_path_factory):
         run_cli("run", out / name, "--until", "apply", "-q")
         if name == "lias-fast-uncal":
             run_cli("localize", out / name, "--set", 'algorithms=["rigid-rts", "batch-selfcal"]', "-q")
-        elif name != "lias-fast":
-            run_cli("localize", out / name, "--set", 'algorithms=["rigid-rts"]', "-q")
+        elif name != "lias-fast":   # the self-localization tests below read selfloc's results
+            run_cli("localize", out / name, "-a", "rigid-rts", "-a", "selfloc", "-q")
         else:
             run_cli("localize", out / name, "-q")
         run_cli("score", out / name, "--set", "offset_bootstrap=20", "-q")
@@ -136,3 +154,37 @@ def test_mid_goal_and_uncalibrated_figure(lias):
     # 0.055 is a regression pin)
     selfcal_uncal = _mean_rmse(_scores(lias / "lias-fast-uncal"), "batch-selfcal")
     assert selfcal_uncal <= 0.055 and selfcal_uncal < uncal / 2
+
+
+# ----------------------------------------------------------------------------- self-localization
+
+def _estimates(exp):
+    return json.loads((exp / "artifacts" / "localize" / "summary.json").read_text())["estimates"]
+
+
+def test_importer_wires_selfloc_into_the_calibrated_runs(lias):
+    for run in ("fast", "mid"):
+        loc = tomllib.loads((lias / f"lias-{run}" / "experiment.toml").read_text())["localize"]
+        assert "selfloc" in loc["algorithms"]
+        assert loc["selfloc"] == {"known_anchors": SELFLOC_GIVEN, "robust": "huber", "max_points": 3000,
+                                  "max_nfev": 100}
+    for run in ("fast", "mid"):   # raw ranges: the anchors come out at 0.25-0.37 m (docs/selfloc.md)
+        loc = tomllib.loads((lias / f"lias-{run}-uncal" / "experiment.toml").read_text())["localize"]
+        assert "selfloc" not in loc["algorithms"] and "selfloc" not in loc
+
+
+@pytest.mark.parametrize("run", ["fast", "mid"])
+def test_selfloc_other_anchors_within_the_goal(lias, run):
+    est = _estimates(lias / f"lias-{run}")
+    tags = sorted(k for k in est if k.startswith("selfloc/"))
+    assert tags == ["selfloc/t0", "selfloc/t1", "selfloc/t2"]   # one joint solve, reported per tag
+    e = est["selfloc/t0"]
+    assert e["selfloc_known_anchors"] == ",".join(SELFLOC_GIVEN)
+    assert e["selfloc_points"] == 9000 and e["n"] == 3000     # 3 tags x max_points
+    assert e["selfloc_nfev"] <= 100
+    assert e["selfloc_align_rms_m"] < 0.03 < 4.0 < e["selfloc_mirror_rms_m"]   # the frame is not ambiguous
+    others = {a: e[f"anchor_err_{a}_m"] for a in (f"a{i}" for i in range(8)) if a not in SELFLOC_GIVEN}
+    assert len(others) == 5
+    assert max(others.values()) <= SELFLOC_BOUND_MAX_M[run] <= SELFLOC_GOAL_M, others
+    assert e["selfloc_unknown_anchor_err_max_m"] == pytest.approx(max(others.values()))
+    assert e["selfloc_unknown_anchor_err_rms_m"] <= SELFLOC_BOUND_RMS_M[run]
