@@ -494,7 +494,9 @@ def _evidence_rounds(prob: _Problem, x, p, free, hist, converged, it, rounds: in
     solution, the data's information on theta is the Schur complement of the trajectory block,
     H = C - Lam - B^T A^-1 B, and its gradient at theta = 0 is g = (H + Lam) theta*; the free
     log stds maximise :func:`log_evidence` within HYPER_RANGE of their defaults; the problem
-    is solved again from the current solution with that prior, until the stds move by < 5 %."""
+    is solved again from the current solution with that prior, until the optimum is within 5 %
+    of the stds in use (those and their solution are returned: the reported prior is the one
+    the estimate was solved with)."""
     from scipy.optimize import minimize   # lazy: scipy.optimize costs ~0.3 s and only batch-selfcal needs it
 
     sig0 = np.array([float(p[k]) for k in HYPER])
@@ -521,12 +523,14 @@ def _evidence_rounds(prob: _Problem, x, p, free, hist, converged, it, rounds: in
         opt = minimize(neg, z0, method="L-BFGS-B", bounds=list(zip(lo, hi)))
         new = with_(opt.x)
         moved = float(np.max(np.abs(np.log(new[free] / sig[free]))))
+        n_rounds += 1
+        if moved <= 0.05:   # the prior in use is within 5 % of the evidence's optimum: keep it and its solution
+            break
         sig = new
         prob.Lam = _lam_of(prob, sig)
         # the history kept is the last solve's: the objective (its prior) changes per round
         x, hist, converged, it2 = _gauss_newton(prob, x, p)
         it += it2
-        n_rounds += 1
     ev = {"method": "evidence (type-II ML, Laplace)", "rounds": n_rounds,
           "identified": ", ".join(HYPER[i] for i in free)}
     ev.update({k: float(sig[i]) for i, k in enumerate(HYPER) if (i < 2 and prob.nb) or (i >= 2 and prob.ns)})
