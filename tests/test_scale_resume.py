@@ -78,17 +78,28 @@ def _run_and_kill(pkg: Path, folder: Path, cwd: Path, args: list[str], at_units:
             p.stderr.close()
 
 
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The recordings and their uninterrupted (serial) run, made once for both engines (the same
+    seeded recordings, the same frozen package: the same bytes; issue 16): (package, the
+    recordings without artifacts, the reference folder, its artifacts' bytes)."""
+    base = tmp_path_factory.mktemp("resume")
+    pkg = frozen_package(base)
+    src = base / "recordings"
+    make_recordings(src, 5, minutes=0.3)
+    ref = base / "ref"
+    shutil.copytree(src, ref)
+    run(pkg, "run", ref, "--until", "score", "-q", cwd=base)         # the uninterrupted (serial) run
+    return pkg, src, ref, artifact_bytes(ref)
+
+
 @pytest.mark.slow  # end to end: real processes and a real cluster
 @pytest.mark.parametrize("engine", ["serial", "local"])
-def test_sigkill_five_times_then_the_same_bytes(tmp_path, engine):
-    pkg = frozen_package(tmp_path)
-    ref = tmp_path / "ref"
-    make_recordings(ref, 5, minutes=0.3)
+def test_sigkill_five_times_then_the_same_bytes(tmp_path, engine, reference):
+    pkg, src, ref, want = reference
     work = tmp_path / "work"
-    shutil.copytree(ref, work)
+    shutil.copytree(src, work)
     args = ["--until", "score", "-q"] + (["--engine", "local", "--workers", "2"] if engine == "local" else [])
-    run(pkg, "run", ref, "--until", "score", "-q", cwd=tmp_path)         # the uninterrupted (serial) run
-    want = artifact_bytes(ref)
     total = len(list(ref.glob("*/artifacts/*/summary.json")))
     assert total >= 6 * 5
     rng = np.random.default_rng(13 if engine == "serial" else 31)
