@@ -15,7 +15,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from conftest import ROOT
+from conftest import ROOT, run_cli_inprocess
 from uwbloc import fuzz
 from uwbloc.config import load_experiment
 from uwbloc.io.formats import _rules, get_range_reader
@@ -189,11 +189,20 @@ MALFORMED = {
 }
 
 
+# one case through a real process (stderr a pipe), the others in this process (run_cli_inprocess:
+# uwbloc.cli.app.main, whose error handling gives the exit code and the one-line message, with
+# stdout and stderr captured, not terminals): a process start each is most of these tests' time
+MALFORMED_AS_A_PROCESS = "bad value in a late stage"
+
+
 @pytest.mark.parametrize("case", sorted(MALFORMED))
 def test_malformed_config_is_one_line_exit_2_before_any_stage(tmp_path, case):
     root = _valid(tmp_path / "exp")
     _edit(root, *MALFORMED[case])
-    p = uwbloc("run", root)   # stderr is a pipe here: the error must still be one line
+    if case == MALFORMED_AS_A_PROCESS:
+        p = uwbloc("run", root)   # stderr is a pipe here: the error must still be one line
+    else:
+        p = run_cli_inprocess("run", root, check=False)
     assert p.returncode == 2, (case, p.returncode, p.stdout, p.stderr)
     lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1, (case, p.stderr)
