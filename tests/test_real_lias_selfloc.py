@@ -10,15 +10,17 @@ from __future__ import annotations
 
 import tomllib
 
-from conftest import run_cli
+from conftest import run_cli, run_cli_inprocess
 
 
 def test_importer_option_selfloc_known_anchors(datasets, tmp_path):
     src = datasets / "lias-planar"
-    # a bad choice fails before anything is written
-    for bad in ('["a0", "a2"]', '["a0", "a2", "a9"]', '["a0", "a0", "a2"]'):
-        p = run_cli("import", "lias", src, tmp_path / "bad", "--set", "part=fast", "--set",
-                    f"selfloc_known_anchors={bad}", check=False)
+    # a bad choice fails before anything is written (the first through a real process, the others
+    # in this process: run_cli_inprocess, the same main(), exit code and message)
+    for i, bad in enumerate(('["a0", "a2"]', '["a0", "a2", "a9"]', '["a0", "a0", "a2"]')):
+        p = (run_cli if i == 0 else run_cli_inprocess)(
+            "import", "lias", src, tmp_path / "bad", "--set", "part=fast", "--set", f"selfloc_known_anchors={bad}",
+            check=False)
         assert p.returncode != 0 and "selfloc_known_anchors" in p.stderr + p.stdout, bad
         assert not (tmp_path / "bad").exists()
     run_cli("import", "lias", src, tmp_path / "other", "--set", "part=fast", "--set", "lever_arms=readme",

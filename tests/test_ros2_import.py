@@ -11,7 +11,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from conftest import run_cli
+from conftest import run_cli, run_cli_inprocess
 
 # interface definitions of the drivers (message field lists, as published by the drivers)
 NLINK_NODE2 = "uint8 role\nuint8 id\nfloat32 dis\nfloat32 fpRssi\nfloat32 rxRssi\n"
@@ -231,6 +231,8 @@ def _err(p) -> str:
 
 
 def test_import_checks_the_mapping(tmp_path):
+    """The first error through a real process, the others in this process (run_cli_inprocess: the
+    same main(), exit code and message; a process start each was most of this test's time)."""
     bag = tmp_path / "b.mcap"
     write_bag(bag, "nlink", "pose", False)
     a = tmp_path / "a.csv"
@@ -238,19 +240,19 @@ def test_import_checks_the_mapping(tmp_path):
     p = run_cli("import", "ros2", bag, tmp_path / "e1", "--set", f"anchors={a}", check=False)
     assert "anchor(s) 4, 9 without a position (591 of 591 messages" in _err(p)
     a.write_text("1,0,0\n2,12,0\n3,12,9\n4,0,9\n")
-    p = run_cli("import", "ros2", bag, tmp_path / "e2", "--set", f"anchors={a}", "--set", "truth_topic=/nope",
-                check=False)
+    p = run_cli_inprocess("import", "ros2", bag, tmp_path / "e2", "--set", f"anchors={a}", "--set", "truth_topic=/nope",
+                          check=False)
     assert "truth topic '/nope' is not in the bag (pose topics: /mocap/body" in _err(p)
-    p = run_cli("import", "ros2", bag, tmp_path / "e3", "--set", f"anchors={a}", "--set", "truth_topic=/chatter",
-                check=False)
+    p = run_cli_inprocess("import", "ros2", bag, tmp_path / "e3", "--set", f"anchors={a}",
+                          "--set", "truth_topic=/chatter", check=False)
     assert "has type std_msgs/msg/String; supported:" in _err(p)
-    p = run_cli("import", "ros2", bag, tmp_path / "e4", "--set", f"anchors={a}", "--set", "range_topics=['/chatter']",
-                check=False)
+    p = run_cli_inprocess("import", "ros2", bag, tmp_path / "e4", "--set", f"anchors={a}",
+                          "--set", "range_topics=['/chatter']", check=False)
     assert "'/chatter' has type std_msgs/msg/String, not a supported range type" in _err(p)
-    p = run_cli("import", "ros2", bag, tmp_path / "e5", "--set", f"anchors={a}", "--set", "truth_topic=/mocap/body",
-                "--set", "clock_offset_s=500.0", check=False)
+    p = run_cli_inprocess("import", "ros2", bag, tmp_path / "e5", "--set", f"anchors={a}",
+                          "--set", "truth_topic=/mocap/body", "--set", "clock_offset_s=500.0", check=False)
     assert "does not overlap the ranges" in _err(p)
-    p = run_cli("import", "ros2", tmp_path / "a.csv", tmp_path / "e6", "--set", f"anchors={a}", check=False)
+    p = run_cli_inprocess("import", "ros2", tmp_path / "a.csv", tmp_path / "e6", "--set", f"anchors={a}", check=False)
     assert "not a readable ROS 2 bag" in _err(p)
     for i in range(1, 7):
         assert not (tmp_path / f"e{i}").exists()
