@@ -10,6 +10,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+from conftest import run_cli_inprocess
 from uwbloc.io.mcap_io import read_messages
 
 
@@ -89,9 +90,11 @@ def test_localize_defaults_set_override_and_errors(sim, cli):
     assert "fresh, skipped" in again.stdout
     bad = cli("localize", sim, "--algorithm", "nope", check=False)
     assert bad.returncode == 2 and "localize.algorithms" in bad.stderr and "ekf-normal" in bad.stderr
-    bad = cli("localize", sim, "--set", 'algorithms=["ekf-separated", "ekf-separated"]', check=False)  # rows twice
+    # the other config errors in this process (the same main(), exit code and message; no process start)
+    bad = run_cli_inprocess("localize", sim, "--set", 'algorithms=["ekf-separated", "ekf-separated"]',
+                            check=False)  # rows twice
     assert bad.returncode == 2 and "localize.algorithms" in bad.stderr and "ekf-separated twice" in bad.stderr
-    bad = cli("localize", sim, "--set", "loss=\"cauchy\"", check=False)
+    bad = run_cli_inprocess("localize", sim, "--set", "loss=\"cauchy\"", check=False)
     assert bad.returncode == 2 and "localize.loss" in bad.stderr
     cli("localize", sim, "-q")  # no override: the experiment's [localize] algorithms
     traj = pq.read_table(sim / "artifacts" / "localize" / "trajectory.parquet").to_pydict()

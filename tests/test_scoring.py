@@ -17,6 +17,7 @@ from uwbloc.core import association as asc
 from uwbloc.core import metrics
 
 sys.path.insert(0, str(Path(__file__).parent))
+from conftest import run_cli_inprocess  # noqa: E402
 from scoring_helpers import body_truth, tag_track, write_experiment  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -223,7 +224,8 @@ def test_bad_score_options_are_config_errors(tmp_path, cli):
     write_experiment(folder, extra='[score]\nwindows = [[5.0, 1.0]]\n')
     r = cli("score", folder, check=False)
     assert r.returncode == 2 and "score.windows[0]" in "".join(r.stderr.split())
-    r = cli("score", folder, "--set", "windows=[]", "--set", "dimensoin=3", check=False)
+    # in this process (the same main(), exit code and message; no second process start)
+    r = run_cli_inprocess("score", folder, "--set", "windows=[]", "--set", "dimensoin=3", check=False)
     assert r.returncode == 2 and "score.dimensoin" in "".join(r.stderr.split())
 
 

@@ -12,7 +12,7 @@ import tomllib
 import numpy as np
 import pytest
 
-from conftest import DATA
+from conftest import DATA, run_cli_inprocess
 from uwbloc.core import simulate as sim
 from uwbloc.io.sim_experiment import SimOptions, experiment_files, write_experiment
 
@@ -230,10 +230,11 @@ def test_bad_scenario_options_are_refused(cli, tmp_path):
                     ({"nodes": ("a", "b")}, "at least 3 anchors")]:
         with pytest.raises(ValueError, match=msg):
             sim.SimParams(**kw).validate()
-    for args, msg in [(["--timing", "burst"], "expected sets, per-range or rounds"),
-                      (["--boundary", "bouncy"], "expected condition, soft or reflect"),
-                      (["--dimension", "3", "--tag-height", "1"], "tag_height_m is for 2D")]:
-        p = cli("simulate", tmp_path / "bad", "--seed", "1", *args, check=False)
+    for i, (args, msg) in enumerate([(["--timing", "burst"], "expected sets, per-range or rounds"),
+                                     (["--boundary", "bouncy"], "expected condition, soft or reflect"),
+                                     (["--dimension", "3", "--tag-height", "1"], "tag_height_m is for 2D")]):
+        # the first through a real process, the others in this process (the same main(), exit code, message)
+        p = (cli if i == 0 else run_cli_inprocess)("simulate", tmp_path / "bad", "--seed", "1", *args, check=False)
         assert p.returncode != 0 and msg in p.stderr and "Traceback" not in p.stderr, p.stderr
         assert not (tmp_path / "bad" / "experiment.toml").exists()
 
