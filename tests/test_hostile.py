@@ -132,13 +132,18 @@ CASES = {
 }
 
 
+# one format through a real process, the others in this process (run_cli_inprocess: the same main()
+# and stages; a process's start-up, imports and first calls were ~3 s of each ~4-5 s run)
+TRAVERSAL_AS_A_PROCESS = "lias"
+
+
 @pytest.mark.parametrize("fmt", sorted(CASES))
 def test_traversal_ids_never_leave_the_artifacts(tmp_path, fmt):
     tag, anchors = CASES[fmt]
     root = tmp_path / "deep" / "er" / "exp"
     _experiment(root, fmt, tag, anchors)
     before_all = _files(tmp_path)
-    p = uwbloc("run", root)
+    p = uwbloc("run", root) if fmt == TRAVERSAL_AS_A_PROCESS else run_cli_inprocess("run", root, check=False)
     assert p.returncode == 0, p.stderr
     after = _files(tmp_path)
     new = sorted(after - before_all)
