@@ -16,7 +16,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from conftest import ROOT
+from conftest import ROOT, run_cli_inprocess
 from uwbloc.core.twr import distances_from_timestamps
 from uwbloc.io.mcap_io import read_messages
 from uwbloc.io.serial_writer import checksum, format_d_record, format_t_record, header
@@ -144,7 +144,7 @@ def test_header_missing_or_unknown_quarantines_every_line(tmp_path, cli):
     s = json.loads((d1 / "artifacts/ingest/summary.json").read_text())
     assert s["lines_accepted"] == 0 and s["sets"] == 0 and s["warnings"]
     d2 = make_exp(tmp_path / "v2", b"#uwbloc-serial v2\n" + body)
-    cli("ingest", d2, "-q")
+    run_cli_inprocess("ingest", d2, "-q")   # the second in this process (a process start saved)
     q = pq.read_table(d2 / "artifacts/ingest/quarantine.parquet").to_pylist()
     assert [x["reason"] for x in q] == ["header_unknown_version"] * 3
 
@@ -207,7 +207,7 @@ def test_table43_csv_bad_rows(tmp_path, cli):
     assert r.column("line").to_pylist() == [2] * 3 + [3] * 3 + [8] * 3    # no final LF: still complete
     assert r.column("valid").to_pylist()[3:6] == [True, False, True]
     d2 = make_exp(tmp_path / "t43b", b"a,b,c\n1,0,1\n", fmt="table43-csv", file="t.csv")
-    cli("ingest", d2, "-q")
+    run_cli_inprocess("ingest", d2, "-q")   # the second in this process (a process start saved)
     q = pq.read_table(d2 / "artifacts/ingest/quarantine.parquet").to_pylist()
     assert [x["reason"] for x in q] == ["header_missing", "header_missing"]
 
@@ -219,10 +219,11 @@ def test_config_errors_and_overrides(tmp_path, cli):
     assert p.returncode == 2
     assert "experiment.toml" in p.stderr and "ingest.max_distance_m" in p.stderr and "Traceback" not in p.stderr
     d = make_exp(tmp_path / "c2", body)
-    cli("ingest", d, "-q", "--set", "max_distance_m=20")
+    # the rest in this process (run_cli_inprocess: the same main(), exit codes and messages)
+    run_cli_inprocess("ingest", d, "-q", "--set", "max_distance_m=20")
     s = json.loads((d / "artifacts/ingest/summary.json").read_text())
     assert s["rejected_by_reason"] == {"absurd_distance": 1}
-    p = cli("ingest", tmp_path / "missing", check=False)
+    p = run_cli_inprocess("ingest", tmp_path / "missing", check=False)
     assert p.returncode == 2 and "Traceback" not in p.stderr
 
 
@@ -237,12 +238,13 @@ def test_fresh_skip_and_deterministic_bytes(tmp_path, cli):
         assert (a / "artifacts/ingest" / f).read_bytes() == (b / "artifacts/ingest" / f).read_bytes(), f
     before = (a / "artifacts/ingest/ranges.parquet").stat().st_mtime_ns
     s0 = json.loads((a / "artifacts/ingest/summary.json").read_text())
-    p = cli("ingest", a)
+    # the later runs in this process (run_cli_inprocess: the same main() and table; no process starts)
+    p = run_cli_inprocess("ingest", a)
     assert "(fresh, skipped)" in _flat(p.stdout)
     assert (a / "artifacts/ingest/ranges.parquet").stat().st_mtime_ns == before
     # the capture went on: the cut last line got its line end (now a bad value), one more set
     (a / "log.txt").write_bytes(data + b"\n" + D(9.0, 99, [1, 2, 3]))
-    p = cli("ingest", a)
+    p = run_cli_inprocess("ingest", a)
     assert "(fresh, skipped)" not in _flat(p.stdout)
     s = json.loads((a / "artifacts/ingest/summary.json").read_text())
     assert s["lines_total"] == s0["lines_total"] + 1
@@ -295,4 +297,4 @@ def test_killed_run_leaves_old_or_new_and_resumes(tmp_path, cli):
     assert not [p for p in out.iterdir() if ".tmp-" in p.name]
     s = json.loads((out / "summary.json").read_text())
     assert s["lines_accepted"] == 60_000 and s["lines_total"] == 60_002
-    assert "(fresh, skipped)" in _flat(cli("ingest", d).stdout)
+    assert "(fresh, skipped)" in _flat(run_cli_inprocess("ingest", d).stdout)   # in this process
