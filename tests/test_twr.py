@@ -253,7 +253,7 @@ from uwbloc.io.twr_experiment import write_twr_experiment  # noqa: E402
 from uwbloc.pipeline.base import load_stages, run_stage  # noqa: E402
 from uwbloc.report.sections.twr import method_rows, true_distances  # noqa: E402
 
-from conftest import ROOT  # noqa: E402
+from conftest import ROOT, run_cli_inprocess  # noqa: E402
 
 
 def _stage(exp_dir, name):
@@ -416,13 +416,14 @@ def test_ingest_takes_the_delays_a_calibration_experiment_fitted(tmp_path, cli):
     assert _rel_mk(cal / "artifacts" / "calibrate" / "summary.json") in dep_line
     for stage in ("ingest", "trim", "calibrate"):
         _stage(cal, stage)
-    cli("ingest", loc)
+    # the later ingests in this process (run_cli_inprocess: the same main(); no process starts)
+    run_cli_inprocess("ingest", loc)
     via_ref = _read(loc, "twr").column("distance_m").to_numpy(zero_copy_only=False)
     line = json.loads((cal / "artifacts" / "calibrate" / "summary.json").read_text())["antenna_delay"]["twr_config"]
     pasted = tmp_path / "pasted"
     shutil.copytree(loc, pasted, ignore=shutil.ignore_patterns("artifacts"))
     (pasted / "experiment.toml").write_text(cfg.replace("[twr]\n", "[twr]\n" + line + "\n", 1))
-    cli("ingest", pasted)
+    run_cli_inprocess("ingest", pasted)
     by_hand = _read(pasted, "twr").column("distance_m").to_numpy(zero_copy_only=False)
     # the pasted line rounds to 0.1 tick (1.6 ps, 0.5 mm); the reference keeps full precision
     assert np.nanmax(np.abs(via_ref - by_hand)) < 1e-3
@@ -433,7 +434,7 @@ def test_ingest_takes_the_delays_a_calibration_experiment_fitted(tmp_path, cli):
     # an explicit entry overrides that node only
     (loc / "experiment.toml").write_text(cfg.replace(
         "[twr]\n", '[twr]\nantenna_delays_from = "../cal"\nantenna_delay_ticks = { "0x1" = 0.0 }\n', 1))
-    cli("ingest", loc)
+    run_cli_inprocess("ingest", loc)
     tw2 = _read(loc, "twr")
     node = np.array(tw2.column("node").to_pylist(), dtype=object)
     d2 = tw2.column("distance_m").to_numpy(zero_copy_only=False)
