@@ -12,6 +12,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+from conftest import run_cli_inprocess
 from uwbloc.core import calibration as cal
 from uwbloc.core.trim import TrimRules, running_median_outliers, trim
 from uwbloc.io.serial_writer import format_d_record, header
@@ -253,7 +254,7 @@ def test_trim_stage_keeps_rows_with_reasons(tmp_path, cli):
     assert sorted(bad.values()) == ["trim_above_max", "trim_median_jump", "trim_median_jump"]
     summ = json.loads((exp / "artifacts" / "trim" / "summary.json").read_text())
     assert summ["rejected"] == {"trim_above_max": 1, "trim_median_jump": 2} and summ["valid_out"] == 197
-    p = cli("trim", exp, "--set", "window=1", check=False)
+    p = run_cli_inprocess("trim", exp, "--set", "window=1", check=False)   # in this process: no second start
     assert p.returncode != 0 and "trim.window" in (p.stdout + p.stderr)
 
 
@@ -298,7 +299,7 @@ def test_calibrate_single_distance_writes_nulls_and_warns(tmp_path, cli):
     assert any("single_distance" in w for w in s["warnings"])
     bad = exp / "experiment.toml"
     bad.write_text(bad.read_text().replace("true_distance_m = 4.0", 'true_distance_m = "four"'))
-    p = cli("calibrate", exp, check=False)
+    p = run_cli_inprocess("calibrate", exp, check=False)   # in this process: no second start
     assert p.returncode != 0 and "raw[0].true_distance_m" in (p.stdout + p.stderr)
 
 
