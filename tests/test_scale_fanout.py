@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+from conftest import run_cli_inprocess
 from scale_helpers import artifact_bytes, frozen_package, make_recordings, run
 
 from uwbloc.pipeline.plan import plan_run
@@ -50,9 +51,11 @@ def test_engine_errors_are_clear(tmp_path):
     folders = make_recordings(tmp_path / "x", 1, minutes=0.1, calibration=False)
     r = run(pkg, "run", folders[0], "--engine", "dask", cwd=tmp_path, check=False)
     assert r.returncode == 2 and "--engine dask needs --address" in r.stderr
-    r = run(pkg, "run", folders[0], "--engine", "serial", "--address", "tcp://127.0.0.1:1", cwd=tmp_path, check=False)
+    # the other two in this process (run_cli_inprocess: the same main(), exit code and message)
+    r = run_cli_inprocess("run", folders[0], "--engine", "serial", "--address", "tcp://127.0.0.1:1", cwd=tmp_path,
+                          check=False)
     assert r.returncode == 2 and "--address needs --engine dask" in r.stderr
-    r = run(pkg, "run", folders[0], "--engine", "spark", cwd=tmp_path, check=False)
+    r = run_cli_inprocess("run", folders[0], "--engine", "spark", cwd=tmp_path, check=False)
     assert r.returncode == 2 and "expected one of serial, local, dask" in r.stderr
 
 
