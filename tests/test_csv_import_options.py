@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import run_cli
+from conftest import run_cli, run_cli_inprocess
 
 ANCHORS = {"A1": (0.0, 0.0), "A2": (15.0, 0.0), "A3": (15.0, 10.0), "A4": (0.0, 10.0)}
 ANCHOR_Z = 2.5
@@ -97,7 +97,9 @@ def test_warning_when_no_height_is_known(rec, tmp_path):
     assert "z" not in tomllib.loads((tmp_path / "e" / "experiment.toml").read_text())["ground_truth"]
 
 
-def _fails(rec: Path, out: Path, *extra: str) -> str:
+def _fails(rec: Path, out: Path, *extra: str, process: bool = False) -> str:
+    """The import with ``extra`` options fails before writing anything: its one-line message.
+    In this process (run_cli_inprocess: the same main(), exit code and message) unless ``process``."""
     args = list(BASE)
     for kv in extra:  # replace a BASE option or add one
         k = kv.split("=", 1)[0]
@@ -106,14 +108,15 @@ def _fails(rec: Path, out: Path, *extra: str) -> str:
             args[idx[0]] = kv
         else:
             args += ["--set", kv]
-    p = run_cli("import", "csv", rec / "ranges.csv", out, *args, check=False)
+    p = (run_cli if process else run_cli_inprocess)("import", "csv", rec / "ranges.csv", out, *args, check=False)
     assert p.returncode == 2, p.stdout + p.stderr
     assert not out.exists()  # nothing written
     return " ".join(p.stderr.split())
 
 
 def test_mapping_checked_at_import(rec, tmp_path):
-    assert "'pz'" in _fails(rec, tmp_path / "a", "truth_z=pz") and "time" in _fails(rec, tmp_path / "a2", "truth_z=pz")
+    # the first through a real process, the others in this process
+    assert "'pz'" in _fails(rec, tmp_path / "a", "truth_z=pz", process=True) and "time" in _fails(rec, tmp_path / "a2", "truth_z=pz")
     assert "'dist'" in _fails(rec, tmp_path / "b", "range=dist") and "d_mm" in _fails(rec, tmp_path / "b2", "range=dist")
     e = _fails(rec, tmp_path / "c", "range_unit=m")
     assert "median range is" in e and "check range_unit" in e
@@ -138,8 +141,9 @@ def test_set_tolerance_groups_individually_stamped_rows(rec, tmp_path):
     assert len(args) == len(BASE) - 2
     for tol, expect_max in (("0.05", 4), (None, 1)):
         out = tmp_path / f"e{tol}"
-        run_cli("import", "csv", rec / "ranges.csv", out, *args, *(["--set", f"set_tolerance_s={tol}"] if tol else []))
-        run_cli("ingest", out, "-q")
+        cli = run_cli if tol else run_cli_inprocess   # the second import and ingest in this process
+        cli("import", "csv", rec / "ranges.csv", out, *args, *(["--set", f"set_tolerance_s={tol}"] if tol else []))
+        cli("ingest", out, "-q")
         r = pq.read_table(out / "artifacts" / "ingest" / "ranges.parquet")
         sizes = np.bincount(np.asarray(r.column("set_index").to_pylist()))
         n_rows = sum(1 for _ in (rec / "ranges.csv").open()) - 1
@@ -214,7 +218,7 @@ def test_score_takes_the_tag_height_when_the_truth_has_no_z(imported, tmp_path):
         assert abs(r["median_m"]) < 0.01, (link, r)
     assert not any("z = 0" in w for w in res.get("warnings", []))
     cfg.write_text(text.replace(f"height = {TAG_H}\n", "", 1))
-    run_cli("score", exp, "-q", "--force")
+    run_cli_inprocess("score", exp, "-q", "--force")   # the second score in this process
     res = json.loads((exp / "artifacts" / "score" / "summary.json").read_text())
     assert any("tag at z = 0" in w and "robot" in w for w in res.get("warnings", [])), res
     # the bias z = 0 gives: measured sqrt(d^2 + 1.7^2) against "true" sqrt(d^2 + 2.5^2)
