@@ -15,6 +15,7 @@ import time
 import numpy as np
 import pytest
 
+from conftest import run_cli_inprocess
 from uwbloc.core import simulate
 from uwbloc.core.estimators import api, kernels, losses, pcrlb
 from uwbloc.core.estimators.api import EstimatorInput
@@ -281,7 +282,8 @@ def test_cli_warns_when_the_written_noise_is_off(cli, tmp_path):
     exp = tmp_path / "sim"
     cli("simulate", exp, "--seed", "72", "--no-bias", "--points", "300")
     cli("run", exp, "--until", "apply")
-    cli("localize", exp, "--set", "r_factor=9", "-a", "ekf-separated")
+    # in this process (run_cli_inprocess: the same main() and stage; one process start saved)
+    run_cli_inprocess("localize", exp, "--set", "r_factor=9", "-a", "ekf-separated")
     loc = json.loads((exp / "artifacts/localize/summary.json").read_text())
     assert "sigma" not in loc["noise"]["T1"]["identified"]     # r_factor written: R is the user's
     assert any("ekf-separated/T1: NIS per dof" in w and "over-stated" in w for w in loc.get("warnings", []))
