@@ -14,7 +14,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from conftest import ROOT, run_cli
+from conftest import ROOT, run_cli, run_cli_inprocess
 
 EVO_APE = ROOT / ".venv" / "bin" / "evo_ape"
 
@@ -36,8 +36,10 @@ def scored(tmp_path_factory) -> Path:
     _set_toml(cfg, r"^algorithms = .*$", 'algorithms = ["ekf-normal", "rts"]')
     _set_toml(cfg, r"^clock_offset_s = .*$", 'clock_offset_s = "estimate"')
     _set_toml(cfg, r'^\[\[tags\]\]\nid = "T1"$', '[[tags]]\nid = "T1"\nlever_arm = [0.10, -0.05, 0.0]')
+    # ingest through a real process, the later stages in this process (run_cli_inprocess: the same
+    # main() and stages; five process starts saved), the exports under test through real processes
     for stage in ("ingest", "stamp", "trim", "apply", "localize", "score"):
-        run_cli(stage, root, "-q")
+        (run_cli if stage == "ingest" else run_cli_inprocess)(stage, root, "-q")
     run_cli("export", "ros2", root, "--path-updates", "7")
     run_cli("export", "foxglove", root, "--path-updates", "9", "--max-path-points", "40")
     return root
