@@ -176,13 +176,15 @@ def imported(tmp_path_factory):
             args += ["--set", "set_tolerance_s=0.05"]
         if driver == "range":
             args += ["--set", "tag_value=T7", "--set", "set_tolerance_s=0.05"]
-        run_cli(*args)
+        # the first import through a real process, the others in this process (run_cli_inprocess)
+        (run_cli if not out else run_cli_inprocess)(*args)
         cfg = exp / "experiment.toml"
         cfg.write_text(cfg.read_text() + '\n[localize]\nalgorithms = ["ekf-normal", "rts"]\n')
         out[driver] = (exp, info)
     exps = [str(e) for e, _ in out.values()]
+    # ingest through a real process, the later stages in this process (the same main() and stages)
     for stage in ("ingest", "stamp", "trim", "apply", "localize", "score"):
-        run_cli(stage, *exps, "-q")
+        (run_cli if stage == "ingest" else run_cli_inprocess)(stage, *exps, "-q")
     return out
 
 
