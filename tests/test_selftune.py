@@ -276,6 +276,13 @@ def test_cli_default_path_identifies_checks_and_scores_against_own_bound(cli, tm
         print(k, round(sc[k]["ratio"], 3))
         assert 0.85 < sc[k]["ratio"] < 1.15    # one seed of 500 sets: the bench pools 10
     assert loc["tuning"] == {}                 # tuning is off: the grid does not run
+    # batch-selfcal's offset/scale prior came from the run, and the printed table says so
+    pr = loc["estimates"]["batch-selfcal/T1"]["nuisance_prior"]
+    assert pr["identified"] == "anchor_bias_sigma, anchor_scale_sigma" and pr["rounds"] >= 1
+    from uwbloc.pipeline.localize import _table
+    rows = dict(_table(loc))
+    assert "anchor_bias_sigma, anchor_scale_sigma from the run" in rows["prior batch-selfcal/T1"]
+    assert f"{1e3 * pr['anchor_bias_sigma']:.2f} mm" in rows["prior batch-selfcal/T1"]
 
 
 def test_cli_warns_when_the_written_noise_is_off(cli, tmp_path):

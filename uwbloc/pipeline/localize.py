@@ -688,6 +688,11 @@ def _table(s: dict) -> list[tuple[str, Any]]:
     for key, e in s.get("estimates", {}).items():
         rows.append((key, f"{e.get('n', 0)} estimates, {e.get('n_gated', 0)} gated, "
                           f"{e.get('n_downweighted', 0)} down-weighted, NIS/dof {e.get('mean_nis_per_dof')}"))
+        pr = e.get("nuisance_prior")
+        if isinstance(pr, dict) and pr.get("identified"):   # batch-selfcal: the prior the evidence chose
+            rows.append((f"prior {key}", f"{pr['identified']} from the run ({pr.get('rounds')} rounds): offset "
+                         f"{1e3 * pr.get('anchor_bias_sigma', float('nan')):.2f} mm, scale "
+                         f"{1e6 * pr.get('anchor_scale_sigma', float('nan')):.1f} ppm (differential stds)"))
     for tag, nz in s.get("noise", {}).items():
         sig = ", ".join(f"{a} {v['sigma_m']:.4f}+-{v['sigma_se_m']:.4f}" for a, v in nz.get("anchors", {}).items()
                         if v.get("sigma_m") is not None)
