@@ -8,7 +8,7 @@ import tomllib
 import pyarrow.parquet as pq
 import pytest
 
-from conftest import run_cli
+from conftest import run_cli, run_cli_inprocess
 
 # regression pin (the code's own earlier output + a margin): measured (docs/datasets.md) rts
 # 0.177 m, ekf-separated 0.239 m, ekf-normal 0.262 m
@@ -19,7 +19,7 @@ BOUND_RTS_M = 0.20
 def librsf(datasets, tmp_path_factory):
     out = tmp_path_factory.mktemp("librsf") / "labyrinth"
     run_cli("import", "librsf", datasets / "librsf-labyrinth", out)
-    run_cli("run", out, "-q")
+    run_cli_inprocess("run", out, "-q")   # the pipeline in this process (the same main() and stages)
     return out
 
 

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import run_cli
+from conftest import run_cli, run_cli_inprocess
 
 DESCRIPTION = 'walk <img src=x onerror="document.title=\'pwned\'"> & <b>bold</b>'
 
@@ -47,7 +47,7 @@ def page(tmp_path_factory) -> Path:
     text = re.sub(r'(?m)^description = .*$', f"description = '''{DESCRIPTION}'''", text, count=1)
     cfg.write_text(text)
     run_cli("run", base / "loc", "-q")
-    run_cli("report", base / "cal", "-q")
+    run_cli_inprocess("report", base / "cal", "-q")   # in this process: one process start saved
     return base / "loc" / "artifacts" / "report" / "index.html"
 
 
