@@ -11,6 +11,8 @@ import tomllib
 import numpy as np
 import pyarrow.parquet as pq
 
+from conftest import run_cli_inprocess
+
 
 def test_residuals_are_the_simulated_noise(cli, tmp_path):
     exp = tmp_path / "sim"
@@ -48,7 +50,7 @@ def test_residuals_see_an_injected_bias(cli, tmp_path):
     so the residual median per node is (d - a2)/a1 - d at the node's typical distance."""
     exp = tmp_path / "sim"
     cli("simulate", exp, "--seed", "12", "--points", "200")
-    cli("run", exp, "-q")
+    run_cli_inprocess("run", exp, "-q")   # in this process (the first test runs the pipeline as a process)
     cfg = tomllib.loads((exp / "experiment.toml").read_text())["simulation"]
     tab = pq.read_table(exp / "artifacts" / "score" / "range_residuals.parquet").to_pydict()
     r = np.array([np.nan if v is None else v for v in tab["residual_m"]])

@@ -10,7 +10,7 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import pytest
 
-from conftest import ROOT, run_cli
+from conftest import ROOT, run_cli, run_cli_inprocess
 
 DEMO = ROOT / "examples" / "csv-demo"
 FLAGS = ["--set", "time=stamp_ms", "--set", "time_unit=ms", "--set", "tag=device", "--set", "anchor=beacon",
@@ -24,7 +24,7 @@ FLAGS = ["--set", "time=stamp_ms", "--set", "time_unit=ms", "--set", "tag=device
 def demo(tmp_path_factory):
     out = tmp_path_factory.mktemp("csv") / "demo"
     run_cli("import", "csv", DEMO / "ranges.csv", out, *FLAGS)
-    run_cli("run", out, "--until", "score", "-q")
+    run_cli_inprocess("run", out, "--until", "score", "-q")   # the pipeline in this process (same main())
     return out
 
 
