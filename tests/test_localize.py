@@ -20,7 +20,7 @@ def sim(tmp_path_factory):
 
     d = tmp_path_factory.mktemp("loc") / "sim"
     run_cli("simulate", d, "--seed", "1", "--points", "200", "--no-bias")
-    run_cli("run", d, "--until", "apply", "-q")
+    run_cli_inprocess("run", d, "--until", "apply", "-q")   # in this process: the tests run localize
     return d
 
 
@@ -58,12 +58,13 @@ def test_localize_cli_outputs(sim, cli):
     assert summary["estimates"]["rts/T1"]["bound"] == "smoother"
     # tuning is off by default: the grid does not run (an empty table); asked for, it runs and applies
     assert pq.read_table(art / "tuning.parquet").num_rows == 0 and summary["tuning"] == {}
-    cli("localize", sim, "--algorithm", "ekf-normal", "--set", 'tune="rmse"', "-q")
+    # the next two in this process (run_cli_inprocess: the same main() and stage; no process starts)
+    run_cli_inprocess("localize", sim, "--algorithm", "ekf-normal", "--set", 'tune="rmse"', "-q")
     tun = pq.read_table(art / "tuning.parquet").to_pydict()
     assert len(tun["q_factor"]) == 25 and sum(tun["best"]) == 1 and set(tun["criterion"]) == {"rmse"}
     s2 = json.loads((art / "summary.json").read_text())
     assert s2["tuning"]["T1"]["applied"] is True
-    cli("localize", sim, "--algorithm", "ekf-normal", "--algorithm", "rts", "-q")  # back to the defaults
+    run_cli_inprocess("localize", sim, "--algorithm", "ekf-normal", "--algorithm", "rts", "-q")  # back to the defaults
     # MCAP: poses per estimate, one path, anchors, innovations
     topics = Counter()
     schemas = {}
@@ -86,7 +87,7 @@ def test_localize_defaults_set_override_and_errors(sim, cli):
     assert "ekf-separated/T1" in p.stdout
     traj = pq.read_table(sim / "artifacts" / "localize" / "trajectory.parquet").to_pydict()
     assert set(traj["algorithm"]) == {"ekf-separated"}
-    again = cli("localize", sim, "--set", 'algorithms=["ekf-separated"]')
+    again = run_cli_inprocess("localize", sim, "--set", 'algorithms=["ekf-separated"]')   # in this process
     assert "fresh, skipped" in again.stdout
     bad = cli("localize", sim, "--algorithm", "nope", check=False)
     assert bad.returncode == 2 and "localize.algorithms" in bad.stderr and "ekf-normal" in bad.stderr
@@ -96,7 +97,7 @@ def test_localize_defaults_set_override_and_errors(sim, cli):
     assert bad.returncode == 2 and "localize.algorithms" in bad.stderr and "ekf-separated twice" in bad.stderr
     bad = run_cli_inprocess("localize", sim, "--set", "loss=\"cauchy\"", check=False)
     assert bad.returncode == 2 and "localize.loss" in bad.stderr
-    cli("localize", sim, "-q")  # no override: the experiment's [localize] algorithms
+    run_cli_inprocess("localize", sim, "-q")  # no override: the experiment's [localize] algorithms (in this process)
     traj = pq.read_table(sim / "artifacts" / "localize" / "trajectory.parquet").to_pydict()
     configured = tomllib.loads((sim / "experiment.toml").read_text())["localize"]["algorithms"]
     assert set(configured) >= {"ekf-normal", "ekf-separated", "ekf-robust", "rts", "selfloc"}
@@ -109,10 +110,10 @@ def test_every_filter_on_a_real_recording(datasets, tmp_path, cli):
     src = datasets / "librsf-labyrinth" / "Indoor_UWB_Input.txt"
     exp = tmp_path / "real-librsf"
     cli("import", "librsf", src, exp)
-    cli("run", exp, "--until", "apply", "-q")
+    run_cli_inprocess("run", exp, "--until", "apply", "-q")   # up to apply and the score in this process
     cli("localize", exp, "-a", "ekf-normal", "-a", "ekf-separated", "-a", "ekf-robust", "-a",
         "ekf-separated-robust", "-a", "rts", "-q")
-    cli("score", exp, "-q")
+    run_cli_inprocess("score", exp, "-q")
     scores = json.loads((exp / "artifacts" / "score" / "scores.json").read_text())
     for alg in ("ekf-normal", "ekf-separated", "ekf-robust", "ekf-separated-robust", "rts"):
         s = scores[f"{alg}/robot"]
