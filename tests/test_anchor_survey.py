@@ -97,7 +97,7 @@ def test_survey_command_on_a_mixed_log(tmp_path):
 
     import pyarrow.parquet as pq
 
-    from conftest import run_cli
+    from conftest import run_cli, run_cli_inprocess
 
     rng = np.random.default_rng(3)
     lines = ["t,tag,anchor,d"]
@@ -115,7 +115,7 @@ def test_survey_command_on_a_mixed_log(tmp_path):
     exp = tmp_path / "exp"
     run_cli("import", "csv", tmp_path / "log.csv", exp, "--set", "time=t", "--set", "tag=tag", "--set", "anchor=anchor",
             "--set", "range=d", "--set", "anchors=anchors.csv")
-    run_cli("ingest", exp, "-q")
+    run_cli_inprocess("ingest", exp, "-q")   # in this process; the import and the survey are real processes
     p = run_cli("survey", exp, "--known", "A", "--known", "B")
     assert "frame two-known-side" in " ".join(p.stdout.split())
     s = json.loads((exp / "artifacts" / "survey" / "summary.json").read_text())
@@ -128,10 +128,10 @@ def test_survey_command_on_a_mixed_log(tmp_path):
     rows = pq.read_table(exp / "artifacts" / "survey" / "rows.parquet")
     assert rows.num_rows == len(d) and sum(rows.column("used").to_pylist()) == s["rows_used"]
     assert "[[anchors]]" in s["toml"]
-    p = run_cli("survey", exp, "--known", "Z", check=False)
+    p = run_cli_inprocess("survey", exp, "--known", "Z", check=False)   # in this process
     assert p.returncode == 2 and "known anchor 'Z'" in p.stderr
     # the same log through the chain: the anchors' rows are not localized as tags, and said so
-    run_cli("run", exp, "--until", "localize", "-q")
+    run_cli_inprocess("run", exp, "--until", "localize", "-q")   # in this process
     loc = json.loads((exp / "artifacts" / "localize" / "summary.json").read_text())
     assert loc["tags"] == ["robot"] and loc["anchor_to_anchor_ranges"] == len(d)
     assert any("anchor-to-anchor" in w and "uwbloc survey" in w for w in loc["warnings"]), loc["warnings"]

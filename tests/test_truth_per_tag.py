@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from conftest import run_cli_inprocess
 from uwbloc.config import GroundTruth
 
 
@@ -36,7 +37,7 @@ def test_every_tag_scored_against_its_own_truth(tmp_path, cli):
     assert cfg["ground_truth"]["file"] == "truth/{tag}.csv"
     assert "noise" not in cfg["localize"]                    # the default: identified from the data
     (exp / "truth" / "T002.csv").unlink()                    # one tag without its truth
-    cli("run", exp, "--until", "score", "-q")
+    run_cli_inprocess("run", exp, "--until", "score", "-q")   # in this process (the simulation was a real one)
     summary = json.loads((exp / "artifacts" / "score" / "summary.json").read_text())
     res = summary.get("result", summary)
     assert sorted(res["rmse_m"]) == ["ekf-separated/T001", "ekf-separated/T003"]
