@@ -47,19 +47,21 @@ the anchors at 2-7 m and moves laterally far away), while a *common* offset only
 tag radially and is mostly fixed by the upstream calibration. These are estimator states,
 not a calibration fitted against ground truth: nothing here sees the truth.
 
-The four stds are not fixed constants either (``nuisance_prior = "evidence"``, the default):
-a fixed prior far wider than the actual residual bias lets the estimator trade trajectory
-error for spurious nuisance (a 0.1 m prior after a calibration good to 0.2 mm costs 5-10 %
-of RMSE on the simulations). After a first solve with the defaults above as a generous
-start, each std the user did not write is chosen by type-II maximum likelihood (empirical
-Bayes, MacKay 1992): the data's information on theta with the trajectory eliminated (Schur
-complement, ``H``) and theta's estimate give the Laplace evidence of the prior,
-:func:`log_evidence`, maximised over the log stds within ``HYPER_RANGE`` of their defaults;
-the problem is solved again with that prior, until the stds move by < 5 % (at most 4
-rounds). A bias present in the data makes its std large (the prior gets out of the way), a
-calibrated set makes it small (the estimator stops spending data on it). The chosen stds,
-the rounds and which keys were identified are in ``extras["nuisance_prior"]`` (the localize
-summary). ``nuisance_prior = "fixed"`` keeps the written/default stds.
+The differential stds are not fixed constants either (``nuisance_prior = "evidence"``, the
+default): a fixed prior far wider than the actual residual error lets the estimator trade
+trajectory error for spurious offsets (the 0.1 m / 0.001 prior after a 3-8 m calibration
+cost 5-10 % of RMSE on the simulations). After a first solve with the defaults above as a
+generous start, each differential std the user did not write is chosen by type-II maximum
+likelihood (empirical Bayes, MacKay 1992): the data's information on theta with the
+trajectory eliminated (Schur complement, ``H``) and theta's estimate give the Laplace
+evidence of the prior, :func:`log_evidence`, maximised over the log stds within
+``HYPER_RANGE`` of their defaults; the problem is solved again with that prior, until the
+optimum is within 5 % of the stds in use (at most 4 rounds). Offsets present in the data
+make their std large (the prior gets out of the way), a calibrated set makes it small (the
+estimator stops spending data on it). The common stds stay as written or defaulted (see
+:func:`_free_hyper`). The chosen stds, the rounds and which keys were identified are in
+``extras["nuisance_prior"]`` (the localize summary). ``nuisance_prior = "fixed"`` keeps the
+written/default stds.
 
 Solver
 ------
@@ -442,7 +444,7 @@ def _gauss_newton(prob: _Problem, x: np.ndarray, p: dict):
 
 # ------------------------------------------------------------- nuisance prior by evidence
 # The prior's four standard deviations (bias and scale, differential and common), in the
-# order of _Problem.hyper; a key the user writes is kept as written.
+# order _lam_of reads them; a key the user writes is kept as written.
 HYPER = ("anchor_bias_sigma", "anchor_bias_common_sigma", "anchor_scale_sigma", "anchor_scale_common_sigma")
 # search range of each identified std, as factors of its default (the default is a generous
 # a-priori size, not a value fitted to any recording): 1e-3 of it is zero in practice (0.1 mm,

@@ -166,6 +166,11 @@ def _render(rc) -> None:
                  rows, [None, None, None, None, None, None, ".3f"])
 
 
+def _times(v, f: float):
+    """``v`` in another unit (m -> mm: f = 1e3), or None when the summary has no value."""
+    return None if v is None else f * v
+
+
 def _noise_tables(rc, summary: dict) -> None:
     """What the localize stage identified from the run (no ground truth): each tag's range
     sigma per anchor and acceleration sigma with their standard errors (``summary["noise"]``),
@@ -196,15 +201,14 @@ def _noise_tables(rc, summary: dict) -> None:
         bias, scale = bias or {}, scale or {}
         bs, ss = e.get("anchor_bias_std_m") or {}, e.get("anchor_scale_std") or {}
         for a in dict.fromkeys([*bias, *scale]):
-            mm = lambda v: None if v is None else 1e3 * v   # noqa: E731
-            ppm = lambda v: None if v is None else 1e6 * v  # noqa: E731
-            rows.append([key, a, mm(bias.get(a)), mm(bs.get(a)), ppm(scale.get(a)), ppm(ss.get(a))])
+            rows.append([key, a, _times(bias.get(a), 1e3), _times(bs.get(a), 1e3), _times(scale.get(a), 1e6),
+                         _times(ss.get(a), 1e6)])
         pr = e.get("nuisance_prior")
         if isinstance(pr, dict):
             priors.append([key, pr.get("method"), pr.get("rounds"), pr.get("identified"),
-                           *(None if pr.get(k) is None else f * pr[k] for k, f in
-                             (("anchor_bias_sigma", 1e3), ("anchor_bias_common_sigma", 1e3),
-                              ("anchor_scale_sigma", 1e6), ("anchor_scale_common_sigma", 1e6)))])
+                           *(_times(pr.get(k), f) for k, f in (("anchor_bias_sigma", 1e3), ("anchor_bias_common_sigma", 1e3),
+                                                               ("anchor_scale_sigma", 1e6),
+                                                               ("anchor_scale_common_sigma", 1e6)))])
     if rows:
         rc.table("self_calibration", "Per-anchor range offset and scale estimated with the trajectory "
                  "(batch-selfcal; posterior mean and std given the prior below)",
