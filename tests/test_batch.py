@@ -461,7 +461,7 @@ def test_log_evidence_is_the_marginal_likelihood():
 
 
 def test_evidence_sizes_the_nuisance_prior_from_the_data():
-    """The default (nuisance_prior = "evidence") picks each prior std from the data: planted
+    """The default (nuisance_prior = "evidence") picks the differential stds from the data: planted
     differential offsets (10 cm peak to peak) and scales (2000 ppm), observable with the
     clustered anchors and a path from 3 to 40 m (with the square geometry the scale is barely
     separable from the offset, and the evidence rightly drops it), give stds of their size,
