@@ -35,7 +35,10 @@ def run_cli_inprocess(*args: str | os.PathLike, check: bool = True, cwd: Path | 
     uwbloc``, with its one-line errors and exit codes) inside typer's CliRunner isolation
     (stdout, stderr and the environment swapped); return a CompletedProcess like run_cli's.
     ``main`` rather than ``CliRunner.invoke(app)``: the error handling lives in ``main``, so
-    invoking ``app`` would give other exit codes and messages than the real command."""
+    invoking ``app`` would give other exit codes and messages than the real command.
+    Its stages fingerprint with this process's hash of uwbloc's source (base.code_hash, computed
+    once per process): a "(fresh, skipped)" check must not follow a real process's run of the
+    same stage, since others' edits to the tree in between make the two hashes differ."""
     import contextlib
     import traceback
 

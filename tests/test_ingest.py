@@ -238,13 +238,12 @@ def test_fresh_skip_and_deterministic_bytes(tmp_path, cli):
         assert (a / "artifacts/ingest" / f).read_bytes() == (b / "artifacts/ingest" / f).read_bytes(), f
     before = (a / "artifacts/ingest/ranges.parquet").stat().st_mtime_ns
     s0 = json.loads((a / "artifacts/ingest/summary.json").read_text())
-    # the later runs in this process (run_cli_inprocess: the same main() and table; no process starts)
-    p = run_cli_inprocess("ingest", a)
+    p = cli("ingest", a)
     assert "(fresh, skipped)" in _flat(p.stdout)
     assert (a / "artifacts/ingest/ranges.parquet").stat().st_mtime_ns == before
     # the capture went on: the cut last line got its line end (now a bad value), one more set
     (a / "log.txt").write_bytes(data + b"\n" + D(9.0, 99, [1, 2, 3]))
-    p = run_cli_inprocess("ingest", a)
+    p = cli("ingest", a)
     assert "(fresh, skipped)" not in _flat(p.stdout)
     s = json.loads((a / "artifacts/ingest/summary.json").read_text())
     assert s["lines_total"] == s0["lines_total"] + 1
@@ -297,4 +296,4 @@ def test_killed_run_leaves_old_or_new_and_resumes(tmp_path, cli):
     assert not [p for p in out.iterdir() if ".tmp-" in p.name]
     s = json.loads((out / "summary.json").read_text())
     assert s["lines_accepted"] == 60_000 and s["lines_total"] == 60_002
-    assert "(fresh, skipped)" in _flat(run_cli_inprocess("ingest", d).stdout)   # in this process
+    assert "(fresh, skipped)" in _flat(cli("ingest", d).stdout)

@@ -87,7 +87,7 @@ def test_localize_defaults_set_override_and_errors(sim, cli):
     assert "ekf-separated/T1" in p.stdout
     traj = pq.read_table(sim / "artifacts" / "localize" / "trajectory.parquet").to_pydict()
     assert set(traj["algorithm"]) == {"ekf-separated"}
-    again = run_cli_inprocess("localize", sim, "--set", 'algorithms=["ekf-separated"]')   # in this process
+    again = cli("localize", sim, "--set", 'algorithms=["ekf-separated"]')
     assert "fresh, skipped" in again.stdout
     bad = cli("localize", sim, "--algorithm", "nope", check=False)
     assert bad.returncode == 2 and "localize.algorithms" in bad.stderr and "ekf-normal" in bad.stderr
