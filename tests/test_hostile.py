@@ -259,8 +259,9 @@ def test_two_concurrent_runs_of_one_folder(tmp_path):
     # the data of each table (its metadata holds the code hash, which others' edits may change meanwhile)
     want = {s: pq.read_table(root / "artifacts" / s / "ranges.parquet").replace_schema_metadata(None)
             for s in ("ingest", "stamp", "trim")}
-    # 20 tries passed when this was written (6 min on the shared 2-core machine); the suite runs 6
-    for k in range(6):
+    # the issue asks for 20 tries (about 6 min on the shared 2-core machine); the suite runs 6,
+    # UWBLOC_CONCURRENT_TRIES=20 runs the issue's count
+    for k in range(int(os.environ.get("UWBLOC_CONCURRENT_TRIES", "6"))):
         procs = [subprocess.Popen([sys.executable, "-m", "uwbloc", "run", str(root), "--until", "trim", "--force"],
                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=_env())
                  for _ in range(2)]
