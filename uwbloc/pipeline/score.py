@@ -41,6 +41,7 @@ from uwbloc.config import Experiment
 from uwbloc.core import association as asc
 from uwbloc.core import metrics
 from uwbloc.core.association import OffsetEstimate, TruthSeries
+from uwbloc.core.groups import group_rows
 from uwbloc.errors import ConfigError, StageInputError, UwblocError
 from uwbloc.io import mcap_encode as menc
 from uwbloc.io import parquet
@@ -527,8 +528,7 @@ def _range_residuals(ctx: StageContext, applied: dict | None, truths: dict, leve
     keep = keep[np.lexsort((node[keep], tag[keep], t[keep]))]
     true_d = np.full(len(keep), np.nan)
     status = np.empty(len(keep), dtype=object)
-    for g in dict.fromkeys(tag[keep].tolist()):
-        rows = np.nonzero(tag[keep] == g)[0]
+    for (g,), rows in group_rows(tag[keep]):
         a = asc.associate(truths[g].series, t[keep[rows]], offset_s=offset, max_gap_s=truths[g].gap,
                           lever=levers.get(g, np.zeros(3)))
         status[rows] = a.status
@@ -552,9 +552,8 @@ def _range_residuals(ctx: StageContext, applied: dict | None, truths: dict, leve
     ctx.write_table("range_residuals", pa.table(cols), schema)
     out: dict[str, dict] = {}
     ok = np.isfinite(res) & valid[keep]
-    for g, k in dict.fromkeys(zip(tag[keep].tolist(), node[keep].tolist())):
-        m = ok & (tag[keep] == g) & (node[keep] == k)
-        r = res[m]
+    for (g, k), rows in group_rows(tag[keep], node[keep]):
+        r = res[rows[ok[rows]]]
         if not len(r):
             out[f"{g}:{k}"] = {"n": 0}
             continue
