@@ -10,7 +10,8 @@ them. The maths of each kernel is documented in the module that uses it:
 - :func:`weight_nb`              robust.py (Huber / Geman-McClure IRLS weights)
 - :func:`update_nb`              ekf_normal.py (batch update; gating and IRLS: robust.py)
 - :func:`filter_epochs`          filtering.py (the predict/update loop over epochs)
-- :func:`rts_nb`                 rts.py (RTS backward pass)
+- :func:`rts_nb`                 rts.py (RTS backward pass; also the smoothing bound's)
+- :func:`bound_forward_nb`       pcrlb.py (the PCRLB's covariance recursion along the truth)
 - :func:`grid_kernel`            tuning.py (G filters in one call)
 
 Why numba: the filters are sequential recursions (each step needs the previous posterior),
@@ -506,6 +507,62 @@ def rts_nb(t_ep, xf, Pf, xp, Pp, e_first, dim, sigma_a, model):
                     v += D[r, k] * A[c, k]
                 Ps[e, r, c] = v
     return xs, Ps
+
+
+
+@nb.njit(cache=True)
+def bound_forward_nb(st, sk, sj, pos, anchors, dz, sigma, P0, t_init, dim, sigma_a, model):
+    """The forward recursion of :func:`uwbloc.core.estimators.pcrlb.kind_bounds`: the PCRLB's
+    information recursion in covariance form along the true trajectory, one step per time
+    ``st[i]`` (a range, ``sj[i]`` = its anchor, or a set time, ``sj[i] = -1``):
+
+        P^-_i = F(dt) P_{i-1} F(dt)^T + Q(dt),   dt = st[i] - t_prev   (skipped when dt = 0)
+        range step:  H = dh_j/dx at the true position pos[i] (velocity part 0),
+                     s = H P^- H^T + sigma[sk[i], j]^2,   P_i = P^- - (P^- H^T)(P^- H^T)^T / s
+        set step:    P_i = P^-
+
+    (K H P = P H^T H P / s, P symmetric), each P_i symmetrised. Starts from ``P0`` at
+    ``t_init``. Returns ``(Pp, Pf)``, (m, 2 dim, 2 dim): the covariance before and after each
+    step's range; the smoothing bound is :func:`rts_nb` over the same steps."""
+    m = st.shape[0]
+    S_ = 2 * dim
+    Pp = np.zeros((m, S_, S_))
+    Pf = np.zeros((m, S_, S_))
+    P = P0.copy()
+    x = np.zeros(S_)           # predict_nb moves a state too: zeros stay zeros
+    xx = np.zeros(S_)
+    H = np.zeros(S_)
+    PH = np.zeros(S_)
+    t_prev = t_init
+    for i in range(m):
+        dt = st[i] - t_prev
+        if dt > 0.0:
+            predict_nb(x, P, dt, dim, sigma_a, model)
+            t_prev = st[i]
+        Pp[i] = P
+        j = sj[i]
+        if j >= 0:
+            for q in range(dim):
+                xx[q] = pos[i, q]
+            range_and_jacobian_nb(xx, anchors, dz, j, dim, H)
+            for r in range(S_):
+                v = 0.0
+                for c in range(dim):
+                    v += P[r, c] * H[c]
+                PH[r] = v
+            s = sigma[sk[i], j] * sigma[sk[i], j]
+            for c in range(dim):
+                s += H[c] * PH[c]
+            for r in range(S_):
+                for c in range(S_):
+                    P[r, c] -= PH[r] * PH[c] / s
+            for r in range(S_):
+                for c in range(r + 1, S_):
+                    v = 0.5 * (P[r, c] + P[c, r])
+                    P[r, c] = v
+                    P[c, r] = v
+        Pf[i] = P
+    return Pp, Pf
 
 
 @nb.njit(cache=True)

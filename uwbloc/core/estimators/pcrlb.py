@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from uwbloc.core.estimators.kernels import bound_forward_nb, rts_nb
 from uwbloc.core.estimators.motion import CONTINUOUS, PIECEWISE, process_noise, transition
 from uwbloc.core.estimators.ranging import predicted_ranges, vertical_offsets
 
@@ -205,36 +206,14 @@ def kind_bounds(inp, truth_at, sim: dict, fparams: dict) -> dict[str, np.ndarray
     keep = st >= t_init
     st, sk, sj = st[keep], sk[keep], sj[keep]
     pos = truth_at(st) if len(st) else np.zeros((0, D))
-    m = len(st)
-    Pp = np.zeros((m, S, S))
-    Pf = np.zeros((m, S, S))
-    Pb = P0.copy()
-    t_prev = t_init
-    for i in range(m):
-        dt = st[i] - t_prev
-        if dt > 0:
-            F = transition(dt, D)
-            Pb = F @ Pb @ F.T + process_noise(dt, D, acc, model)
-            t_prev = st[i]
-        Pp[i] = Pb
-        j = sj[i]
-        if j >= 0:
-            pp = pos[i]
-            hh = predicted_ranges(pp[None, :D], A[[j]], dz[[j]], D)[0]
-            Hr = np.zeros((1, S))
-            Hr[0, :D] = (pp[:D] - A[j, :D]) / max(hh[0], 1e-9)
-            # covariance-form update (Joseph-free: Pb stays symmetric positive definite)
-            s_ = float((Hr @ Pb @ Hr.T)[0, 0]) + sigma[sk[i], j] ** 2
-            K = Pb @ Hr.T / s_
-            Pb = Pb - K @ Hr @ Pb
-            Pb = 0.5 * (Pb + Pb.T)
-        Pf[i] = Pb
-    Ps = Pf.copy()
-    for i in range(m - 2, -1, -1):
-        dt = max(st[i + 1] - st[i], 0.0)
-        F = transition(dt, D)
-        C = Pf[i] @ F.T @ np.linalg.inv(Pp[i + 1])
-        Ps[i] = Pf[i] + C @ (Ps[i + 1] - Pp[i + 1]) @ C.T
+    # the recursions compiled (kernels.py): a building-day has ~10^6 steps per 100 tags, which
+    # cost ~30 us each as numpy matrix products in a Python loop
+    f64 = lambda a: np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
+    Pp, Pf = bound_forward_nb(f64(st), np.ascontiguousarray(sk, dtype=np.int64), np.ascontiguousarray(sj, dtype=np.int64),
+                              f64(np.asarray(pos).reshape(len(st), D)), f64(A), f64(dz), f64(sigma), f64(P0),
+                              float(t_init), D, acc, model)
+    zeros = np.zeros((len(st), S))
+    Ps = rts_nb(f64(st), zeros, Pf, zeros, Pp, 0, D, acc, model)[1]
     at_set = np.nonzero(sj < 0)[0]
     for i in at_set:
         out["filter"][sk[i]] = Pf[i][:D, :D]
