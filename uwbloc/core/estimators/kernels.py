@@ -509,7 +509,6 @@ def rts_nb(t_ep, xf, Pf, xp, Pp, e_first, dim, sigma_a, model):
     return xs, Ps
 
 
-
 @nb.njit(cache=True)
 def bound_forward_nb(st, sk, sj, pos, anchors, dz, sigma, P0, t_init, dim, sigma_a, model):
     """The forward recursion of :func:`uwbloc.core.estimators.pcrlb.kind_bounds`: the PCRLB's
