@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from uwbloc.core.groups import group_rows
+from uwbloc.core.groups import factorize, group_rows
 
 
 def _naive(*keys):
@@ -44,3 +44,15 @@ def test_edges():
         group_rows(np.array(["a"]), np.array(["a", "b"]))
     with pytest.raises(ValueError, match="at least one"):
         group_rows()
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_factorize_is_np_unique_with_inverse(seed):
+    rng = np.random.default_rng(seed)
+    col = np.array([f"{'AT'[int(i) % 2]}{int(i)}" for i in rng.integers(0, 40, 500)], dtype=object)
+    for c in (col, col.astype(str), rng.integers(-5, 5, 300)):
+        u, inv = factorize(c)
+        wu, winv = np.unique(c, return_inverse=True)
+        assert u.tolist() == wu.tolist() and np.array_equal(inv, winv.reshape(-1)) and inv.dtype == np.int64
+    u, inv = factorize(np.array([], dtype=object))
+    assert len(u) == 0 and len(inv) == 0

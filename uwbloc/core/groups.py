@@ -6,12 +6,33 @@ range of a building-day (score's range residuals took 83 of 85 s on 10^5 sets th
 :func:`group_rows` gives the same groups, in the same order, from one stable sort. numpy has
 no group-by of its own (polars and pandas have, but return their own frames and key types,
 and the callers here hold numpy columns of Python strings); this is the usual unique-codes +
-stable argsort + split.
+stable argsort + split, with the unique codes from :func:`factorize` (hashing, not sorting,
+the strings: numpy sorts an object column by Python comparisons, 32 s for the 10^7 tag and
+anchor ids of a 10^6-set building-day).
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+
+def factorize(col: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.unique(col, return_inverse=True)``: (the sorted distinct values, each row's index
+    into them), so the codes order as the values do. An object column (Python strings) is
+    coded by hashing, in one pass, and only its distinct values are sorted."""
+    col = np.asarray(col)
+    if col.dtype != object:
+        uniq, inv = np.unique(col, return_inverse=True)
+        return uniq, inv.reshape(-1).astype(np.int64, copy=False)
+    seen: dict = {}
+    first = np.fromiter((seen.setdefault(v, len(seen)) for v in col.tolist()), np.int64, len(col))
+    keys = list(seen)
+    order = sorted(range(len(keys)), key=keys.__getitem__)
+    rank = np.empty(len(keys), np.int64)
+    rank[order] = np.arange(len(keys))
+    uniq = np.empty(len(keys), dtype=object)
+    uniq[:] = [keys[i] for i in order]
+    return uniq, rank[first]
 
 
 def group_rows(*keys: np.ndarray) -> list[tuple[tuple, np.ndarray]]:
@@ -28,8 +49,8 @@ def group_rows(*keys: np.ndarray) -> list[tuple[tuple, np.ndarray]]:
         return []
     combo = np.zeros(n, dtype=np.int64)
     for c in cols:
-        uniq, inv = np.unique(c, return_inverse=True)
-        combo = combo * len(uniq) + inv.reshape(-1)
+        uniq, inv = factorize(c)
+        combo = combo * len(uniq) + inv
     order = np.argsort(combo, kind="stable")
     groups = np.split(order, np.flatnonzero(np.diff(combo[order])) + 1)
     groups.sort(key=lambda g: g[0])           # first appearance (each group's first row is its smallest)

@@ -41,7 +41,7 @@ from uwbloc.config import Experiment
 from uwbloc.core import association as asc
 from uwbloc.core import metrics
 from uwbloc.core.association import OffsetEstimate, TruthSeries
-from uwbloc.core.groups import group_rows
+from uwbloc.core.groups import factorize, group_rows
 from uwbloc.errors import ConfigError, StageInputError, UwblocError
 from uwbloc.io import mcap_encode as menc
 from uwbloc.io import parquet
@@ -524,15 +524,23 @@ def _range_residuals(ctx: StageContext, applied: dict | None, truths: dict, leve
     exp = ctx.exp
     tag_h = {tg.id: tg.height for tg in exp.tags if tg.height is not None} if exp.dimension == 2 else {}
     t, d, raw, valid, tag, node, anchors = (applied[k] for k in ("t", "d", "raw", "valid", "tag", "node", "anchors"))
-    keep = np.nonzero(np.isin(node, list(anchors)) & np.isfinite(t) & np.isfinite(d) & np.isin(tag, list(truths)))[0]
-    keep = keep[np.lexsort((node[keep], tag[keep], t[keep]))]
+    # the ids as order-preserving integer codes (core.groups.factorize): membership, sorting and
+    # the anchor lookup on ~10^7 ranges without comparing Python strings row by row
+    node_u, node_c = factorize(node)
+    tag_u, tag_c = factorize(tag)
+    keep = np.nonzero(np.isin(node_u, list(anchors))[node_c] & np.isfinite(t) & np.isfinite(d)
+                      & np.isin(tag_u, list(truths))[tag_c])[0]
+    keep = keep[np.lexsort((node_c[keep], tag_c[keep], t[keep]))]
+    node_pos = np.array([anchors[k].position if k in anchors else (np.nan,) * 3 for k in node_u.tolist()],
+                        float).reshape(len(node_u), 3)
     true_d = np.full(len(keep), np.nan)
     status = np.empty(len(keep), dtype=object)
-    for (g,), rows in group_rows(tag[keep]):
+    for (gc,), rows in group_rows(tag_c[keep]):
+        g = tag_u[gc]
         a = asc.associate(truths[g].series, t[keep[rows]], offset_s=offset, max_gap_s=truths[g].gap,
                           lever=levers.get(g, np.zeros(3)))
         status[rows] = a.status
-        A = np.array([anchors[k].position for k in node[keep[rows]]], float)
+        A = node_pos[node_c[keep[rows]]]
         pos = a.pos.copy()
         if g in tag_h:
             pos[:, 2] = tag_h[g]
@@ -552,7 +560,8 @@ def _range_residuals(ctx: StageContext, applied: dict | None, truths: dict, leve
     ctx.write_table("range_residuals", pa.table(cols), schema)
     out: dict[str, dict] = {}
     ok = np.isfinite(res) & valid[keep]
-    for (g, k), rows in group_rows(tag[keep], node[keep]):
+    for (gc, kc), rows in group_rows(tag_c[keep], node_c[keep]):
+        g, k = tag_u[gc], node_u[kc]
         r = res[rows[ok[rows]]]
         if not len(r):
             out[f"{g}:{k}"] = {"n": 0}
