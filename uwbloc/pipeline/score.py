@@ -138,12 +138,13 @@ def _tracks(tab: pa.Table, algorithms: list[str] | None) -> list[dict]:
         if missing:
             raise StageInputError(f"[score] algorithms: {missing} not in localize/trajectory.parquet (has {names})")
         names = [a for a in names if a in algorithms]
-    for a in names:
-        for g in dict.fromkeys(tag[alg == a].tolist()):
-            m = (alg == a) & (tag == g) & np.isfinite(t)
-            idx = np.nonzero(m)[0]
-            idx = idx[np.argsort(t[idx], kind="stable")]
-            out.append({"algorithm": a, "tag": g, "t": t[idx], "pos": pos[idx], "vel": vel[idx]})
+    rank = {a: i for i, a in enumerate(names)}
+    groups = [(key, rows) for key, rows in group_rows(alg, tag) if key[0] in rank]
+    groups.sort(key=lambda kr: rank[kr[0][0]])   # stable: per algorithm, its tags in order of appearance
+    for (a, g), rows in groups:
+        idx = rows[np.isfinite(t[rows])]
+        idx = idx[np.argsort(t[idx], kind="stable")]
+        out.append({"algorithm": a, "tag": g, "t": t[idx], "pos": pos[idx], "vel": vel[idx]})
     return out
 
 
