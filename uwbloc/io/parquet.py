@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -58,6 +58,17 @@ def columns(cols: dict[str, list], nullable_floats: Iterable[str] = ()) -> dict[
     return out
 
 
+def _file_schema(schema: pa.Schema, schema_name: str, provenance: dict[str, Any] | None) -> pa.Schema:
+    """``schema`` as written: units and descriptions per field, the schema name and version,
+    and the provenance."""
+    schema = annotate(schema, schema_name)  # unit + description per field (uwbloc.schemas.columns)
+    meta = dict(schema.metadata or {})
+    meta[SCHEMA_KEY] = json.dumps({"name": schema_name, "version": SCHEMA_VERSION}).encode()
+    if provenance is not None:
+        meta[PROVENANCE_KEY] = json.dumps(provenance, sort_keys=True, default=str).encode()
+    return schema.with_metadata(meta)
+
+
 def write_table(path: str | Path, table: pa.Table, schema: pa.Schema, schema_name: str,
                 provenance: dict[str, Any] | None = None) -> Path:
     """Validate ``table`` against ``schema`` and write it atomically with metadata.
@@ -67,17 +78,80 @@ def write_table(path: str | Path, table: pa.Table, schema: pa.Schema, schema_nam
     """
     if not isinstance(table, pa.Table):  # polars DataFrame
         table = table.to_arrow()
-    schema = annotate(schema, schema_name)  # unit + description per field (uwbloc.schemas.columns)
+    schema = _file_schema(schema, schema_name, provenance)
     table = table.select(schema.names).cast(schema)
-    meta = dict(schema.metadata or {})
-    meta[SCHEMA_KEY] = json.dumps({"name": schema_name, "version": SCHEMA_VERSION}).encode()
-    if provenance is not None:
-        meta[PROVENANCE_KEY] = json.dumps(provenance, sort_keys=True, default=str).encode()
-    table = table.replace_schema_metadata(meta)
     path = Path(path)
     with atomic_path(path) as tmp:
         pq.write_table(table, tmp, compression="zstd")
     return path
+
+
+class TableWriter:
+    """A table written as it comes, atomically, with :func:`write_table`'s metadata: pieces
+    are buffered up to ``row_group`` rows and flushed as one row group, so a long recording
+    never sits in memory as one table. A table that fits one buffer is byte-identical to
+    :func:`write_table`'s; bigger ones are split into row groups of about ``row_group`` rows
+    (their statistics let DuckDB and polars skip row groups). A failure removes the
+    temporary file (``atomic_path``).
+
+    >>> with TableWriter(path, RANGES, "ranges", provenance) as w:
+    ...     for piece in pieces:
+    ...         w.add(piece)
+    """
+
+    ROW_GROUP = 1 << 20
+
+    def __init__(self, path: str | Path, schema: pa.Schema, schema_name: str,
+                 provenance: dict[str, Any] | None = None, row_group: int = ROW_GROUP):
+        self.path = Path(path)
+        self.schema = _file_schema(schema, schema_name, provenance)
+        self.row_group = row_group
+        self.buf: list[pa.Table] = []
+        self.rows = 0
+        self.written = 0
+        self.writer: pq.ParquetWriter | None = None
+
+    def __enter__(self) -> "TableWriter":
+        self._ctx = atomic_path(self.path)
+        self.tmp = self._ctx.__enter__()
+        return self
+
+    def add(self, t: pa.Table) -> None:
+        self.buf.append(t)
+        self.rows += t.num_rows
+        if self.rows >= self.row_group:
+            self._flush()
+
+    def _flush(self) -> None:
+        if self.writer is None:
+            self.writer = pq.ParquetWriter(self.tmp, self.schema, compression="zstd")
+        if self.buf:
+            t = pa.concat_tables(self.buf).select(self.schema.names).cast(self.schema)
+            self.buf, self.rows = [], 0
+            self.writer.write_table(t)
+            self.written += t.num_rows
+
+    def __exit__(self, et, ev, tb) -> None:
+        try:
+            if et is None:
+                self._flush()
+                self.writer.close()
+            elif self.writer is not None:
+                self.writer.close()
+        finally:
+            self._ctx.__exit__(et, ev, tb)
+
+
+def iter_tables(path: str | Path, rows: int = 1 << 17, columns: list[str] | None = None) -> Iterator[pa.Table]:
+    """One Parquet file in pieces of at most ``rows`` rows, in file order (the whole file is
+    never in memory at once); a file without rows gives one empty piece with its schema."""
+    with pq.ParquetFile(path) as f:
+        n = 0
+        for b in f.iter_batches(batch_size=rows, columns=columns):
+            n += 1
+            yield pa.Table.from_batches([b])
+        if n == 0:
+            yield f.schema_arrow.empty_table() if columns is None else f.schema_arrow.empty_table().select(columns)
 
 
 def read_table(path: str | Path, columns: list[str] | None = None) -> pa.Table:
@@ -90,6 +164,12 @@ def read_table(path: str | Path, columns: list[str] | None = None) -> pa.Table:
         return pq.read_table(path, columns=columns)
     with pq.ParquetFile(path) as f:
         return f.read(columns=columns)
+
+
+def num_rows(path: str | Path) -> int:
+    """Rows of a Parquet file, from its footer."""
+    with pq.ParquetFile(path) as f:
+        return f.metadata.num_rows
 
 
 def read_metadata(path: str | Path) -> dict[str, Any]:

@@ -179,6 +179,11 @@ class StageContext:
     def read_table(self, stage: str, name: str, exp: Experiment | None = None) -> pa.Table:
         return parquet.read_table(self.input_path(stage, f"{name}.parquet", exp))
 
+    def iter_table(self, stage: str, name: str, rows: int = 1 << 17, columns: list[str] | None = None,
+                   exp: Experiment | None = None) -> Iterator[pa.Table]:
+        """An upstream table in pieces of at most ``rows`` rows, in file order (streaming stages)."""
+        return parquet.iter_tables(self.input_path(stage, f"{name}.parquet", exp), rows, columns)
+
     def read_summary(self, stage: str, exp: Experiment | None = None) -> dict:
         return json.loads(self.input_path(stage, SUMMARY, exp).read_text())
 
@@ -205,6 +210,12 @@ class StageContext:
         prov = dict(self.provenance, table=name)
         parquet.write_table(p, table, schema, schema_name or name, prov)
         return p
+
+    def table_writer(self, name: str, schema: pa.Schema, schema_name: str | None = None) -> parquet.TableWriter:
+        """``<name>.parquet`` written piece by piece (``with ctx.table_writer(...) as w: w.add(t)``):
+        :class:`uwbloc.io.parquet.TableWriter`, with ``write_table``'s metadata."""
+        return parquet.TableWriter(self.path(f"{name}.parquet"), schema, schema_name or name,
+                                   dict(self.provenance, table=name))
 
     def recording(self, name: str | None = None, metadata: dict[str, str] | None = None) -> Recording:
         from uwbloc.io.mcap_io import Recording  # lazy: mcap (~0.05 s), only for the stages that write MCAP

@@ -23,26 +23,21 @@ See docs/ingest.md for the reason codes and summary fields.
 
 from __future__ import annotations
 
-import json
 import os
 from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from uwbloc.config import Experiment, RawLog, check_input_file
 from uwbloc.io import mcap_encode as menc
-from uwbloc.io.atomic import atomic_path
 from uwbloc.io.formats import _rules, get_range_reader
 from uwbloc.io.mcap_io import to_ns
-from uwbloc.io.parquet import PROVENANCE_KEY, SCHEMA_KEY, to_table
+from uwbloc.io.parquet import TableWriter, to_table
 from uwbloc.options.ingest import ingest_options
 from uwbloc.options.twr import delays_file, twr_options
 from uwbloc.pipeline.base import Output, Stage, StageContext, register
-from uwbloc.schemas import SCHEMA_VERSION
-from uwbloc.schemas.columns import annotate
 from uwbloc.schemas.foxglove import time_msg
 from uwbloc.schemas.ranges import QUARANTINE, RANGES
 from uwbloc.schemas.twr import TWR_EXCHANGES
@@ -95,54 +90,6 @@ def _const_dict(value: str, n: int) -> pa.DictionaryArray:
     return pa.DictionaryArray.from_arrays(pa.array(np.zeros(n, np.int8)), pa.array([value], pa.string()))
 
 
-class _RangesWriter:
-    """ranges.parquet written as it comes (atomically, same metadata as ``ctx.write_table``):
-    parts are buffered up to a row group and flushed, so a big log never sits in memory as
-    one table. Output of a log that fits one buffer is byte-identical to a whole-table write."""
-
-    ROW_GROUP = 1 << 20
-
-    def __init__(self, ctx: StageContext):
-        self.path = ctx.path("ranges.parquet")
-        schema = annotate(RANGES, "ranges")
-        meta = dict(schema.metadata or {})
-        meta[SCHEMA_KEY] = json.dumps({"name": "ranges", "version": SCHEMA_VERSION}).encode()
-        meta[PROVENANCE_KEY] = json.dumps(dict(ctx.provenance, table="ranges"), sort_keys=True, default=str).encode()
-        self.schema = schema.with_metadata(meta)
-        self.buf: list[pa.Table] = []
-        self.rows = 0
-        self.writer = None
-
-    def __enter__(self):
-        self._ctx = atomic_path(self.path)
-        self.tmp = self._ctx.__enter__()
-        return self
-
-    def add(self, t: pa.Table) -> None:
-        self.buf.append(t)
-        self.rows += t.num_rows
-        if self.rows >= self.ROW_GROUP:
-            self._flush()
-
-    def _flush(self) -> None:
-        if self.writer is None:
-            self.writer = pq.ParquetWriter(self.tmp, self.schema, compression="zstd")
-        if self.buf:
-            t = pa.concat_tables(self.buf).select(self.schema.names).cast(self.schema)
-            self.buf, self.rows = [], 0
-            self.writer.write_table(t)
-
-    def __exit__(self, et, ev, tb):
-        try:
-            if et is None:
-                self._flush()
-                self.writer.close()
-            elif self.writer is not None:
-                self.writer.close()
-        finally:
-            self._ctx.__exit__(et, ev, tb)
-
-
 class _Stats:
     """Per-node counts, tags and valid ranges, accumulated part by part."""
 
@@ -172,7 +119,7 @@ class _Stats:
 
 def _run(ctx: StageContext) -> dict:
     tot = _Totals()
-    with _RangesWriter(ctx) as rw, ctx.recording("ingest") as rec:
+    with ctx.table_writer("ranges", RANGES, "ranges") as rw, ctx.recording("ingest") as rec:
         mc = _McapSets(ctx, rec)
         for raw in ctx.exp.raw:
             _ingest_file(ctx, raw, tot, rw, mc)
@@ -243,7 +190,7 @@ class _QuarantineTimes:
         return self.times
 
 
-def _ingest_file(ctx: StageContext, raw: RawLog, tot: _Totals, rw: _RangesWriter, mc: "_McapSets") -> None:
+def _ingest_file(ctx: StageContext, raw: RawLog, tot: _Totals, rw: TableWriter, mc: "_McapSets") -> None:
     """One raw log: read, number its sets after the previous files', stream its ranges out."""
     exp = ctx.exp
     reader = get_range_reader(raw.format, f"{exp.config_path}: raw[{raw.index}] ({raw.file.name}): ")
@@ -268,7 +215,7 @@ def _ingest_file(ctx: StageContext, raw: RawLog, tot: _Totals, rw: _RangesWriter
         ctx.warn(f"{src}: no line accepted ({len(parsed.quarantine)} rejected; see quarantine.parquet)")
 
 
-def _stream_parts(parsed, src: str, max_d: float, tot: _Totals, qt: _QuarantineTimes, rw: _RangesWriter,
+def _stream_parts(parsed, src: str, max_d: float, tot: _Totals, qt: _QuarantineTimes, rw: TableWriter,
                   mc: "_McapSets") -> _FileCounts:
     """Each part of a reader's columns -> a RANGES table, written to ranges.parquet and
     ingest.mcap and counted; only counts stay in memory."""

@@ -1,0 +1,106 @@
+"""Streaming tables (issue 13): ``io.parquet.TableWriter`` / ``iter_tables`` and the stages
+that stream through them give the bytes of a one-piece run, whatever the piece size."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+from mcap.reader import make_reader
+
+from uwbloc.io import parquet
+from uwbloc.io.building_experiment import BuildingOptions, write_building
+from uwbloc.pipeline import stamp as stamp_stage
+from uwbloc.pipeline.base import load_stages, run_stage
+
+SCHEMA = pa.schema([pa.field("i", pa.int64(), nullable=False), pa.field("x", pa.float64()),
+                    pa.field("s", pa.dictionary(pa.int32(), pa.string()))])
+
+
+def _piece(lo: int, hi: int) -> pa.Table:
+    i = np.arange(lo, hi)
+    return pa.table({"i": i, "x": np.where(i % 7 == 0, np.nan, i * 0.5),
+                     "s": pa.array([f"t{k % 3}" for k in i]).dictionary_encode()})
+
+
+def test_one_buffer_is_write_tables_bytes(tmp_path):
+    whole = pa.concat_tables([_piece(0, 50), _piece(50, 120)])
+    parquet.write_table(tmp_path / "a.parquet", whole, SCHEMA, "test", {"x": 1})
+    with parquet.TableWriter(tmp_path / "b.parquet", SCHEMA, "test", {"x": 1}) as w:
+        w.add(_piece(0, 50))
+        w.add(_piece(50, 120))
+    assert (tmp_path / "a.parquet").read_bytes() == (tmp_path / "b.parquet").read_bytes()
+
+
+def test_row_groups_and_pieces_round_trip(tmp_path):
+    p = tmp_path / "t.parquet"
+    with parquet.TableWriter(p, SCHEMA, "test", row_group=100) as w:
+        for lo in range(0, 1000, 30):
+            w.add(_piece(lo, min(lo + 30, 1000)))
+    f = pq.ParquetFile(p)
+    assert f.metadata.num_rows == 1000 and f.metadata.num_row_groups == 9   # ~100-row groups (flushed at >= 100)
+    assert parquet.num_rows(p) == 1000
+    pieces = list(parquet.iter_tables(p, rows=64))
+    assert max(t.num_rows for t in pieces) <= 64
+    got = pa.concat_tables(pieces)
+    assert got.column("i").to_pylist() == list(range(1000))
+    assert np.array_equal(got.column("x").to_numpy(), _piece(0, 1000).column("x").to_numpy(), equal_nan=True)
+    assert parquet.read_metadata(p)["uwbloc.schema"]["name"] == "test"
+
+
+def test_a_failed_write_leaves_nothing(tmp_path):
+    p = tmp_path / "t.parquet"
+    with pytest.raises(RuntimeError), parquet.TableWriter(p, SCHEMA, "test", row_group=10) as w:
+        w.add(_piece(0, 40))   # flushed: the temporary file exists
+        raise RuntimeError("killed")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_an_empty_table_streams_as_one_empty_piece(tmp_path):
+    p = tmp_path / "t.parquet"
+    with parquet.TableWriter(p, SCHEMA, "test") as w:
+        w.add(_piece(0, 0))
+    pieces = list(parquet.iter_tables(p))
+    assert len(pieces) == 1 and pieces[0].num_rows == 0 and pieces[0].schema.names == SCHEMA.names
+
+
+def _messages(p: Path) -> str:
+    h = hashlib.sha256()
+    with open(p, "rb") as f:
+        for _, ch, m in make_reader(f).iter_messages(log_time_order=False):
+            h.update(ch.topic.encode() + m.log_time.to_bytes(8, "little") + m.data)
+    return h.hexdigest()
+
+
+def test_stamp_streams_in_pieces_with_the_same_outputs(tmp_path, monkeypatch):
+    """stamp on a 3-tag building-day in one piece, then in pieces of 997 rows: the same table
+    (values and types) and the same MCAP messages in the same order; the same summary."""
+    e = tmp_path / "bd"
+    write_building(e, BuildingOptions(seed=5, tags=3, hours=20 / 3600))
+    load_stages()
+    run_stage(e, "ingest", quiet=True)
+    run_stage(e, "stamp", quiet=True)
+    d = e / "artifacts" / "stamp"
+    one = (pq.read_table(d / "ranges.parquet").replace_schema_metadata(None), _messages(d / "stamp.mcap"),
+           (d / "summary.json").read_text())
+    assert one[0].num_rows > 4 * 997
+    monkeypatch.setattr(stamp_stage, "PIECE_ROWS", 997)
+    run_stage(e, "stamp", force=True, quiet=True)
+    many = (pq.read_table(d / "ranges.parquet").replace_schema_metadata(None), _messages(d / "stamp.mcap"))
+    assert many[0].schema == one[0].schema
+    for c in one[0].column_names:
+        a, b = one[0].column(c).combine_chunks(), many[0].column(c).combine_chunks()
+        assert a.to_pylist() == b.to_pylist() if a.type != pa.float64() else \
+            np.array_equal(a.to_numpy(zero_copy_only=False), b.to_numpy(zero_copy_only=False), equal_nan=True), c
+    assert many[1] == one[1]
+    summary = json.loads((d / "summary.json").read_text())
+    assert {k: summary[k] for k in STAMP_KEYS} == {k: json.loads(one[2])[k] for k in STAMP_KEYS}
+    assert summary["ranges"] == one[0].num_rows
+
+
+STAMP_KEYS = ("ranges", "max_lead_s", "single_range_sets", "slot_s")
