@@ -29,7 +29,9 @@ def _piece(lo: int, hi: int) -> pa.Table:
 
 
 def test_one_buffer_is_write_tables_bytes(tmp_path):
-    whole = pa.concat_tables([_piece(0, 50), _piece(50, 120)])
+    """Pieces with their own dictionaries give the file of the whole built at once (one
+    dictionary per column, first-seen order: no fall-back to PLAIN encoding)."""
+    whole = _piece(0, 120)
     parquet.write_table(tmp_path / "a.parquet", whole, SCHEMA, "test", {"x": 1})
     with parquet.TableWriter(tmp_path / "b.parquet", SCHEMA, "test", {"x": 1}) as w:
         w.add(_piece(0, 50))

@@ -90,7 +90,7 @@ class TableWriter:
     """A table written as it comes, atomically, with :func:`write_table`'s metadata: pieces
     are buffered up to ``row_group`` rows and flushed as one row group, so a long recording
     never sits in memory as one table. A table that fits one buffer is byte-identical to
-    :func:`write_table`'s; bigger ones are split into row groups of about ``row_group`` rows
+    :func:`write_table`'s of the same rows; bigger ones are split into row groups of about ``row_group`` rows
     (their statistics let DuckDB and polars skip row groups). A failure removes the
     temporary file (``atomic_path``).
 
@@ -126,7 +126,10 @@ class TableWriter:
         if self.writer is None:
             self.writer = pq.ParquetWriter(self.tmp, self.schema, compression="zstd")
         if self.buf:
-            t = pa.concat_tables(self.buf).select(self.schema.names).cast(self.schema)
+            # one dictionary per column chunk (first-seen order, as one pa.array of the whole would
+            # have): pieces with their own dictionaries would make the writer fall back to PLAIN
+            t = pa.concat_tables(self.buf).unify_dictionaries().combine_chunks()
+            t = t.select(self.schema.names).cast(self.schema)
             self.buf, self.rows = [], 0
             self.writer.write_table(t)
             self.written += t.num_rows

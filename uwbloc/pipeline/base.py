@@ -41,6 +41,8 @@ from uwbloc import __version__
 from uwbloc.config import Experiment, load_experiment
 from uwbloc.errors import StageInputError
 from uwbloc.io import atomic, parquet
+from uwbloc.io.partitions import PartitionStore
+from uwbloc.io.partitions import remove_all as remove_partitions
 from uwbloc.io.safe_names import check_inside
 from uwbloc.schemas import SCHEMA_VERSION
 
@@ -154,8 +156,10 @@ def _rel(path: Path, root: Path) -> str:
 class StageContext:
     """What a stage's ``run`` gets: the experiment, its params, and artifact writers."""
 
-    def __init__(self, exp: Experiment, stage: Stage, params: dict, provenance: dict, quiet: bool = False):
+    def __init__(self, exp: Experiment, stage: Stage, params: dict, provenance: dict, quiet: bool = False,
+                 force: bool = False):
         self.exp = exp
+        self.force = force
         self.stage = stage
         self.name = stage.name
         self.params = params
@@ -210,6 +214,11 @@ class StageContext:
         prov = dict(self.provenance, table=name)
         parquet.write_table(p, table, schema, schema_name or name, prov)
         return p
+
+    def partitions(self) -> PartitionStore:
+        """The stage's partitions (:mod:`uwbloc.io.partitions`): complete units of an earlier,
+        killed run with the same fingerprint are reused (none when the run is forced)."""
+        return PartitionStore(self.out_dir, self.provenance["fingerprint"], resume=not self.force)
 
     def table_writer(self, name: str, schema: pa.Schema, schema_name: str | None = None) -> parquet.TableWriter:
         """``<name>.parquet`` written piece by piece (``with ctx.table_writer(...) as w: w.add(t)``):
@@ -422,6 +431,7 @@ def _run_stage(exp: Experiment, name: str, force: bool, quiet: bool) -> StageRes
     out_dir = exp.stage_dir(name)
     summary_path = out_dir / SUMMARY
     if not force and is_fresh(exp, stage, fp):
+        remove_partitions(out_dir)   # left by a kill between the summary and their removal
         os.utime(summary_path)
         doc = json.loads(summary_path.read_text())
         return StageResult(name, exp.root, skipped=True, summary=doc)
@@ -429,7 +439,7 @@ def _run_stage(exp: Experiment, name: str, force: bool, quiet: bool) -> StageRes
     previous = _listed_outputs(summary_path)
     prov = {"uwbloc_version": __version__, "schema_version": SCHEMA_VERSION, "stage": name,
             "experiment": exp.name, "params": params, "inputs": inputs, "fingerprint": fp}
-    ctx = StageContext(exp, stage, params, prov, quiet=quiet)
+    ctx = StageContext(exp, stage, params, prov, quiet=quiet, force=force)
     t0 = time.perf_counter()
     body = stage.run(ctx) or {}
     elapsed = time.perf_counter() - t0
@@ -446,6 +456,7 @@ def _run_stage(exp: Experiment, name: str, force: bool, quiet: bool) -> StageRes
         doc["stale_outputs_removed"] = stale
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic.write_text(summary_path, json.dumps(doc, indent=2, sort_keys=True, default=_json_default) + "\n")
+    remove_partitions(out_dir)
     return StageResult(name, exp.root, skipped=False, summary=doc, warnings=ctx.warnings, elapsed_s=elapsed)
 
 

@@ -29,6 +29,7 @@ experiments: the bound per set along the true path), ``localize.mcap``:
 
 from __future__ import annotations
 
+import sys
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -37,6 +38,7 @@ import numpy as np
 import pyarrow as pa
 
 from uwbloc.config import Experiment, GroundTruth
+from uwbloc.core.groups import group_rows
 from uwbloc.core.estimators import api, losses
 from uwbloc.core.estimators.api import STATUS as _STATUS_NAMES
 from uwbloc.core.estimators.api import EstimatorInput
@@ -181,10 +183,6 @@ def _col(tab: pa.Table, name: str) -> np.ndarray:
     return np.asarray(tab.column(name).to_numpy(zero_copy_only=False))
 
 
-def _strs(tab: pa.Table, name: str) -> np.ndarray:
-    return np.asarray(tab.column(name).cast(pa.string()).to_pylist(), dtype=object)
-
-
 def range_times(tab: pa.Table, slot_s: float) -> np.ndarray:
     """Per-row range time: ``t_node`` (stamp stage) when present, else the thesis 6.2 rule
     ``t_package - (n_slots - slot + 1) * slot_s`` (the last node one slot before the package)."""
@@ -198,15 +196,32 @@ def range_times(tab: pa.Table, slot_s: float) -> np.ndarray:
     return t.copy()
 
 
+def _coded(tab: pa.Table, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """A string column as (int64 code per row, object array of the values with ``None`` last):
+    ``values[codes]`` is the column (a null's code is -1). One Python string per distinct
+    value, not per row: 10^7 ranges of a building-day would hold gigabytes of them."""
+    import pyarrow.compute as pc  # lazy: 0.09 s of every command's start-up
+    col = tab.select([name]).unify_dictionaries().column(0)
+    if not pa.types.is_dictionary(col.type):
+        col = col.dictionary_encode()
+    arr = col.combine_chunks() if col.num_chunks != 1 else col.chunk(0)
+    if not pa.types.is_dictionary(arr.type):   # an empty column
+        arr = pa.array([], pa.string()).dictionary_encode()
+    codes = np.asarray(pc.fill_null(arr.indices, -1).to_numpy(zero_copy_only=False), np.int64)
+    values = np.empty(len(arr.dictionary) + 1, dtype=object)
+    values[:-1] = arr.dictionary.cast(pa.string()).to_pylist()
+    return codes, values
+
+
 def build_inputs(exp: Experiment, tab: pa.Table) -> list[tuple[Any, np.ndarray, np.ndarray, np.ndarray]]:
     """-> per tag: (EstimatorInput, row indices of the tag's table rows, their set row k, node column j)."""
     for c in ("set_index", "t_package", "tag", "node", "distance_m", "valid", "sigma_m"):
         if c not in tab.column_names:
             raise StageInputError(f"apply/ranges.parquet has no column {c!r} (columns: {tab.column_names})")
-    tags = _strs(tab, "tag")
-    nodes = _strs(tab, "node")
+    tag_c, tag_v = _coded(tab, "tag")
+    node_c, node_v = _coded(tab, "node")
     set_index = _col(tab, "set_index").astype(np.int64)
-    source = _strs(tab, "source") if "source" in tab.column_names else np.zeros(len(tags), dtype=object)
+    source_c = _coded(tab, "source")[0] if "source" in tab.column_names else np.zeros(len(tag_c), np.int64)
     t_pkg = _col(tab, "t_package").astype(float)
     t_node = range_times(tab, exp.slot_s)
     d = np.asarray(tab.column("distance_m").to_numpy(zero_copy_only=False), dtype=float)
@@ -214,9 +229,11 @@ def build_inputs(exp: Experiment, tab: pa.Table) -> list[tuple[Any, np.ndarray, 
     sig = np.asarray(tab.column("sigma_m").to_numpy(zero_copy_only=False), dtype=float)
     anchor_ids = exp.anchor_ids()
     anchor_set = set(anchor_ids)
-    extra = sorted(set(nodes.tolist()) - anchor_set)
+    present = node_v[np.flatnonzero(np.bincount(node_c[node_c >= 0], minlength=len(node_v)))]
+    extra = sorted(set(present.tolist()) - anchor_set)
     ids = anchor_ids + extra
     col_of = {a: j for j, a in enumerate(ids)}
+    col_of_code = np.array([col_of.get(v, -1) for v in node_v], dtype=np.int64)
     A = np.full((len(ids), 3), np.nan)
     known = np.zeros(len(ids), bool)
     for j, a in enumerate(exp.anchors):
@@ -224,12 +241,12 @@ def build_inputs(exp: Experiment, tab: pa.Table) -> list[tuple[Any, np.ndarray, 
         known[j] = a.known
     tag_cfg = {t.id: t for t in exp.tags}
     out = []
-    for tag in dict.fromkeys(tags.tolist()):
+    for (code,), rows in group_rows(tag_c):
+        tag = tag_v[code]
         if tag in anchor_set:   # an anchor's ranges to the others: the survey's (uwbloc survey)
             continue
-        rows = np.nonzero(tags == tag)[0]
-        k, n = _set_rows(rows, source, set_index, t_pkg)
-        j = np.array([col_of[nodes[i]] for i in rows], dtype=np.int64)
+        k, n = _set_rows(rows, source_c, set_index, t_pkg)
+        j = col_of_code[node_c[rows]]
         N = len(ids)
         D = np.full((n, N), np.nan)
         T = np.full((n, N), np.nan)
@@ -253,24 +270,25 @@ def build_inputs(exp: Experiment, tab: pa.Table) -> list[tuple[Any, np.ndarray, 
 
 
 def _set_rows(rows: np.ndarray, source: np.ndarray, set_index: np.ndarray, t_pkg: np.ndarray) -> tuple[np.ndarray, int]:
-    """Each row's set number k among one tag's sets (a set = one (source, set_index)), the sets
-    ordered by package time, then by first appearance (stable); -> (k per row, number of sets)."""
-    keys = np.array([f"{source[i]}\x00{set_index[i]}" for i in rows], dtype=object)
-    uniq, first, inv = np.unique(keys, return_index=True, return_inverse=True)
+    """Each row's set number k among one tag's sets (a set = one (source, set_index); source as
+    integer codes), the sets ordered by package time, then by first appearance (stable);
+    -> (k per row, number of sets)."""
+    pairs = np.stack([source[rows], set_index[rows]], axis=1)
+    _, first, inv = np.unique(pairs, axis=0, return_index=True, return_inverse=True)
+    inv = inv.reshape(-1)
     order = np.lexsort((rows[first], t_pkg[rows[first]]))
-    rank = np.empty(len(uniq), np.int64)
-    rank[order] = np.arange(len(uniq))
-    return rank[inv], len(uniq)
+    rank = np.empty(len(first), np.int64)
+    rank[order] = np.arange(len(first))
+    return rank[inv], len(first)
 
 
 def _later_duplicates(ok: np.ndarray, cell: np.ndarray) -> np.ndarray:
     """A duplicated (set, node) cell keeps its first valid row; the later ones are flagged."""
     dup = np.zeros(len(ok), bool)
-    seen: set[int] = set()
-    for i in np.nonzero(ok)[0]:
-        if cell[i] in seen:
-            dup[i] = True
-        seen.add(int(cell[i]))
+    idx = np.flatnonzero(ok)
+    _, first = np.unique(cell[idx], return_index=True)
+    dup[idx] = True
+    dup[idx[first]] = False
     return dup
 
 
@@ -292,13 +310,20 @@ def truth_positions(exp: Experiment, t: np.ndarray, dim: int, tag: str) -> np.nd
 
 # ------------------------------------------------------------------------------ run
 def _run(ctx: StageContext) -> dict:
-    """Load apply/ranges.parquet -> per tag: noise identification, every estimator -> write."""
+    """Load apply/ranges.parquet -> per tag, one partition (noise identification, every
+    estimator, the bound) -> the outputs, assembled from the partitions.
+
+    Each tag's results are kept as a partition (:mod:`uwbloc.io.partitions`) as soon as they
+    are complete, so a run killed half-way resumes from the last complete tag, and the
+    stage holds one tag's results at a time; the outputs are assembled from the partitions
+    in tag order, the same bytes whatever was reused."""
     exp, p = ctx.exp, ctx.params
     tab = ctx.read_table("apply", "ranges")
     per_tag = build_inputs(exp, tab)
     if not per_tag:
         raise StageInputError(f"{exp.root}: apply/ranges.parquet has no ranges to localize")
-    n_aa = int(np.isin(_strs(tab, "tag"), exp.anchor_ids()).sum())
+    tag_c, tag_v = _coded(tab, "tag")
+    n_aa = int(np.isin(tag_v, exp.anchor_ids())[tag_c].sum())
     if n_aa:
         ctx.warn(f"{n_aa} anchor-to-anchor ranges (rows whose tag is an anchor) are not localized: "
                  "`uwbloc survey` estimates the anchors from them (docs/anchor-survey.md)")
@@ -309,29 +334,117 @@ def _run(ctx: StageContext) -> dict:
                                "noise": {}}
     if n_aa:
         summary["anchor_to_anchor_ranges"] = n_aa
-    tune_rows: dict[str, list] = {}
-    tagp = [_tag_setup(ctx, exp, p, inp, summary, tune_rows)
-            for inp, *_ in ctx.progress(per_tag, total=len(per_tag), description="localize: noise per tag")]
-    joint = _run_joint(exp, p, [t[0] for t in tagp], [t[1] for t in tagp])
-    out = _Outputs(tab, exp.slot_s)
-    for (inp, fprm, noise), (_, rows, k, j, dup) in zip(tagp, per_tag):
-        summary["tags"].append(inp.tag)
-        head = f"localize {inp.tag}".replace("[", "\\[")   # an id from the data is no rich markup
-        for alg in ctx.progress(p["algorithms"], total=len(p["algorithms"]), description=head):
-            res = joint.get((alg, inp.tag)) or _estimate(exp, p, alg, inp, fprm, noise)
-            res.validate(inp)
-            _check_result(ctx, alg, inp, res, summary, noise)
-            out.add(alg, inp, res, rows, k, j, dup)
-    ext_tracks = [_add_external(exp, e, out, summary) for e in p["external"]]
-    summary["external"] = [e["name"] for e in p["external"]]
-    out.write(ctx, tune_rows, exp, [t[0] for t in tagp])
-    bound = _pcrlb_table(ctx, exp, [t[0] for t in tagp], p)
-    if bound:
-        summary["pcrlb_rmse_m"] = bound
-    first = tagp[0][0]
-    _write_mcap(ctx, exp, out.results, first.anchor_ids, first.anchors, out.anchor_est, ext_tracks)
-    summary["range_status"] = out.status_counts()
+    store = ctx.partitions()
+    keys = [f"{i:06d}" for i in range(len(per_tag))]
+    docs = {key: doc for key, (inp, *_) in zip(keys, per_tag) if (doc := store.done(key)) and doc["tag"] == inp.tag}
+    if docs and not ctx.quiet:   # not in the summary: a resumed run writes an uninterrupted run's bytes
+        print(f"uwbloc: {exp.root}: localize resumes a killed run: {len(docs)} of {len(keys)} tags done, "
+              "not computed again", file=sys.stderr, flush=True)
+    units = _Units(ctx, exp, p, store, _Outputs(tab, exp.slot_s))
+    units.prepare_joint([it for key, it in zip(keys, per_tag) if key not in docs])
+    for key, item in ctx.progress(list(zip(keys, per_tag)), total=len(keys), description="localize per tag"):
+        if key not in docs:
+            docs[key] = units.compute(key, item)
+    del tab, units
+    _assemble(ctx, exp, p, store, [(key, docs[key]) for key in keys], per_tag[0][0], summary)
     return summary
+
+
+class _Collect:
+    """Warnings of one tag, kept with its partition (replayed in the stage's order)."""
+
+    def __init__(self):
+        self.list: list[str] = []
+
+    def warn(self, msg: str) -> None:
+        self.list.append(msg)
+
+
+class _Units:
+    """One tag at a time: setup, estimators, bound -> its partition (tables, arrays, part.json)."""
+
+    def __init__(self, ctx: StageContext, exp: Experiment, p: dict, store, out: "_Outputs"):
+        self.ctx, self.exp, self.p, self.store, self.out = ctx, exp, p, store, out
+        self.joint: dict = {}
+        self.pre: dict[str, tuple] = {}
+        self.truths: dict[Path, Any] = {}   # one read per truth file (one file may serve every tag)
+
+    def _setup(self, inp) -> tuple:
+        part = {"estimates": {}, "noise": {}, "tuning": {}}
+        w, tune_rows = _Collect(), {}
+        return _tag_setup(w, self.exp, self.p, inp, part, tune_rows), w, part, tune_rows
+
+    def prepare_joint(self, todo: list) -> None:
+        """Multi-tag algorithms need every tag's set-up input at once (then all are set up here)."""
+        if not todo or not any(api.info(a).multi_tag for a in self.p["algorithms"]):
+            return
+        pre = [self._setup(inp) for inp, *_ in self.ctx.progress(todo, total=len(todo), description="localize: noise")]
+        self.joint = _run_joint(self.exp, self.p, [x[0][0] for x in pre], [x[0][1] for x in pre])
+        self.pre = {it[0].tag: x for it, x in zip(todo, pre)}
+
+    def compute(self, key: str, item: tuple) -> dict:
+        inp0, rows, k, j, dup = item
+        (inp, fprm, noise), w_setup, part, tune_rows = self.pre.pop(inp0.tag, None) or self._setup(inp0)
+        w_result, w_bound, out = _Collect(), _Collect(), self.out
+        out.new_piece()
+        for alg in self.p["algorithms"]:
+            res = self.joint.get((alg, inp.tag)) or _estimate(self.exp, self.p, alg, inp, fprm, noise)
+            res.validate(inp)
+            _check_result(w_result, alg, inp, res, part, noise)
+            out.add(alg, inp, res, rows, k, j, dup)
+        bound_cols, bound = _pcrlb_piece(w_bound, self.exp, inp, self.p, self.truths)
+        st = self.store
+        st.write_table(key, "trajectory", out.trajectory_table())
+        st.write_table(key, "ranges_used", out.ranges_used_table())
+        st.write_table(key, "tuning", parquet.to_table({f.name: tune_rows.get(f.name, []) for f in TUNING}, TUNING))
+        if bound_cols is not None:
+            st.write_table(key, "pcrlb", parquet.to_table(bound_cols, PCRLB))
+        tracks, arrays = out.piece_arrays()
+        st.save_arrays(key, arrays)
+        doc = {"tag": inp.tag, "summary": part, "bound": bound, "counts": out.counts, "tracks": tracks,
+               "warnings": [w_setup.list, w_result.list, w_bound.list], "anchor_est": sorted(out.anchor_est)}
+        st.commit(key, doc)
+        return doc
+
+
+def _assemble(ctx: StageContext, exp: Experiment, p: dict, store, parts: list[tuple[str, dict]], first, summary):
+    """The stage's outputs from its partitions, in tag order, warnings in the stage's order
+    (every tag's set-up, then every result's, then the bound's)."""
+    for i in (0, 1):
+        for _, d in parts:
+            for m in d["warnings"][i]:
+                ctx.warn(m)
+    counts: dict[str, dict[str, int]] = {}
+    for _, d in parts:
+        summary["tags"].append(d["tag"])
+        for sec in ("estimates", "noise", "tuning"):
+            summary[sec].update(d["summary"][sec])
+        for alg, c in d["counts"].items():
+            for s_, n in c.items():
+                counts.setdefault(alg, {})[s_] = counts.setdefault(alg, {}).get(s_, 0) + n
+    ext = _Outputs.external_piece()
+    ext_tracks = [_add_external(exp, e, ext, summary) for e in p["external"]]
+    summary["external"] = [e["name"] for e in p["external"]]
+    for name, schema in (("trajectory", TRAJECTORY), ("ranges_used", RANGES_USED), ("tuning", TUNING)):
+        with ctx.table_writer(name, schema, name) as w:
+            for key, _ in parts:
+                w.add(store.read_table(key, name))
+            if name == "trajectory" and ext_tracks:
+                w.add(ext.trajectory_table())
+    anchor_est = {alg: store.load_array(key, f"anchor_est.{alg}") for key, d in parts for alg in d["anchor_est"]}
+    _write_anchors(ctx, exp, first, anchor_est)
+    for _, d in parts:
+        for m in d["warnings"][2]:
+            ctx.warn(m)
+    bound = {k: v for _, d in parts for k, v in (d["bound"] or {}).items()}
+    if bound:
+        with ctx.table_writer("pcrlb", PCRLB, "pcrlb") as w:
+            for key, d in parts:
+                if d["bound"]:
+                    w.add(store.read_table(key, "pcrlb"))
+        summary["pcrlb_rmse_m"] = bound
+    _write_mcap(ctx, store, parts, first.anchor_ids, first.anchors, anchor_est, ext_tracks)
+    summary["range_status"] = counts
 
 
 def _tag_setup(ctx: StageContext, exp: Experiment, p: dict, inp, summary: dict, tune_rows: dict):
@@ -483,19 +596,30 @@ class _Outputs:
                  ("cov_yy", "cov_pos", 1, 1), ("cov_yz", "cov_pos", 1, 2), ("cov_zz", "cov_pos", 2, 2),
                  ("cov_vxvx", "cov_vel", 0, 0), ("cov_vyvy", "cov_vel", 1, 1), ("cov_vzvz", "cov_vel", 2, 2))
 
-    def __init__(self, tab: pa.Table, slot_s: float):
+    def __init__(self, tab: pa.Table | None, slot_s: float):
+        self.new_piece()
+        if tab is None:   # external trajectories only
+            return
+        self.reason_c, self.reason_v = (_coded(tab, "reason") if "reason" in tab.column_names
+                                        else (np.full(tab.num_rows, -1, np.int64), np.array([None], object)))
+        self.valid_in = _col(tab, "valid").astype(bool)
+        self.d_in = _col(tab, "distance_m").astype(float)
+        self.sig_in = _col(tab, "sigma_m").astype(float)
+        self.tnode_in = range_times(tab, slot_s)
+        self.node_c, self.node_v = _coded(tab, "node")
+        self.setidx_in = _col(tab, "set_index").astype(np.int64)
+
+    def new_piece(self) -> None:
+        """Start one tag's piece (the rows of its tables, its results' arrays)."""
         self.traj: dict[str, list] = {f.name: [] for f in TRAJECTORY}
         self.used: dict[str, list] = {f.name: [] for f in RANGES_USED}
         self.counts: dict[str, dict[str, int]] = {}
         self.results: list[tuple[str, Any, Any]] = []
         self.anchor_est: dict[str, np.ndarray] = {}
-        self.reasons_in = _strs(tab, "reason") if "reason" in tab.column_names else np.full(tab.num_rows, None, object)
-        self.valid_in = _col(tab, "valid").astype(bool)
-        self.d_in = _col(tab, "distance_m").astype(float)
-        self.sig_in = _col(tab, "sigma_m").astype(float)
-        self.tnode_in = range_times(tab, slot_s)
-        self.nodes_in = _strs(tab, "node")
-        self.setidx_in = _col(tab, "set_index").astype(np.int64)
+
+    @classmethod
+    def external_piece(cls) -> "_Outputs":
+        return cls(None, 0.0)
 
     def add(self, alg: str, inp, res, rows, k, j, dup) -> None:
         self.results.append((alg, inp, res))
@@ -534,7 +658,7 @@ class _Outputs:
         names = _STATUS_BY_CODE[st]
         bad = ~self.valid_in[rows] | ~np.isfinite(self.d_in[rows])
         names[bad] = "missing"
-        rin = self.reasons_in[rows]
+        rin = self.reason_v[self.reason_c[rows]]
         rs = np.where(bad, np.where(rin != None, rin, "missing_or_invalid"), reason_codes)  # noqa: E711
         names[dup & ~bad] = "not_processed"
         rs[dup & ~bad] = "duplicate_range"
@@ -542,7 +666,7 @@ class _Outputs:
         U["algorithm"] += [alg] * n
         U["tag"] += [inp.tag] * n
         U["set_index"].append(self.setidx_in[rows])
-        U["node"] += self.nodes_in[rows].tolist()
+        U["node"] += self.node_v[self.node_c[rows]].tolist()
         for c, a in (("t_node", self.tnode_in), ("distance_m", self.d_in), ("sigma_m", self.sig_in)):
             U[c].append(a[rows])
         status_list = names.tolist()
@@ -559,15 +683,35 @@ class _Outputs:
         """{algorithm: {status: ranges}} over ranges_used (counted as the rows were added)."""
         return self.counts
 
-    def write(self, ctx: StageContext, tune_rows: dict, exp: Experiment, inputs: list) -> None:
+    def trajectory_table(self) -> pa.Table:
         # the position, velocity, covariance and NIS columns: NaN and inf are written as nulls (not t)
         traj = parquet.columns(self.traj, [c[0] for c in self._TRAJ_COLS + self._COV_COLS] + ["nis"])
+        return parquet.to_table(traj, TRAJECTORY)
+
+    def ranges_used_table(self) -> pa.Table:
         used = parquet.columns(self.used, ["t_node", "distance_m", "sigma_m", "innovation_m", "weight"])
-        ctx.write_table("trajectory", parquet.to_table(traj, TRAJECTORY), TRAJECTORY, "trajectory")
-        ctx.write_table("ranges_used", parquet.to_table(used, RANGES_USED), RANGES_USED, "ranges_used")
-        tune = {f.name: tune_rows.get(f.name, []) for f in TUNING}
-        ctx.write_table("tuning", parquet.to_table(tune, TUNING), TUNING, "tuning")
-        _write_anchors(ctx, exp, inputs[0], self.anchor_est)
+        return parquet.to_table(used, RANGES_USED)
+
+    def piece_arrays(self) -> tuple[list[list], dict[str, np.ndarray]]:
+        """What the MCAP needs of the piece's results, as arrays: -> ([[algorithm, estimates,
+        first time], ...], {name: array}) (partitions keep them; :func:`_write_mcap` reads them)."""
+        tracks, arrays = [], {}
+        for m, (alg, inp, r) in enumerate(self.results):
+            n = len(r.t)
+            tracks.append([alg, n, float(np.min(r.t)) if n else None])
+            if not n:
+                continue
+            k = np.asarray(r.set_row, np.int64)
+            tr = np.nansum(np.diagonal(r.cov_pos, axis1=1, axis2=2), axis=1)
+            with np.errstate(invalid="ignore"):
+                sig = np.where(np.isfinite(tr), np.sqrt(tr), np.nan)
+            for name, a in (("t", r.t), ("pos", r.pos), ("set_index", inp.set_index[k]), ("nis", r.nis),
+                            ("nis_dof", r.nis_dof), ("n_used", r.n_used), ("n_rejected", r.n_rejected),
+                            ("innovation", r.innovation[k]), ("status", r.status[k]), ("sigma", sig)):
+                arrays[f"{m}.{name}"] = np.asarray(a)
+        for alg, est in self.anchor_est.items():
+            arrays[f"anchor_est.{alg}"] = est
+        return tracks, arrays
 
 
 def _write_anchors(ctx: StageContext, exp: Experiment, inp, anchor_est: dict) -> None:
@@ -590,42 +734,38 @@ def _write_anchors(ctx: StageContext, exp: Experiment, inp, anchor_est: dict) ->
     ctx.write_table("anchors", parquet.to_table(an, ANCHORS), ANCHORS, "anchors")
 
 
-def _pcrlb_table(ctx: StageContext, exp: Experiment, inputs: list, p: dict) -> dict:
-    """Simulated experiments: the bound of each estimator kind per set along the true path
-    (``filter``: causal PCRLB; ``smoother``: fixed-interval bound), with the simulation's own
-    process and noise (uwbloc.core.estimators.pcrlb.kind_bounds)."""
+def _pcrlb_piece(w, exp: Experiment, inp, p: dict, truths: dict) -> tuple[dict | None, dict]:
+    """Simulated experiments: the bound of each estimator kind per set along the tag's true
+    path (``filter``: causal PCRLB; ``smoother``: fixed-interval bound), with the simulation's
+    own process and noise (uwbloc.core.estimators.pcrlb.kind_bounds); -> (the pcrlb table's
+    columns of this tag, or None; {kind/tag: RMSE bound})."""
     from uwbloc.core.estimators import pcrlb  # lazy: the numba kernels (~0.2 s): score and report import this module
 
     sim = exp.data.get("simulation")
     if not isinstance(sim, dict) or exp.ground_truth is None:
-        return {}
+        return None, {}
+    f = exp.ground_truth.file_for(inp.tag)
+    if f not in truths:
+        truths[f] = _sim_truth(w, exp, sim, inp.tag)
+    truth_at = truths[f]
+    if truth_at is None:
+        return None, {}
     cols: dict[str, list] = {f.name: [] for f in PCRLB}
     out = {}
-    paths: dict[Path, Any] = {}   # one read per truth file (one file may serve every tag)
-    for inp in inputs:
-        f = exp.ground_truth.file_for(inp.tag)
-        if f not in paths:
-            paths[f] = _sim_truth(ctx, exp, sim, inp.tag)
-        truth_at = paths[f]
-        if truth_at is None:
-            continue
-        bounds = pcrlb.kind_bounds(inp, truth_at, sim, {"init_vel_sigma": p["filter"].get(
-            "init_vel_sigma", DEFAULTS.init_vel_sigma)})
-        for kind, B in bounds.items():
-            out[f"{kind}/{inp.tag}"] = pcrlb.rmse_bound(B)
-            tr = np.trace(B, axis1=1, axis2=2)
-            cols["form"] += [kind] * inp.n_sets
-            cols["tag"] += [inp.tag] * inp.n_sets
-            cols["set_index"] += inp.set_index.tolist()
-            cols["t"] += inp.t_set.tolist()
-            cols["bound_mse_m2"] += [float(v) if np.isfinite(v) else None for v in tr]
-    if not out:
-        return {}
-    ctx.write_table("pcrlb", parquet.to_table(cols, PCRLB), PCRLB, "pcrlb")
-    return out
+    bounds = pcrlb.kind_bounds(inp, truth_at, sim, {"init_vel_sigma": p["filter"].get(
+        "init_vel_sigma", DEFAULTS.init_vel_sigma)})
+    for kind, B in bounds.items():
+        out[f"{kind}/{inp.tag}"] = pcrlb.rmse_bound(B)
+        tr = np.trace(B, axis1=1, axis2=2)
+        cols["form"] += [kind] * inp.n_sets
+        cols["tag"] += [inp.tag] * inp.n_sets
+        cols["set_index"] += inp.set_index.tolist()
+        cols["t"] += inp.t_set.tolist()
+        cols["bound_mse_m2"] += [float(v) if np.isfinite(v) else None for v in tr]
+    return (cols if out else None), out
 
 
-def _sim_truth(ctx: StageContext, exp: Experiment, sim: dict, tag: str):
+def _sim_truth(w, exp: Experiment, sim: dict, tag: str):
     """The simulation's exact path of ``tag`` (pcrlb.truth_interpolator), or None with a warning."""
     from uwbloc.core.estimators import pcrlb  # lazy: the numba kernels (~0.2 s): score and report import this module
 
@@ -639,14 +779,15 @@ def _sim_truth(ctx: StageContext, exp: Experiment, sim: dict, tag: str):
         return pcrlb.truth_interpolator(sim, np.asarray(truth.t, float) - off, np.asarray(truth.pos, float)[:, :D],
                                         np.asarray(truth.vel, float)[:, :D])
     except Exception as e:  # noqa: BLE001 - reported, not fatal
-        ctx.warn(f"PCRLB: cannot read the simulation's truth of {tag}: {type(e).__name__}: {e}")
+        w.warn(f"PCRLB: cannot read the simulation's truth of {tag}: {type(e).__name__}: {e}")
         return None
 
 
-def _write_mcap(ctx: StageContext, exp: Experiment, results, ids, A, anchor_est, ext_tracks=()) -> None:
-    t_all = [r.t for _, _, r in results if len(r.t)]
-    t0 = min(float(np.min(t)) for t in t_all) if t_all else 0.0
-    names = sorted({a for a, _, _ in results} | {x[0] for x in ext_tracks})
+def _write_mcap(ctx: StageContext, store, parts: list[tuple[str, dict]], ids, A, anchor_est, ext_tracks=()) -> None:
+    """localize.mcap from the partitions' arrays, one tag at a time, in tag then algorithm order."""
+    t_all = [t0 for _, d in parts for _, n, t0 in d["tracks"] if n]
+    t0 = min(t_all) if t_all else 0.0
+    names = sorted({a for _, d in parts for a, _, _ in d["tracks"]} | {x[0] for x in ext_tracks})
     with ctx.recording("localize", {"algorithms": ",".join(names)}) as rec:
         tn0 = to_ns(t0)
         conf = [(aid, *map(float, np.nan_to_num(A[j]))) for j, aid in enumerate(ids) if np.all(np.isfinite(A[j, :2]))]
@@ -655,23 +796,10 @@ def _write_mcap(ctx: StageContext, exp: Experiment, results, ids, A, anchor_est,
             pts = [(aid, *map(float, np.nan_to_num(est[j]))) for j, aid in enumerate(ids) if np.all(np.isfinite(est[j, :2]))]
             rec.write(f"/localize/{alg}/anchors", "foxglove.SceneUpdate", tn0,
                       anchor_scene(tn0, pts, rgba=(0.1, 0.4, 0.9, 1.0), prefix=f"{alg}/anchor"))
-        for alg, inp, r in results:   # pre-encoded from the result's columns (uwbloc.io.mcap_encode)
-            n = len(r.t)
-            if not n:
-                continue
-            base = f"/localize/{alg}/{inp.tag}"
-            t_ns = menc.ns(r.t)
-            ts = menc.times(t_ns)
-            pose_texts = menc.poses(r.pos)
-            k = np.asarray(r.set_row, np.int64)
-            tr = np.nansum(np.diagonal(r.cov_pos, axis1=1, axis2=2), axis=1)
-            with np.errstate(invalid="ignore"):
-                sig = np.where(np.isfinite(tr), np.sqrt(tr), np.nan)
-            inno = menc.innovations(ts, alg, inp.tag, inp.set_index[k], r.nis, r.nis_dof, r.n_used, r.n_rejected,
-                                    inp.anchor_ids, r.innovation[k], r.status[k], _STATUS_NAMES, sig)
-            rec.write_many(t_ns.tolist(), (f"{base}/pose", "foxglove.PoseInFrame", menc.pose_in_frame(ts, pose_texts)),
-                           (f"{base}/innovation", "uwbloc.Innovation", inno))
-            rec.write(f"{base}/path", "foxglove.PosesInFrame", int(t_ns[-1]), menc.poses_in_frame(ts[-1], pose_texts))
+        for key, d in parts:
+            for m, (alg, n, _) in enumerate(d["tracks"]):
+                if n:
+                    _track_messages(rec, alg, d["tag"], ids, {x: store.load_array(key, f"{m}.{x}") for x in _TRACK_ARRAYS})
         for name, tag, t_e, pos_e in ext_tracks:  # [[localize.external]]: poses and path, no innovations
             if not len(t_e):
                 continue
@@ -681,6 +809,23 @@ def _write_mcap(ctx: StageContext, exp: Experiment, results, ids, A, anchor_est,
             pose_texts = menc.poses(pos_e)
             rec.write_many(t_ns.tolist(), (f"{base}/pose", "foxglove.PoseInFrame", menc.pose_in_frame(ts, pose_texts)))
             rec.write(f"{base}/path", "foxglove.PosesInFrame", int(t_ns[-1]), menc.poses_in_frame(ts[-1], pose_texts))
+
+
+_TRACK_ARRAYS = ("t", "pos", "set_index", "nis", "nis_dof", "n_used", "n_rejected", "innovation", "status", "sigma")
+
+
+def _track_messages(rec, alg: str, tag: str, ids, a: dict) -> None:
+    """One estimator's track: pose and innovation per estimate, the path at its end
+    (pre-encoded from the arrays, uwbloc.io.mcap_encode)."""
+    base = f"/localize/{alg}/{tag}"
+    t_ns = menc.ns(a["t"])
+    ts = menc.times(t_ns)
+    pose_texts = menc.poses(a["pos"])
+    inno = menc.innovations(ts, alg, tag, a["set_index"], a["nis"], a["nis_dof"], a["n_used"], a["n_rejected"],
+                            ids, a["innovation"], a["status"], _STATUS_NAMES, a["sigma"])
+    rec.write_many(t_ns.tolist(), (f"{base}/pose", "foxglove.PoseInFrame", menc.pose_in_frame(ts, pose_texts)),
+                   (f"{base}/innovation", "uwbloc.Innovation", inno))
+    rec.write(f"{base}/path", "foxglove.PosesInFrame", int(t_ns[-1]), menc.poses_in_frame(ts[-1], pose_texts))
 
 
 def _table(s: dict) -> list[tuple[str, Any]]:

@@ -1,0 +1,113 @@
+"""Resume inside a stage (issue 13): ``uwbloc localize`` on a 20-tag building-day is killed
+with SIGKILL five times at random points and restarted; it resumes from its last complete
+tag partition (``uwbloc.io.partitions``), never computes a completed partition again, and
+ends with the bytes of an uninterrupted run, nothing left of the partitions.
+
+A tag's partition is complete when its ``part.json`` exists (written last, atomically). "Not
+computed again" is checked on the files: a recomputed partition renames new files into
+place (new inodes), so every partition complete before a kill must keep the inode and bytes
+of its ``part.json`` through every later run, and the final run must say it found them all.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scale_helpers import artifact_bytes, env_for, frozen_package, run, uwbloc_cmd
+
+from uwbloc.io.building_experiment import BuildingOptions, write_building
+
+KILLS = 5
+TAGS = 20
+
+
+def _parts(folder: Path) -> dict[str, tuple[int, bytes]]:
+    return {p.parent.name: (p.stat().st_ino, p.read_bytes())
+            for p in folder.glob("artifacts/localize/.parts/*/*/part.json")}
+
+
+def _kill_after(pkg: Path, folder: Path, cwd: Path, n_parts: int, delay_s: float) -> bool:
+    """Start ``uwbloc localize``; SIGKILL it once ``n_parts`` partitions are complete plus
+    ``delay_s``. True if it was killed (False: it finished first)."""
+    p = subprocess.Popen(uwbloc_cmd("localize", folder, "-q"), cwd=cwd, env=env_for(pkg),
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        while p.poll() is None and len(_parts(folder)) < n_parts:
+            time.sleep(0.01)
+        if p.poll() is None:
+            time.sleep(delay_s)
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+            return True
+        assert p.returncode == 0, p.stderr.read().decode()
+        return False
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+        p.stderr.close()
+
+
+@pytest.mark.slow  # end to end: real processes killed with SIGKILL
+def test_localize_killed_five_times_resumes_from_its_partitions(tmp_path):
+    pkg = frozen_package(tmp_path)
+    src = tmp_path / "bd"
+    write_building(src, BuildingOptions(seed=21, tags=TAGS, hours=40 / 3600))
+    run(pkg, "run", src, "--until", "apply", "-q", cwd=tmp_path)
+    ref, work = tmp_path / "ref", tmp_path / "work"
+    shutil.copytree(src, ref)
+    shutil.copytree(src, work)
+    run(pkg, "localize", ref, "-q", cwd=tmp_path)       # the uninterrupted run
+    want = artifact_bytes(ref)
+    assert not (ref / "artifacts/localize/.parts").exists()
+
+    rng = np.random.default_rng(7)
+    killed = 0
+    for i in range(KILLS):
+        before = _parts(work)
+        assert TAGS - 2 - len(before) >= KILLS - i, len(before)      # each kill leaves work for the next
+        target = len(before) + 1 + int(rng.integers(0, 2))
+        killed += _kill_after(pkg, work, tmp_path, target, float(rng.uniform(0.0, 0.1)))
+        after = _parts(work)
+        assert {k: after.get(k) for k in before} == before           # complete partitions kept, not redone
+    assert killed == KILLS
+    assert not (work / "artifacts/localize/summary.json").exists()   # the stage never finished
+    before = _parts(work)
+    assert 0 < len(before) < TAGS
+    p = run(pkg, "localize", work, cwd=tmp_path)
+    m = re.search(r"localize resumes a killed run: (\d+) of (\d+) tags done", p.stderr)
+    assert m and (int(m.group(1)), int(m.group(2))) == (len(before), TAGS), p.stderr
+    assert not (work / "artifacts/localize/.parts").exists()
+    assert not list(work.rglob("*.tmp-*"))
+    got = artifact_bytes(work)
+    assert sorted(got) == sorted(want)
+    assert [k for k in want if got[k] != want[k]] == []
+
+
+def test_a_forced_run_and_other_fingerprints_start_from_nothing(tmp_path):
+    """Partitions of another fingerprint (inputs, parameters or code changed) are removed when
+    the store opens, and so are all of them on a forced run."""
+    from uwbloc.io.partitions import PartitionStore
+
+    st = PartitionStore(tmp_path, "a" * 64)
+    st.save_arrays("000000", {"x": np.arange(3)})
+    st.commit("000000", {"tag": "T1", "v": np.float64(0.5)})
+    again = PartitionStore(tmp_path, "a" * 64)
+    assert again.done("000000") == {"tag": "T1", "v": 0.5}
+    assert list(again.load_array("000000", "x")) == [0, 1, 2]
+    other = PartitionStore(tmp_path, "b" * 64)
+    assert other.done("000000") is None and not (tmp_path / ".parts" / ("a" * 16)).exists()
+    other.commit("000001", {"tag": "T2"})
+    forced = PartitionStore(tmp_path, "b" * 64, resume=False)
+    assert forced.done("000001") is None
+    with pytest.raises(ValueError):
+        forced.folder("../x")

@@ -1,0 +1,104 @@
+"""Partitions inside a stage: a stage killed half-way resumes from its last complete partition.
+
+A stage that works in independent units (localize: one tag) keeps each unit's results in
+``<stage dir>/.parts/<fingerprint[:16]>/<key>/`` while it runs: tables as Parquet, arrays
+as ``.npy`` files, and ``part.json`` written **last** (every file atomically), so a unit
+is complete exactly when its ``part.json`` exists. A later run with the same fingerprint
+(same inputs, parameters and code) reads the complete units instead of computing them
+again; a folder of any other fingerprint is removed when the store opens, and so is
+everything when the run is forced. The stage then assembles its declared outputs from the
+units, and the runner removes ``.parts`` once the stage's summary is written, so a finished
+stage folder holds only what its summary lists.
+
+These are intermediate files of one machine's run, not artifacts: written without
+compression for speed, read back only by the same code (the fingerprint includes it).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from uwbloc.io.atomic import atomic_path, write_text
+
+PARTS_DIR = ".parts"
+MARK = "part.json"
+
+
+class PartitionStore:
+    """The units of one stage run (``resume=False``: start from none)."""
+
+    def __init__(self, stage_dir: Path, fingerprint: str, resume: bool = True):
+        self.root = Path(stage_dir) / PARTS_DIR
+        self.dir = self.root / fingerprint[:16]
+        if self.root.is_dir():
+            for d in self.root.iterdir():
+                if d != self.dir or not resume:
+                    _remove(d)
+        self.reused: list[str] = []
+        self.computed: list[str] = []
+
+    def folder(self, key: str) -> Path:
+        if not key or "/" in key or key.startswith("."):
+            raise ValueError(f"bad partition key {key!r}")
+        return self.dir / key
+
+    def done(self, key: str) -> dict[str, Any] | None:
+        """The unit's ``part.json`` document when it is complete, else None."""
+        try:
+            doc = json.loads((self.folder(key) / MARK).read_text())
+        except (OSError, ValueError):
+            return None
+        self.reused.append(key)
+        return doc
+
+    def commit(self, key: str, doc: dict[str, Any]) -> None:
+        """Mark the unit complete (after every other file of it is written)."""
+        write_text(self.folder(key) / MARK, json.dumps(doc, sort_keys=True, default=_plain))
+        self.computed.append(key)
+
+    def write_table(self, key: str, name: str, table: pa.Table) -> None:
+        with atomic_path(self.folder(key) / f"{name}.parquet") as tmp:
+            pq.write_table(table, tmp, compression="none")
+
+    def read_table(self, key: str, name: str) -> pa.Table:
+        with pq.ParquetFile(self.folder(key) / f"{name}.parquet") as f:
+            return f.read()
+
+    def save_arrays(self, key: str, arrays: dict[str, np.ndarray]) -> None:
+        """Numeric arrays by name (``name.npy`` each; names as the caller makes them, no ``/``)."""
+        for name, a in arrays.items():
+            with atomic_path(self.folder(key) / f"{name}.npy") as tmp, open(tmp, "wb") as f:
+                np.save(f, np.asarray(a), allow_pickle=False)
+
+    def load_array(self, key: str, name: str) -> np.ndarray:
+        return np.load(self.folder(key) / f"{name}.npy", allow_pickle=False)
+
+
+def _plain(o: Any) -> Any:
+    """numpy scalars and arrays as the Python values the stage summary's JSON writes for them."""
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"not JSON serialisable: {type(o)}")
+
+
+def _remove(p: Path) -> None:
+    if p.is_dir() and not p.is_symlink():
+        shutil.rmtree(p, ignore_errors=True)
+    else:
+        p.unlink(missing_ok=True)
+
+
+def remove_all(stage_dir: Path) -> None:
+    """Remove a stage folder's partitions (the runner, once the stage's summary is written)."""
+    p = Path(stage_dir) / PARTS_DIR
+    if p.exists() or p.is_symlink():
+        _remove(p)
