@@ -106,3 +106,26 @@ def test_stamp_streams_in_pieces_with_the_same_outputs(tmp_path, monkeypatch):
 
 
 STAMP_KEYS = ("ranges", "max_lead_s", "single_range_sets", "slot_s")
+
+
+def test_dictionary_codes_and_arrays_match_the_python_strings():
+    """``dictionary_codes`` (one Python string per distinct id), ``factorize_coded`` and
+    ``dictionary_array`` give what the per-row Python strings gave: ``factorize``'s sorted codes
+    and ``pa.array(list).dictionary_encode()``'s first-seen dictionary, on chunks with their
+    own dictionaries and nulls."""
+    from uwbloc.core.groups import factorize, factorize_coded
+
+    rng = np.random.default_rng(3)
+    words = np.array(["b", "a", "T10", "T2", "0x1", "é"], dtype=object)
+    rows = words[rng.integers(0, len(words), 500)]
+    rows[rng.integers(0, 500, 20)] = None
+    chunks = [pa.array(rows[:200].tolist()).dictionary_encode(), pa.array(rows[200:].tolist()).dictionary_encode()]
+    tab = pa.table({"s": pa.chunked_array(chunks)})
+    codes, values = parquet.dictionary_codes(tab, "s")
+    assert values[codes].tolist() == rows.tolist()
+    nn = codes >= 0
+    want_u, want_c = factorize(rows[nn])
+    got_u, got_c = factorize_coded(codes[nn], values)
+    assert got_u.tolist() == want_u.tolist() and got_c.tolist() == want_c.tolist()
+    arr = parquet.dictionary_array(got_c, got_u)
+    assert arr.equals(pa.array(rows[nn].tolist()).dictionary_encode())

@@ -35,6 +35,19 @@ def factorize(col: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return uniq, rank[first]
 
 
+def factorize_coded(codes: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`factorize` of ``values[codes]`` (``values`` distinct: a dictionary column's codes
+    and values), sorting only the values the codes use."""
+    codes = np.asarray(codes, np.int64)
+    used = np.flatnonzero(np.bincount(codes, minlength=len(values)))
+    order = sorted(range(len(used)), key=lambda i: values[used[i]])
+    uniq = np.empty(len(used), dtype=object)
+    uniq[:] = [values[used[i]] for i in order]
+    rank = np.zeros(len(values), np.int64)
+    rank[used[order]] = np.arange(len(used))
+    return uniq, rank[codes]
+
+
 def group_rows(*keys: np.ndarray) -> list[tuple[tuple, np.ndarray]]:
     """``[(key tuple, row indices)]`` for each distinct combination of ``keys`` (equal-length
     columns of comparable, sortable values, e.g. strings), in order of first appearance; the

@@ -169,6 +169,42 @@ def read_table(path: str | Path, columns: list[str] | None = None) -> pa.Table:
         return f.read(columns=columns)
 
 
+def dictionary_codes(tab: pa.Table, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """A string column as (int64 code per row, object array of the values with ``None`` last):
+    ``values[codes]`` is the column (a null's code is -1). One Python string per distinct
+    value, not per row: 10^7 ranges of a building-day would hold gigabytes of them."""
+    import pyarrow.compute as pc  # lazy: 0.09 s of every command's start-up
+
+    col = tab.select([name]).unify_dictionaries().column(0)
+    if not pa.types.is_dictionary(col.type):
+        col = col.dictionary_encode()
+    arr = col.combine_chunks() if col.num_chunks != 1 else col.chunk(0)
+    if not pa.types.is_dictionary(arr.type):   # an empty column
+        arr = pa.array([], pa.string()).dictionary_encode()
+    codes = np.asarray(pc.fill_null(arr.indices, -1).to_numpy(zero_copy_only=False), np.int64)
+    values = np.empty(len(arr.dictionary) + 1, dtype=object)
+    values[:-1] = arr.dictionary.cast(pa.string()).to_pylist()
+    return codes, values
+
+
+def dictionary_array(codes: np.ndarray, values: np.ndarray) -> pa.DictionaryArray:
+    """``values[codes]`` as a dictionary array whose dictionary is in first-seen order, as
+    ``pa.array(list(values[codes])).dictionary_encode()`` gives it, without a Python object per
+    row (the values: :func:`dictionary_codes`' kind, no code -1)."""
+    codes = np.asarray(codes, np.int64)
+    uniq, first = np.unique(codes, return_index=True)
+    seen = uniq[np.argsort(first, kind="stable")]
+    rank = np.zeros(len(values), np.int32)
+    rank[seen] = np.arange(len(seen), dtype=np.int32)
+    return pa.DictionaryArray.from_arrays(pa.array(rank[codes], pa.int32()), pa.array(values[seen].tolist(), pa.string()))
+
+
+def read_schema(path: str | Path) -> pa.Schema:
+    """A Parquet file's Arrow schema, from its footer."""
+    with pq.ParquetFile(path) as f:
+        return f.schema_arrow
+
+
 def num_rows(path: str | Path) -> int:
     """Rows of a Parquet file, from its footer."""
     with pq.ParquetFile(path) as f:

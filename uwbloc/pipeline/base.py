@@ -180,8 +180,14 @@ class StageContext:
             raise StageInputError(f"{e.root}: stage '{self.name}' needs {p} (run 'uwbloc {stage} {e.root}' first)")
         return p
 
-    def read_table(self, stage: str, name: str, exp: Experiment | None = None) -> pa.Table:
-        return parquet.read_table(self.input_path(stage, f"{name}.parquet", exp))
+    def read_table(self, stage: str, name: str, exp: Experiment | None = None,
+                   columns: list[str] | None = None) -> pa.Table:
+        """An upstream table (only ``columns``, those present, when given)."""
+        path = self.input_path(stage, f"{name}.parquet", exp)
+        if columns is not None:
+            have = set(parquet.read_schema(path).names)
+            columns = [c for c in columns if c in have]
+        return parquet.read_table(path, columns)
 
     def iter_table(self, stage: str, name: str, rows: int = 1 << 17, columns: list[str] | None = None,
                    exp: Experiment | None = None) -> Iterator[pa.Table]:

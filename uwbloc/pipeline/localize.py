@@ -46,6 +46,7 @@ from uwbloc.core.estimators.params import DEFAULT_ALGORITHMS as _DEFAULT_ALGORIT
 from uwbloc.core.estimators.params import DEFAULTS
 from uwbloc.errors import ConfigError, StageInputError
 from uwbloc.io import parquet
+from uwbloc.io.parquet import dictionary_codes
 from uwbloc.io import mcap_encode as menc
 from uwbloc.io.formats import get_truth_reader
 from uwbloc.io.mcap_io import to_ns
@@ -196,32 +197,15 @@ def range_times(tab: pa.Table, slot_s: float) -> np.ndarray:
     return t.copy()
 
 
-def _coded(tab: pa.Table, name: str) -> tuple[np.ndarray, np.ndarray]:
-    """A string column as (int64 code per row, object array of the values with ``None`` last):
-    ``values[codes]`` is the column (a null's code is -1). One Python string per distinct
-    value, not per row: 10^7 ranges of a building-day would hold gigabytes of them."""
-    import pyarrow.compute as pc  # lazy: 0.09 s of every command's start-up
-    col = tab.select([name]).unify_dictionaries().column(0)
-    if not pa.types.is_dictionary(col.type):
-        col = col.dictionary_encode()
-    arr = col.combine_chunks() if col.num_chunks != 1 else col.chunk(0)
-    if not pa.types.is_dictionary(arr.type):   # an empty column
-        arr = pa.array([], pa.string()).dictionary_encode()
-    codes = np.asarray(pc.fill_null(arr.indices, -1).to_numpy(zero_copy_only=False), np.int64)
-    values = np.empty(len(arr.dictionary) + 1, dtype=object)
-    values[:-1] = arr.dictionary.cast(pa.string()).to_pylist()
-    return codes, values
-
-
 def build_inputs(exp: Experiment, tab: pa.Table) -> list[tuple[Any, np.ndarray, np.ndarray, np.ndarray]]:
     """-> per tag: (EstimatorInput, row indices of the tag's table rows, their set row k, node column j)."""
     for c in ("set_index", "t_package", "tag", "node", "distance_m", "valid", "sigma_m"):
         if c not in tab.column_names:
             raise StageInputError(f"apply/ranges.parquet has no column {c!r} (columns: {tab.column_names})")
-    tag_c, tag_v = _coded(tab, "tag")
-    node_c, node_v = _coded(tab, "node")
+    tag_c, tag_v = dictionary_codes(tab, "tag")
+    node_c, node_v = dictionary_codes(tab, "node")
     set_index = _col(tab, "set_index").astype(np.int64)
-    source_c = _coded(tab, "source")[0] if "source" in tab.column_names else np.zeros(len(tag_c), np.int64)
+    source_c = dictionary_codes(tab, "source")[0] if "source" in tab.column_names else np.zeros(len(tag_c), np.int64)
     t_pkg = _col(tab, "t_package").astype(float)
     t_node = range_times(tab, exp.slot_s)
     d = np.asarray(tab.column("distance_m").to_numpy(zero_copy_only=False), dtype=float)
@@ -322,7 +306,7 @@ def _run(ctx: StageContext) -> dict:
     per_tag = build_inputs(exp, tab)
     if not per_tag:
         raise StageInputError(f"{exp.root}: apply/ranges.parquet has no ranges to localize")
-    tag_c, tag_v = _coded(tab, "tag")
+    tag_c, tag_v = dictionary_codes(tab, "tag")
     n_aa = int(np.isin(tag_v, exp.anchor_ids())[tag_c].sum())
     if n_aa:
         ctx.warn(f"{n_aa} anchor-to-anchor ranges (rows whose tag is an anchor) are not localized: "
@@ -600,13 +584,13 @@ class _Outputs:
         self.new_piece()
         if tab is None:   # external trajectories only
             return
-        self.reason_c, self.reason_v = (_coded(tab, "reason") if "reason" in tab.column_names
+        self.reason_c, self.reason_v = (dictionary_codes(tab, "reason") if "reason" in tab.column_names
                                         else (np.full(tab.num_rows, -1, np.int64), np.array([None], object)))
         self.valid_in = _col(tab, "valid").astype(bool)
         self.d_in = _col(tab, "distance_m").astype(float)
         self.sig_in = _col(tab, "sigma_m").astype(float)
         self.tnode_in = range_times(tab, slot_s)
-        self.node_c, self.node_v = _coded(tab, "node")
+        self.node_c, self.node_v = dictionary_codes(tab, "node")
         self.setidx_in = _col(tab, "set_index").astype(np.int64)
 
     def new_piece(self) -> None:

@@ -41,10 +41,11 @@ from uwbloc.config import Experiment
 from uwbloc.core import association as asc
 from uwbloc.core import metrics
 from uwbloc.core.association import OffsetEstimate, TruthSeries
-from uwbloc.core.groups import factorize, group_rows
+from uwbloc.core.groups import factorize_coded, group_rows
 from uwbloc.errors import ConfigError, StageInputError, UwblocError
 from uwbloc.io import mcap_encode as menc
 from uwbloc.io import parquet
+from uwbloc.io.parquet import dictionary_array, dictionary_codes
 from uwbloc.io.formats import get_truth_reader
 from uwbloc.io.formats.tum import write_tum
 from uwbloc.io.mcap_io import MessageBuffer
@@ -228,7 +229,7 @@ def _run(ctx: StageContext) -> dict:
         ctx.warn(f"tag {g} is not in [[tags]]: scored with a zero lever arm")
     applied = _applied_ranges(ctx, exp)  # apply/ranges.parquet, read once
     truths = _truths(exp, p, list(dict.fromkeys([tr["tag"] for tr in tracks]
-                                                + ([] if applied is None else applied["tag"].tolist()))))
+                                                + ([] if applied is None else _first_seen(applied, "tag")))))
     unscored = sorted({tr["tag"] for tr in tracks} - set(truths))
     if unscored:
         ctx.warn(f"no ground truth file for tag(s) {', '.join(unscored)}: not scored")
@@ -462,14 +463,24 @@ def _applied_ranges(ctx: StageContext, exp: Experiment) -> dict | None:
     the experiment has no apply stage output."""
     if not (exp.stage_dir("apply") / "ranges.parquet").exists():
         return None
-    tab = ctx.read_table("apply", "ranges")
+    tab = ctx.read_table("apply", "ranges", columns=["t_node", "t_package", "distance_m", "distance_raw_m", "valid",
+                                                     "tag", "node"])
     n = tab.num_rows
     return {"t": _col(tab, "t_node" if "t_node" in tab.column_names else "t_package", n),
             "d": _col(tab, "distance_m", n),
             "raw": _col(tab, "distance_raw_m", n) if "distance_raw_m" in tab.column_names else np.full(n, np.nan),
             "valid": np.asarray(tab.column("valid").to_numpy(zero_copy_only=False), bool),
-            "tag": _str_col(tab, "tag"), "node": _str_col(tab, "node"),
+            # ids as dictionary codes and their values (one Python string per id, not per range)
+            **dict(zip(("tag_c", "tag_v"), dictionary_codes(tab, "tag"))),
+            **dict(zip(("node_c", "node_v"), dictionary_codes(tab, "node"))),
             "anchors": {a.id: a for a in exp.anchors if a.known and a.x is not None and a.y is not None}}
+
+
+def _first_seen(applied: dict, key: str) -> list[str]:
+    """The distinct ids of a coded column in order of first appearance."""
+    c = applied[f"{key}_c"]
+    uniq, first = np.unique(c, return_index=True)
+    return applied[f"{key}_v"][uniq[np.argsort(first, kind="stable")]].tolist()
 
 
 def _offset_from_ranges(ctx: StageContext, exp: Experiment, applied: dict | None, truths: dict, levers: dict,
@@ -481,20 +492,23 @@ def _offset_from_ranges(ctx: StageContext, exp: Experiment, applied: dict | None
         if required:
             raise StageInputError(f"{exp.root}: [score] offset_method = \"ranges\" needs apply/ranges.parquet")
         return None
-    t, d, valid, tag, node, anchors = (applied[k] for k in ("t", "d", "valid", "tag", "node", "anchors"))
+    t, d, valid, tag_c, tag_v, node_c, node_v, anchors = (applied[k] for k in (
+        "t", "d", "valid", "tag_c", "tag_v", "node_c", "node_v", "anchors"))
+    at_anchor = np.isin(node_v, list(anchors))[node_c]
     ests = []
-    for truth, tags in _by_truth(truths, tag.tolist()):
-        use = valid & np.isfinite(t) & np.isfinite(d) & np.isin(node, list(anchors)) & np.isin(tag, tags)
+    for truth, tags in _by_truth(truths, _first_seen(applied, "tag")):
+        use = valid & np.isfinite(t) & np.isfinite(d) & at_anchor & np.isin(tag_v, tags)[tag_c]
         idx = np.nonzero(use)[0]
         if len(idx) > p["offset_max_ranges"]:
             idx = idx[np.linspace(0, len(idx) - 1, p["offset_max_ranges"]).astype(int)]
         if len(idx) < 10:
             continue
-        dims_r = 3 if all(anchors[k].z is not None for k in set(node[idx])) else 2
-        A = np.array([anchors[k].position for k in node[idx]], float)
+        tag, node = tag_v[tag_c[idx]], node_v[node_c[idx]]
+        dims_r = 3 if all(anchors[k].z is not None for k in set(node)) else 2
+        A = np.array([anchors[k].position for k in node], float)
         A[:, 2] = np.nan_to_num(A[:, 2])
-        lev = np.array([levers.get(g, np.zeros(3)) for g in tag[idx]], float)
-        link = np.array([f"{g}:{k}" for g, k in zip(tag[idx], node[idx])], dtype=object)
+        lev = np.array([levers.get(g, np.zeros(3)) for g in tag], float)
+        link = np.array([f"{g}:{k}" for g, k in zip(tag, node)], dtype=object)
         try:
             ests.append(asc.estimate_offset_from_ranges(
                 truth.series, t[idx], d[idx], A, link, lev, search_s=p["offset_search_s"], max_gap_s=truth.gap,
@@ -524,11 +538,11 @@ def _range_residuals(ctx: StageContext, applied: dict | None, truths: dict, leve
         return {}
     exp = ctx.exp
     tag_h = {tg.id: tg.height for tg in exp.tags if tg.height is not None} if exp.dimension == 2 else {}
-    t, d, raw, valid, tag, node, anchors = (applied[k] for k in ("t", "d", "raw", "valid", "tag", "node", "anchors"))
-    # the ids as order-preserving integer codes (core.groups.factorize): membership, sorting and
-    # the anchor lookup on ~10^7 ranges without comparing Python strings row by row
-    node_u, node_c = factorize(node)
-    tag_u, tag_c = factorize(tag)
+    t, d, raw, valid, anchors = (applied[k] for k in ("t", "d", "raw", "valid", "anchors"))
+    # the ids as order-preserving integer codes (core.groups.factorize_coded): membership, sorting
+    # and the anchor lookup on ~10^7 ranges without comparing Python strings row by row
+    node_u, node_c = factorize_coded(applied["node_c"], applied["node_v"])
+    tag_u, tag_c = factorize_coded(applied["tag_c"], applied["tag_v"])
     keep = np.nonzero(np.isin(node_u, list(anchors))[node_c] & np.isfinite(t) & np.isfinite(d)
                       & np.isin(tag_u, list(truths))[tag_c])[0]
     keep = keep[np.lexsort((node_c[keep], tag_c[keep], t[keep]))]
@@ -554,7 +568,8 @@ def _range_residuals(ctx: StageContext, applied: dict | None, truths: dict, leve
         diff[:, 2] = np.where(has_z, diff[:, 2], 0.0)
         true_d[rows] = np.where(a.ok, np.sqrt(np.sum(diff * diff, axis=1)), np.nan)
     res = d[keep] - true_d
-    cols = {"tag": tag[keep].tolist(), "node": node[keep].tolist(), "t": t[keep], "valid": valid[keep],
+    cols = {"tag": dictionary_array(tag_c[keep], tag_u), "node": dictionary_array(node_c[keep], node_u),
+            "t": t[keep], "valid": valid[keep],
             "distance_m": d[keep], "distance_raw_m": pa.array(raw[keep], mask=~np.isfinite(raw[keep])),
             "status": status.tolist(), "true_distance_m": pa.array(true_d, mask=~np.isfinite(true_d)),
             "residual_m": pa.array(res, mask=~np.isfinite(res))}
