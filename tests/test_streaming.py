@@ -129,3 +129,36 @@ def test_dictionary_codes_and_arrays_match_the_python_strings():
     assert got_u.tolist() == want_u.tolist() and got_c.tolist() == want_c.tolist()
     arr = parquet.dictionary_array(got_c, got_u)
     assert arr.equals(pa.array(rows[nn].tolist()).dictionary_encode())
+
+
+def test_message_buffer_encodes_streams_lazily_in_the_eager_order(tmp_path, monkeypatch):
+    """Streams given as encoders (encoded a block at a time while writing, one of them out of
+    time order) give the MCAP of the same messages given encoded: same order, same bytes."""
+    from uwbloc.io.mcap_io import MessageBuffer, Recording
+
+    rng = np.random.default_rng(9)
+    streams = []
+    for g in range(4):
+        t = np.sort(rng.integers(0, 50, 40)) * 1000
+        if g == 3:
+            t = t[::-1].copy()                     # not in time order
+        msgs = [json.dumps({"g": g, "i": i, "t": int(x)}).encode() for i, x in enumerate(t)]
+        streams.append((g % 2, f"/s/{'ba'[g % 2]}{g}", t, msgs))
+    monkeypatch.setattr(MessageBuffer, "BLOCK", 3)
+    calls = []
+
+    def lazy(msgs):
+        def encode(lo, hi):
+            calls.append((lo, hi))
+            return msgs[lo:hi]
+        return encode
+
+    for name, as_encoder in (("eager", False), ("lazy", True)):
+        buf = MessageBuffer()
+        for g, topic, t, msgs in streams:
+            buf.add(g, topic, "uwbloc.Range", t, lazy(msgs) if as_encoder else msgs)
+        with Recording(tmp_path / f"{name}.mcap", stage="test") as rec:
+            buf.write(rec)
+    assert _messages(tmp_path / "eager.mcap") == _messages(tmp_path / "lazy.mcap")
+    assert (tmp_path / "eager.mcap").read_bytes() == (tmp_path / "lazy.mcap").read_bytes()
+    assert calls and max(hi - lo for lo, hi in calls) <= 3

@@ -142,7 +142,15 @@ class Recording:
 class MessageBuffer:
     """Pre-encoded messages of many channels, collected in bulk and written in (log time,
     group, topic) order, ties in the order they were added (a stable sort on columns: the
-    same order as sorting (time, group, topic, ...) tuples, without a tuple per message)."""
+    same order as sorting (time, group, topic, ...) tuples, without a tuple per message).
+
+    A stream's messages may be given as an encoder, ``encode(lo, hi) -> [bytes]`` for its
+    entries ``lo:hi``: they are then encoded while the file is written, ``BLOCK`` at a time,
+    so the buffer holds one block per stream instead of every message (a building-day's
+    score holds millions). An encoder's stream should be in time order (then each block is
+    encoded once); any order is written correctly."""
+
+    BLOCK = 1024
 
     def __init__(self) -> None:
         self._topics: dict[str, int] = {}
@@ -151,36 +159,52 @@ class MessageBuffer:
         self._t: list[np.ndarray] = []
         self._g: list[np.ndarray] = []
         self._k: list[np.ndarray] = []
-        self._data: list[bytes] = []
+        self._enc: list = []   # per stream: a list of bytes, or an encoder
+        self._n = 0
 
-    def add(self, group: int, topic: str, schema_name: str, log_times_ns, msgs: list[bytes]) -> None:
+    def add(self, group: int, topic: str, schema_name: str, log_times_ns, msgs) -> None:
         k = self._topics.get(topic)
         if k is None:
             k = self._topics[topic] = len(self._names)
             self._names.append(topic)
             self._schemas.append(schema_name)
         t = np.asarray(log_times_ns, np.int64)
-        if len(t) != len(msgs):
+        if not callable(msgs) and len(t) != len(msgs):
             raise ValueError(f"{topic}: {len(t)} times for {len(msgs)} messages")
         self._t.append(t)
         self._g.append(np.full(len(t), group, np.int64))
         self._k.append(np.full(len(t), k, np.int64))
-        self._data.extend(msgs)
+        self._enc.append(msgs)
+        self._n += len(t)
 
     def __len__(self) -> int:
-        return len(self._data)
+        return self._n
 
     def write(self, rec: "Recording") -> None:
-        if not self._data:
+        if not self._n:
             return
         t, g, k = (np.concatenate(x) for x in (self._t, self._g, self._k))
+        sizes = [len(x) for x in self._t]
+        stream = np.repeat(np.arange(len(sizes)), sizes)
+        local = np.arange(len(t)) - np.repeat(np.cumsum(sizes) - sizes, sizes)
         rank = np.empty(len(self._names), np.int64)
         rank[sorted(range(len(self._names)), key=self._names.__getitem__)] = np.arange(len(self._names))
-        order = np.lexsort((rank[k], g, t)).tolist()   # last key first; lexsort is stable
+        order = np.lexsort((rank[k], g, t))   # last key first; lexsort is stable
         logs = [rec.channel(n, s) for n, s in zip(self._names, self._schemas)]
-        data, tl, kl = self._data, t.tolist(), k.tolist()
-        for i in order:
-            logs[kl[i]](data[i], tl[i], None)
+        blocks: dict[int, tuple[int, list]] = {}
+        enc, block = self._enc, self.BLOCK
+        for c0 in range(0, len(order), 1 << 16):   # Python ints for a slice of the order at a time
+            o = order[c0:c0 + (1 << 16)]
+            for i, si, li, ki in zip(t[o].tolist(), stream[o].tolist(), local[o].tolist(), k[o].tolist()):
+                e = enc[si]
+                if not callable(e):
+                    logs[ki](e[li], i, None)
+                    continue
+                lo, data = blocks.get(si, (-1, ()))
+                if not 0 <= li - lo < len(data):
+                    lo, data = li, e(li, min(li + block, sizes[si]))
+                    blocks[si] = (lo, data)
+                logs[ki](data[li - lo], i, None)
         rec.count += len(order)
 
 

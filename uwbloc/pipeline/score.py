@@ -246,6 +246,7 @@ def _run(ctx: StageContext) -> dict:
     sc.truth_tracks(truths, list(dict.fromkeys(tr["tag"] for tr in tracks)), len(tracks))
     anchor_summary = _anchor_errors(ctx, exp, p["dimension"], ANCHOR_ERRORS)  # self-localization (Table 7.1)
     residual_summary = _range_residuals(ctx, applied, truths, levers, offset, RANGE_RESIDUALS)
+    del applied, tracks   # ~10^7 ranges of a building-day: not held while the recording is written
     sc.write_recording()
     ctx.write_json("scores.json", sc.scores)
     if sc.windows:
@@ -414,15 +415,19 @@ class _Scoring:
         topic = f"/score/{tr['algorithm']}/{tr['tag']}"
         idx = np.nonzero(a.ok)[0]
         t_ns = menc.ns(a.t[idx])
-        ts = menc.times(t_ns)
-        errs = menc.position_errors(ts, tr["algorithm"], tr["tag"], en[idx], ev[idx, 0], ev[idx, 1], ev[idx, 2], vn[idx])
-        poses = menc.pose_in_frame(ts, menc.poses(tr["pos"][idx]))
+        alg, tag, e, ex, ey, ez, v, pos = tr["algorithm"], tr["tag"], en[idx], *ev[idx].T[:3], vn[idx], tr["pos"][idx]
+
+        def errs(lo: int, hi: int) -> list[bytes]:   # encoded block by block while the MCAP is written
+            return menc.position_errors(menc.times(t_ns[lo:hi]), alg, tag, e[lo:hi], ex[lo:hi], ey[lo:hi], ez[lo:hi],
+                                        v[lo:hi])
+
         self.msgs.add(ti, f"{topic}/error", "uwbloc.PositionError", t_ns, errs)
-        self.msgs.add(ti, f"{topic}/pose", "foxglove.PoseInFrame", t_ns, poses)
+        self.msgs.add(ti, f"{topic}/pose", "foxglove.PoseInFrame", t_ns, _pose_encoder(t_ns, pos, None))
 
     def write_errors(self) -> None:
         self.ctx.write_table("errors", _masked(self.err, ("error_m", "ex", "ey", "ez", "vel_error_mps", "z",
                                                           "truth_x", "truth_y", "truth_z")), ERRORS)
+        self.err = {}   # written: not held for the rest of the stage
 
     def truth_tracks(self, truths: dict[str, _Truth], tags: list[str], channel: int) -> None:
         """truth_track.parquet: each tag's truth at the truth's own rate, on the UWB clock."""
@@ -444,12 +449,19 @@ class _Scoring:
             q = a.quat[idx] if a.quat is not None else None
             t_ns = menc.ns(t_uwb[idx])
             self.msgs.add(channel, f"/score/truth/{g}/pose", "foxglove.PoseInFrame", t_ns,
-                          menc.pose_in_frame(menc.times(t_ns), menc.poses(a.pos[idx], q)))
+                          _pose_encoder(t_ns, a.pos[idx], q))
         self.ctx.write_table("truth_track", _masked(T, ("vx", "vy", "vz")), TRUTH_TRACK)
 
     def write_recording(self) -> None:
         with self.ctx.recording("score") as rec:
             self.msgs.write(rec)
+
+
+def _pose_encoder(t_ns: np.ndarray, pos: np.ndarray, quat: np.ndarray | None):
+    """foxglove.PoseInFrame messages of entries lo:hi, encoded when the MCAP is written."""
+    def encode(lo: int, hi: int) -> list[bytes]:
+        return menc.pose_in_frame(menc.times(t_ns[lo:hi]), menc.poses(pos[lo:hi], None if quat is None else quat[lo:hi]))
+    return encode
 
 
 def _masked(cols: dict[str, list], float_cols: tuple[str, ...]) -> pa.Table:
