@@ -44,6 +44,16 @@ class PartitionStore:
         self.reused: list[str] = []
         self.computed: list[str] = []
 
+    @classmethod
+    def attach(cls, stage_dir: Path, name: str) -> "PartitionStore":
+        """The store folder ``name`` of an open store (a worker computing some of its units):
+        nothing is removed."""
+        st = cls.__new__(cls)
+        st.root = Path(stage_dir) / PARTS_DIR
+        st.dir = st.root / name
+        st.reused, st.computed = [], []
+        return st
+
     def folder(self, key: str) -> Path:
         if not key or "/" in key or key.startswith("."):
             raise ValueError(f"bad partition key {key!r}")

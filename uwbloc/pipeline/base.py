@@ -19,6 +19,7 @@ Artifacts are deterministic (no wall-clock times or absolute paths inside), so a
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import fcntl
 import fnmatch
 import hashlib
@@ -495,6 +496,32 @@ def _remove_stale(out_dir: Path, previous: list[str], current: set[str]) -> list
             d.rmdir()
             d = d.parent
     return removed
+
+
+# The map a stage's independent units run through (localize: one job per tag): None runs them
+# here, one after the other; a cluster run sets one that hands them to its workers
+# (uwbloc.scale.fanout). A context variable, so a threaded worker's tasks do not share it.
+_UNIT_MAP: contextvars.ContextVar[Callable | None] = contextvars.ContextVar("uwbloc_unit_map", default=None)
+
+
+@contextlib.contextmanager
+def unit_map(fn: Callable[[Callable, list], Iterator] | None) -> Iterator[None]:
+    """Run the stages' units through ``fn(unit, jobs) -> results in job order`` in this context."""
+    token = _UNIT_MAP.set(fn)
+    try:
+        yield
+    finally:
+        _UNIT_MAP.reset(token)
+
+
+def map_units(unit: Callable[[Any], Any], jobs: Iterable, n: int, local: bool = False) -> Iterator:
+    """``unit(job)`` for every job, results in job order: through the context's unit map (a
+    cluster's workers) when one is set, there are two or more jobs and ``local`` is False;
+    else here, one job at a time (jobs may then be a generator: one job in memory at a time)."""
+    m = _UNIT_MAP.get()
+    if m is None or local or n < 2:
+        return map(unit, jobs)
+    return m(unit, [{k: v for k, v in job.items() if k != "truths"} for job in jobs])
 
 
 def load_stages() -> None:

@@ -47,10 +47,11 @@ from uwbloc.core.estimators.params import DEFAULTS
 from uwbloc.errors import ConfigError, StageInputError
 from uwbloc.io import parquet
 from uwbloc.io.parquet import dictionary_codes
+from uwbloc.io.partitions import PartitionStore
 from uwbloc.io import mcap_encode as menc
 from uwbloc.io.formats import get_truth_reader
 from uwbloc.io.mcap_io import to_ns
-from uwbloc.pipeline.base import Output, Stage, StageContext, register
+from uwbloc.pipeline.base import Output, Stage, StageContext, map_units, register
 from uwbloc.schemas.foxglove import anchor_scene
 from uwbloc.schemas.trajectory import ANCHORS, PCRLB, RANGES_USED, TRAJECTORY, TUNING
 
@@ -324,11 +325,13 @@ def _run(ctx: StageContext) -> dict:
     if docs and not ctx.quiet:   # not in the summary: a resumed run writes an uninterrupted run's bytes
         print(f"uwbloc: {exp.root}: localize resumes a killed run: {len(docs)} of {len(keys)} tags done, "
               "not computed again", file=sys.stderr, flush=True)
-    units = _Units(ctx, exp, p, store, _Outputs(tab, exp.slot_s))
-    units.prepare_joint([it for key, it in zip(keys, per_tag) if key not in docs])
-    for key, item in ctx.progress(list(zip(keys, per_tag)), total=len(keys), description="localize per tag"):
-        if key not in docs:
-            docs[key] = units.compute(key, item)
+    units = _Units(ctx, exp, p, store, tab)
+    todo = [(key, it) for key, it in zip(keys, per_tag) if key not in docs]
+    units.prepare_joint([it for _, it in todo])
+    jobs = (units.job(key, it) for key, it in todo)
+    done = map_units(_unit, jobs, len(todo), local=units.has_joint())
+    for (key, _), doc in zip(todo, ctx.progress(done, total=len(todo), description="localize per tag")):
+        docs[key] = doc
     del tab, units
     _assemble(ctx, exp, p, store, [(key, docs[key]) for key in keys], per_tag[0][0], summary)
     return summary
@@ -345,50 +348,74 @@ class _Collect:
 
 
 class _Units:
-    """One tag at a time: setup, estimators, bound -> its partition (tables, arrays, part.json)."""
+    """The tags' partitions: each a job for :func:`_unit` (this process, or a cluster worker
+    when the run gives the stage a unit map: ``uwbloc.pipeline.base.map_units``)."""
 
-    def __init__(self, ctx: StageContext, exp: Experiment, p: dict, store, out: "_Outputs"):
-        self.ctx, self.exp, self.p, self.store, self.out = ctx, exp, p, store, out
+    def __init__(self, ctx: StageContext, exp: Experiment, p: dict, store, tab: pa.Table):
+        self.ctx, self.exp, self.p, self.store, self.tab = ctx, exp, p, store, tab
         self.joint: dict = {}
         self.pre: dict[str, tuple] = {}
-        self.truths: dict[Path, Any] = {}   # one read per truth file (one file may serve every tag)
-
-    def _setup(self, inp) -> tuple:
-        part = {"estimates": {}, "noise": {}, "tuning": {}}
-        w, tune_rows = _Collect(), {}
-        return _tag_setup(w, self.exp, self.p, inp, part, tune_rows), w, part, tune_rows
+        self.truths: dict[Path, Any] = {}   # one read per truth file in this process (one may serve every tag)
 
     def prepare_joint(self, todo: list) -> None:
         """Multi-tag algorithms need every tag's set-up input at once (then all are set up here)."""
-        if not todo or not any(api.info(a).multi_tag for a in self.p["algorithms"]):
+        if not todo or not self.has_joint():
             return
-        pre = [self._setup(inp) for inp, *_ in self.ctx.progress(todo, total=len(todo), description="localize: noise")]
+        pre = [_setup(self.exp, self.p, inp) for inp, *_ in
+               self.ctx.progress(todo, total=len(todo), description="localize: noise")]
         self.joint = _run_joint(self.exp, self.p, [x[0][0] for x in pre], [x[0][1] for x in pre])
         self.pre = {it[0].tag: x for it, x in zip(todo, pre)}
 
-    def compute(self, key: str, item: tuple) -> dict:
-        inp0, rows, k, j, dup = item
-        (inp, fprm, noise), w_setup, part, tune_rows = self.pre.pop(inp0.tag, None) or self._setup(inp0)
-        w_result, w_bound, out = _Collect(), _Collect(), self.out
-        out.new_piece()
-        for alg in self.p["algorithms"]:
-            res = self.joint.get((alg, inp.tag)) or _estimate(self.exp, self.p, alg, inp, fprm, noise)
-            res.validate(inp)
-            _check_result(w_result, alg, inp, res, part, noise)
-            out.add(alg, inp, res, rows, k, j, dup)
-        bound_cols, bound = _pcrlb_piece(w_bound, self.exp, inp, self.p, self.truths)
-        st = self.store
-        st.write_table(key, "trajectory", out.trajectory_table())
-        st.write_table(key, "ranges_used", out.ranges_used_table())
-        st.write_table(key, "tuning", parquet.to_table({f.name: tune_rows.get(f.name, []) for f in TUNING}, TUNING))
-        if bound_cols is not None:
-            st.write_table(key, "pcrlb", parquet.to_table(bound_cols, PCRLB))
-        tracks, arrays = out.piece_arrays()
-        st.save_arrays(key, arrays)
-        doc = {"tag": inp.tag, "summary": part, "bound": bound, "counts": out.counts, "tracks": tracks,
-               "warnings": [w_setup.list, w_result.list, w_bound.list], "anchor_est": sorted(out.anchor_est)}
-        st.commit(key, doc)
-        return doc
+    def has_joint(self) -> bool:
+        return any(api.info(a).multi_tag for a in self.p["algorithms"])
+
+    def job(self, key: str, item: tuple) -> dict:
+        """One tag's job: its input, its rows of apply's table, and where its partition goes."""
+        inp, rows, k, j, dup = item
+        job = {"exp": self.exp, "p": self.p, "stage_dir": str(self.store.dir.parent.parent), "store": self.store.dir.name,
+               "key": key, "inp": inp, "rows": self.tab.take(pa.array(rows)), "k": k, "j": j, "dup": dup}
+        if self.joint:
+            job["pre"] = self.pre.pop(inp.tag)
+            job["joint"] = {a: r for (a, g), r in self.joint.items() if g == inp.tag}
+        else:
+            job["truths"] = self.truths   # in this process only: map_units runs jobs here when they hold it
+        return job
+
+
+def _setup(exp: Experiment, p: dict, inp) -> tuple:
+    part = {"estimates": {}, "noise": {}, "tuning": {}}
+    w, tune_rows = _Collect(), {}
+    return _tag_setup(w, exp, p, inp, part, tune_rows), w, part, tune_rows
+
+
+def _unit(job: dict) -> dict:
+    """One tag's partition: noise set-up, every estimator, the bound -> tables, arrays and
+    ``part.json`` in the stage's partition store; -> the ``part.json`` document. Runs in the
+    stage's process or on a cluster worker (the store is on storage both see)."""
+    exp, p, key = job["exp"], job["p"], job["key"]
+    st = PartitionStore.attach(Path(job["stage_dir"]), job["store"])
+    (inp, fprm, noise), w_setup, part, tune_rows = job.get("pre") or _setup(exp, p, job["inp"])
+    joint = job.get("joint", {})
+    w_result, w_bound = _Collect(), _Collect()
+    out = _Outputs(job["rows"], exp.slot_s)
+    rows = np.arange(job["rows"].num_rows)
+    for alg in p["algorithms"]:
+        res = joint.get(alg) or _estimate(exp, p, alg, inp, fprm, noise)
+        res.validate(inp)
+        _check_result(w_result, alg, inp, res, part, noise)
+        out.add(alg, inp, res, rows, job["k"], job["j"], job["dup"])
+    bound_cols, bound = _pcrlb_piece(w_bound, exp, inp, p, job.get("truths", {}))
+    st.write_table(key, "trajectory", out.trajectory_table())
+    st.write_table(key, "ranges_used", out.ranges_used_table())
+    st.write_table(key, "tuning", parquet.to_table({f.name: tune_rows.get(f.name, []) for f in TUNING}, TUNING))
+    if bound_cols is not None:
+        st.write_table(key, "pcrlb", parquet.to_table(bound_cols, PCRLB))
+    tracks, arrays = out.piece_arrays()
+    st.save_arrays(key, arrays)
+    doc = {"tag": inp.tag, "summary": part, "bound": bound, "counts": out.counts, "tracks": tracks,
+           "warnings": [w_setup.list, w_result.list, w_bound.list], "anchor_est": sorted(out.anchor_est)}
+    st.commit(key, doc)
+    return doc
 
 
 def _assemble(ctx: StageContext, exp: Experiment, p: dict, store, parts: list[tuple[str, dict]], first, summary):

@@ -551,8 +551,7 @@ def _range_residuals(ctx: StageContext, applied: dict | None, truths: dict, leve
     exp = ctx.exp
     tag_h = {tg.id: tg.height for tg in exp.tags if tg.height is not None} if exp.dimension == 2 else {}
     t, d, raw, valid, anchors = (applied[k] for k in ("t", "d", "raw", "valid", "anchors"))
-    # the ids as order-preserving integer codes (core.groups.factorize_coded): membership, sorting
-    # and the anchor lookup on ~10^7 ranges without comparing Python strings row by row
+    # ids as order-preserving integer codes (factorize_coded): no Python string per range compared
     node_u, node_c = factorize_coded(applied["node_c"], applied["node_v"])
     tag_u, tag_c = factorize_coded(applied["tag_c"], applied["tag_v"])
     keep = np.nonzero(np.isin(node_u, list(anchors))[node_c] & np.isfinite(t) & np.isfinite(d)

@@ -11,8 +11,10 @@ inside another experiment folder of the run make that experiment a prerequisite,
 starts the task when the prerequisite's is done. Independent experiments run in parallel,
 one per worker thread.
 
-Per tag: the stages read and write one table per experiment, not per tag, so a tag is not a
-separate task (docs/scale.md says what that would need).
+Per tag: a step's localize stage hands its tags to the cluster as tasks of their own
+(:func:`_on_workers`, through ``uwbloc.pipeline.base.map_units``): each computes one tag's
+partition (``uwbloc.io.partitions``) in the shared stage folder, and the step's task
+assembles the outputs from them, the serial run's bytes.
 
 Why Dask distributed (and not Ray): the tasks are coarse Python functions over files on a
 shared file system; Dask's futures with dependencies are exactly that, its ``LocalCluster``
@@ -34,7 +36,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 from uwbloc.errors import UwblocError
-from uwbloc.pipeline.base import REGISTRY, StageResult, code_hash, input_files, load_stages, run_stage
+from uwbloc.pipeline.base import REGISTRY, StageResult, code_hash, input_files, load_stages, run_stage, unit_map
 from uwbloc.pipeline.plan import Step, load_for_run
 
 ENGINES = ("serial", "local", "dask")
@@ -81,13 +83,33 @@ def run_step(folder: str, stages: list[str], named: bool, force: bool = False, o
                               f"{code_hash()[:12]} != {expected_code[:12]}): install the same uwbloc everywhere")
         load_stages()
         results = []
-        for name in stages:
-            exp = load_for_run(root, overrides if named else None)
-            r = run_stage(exp, name, force=force and named, quiet=True)
-            results.append(asdict(r))
+        with unit_map(_on_workers):
+            for name in stages:
+                exp = load_for_run(root, overrides if named else None)
+                r = run_stage(exp, name, force=force and named, quiet=True)
+                results.append(asdict(r))
         return {"folder": folder, "results": results, "host": host, "pid": os.getpid()}
     except UwblocError as e:
         return {"folder": folder, "error": str(e), "host": host}
+
+
+def _on_workers(unit, jobs: list) -> Iterator:
+    """A stage's units (localize: one per tag) as tasks of the cluster this task runs on; the
+    task leaves its worker thread while it waits (``worker_client``), so its own worker runs
+    units too. Each unit writes its partition to the shared stage folder and returns its
+    document; results come back in job order, so the outputs are the serial run's."""
+    from distributed import worker_client  # lazy: only inside a Dask task
+
+    with worker_client() as client:
+        # one small graph per job (a tag's input, a few MB), placed by the scheduler on the least
+        # busy worker: scattered data would stay on this worker and pull its tasks here
+        futures = [client.submit(unit, job, pure=False) for job in jobs]
+        try:
+            for f in futures:
+                yield f.result()
+        finally:
+            for f in futures:
+                f.cancel()
 
 
 def _result(d: dict) -> StageResult:
