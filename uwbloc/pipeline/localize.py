@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import sys
 from collections import Counter
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -198,60 +199,65 @@ def range_times(tab: pa.Table, slot_s: float) -> np.ndarray:
     return t.copy()
 
 
-def build_inputs(exp: Experiment, tab: pa.Table) -> list[tuple[Any, np.ndarray, np.ndarray, np.ndarray]]:
-    """-> per tag: (EstimatorInput, row indices of the tag's table rows, their set row k, node column j)."""
-    for c in ("set_index", "t_package", "tag", "node", "distance_m", "valid", "sigma_m"):
-        if c not in tab.column_names:
-            raise StageInputError(f"apply/ranges.parquet has no column {c!r} (columns: {tab.column_names})")
-    tag_c, tag_v = dictionary_codes(tab, "tag")
-    node_c, node_v = dictionary_codes(tab, "node")
-    set_index = _col(tab, "set_index").astype(np.int64)
-    source_c = dictionary_codes(tab, "source")[0] if "source" in tab.column_names else np.zeros(len(tag_c), np.int64)
-    t_pkg = _col(tab, "t_package").astype(float)
-    t_node = range_times(tab, exp.slot_s)
-    d = np.asarray(tab.column("distance_m").to_numpy(zero_copy_only=False), dtype=float)
-    valid = _col(tab, "valid").astype(bool)
-    sig = np.asarray(tab.column("sigma_m").to_numpy(zero_copy_only=False), dtype=float)
-    anchor_ids = exp.anchor_ids()
-    anchor_set = set(anchor_ids)
-    present = node_v[np.flatnonzero(np.bincount(node_c[node_c >= 0], minlength=len(node_v)))]
-    extra = sorted(set(present.tolist()) - anchor_set)
-    ids = anchor_ids + extra
-    col_of = {a: j for j, a in enumerate(ids)}
-    col_of_code = np.array([col_of.get(v, -1) for v in node_v], dtype=np.int64)
-    A = np.full((len(ids), 3), np.nan)
-    known = np.zeros(len(ids), bool)
-    for j, a in enumerate(exp.anchors):
-        A[j] = a.position
-        known[j] = a.known
-    tag_cfg = {t.id: t for t in exp.tags}
-    out = []
-    for (code,), rows in group_rows(tag_c):
-        tag = tag_v[code]
-        if tag in anchor_set:   # an anchor's ranges to the others: the survey's (uwbloc survey)
-            continue
-        k, n = _set_rows(rows, source_c, set_index, t_pkg)
-        j = col_of_code[node_c[rows]]
-        N = len(ids)
-        D = np.full((n, N), np.nan)
-        T = np.full((n, N), np.nan)
-        SG = np.full((n, N), np.nan)
-        ok = valid[rows] & np.isfinite(d[rows])
+class TagInputs:
+    """The tags of apply's table (anchors' own ranges aside), each one's estimator input built
+    when asked (:meth:`build`), so a stage working tag by tag holds one tag's at a time.
+    ``anchor_ids``, ``anchors``, ``anchor_known``: the input's anchor columns, shared by all."""
+
+    def __init__(self, exp: Experiment, tab: pa.Table):
+        for c in ("set_index", "t_package", "tag", "node", "distance_m", "valid", "sigma_m"):
+            if c not in tab.column_names:
+                raise StageInputError(f"apply/ranges.parquet has no column {c!r} (columns: {tab.column_names})")
+        self.exp = exp
+        tag_c, tag_v = dictionary_codes(tab, "tag")
+        self.node_c, node_v = dictionary_codes(tab, "node")
+        self.set_index = _col(tab, "set_index").astype(np.int64)
+        self.source_c = (dictionary_codes(tab, "source")[0] if "source" in tab.column_names
+                         else np.zeros(len(tag_c), np.int64))
+        self.t_pkg = _col(tab, "t_package").astype(float)
+        self.t_node = range_times(tab, exp.slot_s)
+        self.d = np.asarray(tab.column("distance_m").to_numpy(zero_copy_only=False), dtype=float)
+        self.valid = _col(tab, "valid").astype(bool)
+        self.sig = np.asarray(tab.column("sigma_m").to_numpy(zero_copy_only=False), dtype=float)
+        anchor_ids = exp.anchor_ids()
+        anchor_set = set(anchor_ids)
+        nc = self.node_c
+        present = node_v[np.flatnonzero(np.bincount(nc[nc >= 0], minlength=len(node_v)))]
+        self.anchor_ids = ids = anchor_ids + sorted(set(present.tolist()) - anchor_set)
+        col_of = {a: j for j, a in enumerate(ids)}
+        self.col_of_code = np.array([col_of.get(v, -1) for v in node_v], dtype=np.int64)
+        self.anchors = np.full((len(ids), 3), np.nan)
+        self.anchor_known = np.zeros(len(ids), bool)
+        for j, an in enumerate(exp.anchors):
+            self.anchors[j] = an.position
+            self.anchor_known[j] = an.known
+        groups = [(tag_v[code], rows) for (code,), rows in group_rows(tag_c)]
+        self.groups = [(t, r) for t, r in groups if t not in anchor_set]  # anchors' ranges: the survey's
+        self.tags = [t for t, _ in self.groups]
+
+    def build(self, i: int) -> tuple:
+        """Tag i's (EstimatorInput, its rows of the table, their set row k, node column j, later duplicates)."""
+        tag, rows = self.groups[i]
+        k, n = _set_rows(rows, self.source_c, self.set_index, self.t_pkg)
+        j = self.col_of_code[self.node_c[rows]]
+        N = len(self.anchor_ids)
+        D, T, SG = (np.full((n, N), np.nan) for _ in range(3))
+        ok = self.valid[rows] & np.isfinite(self.d[rows])
         dup = _later_duplicates(ok, k * N + j)
         use = ok & ~dup
-        D[k[use], j[use]] = d[rows][use]
-        T[k[use], j[use]] = t_node[rows][use]
-        SG[k[use], j[use]] = sig[rows][use]
+        D[k[use], j[use]] = self.d[rows][use]
+        T[k[use], j[use]] = self.t_node[rows][use]
+        SG[k[use], j[use]] = self.sig[rows][use]
         t_set = np.full(n, np.nan)
-        t_set[k] = t_pkg[rows]
+        t_set[k] = self.t_pkg[rows]
         set_idx = np.zeros(n, np.int64)
-        set_idx[k] = set_index[rows]
-        tc = tag_cfg.get(tag)
-        inp = EstimatorInput(tag=str(tag), t_set=t_set, t_node=T, d=D, sigma=SG, anchors=A, anchor_known=known,
-                             anchor_ids=ids, dimension=exp.dimension, tag_height=tc.height if tc else None,
-                             slot_s=exp.slot_s, set_index=set_idx)
-        out.append((inp, rows, k, j, dup))
-    return out
+        set_idx[k] = self.set_index[rows]
+        exp = self.exp
+        tc = {t.id: t for t in exp.tags}.get(tag)
+        inp = EstimatorInput(tag=str(tag), t_set=t_set, t_node=T, d=D, sigma=SG, anchors=self.anchors,
+                             anchor_known=self.anchor_known, anchor_ids=self.anchor_ids, dimension=exp.dimension,
+                             tag_height=tc.height if tc else None, slot_s=exp.slot_s, set_index=set_idx)
+        return inp, rows, k, j, dup
 
 
 def _set_rows(rows: np.ndarray, source: np.ndarray, set_index: np.ndarray, t_pkg: np.ndarray) -> tuple[np.ndarray, int]:
@@ -304,8 +310,8 @@ def _run(ctx: StageContext) -> dict:
     in tag order, the same bytes whatever was reused."""
     exp, p = ctx.exp, ctx.params
     tab = ctx.read_table("apply", "ranges")
-    per_tag = build_inputs(exp, tab)
-    if not per_tag:
+    per_tag = TagInputs(exp, tab)
+    if not per_tag.tags:
         raise StageInputError(f"{exp.root}: apply/ranges.parquet has no ranges to localize")
     tag_c, tag_v = dictionary_codes(tab, "tag")
     n_aa = int(np.isin(tag_v, exp.anchor_ids())[tag_c].sum())
@@ -320,21 +326,34 @@ def _run(ctx: StageContext) -> dict:
     if n_aa:
         summary["anchor_to_anchor_ranges"] = n_aa
     store = ctx.partitions()
-    keys = [f"{i:06d}" for i in range(len(per_tag))]
-    docs = {key: doc for key, (inp, *_) in zip(keys, per_tag) if (doc := store.done(key)) and doc["tag"] == inp.tag}
+    keys = [f"{i:06d}" for i in range(len(per_tag.tags))]
+    docs = {key: doc for key, tag in zip(keys, per_tag.tags) if (doc := store.done(key)) and doc["tag"] == tag}
     if docs and not ctx.quiet:   # not in the summary: a resumed run writes an uninterrupted run's bytes
         print(f"uwbloc: {exp.root}: localize resumes a killed run: {len(docs)} of {len(keys)} tags done, "
               "not computed again", file=sys.stderr, flush=True)
     units = _Units(ctx, exp, p, store, tab)
-    todo = [(key, it) for key, it in zip(keys, per_tag) if key not in docs]
-    units.prepare_joint([it for _, it in todo])
-    jobs = (units.job(key, it) for key, it in todo)
+    todo = [(key, i) for i, key in enumerate(keys) if key not in docs]
+    if units.has_joint():   # a joint estimate needs every tag's input at once
+        items = {key: per_tag.build(i) for key, i in todo}
+        units.prepare_joint(list(items.values()))
+        jobs = (units.job(key, items.pop(key)) for key, _ in todo)
+    else:                   # one tag's input at a time
+        jobs = (units.job(key, per_tag.build(i)) for key, i in todo)
     done = map_units(_unit, jobs, len(todo), local=units.has_joint())
     for (key, _), doc in zip(todo, ctx.progress(done, total=len(todo), description="localize per tag")):
         docs[key] = doc
-    del tab, units
-    _assemble(ctx, exp, p, store, [(key, docs[key]) for key in keys], per_tag[0][0], summary)
+    anchors = _AnchorColumns(per_tag.anchor_ids, per_tag.anchors, per_tag.anchor_known)
+    del tab, units, per_tag
+    _assemble(ctx, exp, p, store, [(key, docs[key]) for key in keys], anchors, summary)
     return summary
+
+
+@dataclass
+class _AnchorColumns:
+    """The estimator inputs' anchor columns (the same for every tag)."""
+    anchor_ids: list[str]
+    anchors: np.ndarray
+    anchor_known: np.ndarray
 
 
 class _Collect:
@@ -352,7 +371,11 @@ class _Units:
     when the run gives the stage a unit map: ``uwbloc.pipeline.base.map_units``)."""
 
     def __init__(self, ctx: StageContext, exp: Experiment, p: dict, store, tab: pa.Table):
-        self.ctx, self.exp, self.p, self.store, self.tab = ctx, exp, p, store, tab
+        self.ctx, self.exp, self.p, self.store = ctx, exp, p, store
+        # the columns _Outputs reads, in one chunk: a take from a table of many row groups costs
+        # a pass over all of them (0.2 s a tag at 10^7 ranges; 0.01 s from one chunk)
+        keep = [c for c in _OUTPUT_COLUMNS if c in tab.column_names]
+        self.tab = tab.select(keep).unify_dictionaries().combine_chunks()
         self.joint: dict = {}
         self.pre: dict[str, tuple] = {}
         self.truths: dict[Path, Any] = {}   # one read per truth file in this process (one may serve every tag)
@@ -380,6 +403,10 @@ class _Units:
         else:
             job["truths"] = self.truths   # in this process only: map_units runs jobs here when they hold it
         return job
+
+
+_OUTPUT_COLUMNS = ("set_index", "t_package", "slot", "n_slots", "t_node", "node", "distance_m", "valid", "reason",
+                   "sigma_m")   # what _Outputs reads of apply's table (range_times: t_node, else the slots)
 
 
 def _setup(exp: Experiment, p: dict, inp) -> tuple:
