@@ -560,12 +560,12 @@ def _range_residuals(ctx: StageContext, applied: dict | None, truths: dict, leve
     node_pos = np.array([anchors[k].position if k in anchors else (np.nan,) * 3 for k in node_u.tolist()],
                         float).reshape(len(node_u), 3)
     true_d = np.full(len(keep), np.nan)
-    status = np.empty(len(keep), dtype=object)
+    status = np.zeros(len(keep), np.int64)   # codes into _STATUS
     for (gc,), rows in group_rows(tag_c[keep]):
         g = tag_u[gc]
         a = asc.associate(truths[g].series, t[keep[rows]], offset_s=offset, max_gap_s=truths[g].gap,
                           lever=levers.get(g, np.zeros(3)))
-        status[rows] = a.status
+        status[rows] = np.select([a.status == _STATUS[0], a.status == _STATUS[1]], [0, 1], 2)
         A = node_pos[node_c[keep[rows]]]
         pos = a.pos.copy()
         if g in tag_h:
@@ -579,17 +579,22 @@ def _range_residuals(ctx: StageContext, applied: dict | None, truths: dict, leve
         diff[:, 2] = np.where(has_z, diff[:, 2], 0.0)
         true_d[rows] = np.where(a.ok, np.sqrt(np.sum(diff * diff, axis=1)), np.nan)
     res = d[keep] - true_d
-    cols = {"tag": dictionary_array(tag_c[keep], tag_u), "node": dictionary_array(node_c[keep], node_u),
-            "t": t[keep], "valid": valid[keep],
-            "distance_m": d[keep], "distance_raw_m": pa.array(raw[keep], mask=~np.isfinite(raw[keep])),
-            "status": status.tolist(), "true_distance_m": pa.array(true_d, mask=~np.isfinite(true_d)),
-            "residual_m": pa.array(res, mask=~np.isfinite(res))}
-    ctx.write_table("range_residuals", pa.table(cols), schema)
+    _write_residuals(ctx, schema, keep, tag_c, tag_u, node_c, node_u, t, valid, d, raw, status, true_d, res)
+    return _link_figures(tag_c[keep] * len(node_u) + node_c[keep], np.isfinite(res) & valid[keep], res, tag_u, node_u)
+
+
+def _link_figures(link: np.ndarray, ok: np.ndarray, res: np.ndarray, tag_u, node_u) -> dict[str, dict]:
+    """Per link (tag code * nodes + node code) the figures of its valid residuals, each link's
+    in row order (one stable sort of the valid rows; the summary's keys are sorted anyway)."""
     out: dict[str, dict] = {}
-    ok = np.isfinite(res) & valid[keep]
-    for (gc, kc), rows in group_rows(tag_c[keep], node_c[keep]):
-        g, k = tag_u[gc], node_u[kc]
-        r = res[rows[ok[rows]]]
+    lv, rv = link[ok], res[ok]
+    order = np.argsort(lv, kind="stable")
+    lv, rv = lv[order], rv[order]
+    links = np.unique(link)
+    for L, lo, hi in zip(links.tolist(), np.searchsorted(lv, links, "left").tolist(),
+                         np.searchsorted(lv, links, "right").tolist()):
+        g, k = tag_u[L // len(node_u)], node_u[L % len(node_u)]
+        r = rv[lo:hi]
         if not len(r):
             out[f"{g}:{k}"] = {"n": 0}
             continue
@@ -597,6 +602,24 @@ def _range_residuals(ctx: StageContext, applied: dict | None, truths: dict, leve
         out[f"{g}:{k}"] = {"n": int(len(r)), "median_m": med, "robust_sigma_m": float(1.4826 * np.median(np.abs(r - med))),
                            "rms_m": float(np.sqrt(np.mean(r * r))), "p95_abs_m": float(np.percentile(np.abs(r), 95))}
     return out
+
+
+_STATUS = np.array(asc.STATUSES, dtype=object)   # ok, outside_truth, truth_gap
+
+
+def _write_residuals(ctx: StageContext, schema, keep, tag_c, tag_u, node_c, node_u, t, valid, d, raw, status,
+                     true_d, res) -> None:
+    """range_residuals.parquet in pieces of a row group (2^20 rows), the rows in ``keep``'s order."""
+    def masked(a):
+        return pa.array(a, mask=~np.isfinite(a))
+
+    with ctx.table_writer("range_residuals", schema) as w:
+        for lo in range(0, max(len(keep), 1), 1 << 20):
+            o, sl = keep[lo:lo + (1 << 20)], slice(lo, lo + (1 << 20))
+            w.add(pa.table({"tag": dictionary_array(tag_c[o], tag_u), "node": dictionary_array(node_c[o], node_u),
+                            "t": t[o], "valid": valid[o], "distance_m": d[o], "distance_raw_m": masked(raw[o]),
+                            "status": dictionary_array(status[sl], _STATUS), "true_distance_m": masked(true_d[sl]),
+                            "residual_m": masked(res[sl])}))
 
 
 def _anchor_errors(ctx: StageContext, exp: Experiment, dims: int, schema) -> dict:
