@@ -12,8 +12,10 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -71,3 +73,27 @@ def artifact_bytes(folder: Path) -> dict[str, bytes]:
     return {p.relative_to(folder).as_posix(): p.read_bytes()
             for p in sorted(folder.rglob("*"))
             if p.is_file() and "artifacts" in p.relative_to(folder).parts and p.name != ".lock"}
+
+
+def kill_when(pkg: Path, args: list, cwd: Path, reached, delay_s: float, poll_s: float = 0.02) -> bool:
+    """Start ``uwbloc *args`` in a session of its own; SIGKILL its whole process group once
+    ``reached()`` holds, plus ``delay_s``. True if it was killed (False: it finished first, and
+    successfully)."""
+    p = subprocess.Popen(uwbloc_cmd(*args), cwd=cwd, env=env_for(pkg), stdout=subprocess.DEVNULL,
+                         stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        while p.poll() is None and not reached():
+            time.sleep(poll_s)
+        if p.poll() is None:
+            time.sleep(delay_s)
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+            return True
+        assert p.returncode == 0, p.stderr.read().decode()
+        return False
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+        p.stderr.close()

@@ -11,17 +11,13 @@ of its ``part.json`` through every later run, and the final run must say it foun
 
 from __future__ import annotations
 
-import os
 import re
 import shutil
-import signal
-import subprocess
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from scale_helpers import artifact_bytes, env_for, frozen_package, run, uwbloc_cmd
+from scale_helpers import artifact_bytes, frozen_package, kill_when, run
 
 from uwbloc.io.building_experiment import BuildingOptions, write_building
 
@@ -32,29 +28,6 @@ TAGS = 20
 def _parts(folder: Path) -> dict[str, tuple[int, bytes]]:
     return {p.parent.name: (p.stat().st_ino, p.read_bytes())
             for p in folder.glob("artifacts/localize/.parts/*/*/part.json")}
-
-
-def _kill_after(pkg: Path, folder: Path, cwd: Path, n_parts: int, delay_s: float) -> bool:
-    """Start ``uwbloc localize``; SIGKILL it once ``n_parts`` partitions are complete plus
-    ``delay_s``. True if it was killed (False: it finished first)."""
-    p = subprocess.Popen(uwbloc_cmd("localize", folder, "-q"), cwd=cwd, env=env_for(pkg),
-                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
-    try:
-        while p.poll() is None and len(_parts(folder)) < n_parts:
-            time.sleep(0.01)
-        if p.poll() is None:
-            time.sleep(delay_s)
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
-            return True
-        assert p.returncode == 0, p.stderr.read().decode()
-        return False
-    finally:
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
-        p.stderr.close()
 
 
 @pytest.mark.slow  # end to end: real processes killed with SIGKILL
@@ -76,7 +49,8 @@ def test_localize_killed_five_times_resumes_from_its_partitions(tmp_path):
         before = _parts(work)
         assert TAGS - 2 - len(before) >= KILLS - i, len(before)      # each kill leaves work for the next
         target = len(before) + 1 + int(rng.integers(0, 2))
-        killed += _kill_after(pkg, work, tmp_path, target, float(rng.uniform(0.0, 0.1)))
+        killed += kill_when(pkg, ["localize", work, "-q"], tmp_path, lambda: len(_parts(work)) >= target,
+                            float(rng.uniform(0.0, 0.1)), poll_s=0.01)
         after = _parts(work)
         assert {k: after.get(k) for k in before} == before           # complete partitions kept, not redone
     assert killed == KILLS

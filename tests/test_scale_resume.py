@@ -16,16 +16,12 @@ kills the whole process group (the run and, with ``--engine local``, its Dask wo
 
 from __future__ import annotations
 
-import os
 import shutil
-import signal
-import subprocess
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from scale_helpers import artifact_bytes, env_for, frozen_package, make_recordings, run, uwbloc_cmd
+from scale_helpers import artifact_bytes, frozen_package, kill_when, make_recordings, run
 
 KILLS = 5
 
@@ -51,31 +47,6 @@ def _unchanged(before: dict, folder: Path) -> list[str]:
             if not p.exists() or p.stat().st_ino != ino or p.read_bytes() != data:
                 bad.append(f"{unit}/{name}")
     return bad
-
-
-def _run_and_kill(pkg: Path, folder: Path, cwd: Path, args: list[str], at_units: int, delay_s: float) -> bool:
-    """Start ``uwbloc run``; SIGKILL its process group once ``at_units`` units exist plus
-    ``delay_s``. Returns True if it was killed (False: it finished first)."""
-    p = subprocess.Popen(uwbloc_cmd("run", folder, *args), cwd=cwd, env=env_for(pkg), stdout=subprocess.DEVNULL,
-                         stderr=subprocess.PIPE, start_new_session=True)
-    try:
-        while p.poll() is None and len(list(folder.glob("*/artifacts/*/summary.json"))) < at_units:
-            time.sleep(0.02)
-        if p.poll() is None:
-            time.sleep(delay_s)
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
-            return True
-        err = p.stderr.read().decode() if p.stderr else ""
-        assert p.returncode == 0, err
-        return False
-    finally:
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
-        if p.stderr:
-            p.stderr.close()
 
 
 @pytest.fixture(scope="module")
@@ -114,7 +85,9 @@ def test_sigkill_five_times_then_the_same_bytes(tmp_path, engine, reference):
         room = (total - 2) - len(before)                     # unit counts still allowed as targets
         assert room >= KILLS - i, (len(before), total)       # each kill leaves work for the next
         target = len(before) + 1 + int(rng.integers(0, 2))
-        killed += _run_and_kill(pkg, work, tmp_path, args, target, float(rng.uniform(0.0, 0.1)))
+        killed += kill_when(pkg, ["run", work, *args], tmp_path,
+                            lambda: len(list(work.glob("*/artifacts/*/summary.json"))) >= target,
+                            float(rng.uniform(0.0, 0.1)))
         assert not _unchanged(before, work), _unchanged(before, work)
     assert killed == KILLS                                    # every kill landed inside a run
     before = _units(work)
