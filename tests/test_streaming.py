@@ -11,6 +11,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from conftest import run_cli_inprocess
 from mcap.reader import make_reader
 
 from uwbloc.io import parquet
@@ -77,6 +78,36 @@ def _messages(p: Path) -> str:
         for _, ch, m in make_reader(f).iter_messages(log_time_order=False):
             h.update(ch.topic.encode() + m.log_time.to_bytes(8, "little") + m.data)
     return h.hexdigest()
+
+
+def _table_values(p: Path) -> dict:
+    t = pq.read_table(p)
+    return {c: (t.column(c).to_numpy() if t.schema.field(c).type == pa.float64() else t.column(c).to_pylist())
+            for c in t.column_names}
+
+
+def test_apply_streams_in_pieces_with_the_same_outputs(tmp_path, monkeypatch):
+    """apply (with a calibration) on a 3-tag building-day in one piece, then in pieces of 997
+    rows: the same table values and the same summary (per-node means and medians included)."""
+    from uwbloc.io.sim_experiment import SimOptions, write_experiment
+    from uwbloc.pipeline import apply as apply_stage
+
+    write_experiment(tmp_path / "cal", SimOptions(seed=100, calibration=True))
+    e = tmp_path / "bd"
+    write_building(e, BuildingOptions(seed=6, tags=3, hours=20 / 3600))
+    cfg = e / "experiment.toml"
+    cfg.write_text(cfg.read_text() + '\n[apply]\ncalibration = "../cal"\nfallback_node = "0x1"\n')
+    run_cli_inprocess("run", tmp_path / "cal", e, "--until", "apply", "-q")
+    d = e / "artifacts" / "apply"
+    one, s1 = _table_values(d / "ranges.parquet"), json.loads((d / "summary.json").read_text())
+    assert len(one["distance_m"]) > 4 * 997 and s1["per_node"]
+    monkeypatch.setattr(apply_stage, "PIECE_ROWS", 997)
+    run_stage(e, "apply", force=True, quiet=True)
+    many, s2 = _table_values(d / "ranges.parquet"), json.loads((d / "summary.json").read_text())
+    for c in one:
+        assert (np.array_equal(one[c], many[c], equal_nan=True) if isinstance(one[c], np.ndarray)
+                else one[c] == many[c]), c
+    assert {k: v for k, v in s1.items() if k != "provenance"} == {k: v for k, v in s2.items() if k != "provenance"}
 
 
 def test_stamp_streams_in_pieces_with_the_same_outputs(tmp_path, monkeypatch):

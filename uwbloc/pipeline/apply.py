@@ -1,6 +1,6 @@
 """Stage ``apply`` (localization): corrected distances and per-range sigma.
 
-Reads ``trim/ranges.parquet``; writes ``apply/ranges.parquet`` = trim's columns +
+Reads ``trim/ranges.parquet`` (in pieces); writes ``apply/ranges.parquet`` = trim's columns +
 ``distance_raw_m`` (what trim had) + ``sigma_m``, with ``distance_m`` corrected.
 
 ``[apply]`` options:
@@ -73,24 +73,75 @@ def apply_calibration(tags, nodes, d: np.ndarray, calib: pa.Table | None,
 
 
 def _run(ctx: StageContext) -> dict:
+    """Streams trim's table piece by piece (every range is corrected on its own): the stage's
+    memory is one piece's plus, per node, the valid ranges' corrections and sigmas (for the
+    summary's mean and median)."""
     p = ctx.params
-    table = ctx.read_table("trim", "ranges")
-    n = table.num_rows
     calib = _read_calibration(ctx)
-    d = table.column("distance_m").to_numpy(zero_copy_only=False).astype(float) if n else np.empty(0)
-    corrected, sigma, missing = apply_calibration(table.column("tag"), table.column("node"), d, calib, p["sigma_m"],
-                                                 p["sigma_model"], p["fallback_node"], p["sigma_source"])
-    if missing:
-        ctx.warn(f"no valid calibration for node(s) {', '.join(sorted(missing))}: passed through uncorrected "
+    schema = applied_schema(parquet.read_schema(ctx.input_path("trim", "ranges.parquet")))
+    st = _Stats()
+    with ctx.table_writer("ranges", schema, "applied") as w:
+        for table in ctx.iter_table("trim", "ranges", rows=PIECE_ROWS):
+            n = table.num_rows
+            d = table.column("distance_m").to_numpy(zero_copy_only=False).astype(float) if n else np.empty(0)
+            corrected, sigma, missing = apply_calibration(table.column("tag"), table.column("node"), d, calib,
+                                                         p["sigma_m"], p["sigma_model"], p["fallback_node"],
+                                                         p["sigma_source"])
+            valid = np.asarray(table.column("valid").to_numpy(zero_copy_only=False), dtype=bool) if n else np.zeros(0, bool)
+            with np.errstate(invalid="ignore"):
+                below = valid & (corrected < p["min_valid_m"])
+            valid = valid & ~below
+            out, reason = _applied_table(table, valid, below, corrected, d, sigma)
+            w.add(out)
+            st.add(out, valid, below, corrected, d, sigma, missing, reason)
+    if st.missing:
+        ctx.warn(f"no valid calibration for node(s) {', '.join(sorted(st.missing))}: passed through uncorrected "
                  f"with sigma {p['sigma_m']} m")
-    valid = np.asarray(table.column("valid").to_numpy(zero_copy_only=False), dtype=bool) if n else np.zeros(0, bool)
-    with np.errstate(invalid="ignore"):
-        below = valid & (corrected < p["min_valid_m"])
-    valid = valid & ~below
-    schema = applied_schema(table.schema)
-    table, reason = _applied_table(table, valid, below, corrected, d, sigma)
-    ctx.write_table("ranges", table, schema, "applied")
-    return _summary(p, table, valid, below, corrected, d, sigma, missing, reason)
+    return st.summary(p)
+
+
+PIECE_ROWS = 1 << 20   # rows per piece of trim's table
+
+
+class _Stats:
+    """The summary's figures, piece by piece: counts, and per node the valid ranges' corrections
+    and sigmas in row order (their mean and median are those of the whole table's)."""
+
+    def __init__(self):
+        self.rows = self.valid_out = self.below = 0
+        self.missing: set[str] = set()
+        self.delta: list[np.ndarray] = []
+        self.per_node: dict[str, tuple[list, list]] = {}
+        self.rejected: dict[str, int] = {}
+
+    def add(self, table: pa.Table, valid, below, corrected, d, sigma, missing, reason) -> None:
+        import pyarrow.compute as pc  # lazy: 0.09 s of every command's start-up
+        self.rows += table.num_rows
+        self.valid_out += int(valid.sum())
+        self.below += int(below.sum())
+        self.missing |= set(missing)
+        self.delta.append(corrected[valid] - d[valid])
+        nc, nn = cal._factorize(table.column("node"))
+        for code, nd in enumerate(nn):
+            m = valid & (nc == code)
+            if m.any():
+                corr, sig = self.per_node.setdefault(nd, ([], []))
+                corr.append(corrected[m] - d[m])
+                sig.append(sigma[m])
+        for x in pc.value_counts(reason.drop_null()).to_pylist():
+            self.rejected[x["values"]] = self.rejected.get(x["values"], 0) + x["counts"]
+
+    def summary(self, p: dict) -> dict:
+        delta = np.concatenate(self.delta) if self.delta else np.zeros(0)
+        per_node = {}
+        for nd, (corr, sig) in sorted(self.per_node.items()):
+            c, s_ = np.concatenate(corr), np.concatenate(sig)
+            per_node[nd] = {"n_valid": int(c.size), "mean_correction_m": round(float(np.mean(c)), 4),
+                            "sigma_m": round(float(np.median(s_)), 4)}
+        return {"calibration": p["calibration"], "rows": self.rows, "valid_out": self.valid_out,
+                "below_min_valid": self.below, "uncalibrated_nodes": sorted(self.missing),
+                "mean_correction_m": round(float(delta.mean()), 4) if delta.size else None,
+                "per_node": per_node, "rejected": self.rejected}
 
 
 def _read_calibration(ctx: StageContext) -> pa.Table | None:
@@ -123,23 +174,6 @@ def _applied_table(table: pa.Table, valid: np.ndarray, below: np.ndarray, correc
     table = table.append_column(pa.field("distance_raw_m", pa.float64(), nullable=True), pa.array(d))
     table = table.append_column(pa.field("sigma_m", pa.float64(), nullable=False), pa.array(sigma))
     return table, reason
-
-
-def _summary(p: dict, table: pa.Table, valid, below, corrected, d, sigma, missing, reason) -> dict:
-    import pyarrow.compute as pc  # lazy: 0.09 s of every command's start-up
-    delta = corrected[valid] - d[valid]
-    per_node = {}
-    nc, nn = cal._factorize(table.column("node"))
-    for code, nd in sorted(enumerate(nn), key=lambda x: x[1]):
-        m = valid & (nc == code)
-        if m.any():
-            per_node[nd] = {"n_valid": int(m.sum()), "mean_correction_m": round(float(np.mean(corrected[m] - d[m])), 4),
-                            "sigma_m": round(float(np.median(sigma[m])), 4)}
-    return {"calibration": p["calibration"], "rows": table.num_rows, "valid_out": int(valid.sum()),
-            "below_min_valid": int(below.sum()), "uncalibrated_nodes": sorted(missing),
-            "mean_correction_m": round(float(delta.mean()), 4) if delta.size else None,
-            "per_node": per_node,
-            "rejected": {x["values"]: x["counts"] for x in pc.value_counts(reason.drop_null()).to_pylist()}}
 
 
 def applied_schema(trim_schema: pa.Schema) -> pa.Schema:
