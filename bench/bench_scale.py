@@ -11,6 +11,9 @@ cluster runs alternate ``REPEAT`` times and the best of each counts. Target: ser
 cluster >= 1.7 with identical bytes. On a 2-core machine the ratio is bounded by the cores
 other processes leave free: the entry records the load average before and after.
 
+Then the same recordings ``LONG_HOURS`` long, serial and cluster once each: the cluster's
+start-up is fixed, so its share (and the ratio's shortfall) shrinks as the recordings grow.
+
 Building-day generation: ``write_building`` for 100 tags at 10 Hz over ``GEN_MINUTES``
 minutes, in a child process: sets per second and the peak RSS growth (``VmHWM`` after a reset
 through ``/proc/self/clear_refs``) for two durations, whose ratio shows whether memory stays
@@ -34,6 +37,9 @@ HOURS = 0.2             # 12 min, 7200 sets per recording at 10 Hz (a short expe
                         # scheduler, two worker processes importing the pipeline and loading the
                         # compiled kernels) is a quarter of the parallel run: 1.36x on an idle machine
 REPEAT = 2
+LONG_HOURS = 0.8        # the same 8 recordings 4x longer (48 min, 28 800 sets each), once each way: how the
+                        # ratio grows as the cluster's fixed start-up weighs less (the stages halved on 12-24,
+                        # so at 12 min the start-up is a larger share than before)
 GEN_MINUTES = (2, 8)    # building-day generation: two durations, 100 tags
 
 
@@ -148,8 +154,26 @@ def run() -> list[dict]:
                 "met": bool(ratio >= 1.7 and same),
                 "detail": {"same_bytes": same, "files": len(a), "serial_s": t_serial, "cluster_s": t_cluster,
                            "loadavg_before": load0, "loadavg_after": load1, "cpus": os.cpu_count()}}]
+        out += _longer(pkg, d)
         out += _generation(d)
         return out
+
+
+def _longer(pkg: Path, d: Path) -> list[dict]:
+    """The 8 recordings at ``LONG_HOURS``: serial then cluster, once each, bytes compared."""
+    src = d / "long"
+    src.mkdir()
+    for i in range(N_RECORDINGS):
+        _cli("simulate-building", src / f"day{i}", "--seed", str(i + 1), "--tags", "1", "--hours", str(LONG_HOURS),
+             "-q", cwd=d, pkg=pkg)
+    t_s, serial = _timed(pkg, d, src, "long-serial", [])
+    t_c, cluster = _timed(pkg, d, src, "long-cluster", ["--engine", "local", "--workers", "2"])
+    a, b = _artifacts(serial), _artifacts(cluster)
+    same = sorted(a) == sorted(b) and all(a[k] == b[k] for k in a)
+    return [{"name": f"{N_RECORDINGS} recordings of {LONG_HOURS * 60:.0f} min: serial vs 2-worker LocalCluster",
+             "value": t_c, "unit": "s", "baseline": t_s, "ratio": t_s / t_c, "target": ">= 1.7x, same bytes",
+             "met": bool(t_s / t_c >= 1.7 and same), "detail": {"same_bytes": same, "files": len(a),
+                                                               "loadavg": os.getloadavg()}}]
 
 
 if __name__ == "__main__":
