@@ -309,7 +309,7 @@ def _run(ctx: StageContext) -> dict:
     stage holds one tag's results at a time; the outputs are assembled from the partitions
     in tag order, the same bytes whatever was reused."""
     exp, p = ctx.exp, ctx.params
-    tab = ctx.read_table("apply", "ranges")
+    tab = ctx.read_table("apply", "ranges", columns=[*_OUTPUT_COLUMNS, "tag", "source"])   # what the stage reads
     per_tag = TagInputs(exp, tab)
     if not per_tag.tags:
         raise StageInputError(f"{exp.root}: apply/ranges.parquet has no ranges to localize")
