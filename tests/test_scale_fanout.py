@@ -78,7 +78,7 @@ def test_a_task_says_what_is_wrong_on_its_worker(tmp_path):
 @pytest.mark.slow  # a real 2-worker LocalCluster
 def test_a_folders_tags_run_as_tasks_of_their_own(tmp_path):
     """One 6-tag building-day on a real 2-worker LocalCluster: its localize stage hands each tag
-    to the cluster as a task of its own (Dask's task stream shows one ``_unit`` task per tag, on
+    to the cluster as a task of its own (Dask's task stream shows one ``checked_unit`` task per tag, on
     both workers), and every artifact is the serial run's, byte for byte."""
     from distributed import Client, LocalCluster, get_task_stream
 
@@ -97,9 +97,21 @@ def test_a_folders_tags_run_as_tasks_of_their_own(tmp_path):
     with cluster, Client(cluster) as client, get_task_stream(client) as ts:
         done = list(execute_on(client, plan_run([b], until="localize")))
     assert [s for _, s, _ in done] == ["ingest", "stamp", "trim", "apply", "localize"]
-    units = [t for t in ts.data if str(t["key"]).startswith("_unit")]
+    units = [t for t in ts.data if str(t["key"]).startswith("checked_unit")]
     assert len({t["key"] for t in units}) == 6
     assert len({t["worker"] for t in units}) == 2
     want, got = artifact_bytes(a.parent), artifact_bytes(b.parent)
     assert len(want) > 15 and sorted(got) == sorted(want)
     assert [k for k in want if want[k] != got[k]] == []
+
+
+def test_a_tag_task_refuses_other_source():
+    """A tag's task on a worker whose uwbloc source differs from the step's says so (its
+    partition would not be the serial run's); with the same source it runs the unit."""
+    from uwbloc.errors import UwblocError
+    from uwbloc.pipeline.base import code_hash
+    from uwbloc.scale.fanout import checked_unit
+
+    with pytest.raises(UwblocError, match="runs other uwbloc source"):
+        checked_unit(len, "0" * 64, [1, 2])
+    assert checked_unit(len, code_hash(), [1, 2]) == 2

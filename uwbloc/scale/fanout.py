@@ -103,13 +103,23 @@ def _on_workers(unit, jobs: list) -> Iterator:
     with worker_client() as client:
         # one small graph per job (a tag's input, a few MB), placed by the scheduler on the least
         # busy worker: scattered data would stay on this worker and pull its tasks here
-        futures = [client.submit(unit, job, pure=False) for job in jobs]
+        code = code_hash()
+        futures = [client.submit(checked_unit, unit, code, job, pure=False) for job in jobs]
         try:
             for f in futures:
                 yield f.result()
         finally:
             for f in futures:
                 f.cancel()
+
+
+def checked_unit(unit, expected_code: str, job):
+    """``unit(job)`` on a worker that runs the step's uwbloc source (else a clear error: its
+    partition would not be the serial run's)."""
+    if code_hash() != expected_code:
+        raise UwblocError(f"worker on {socket.gethostname()} runs other uwbloc source than the step's worker "
+                          f"(code hash {code_hash()[:12]} != {expected_code[:12]}): install the same uwbloc everywhere")
+    return unit(job)
 
 
 def _result(d: dict) -> StageResult:
