@@ -56,3 +56,11 @@ def test_factorize_is_np_unique_with_inverse(seed):
         assert u.tolist() == wu.tolist() and np.array_equal(inv, winv.reshape(-1)) and inv.dtype == np.int64
     u, inv = factorize(np.array([], dtype=object))
     assert len(u) == 0 and len(inv) == 0
+
+
+def test_first_seen_is_the_order_of_first_appearance():
+    from uwbloc.core.groups import first_seen
+
+    col = np.array([5, 2, 5, 9, 2, 0, 9])
+    assert first_seen(col).tolist() == list(dict.fromkeys(col.tolist())) == [5, 2, 9, 0]
+    assert first_seen(np.zeros(0, np.int64)).tolist() == []

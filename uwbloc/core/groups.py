@@ -35,6 +35,12 @@ def factorize(col: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return uniq, rank[first]
 
 
+def first_seen(codes: np.ndarray) -> np.ndarray:
+    """The distinct values of an integer column in order of first appearance."""
+    uniq, first = np.unique(np.asarray(codes), return_index=True)
+    return uniq[np.argsort(first, kind="stable")]
+
+
 def factorize_coded(codes: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """:func:`factorize` of ``values[codes]`` (``values`` distinct: a dictionary column's codes
     and values), sorting only the values the codes use."""

@@ -11,6 +11,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from uwbloc.core.groups import first_seen
 from uwbloc.io.atomic import atomic_path
 from uwbloc.schemas import SCHEMA_VERSION
 from uwbloc.schemas.columns import annotate
@@ -108,7 +109,6 @@ class TableWriter:
         self.row_group = row_group
         self.buf: list[pa.Table] = []
         self.rows = 0
-        self.written = 0
         self.writer: pq.ParquetWriter | None = None
 
     def __enter__(self) -> "TableWriter":
@@ -132,7 +132,6 @@ class TableWriter:
             t = t.select(self.schema.names).cast(self.schema)
             self.buf, self.rows = [], 0
             self.writer.write_table(t)
-            self.written += t.num_rows
 
     def __exit__(self, et, ev, tb) -> None:
         try:
@@ -192,8 +191,7 @@ def dictionary_array(codes: np.ndarray, values: np.ndarray) -> pa.DictionaryArra
     ``pa.array(list(values[codes])).dictionary_encode()`` gives it, without a Python object per
     row (the values: :func:`dictionary_codes`' kind, no code -1)."""
     codes = np.asarray(codes, np.int64)
-    uniq, first = np.unique(codes, return_index=True)
-    seen = uniq[np.argsort(first, kind="stable")]
+    seen = first_seen(codes)
     rank = np.zeros(len(values), np.int32)
     rank[seen] = np.arange(len(seen), dtype=np.int32)
     return pa.DictionaryArray.from_arrays(pa.array(rank[codes], pa.int32()), pa.array(values[seen].tolist(), pa.string()))

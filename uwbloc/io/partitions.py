@@ -41,8 +41,6 @@ class PartitionStore:
             for d in self.root.iterdir():
                 if d != self.dir or not resume:
                     _remove(d)
-        self.reused: list[str] = []
-        self.computed: list[str] = []
 
     @classmethod
     def attach(cls, stage_dir: Path, name: str) -> "PartitionStore":
@@ -51,7 +49,6 @@ class PartitionStore:
         st = cls.__new__(cls)
         st.root = Path(stage_dir) / PARTS_DIR
         st.dir = st.root / name
-        st.reused, st.computed = [], []
         return st
 
     def folder(self, key: str) -> Path:
@@ -65,13 +62,11 @@ class PartitionStore:
             doc = json.loads((self.folder(key) / MARK).read_text())
         except (OSError, ValueError):
             return None
-        self.reused.append(key)
         return doc
 
     def commit(self, key: str, doc: dict[str, Any]) -> None:
         """Mark the unit complete (after every other file of it is written)."""
         write_text(self.folder(key) / MARK, json.dumps(doc, sort_keys=True, default=_plain))
-        self.computed.append(key)
 
     def write_table(self, key: str, name: str, table: pa.Table) -> None:
         with atomic_path(self.folder(key) / f"{name}.parquet") as tmp:

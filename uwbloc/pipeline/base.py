@@ -514,14 +514,16 @@ def unit_map(fn: Callable[[Callable, list], Iterator] | None) -> Iterator[None]:
         _UNIT_MAP.reset(token)
 
 
-def map_units(unit: Callable[[Any], Any], jobs: Iterable, n: int, local: bool = False) -> Iterator:
+def map_units(unit: Callable[[Any], Any], jobs: Iterable, n: int, local: bool = False,
+              here: Callable[[Any], Any] | None = None) -> Iterator:
     """``unit(job)`` for every job, results in job order: through the context's unit map (a
     cluster's workers) when one is set, there are two or more jobs and ``local`` is False;
-    else here, one job at a time (jobs may then be a generator: one job in memory at a time)."""
+    else here, one job at a time, through ``here`` when given (the same unit with this
+    process's caches; jobs may then be a generator: one job in memory at a time)."""
     m = _UNIT_MAP.get()
     if m is None or local or n < 2:
-        return map(unit, jobs)
-    return m(unit, [{k: v for k, v in job.items() if k != "truths"} for job in jobs])
+        return map(here or unit, jobs)
+    return m(unit, list(jobs))
 
 
 def load_stages() -> None:

@@ -234,6 +234,7 @@ class TagInputs:
         groups = [(tag_v[code], rows) for (code,), rows in group_rows(tag_c)]
         self.groups = [(t, r) for t, r in groups if t not in anchor_set]  # anchors' ranges: the survey's
         self.tags = [t for t, _ in self.groups]
+        self.anchor_rows = sum(len(r) for t, r in groups if t in anchor_set)
 
     def build(self, i: int) -> tuple:
         """Tag i's (EstimatorInput, its rows of the table, their set row k, node column j, later duplicates)."""
@@ -313,8 +314,7 @@ def _run(ctx: StageContext) -> dict:
     per_tag = TagInputs(exp, tab)
     if not per_tag.tags:
         raise StageInputError(f"{exp.root}: apply/ranges.parquet has no ranges to localize")
-    tag_c, tag_v = dictionary_codes(tab, "tag")
-    n_aa = int(np.isin(tag_v, exp.anchor_ids())[tag_c].sum())
+    n_aa = per_tag.anchor_rows
     if n_aa:
         ctx.warn(f"{n_aa} anchor-to-anchor ranges (rows whose tag is an anchor) are not localized: "
                  "`uwbloc survey` estimates the anchors from them (docs/anchor-survey.md)")
@@ -339,7 +339,7 @@ def _run(ctx: StageContext) -> dict:
         jobs = (units.job(key, items.pop(key)) for key, _ in todo)
     else:                   # one tag's input at a time
         jobs = (units.job(key, per_tag.build(i)) for key, i in todo)
-    done = map_units(_unit, jobs, len(todo), local=units.has_joint())
+    done = map_units(_unit, jobs, len(todo), local=units.has_joint(), here=units.here)
     for (key, _), doc in zip(todo, ctx.progress(done, total=len(todo), description="localize per tag")):
         docs[key] = doc
     anchors = _AnchorColumns(per_tag.anchor_ids, per_tag.anchors, per_tag.anchor_known)
@@ -400,9 +400,11 @@ class _Units:
         if self.joint:
             job["pre"] = self.pre.pop(inp.tag)
             job["joint"] = {a: r for (a, g), r in self.joint.items() if g == inp.tag}
-        else:
-            job["truths"] = self.truths   # in this process only: map_units runs jobs here when they hold it
         return job
+
+    def here(self, job: dict) -> dict:
+        """:func:`_unit` in this process, with its truth cache (a worker builds its own)."""
+        return _unit(job, self.truths)
 
 
 _OUTPUT_COLUMNS = ("set_index", "t_package", "slot", "n_slots", "t_node", "node", "distance_m", "valid", "reason",
@@ -415,7 +417,7 @@ def _setup(exp: Experiment, p: dict, inp) -> tuple:
     return _tag_setup(w, exp, p, inp, part, tune_rows), w, part, tune_rows
 
 
-def _unit(job: dict) -> dict:
+def _unit(job: dict, truths: dict | None = None) -> dict:
     """One tag's partition: noise set-up, every estimator, the bound -> tables, arrays and
     ``part.json`` in the stage's partition store; -> the ``part.json`` document. Runs in the
     stage's process or on a cluster worker (the store is on storage both see)."""
@@ -431,7 +433,7 @@ def _unit(job: dict) -> dict:
         res.validate(inp)
         _check_result(w_result, alg, inp, res, part, noise)
         out.add(alg, inp, res, rows, job["k"], job["j"], job["dup"])
-    bound_cols, bound = _pcrlb_piece(w_bound, exp, inp, p, job.get("truths", {}))
+    bound_cols, bound = _pcrlb_piece(w_bound, exp, inp, p, {} if truths is None else truths)
     st.write_table(key, "trajectory", out.trajectory_table())
     st.write_table(key, "ranges_used", out.ranges_used_table())
     st.write_table(key, "tuning", parquet.to_table({f.name: tune_rows.get(f.name, []) for f in TUNING}, TUNING))
@@ -458,8 +460,9 @@ def _assemble(ctx: StageContext, exp: Experiment, p: dict, store, parts: list[tu
         for sec in ("estimates", "noise", "tuning"):
             summary[sec].update(d["summary"][sec])
         for alg, c in d["counts"].items():
+            total = counts.setdefault(alg, {})
             for s_, n in c.items():
-                counts.setdefault(alg, {})[s_] = counts.setdefault(alg, {}).get(s_, 0) + n
+                total[s_] = total.get(s_, 0) + n
     ext = _Outputs.external_piece()
     ext_tracks = [_add_external(exp, e, ext, summary) for e in p["external"]]
     summary["external"] = [e["name"] for e in p["external"]]
@@ -716,10 +719,6 @@ class _Outputs:
         U["reason"] += [None if r is None else str(r) for r in rs]
         U["innovation_m"].append(np.where(~bad & ~dup, res.innovation[k, j], np.nan))
         U["weight"].append(res.weight[k, j] if res.weight is not None else np.full(n, np.nan))
-
-    def status_counts(self) -> dict:
-        """{algorithm: {status: ranges}} over ranges_used (counted as the rows were added)."""
-        return self.counts
 
     def trajectory_table(self) -> pa.Table:
         # the position, velocity, covariance and NIS columns: NaN and inf are written as nulls (not t)

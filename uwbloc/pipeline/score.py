@@ -41,7 +41,7 @@ from uwbloc.config import Experiment
 from uwbloc.core import association as asc
 from uwbloc.core import metrics
 from uwbloc.core.association import OffsetEstimate, TruthSeries
-from uwbloc.core.groups import factorize_coded, group_rows
+from uwbloc.core.groups import factorize_coded, first_seen, group_rows
 from uwbloc.errors import ConfigError, StageInputError, UwblocError
 from uwbloc.io import mcap_encode as menc
 from uwbloc.io import parquet
@@ -490,9 +490,7 @@ def _applied_ranges(ctx: StageContext, exp: Experiment) -> dict | None:
 
 def _first_seen(applied: dict, key: str) -> list[str]:
     """The distinct ids of a coded column in order of first appearance."""
-    c = applied[f"{key}_c"]
-    uniq, first = np.unique(c, return_index=True)
-    return applied[f"{key}_v"][uniq[np.argsort(first, kind="stable")]].tolist()
+    return applied[f"{key}_v"][first_seen(applied[f"{key}_c"])].tolist()
 
 
 def _offset_from_ranges(ctx: StageContext, exp: Experiment, applied: dict | None, truths: dict, levers: dict,
