@@ -80,21 +80,17 @@ def test_a_folders_tags_run_as_tasks_of_their_own(tmp_path):
     """One 6-tag building-day on a real 2-worker LocalCluster: its localize stage hands each tag
     to the cluster as a task of its own (Dask's task stream shows one ``checked_unit`` task per tag, on
     both workers), and every artifact is the serial run's, byte for byte."""
-    from distributed import Client, LocalCluster, get_task_stream
+    from distributed import get_task_stream
 
     from uwbloc.io.building_experiment import BuildingOptions, write_building
-    from uwbloc.scale.fanout import LOCAL_WORKER_CONFIG, execute_on
+    from uwbloc.scale.fanout import client_for, execute_on
 
     a, b = tmp_path / "serial" / "bd", tmp_path / "cluster" / "bd"
     write_building(a, BuildingOptions(seed=4, tags=6, hours=30 / 3600))
     shutil.copytree(a, b)
     run_cli_inprocess("run", a, "--until", "localize", "-q")
-    import dask
-
-    with dask.config.set(LOCAL_WORKER_CONFIG):
-        cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
-                               dashboard_address=None, silence_logs=40)
-    with cluster, Client(cluster) as client, get_task_stream(client) as ts:
+    client, cluster = client_for("local", workers=2)   # the cluster `uwbloc run --engine local` starts
+    with cluster, client, get_task_stream(client) as ts:
         done = list(execute_on(client, plan_run([b], until="localize")))
     assert [s for _, s, _ in done] == ["ingest", "stamp", "trim", "apply", "localize"]
     units = [t for t in ts.data if str(t["key"]).startswith("checked_unit")]
