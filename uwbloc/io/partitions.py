@@ -56,6 +56,13 @@ class PartitionStore:
             raise ValueError(f"bad partition key {key!r}")
         return self.dir / key
 
+    def scratch(self, name: str) -> Path:
+        """A folder for the run's scratch files (``uwbloc.io.spill``), beside the units: removed
+        with them, never taken for one (unit keys do not start with a dot)."""
+        if not name or "/" in name:
+            raise ValueError(f"bad scratch name {name!r}")
+        return self.dir / f".{name}"
+
     def done(self, key: str) -> dict[str, Any] | None:
         """The unit's ``part.json`` document when it is complete, else None."""
         try:

@@ -15,8 +15,10 @@ import pyarrow as pa
 
 from uwbloc.config import Experiment
 from uwbloc.core.calibration import _factorize
-from uwbloc.core.trim import TrimRules, trim
+from uwbloc.core.trim import REASONS, TrimRules, trim
 from uwbloc.errors import ConfigError
+from uwbloc.io import parquet
+from uwbloc.io.spill import GroupArrays, Spill, Ungroup
 from uwbloc.pipeline.base import Output, REGISTRY, Stage, StageContext, register
 
 
@@ -56,30 +58,62 @@ def _params(exp: Experiment) -> dict:
 
 
 def _run(ctx: StageContext) -> dict:
+    """The input grouped by tag on disk (:mod:`uwbloc.io.spill`), each tag's series trimmed on
+    their own (a series is one (tag, node)), then the input read again piece by piece with
+    each row's verdict: memory holds one tag and one piece, however long the recording."""
     p = ctx.params
     src = p["source_stage"]
-    table = ctx.read_table(src, "ranges")
-    n = table.num_rows
-    d = table.column("distance_m").to_numpy(zero_copy_only=False).astype(float) if n else np.empty(0)
-    valid_in = np.asarray(table.column("valid").to_numpy(zero_copy_only=False), dtype=bool) if n else np.empty(0, bool)
-    tag_c, _ = _factorize(table.column("tag"))
-    node_c, node_names = _factorize(table.column("node"))
-    tcol = "t_node" if "t_node" in table.column_names else "t_package"
-    t = table.column(tcol).to_numpy(zero_copy_only=False).astype(float) if n else np.empty(0)
-    key = tag_c * max(len(node_names), 1) + node_c
-    new_reason = trim(key, t, d, valid_in, _max_distances(p["max_distance_m"], node_c, node_names), _rules(p))
-    rejected_mask = np.not_equal(new_reason, None) if n else np.zeros(0, bool)
-    valid = valid_in & ~rejected_mask
-    out = _trimmed_table(table, valid, new_reason, rejected_mask)
-    ctx.write_table("ranges", out, out.schema.remove_metadata(), "stamped" if src == "stamp" else "ranges")
-    rej = new_reason[rejected_mask]
-    rejected = Counter(rej.tolist())
+    schema = parquet.read_schema(ctx.input_path(src, "ranges.parquet")).remove_metadata()
+    store = ctx.partitions()
+    spill = Spill.write(ctx.iter_table(src, "ranges", rows=PIECE_ROWS, columns=[c for c in _READ if c in schema.names]),
+                        "tag", store.scratch("spill"))
+    verdicts = GroupArrays(spill.folder, "reason", np.int8)   # per tag, per row: -1 kept, else REASONS index
+    rules = _rules(p)
+    rejected: Counter = Counter()
     per_node: dict[str, Counter] = {}
-    for (nc, r), k in Counter(zip(node_c[rejected_mask].tolist(), rej.tolist())).items():
-        per_node.setdefault(node_names[nc], Counter())[r] += k
-    return {"source_stage": src, "rows": n, "valid_in": int(valid_in.sum()), "valid_out": int(valid.sum()),
+    for i in ctx.progress(range(len(spill)), total=len(spill), description="trim per tag"):
+        code, node_c, node_names = _trim_group(spill.read(i), p["max_distance_m"], rules)
+        verdicts.save(i, code)
+        hit = code >= 0
+        for (nc, r), k in Counter(zip(node_c[hit].tolist(), code[hit].tolist())).items():
+            per_node.setdefault(node_names[nc], Counter())[REASONS[r]] += k
+            rejected[REASONS[r]] += k
+    back = Ungroup(len(spill), verdicts, np.int8)
+    n = valid_in = valid_out = 0
+    reasons = np.array(REASONS + (None,), dtype=object)
+    with ctx.table_writer("ranges", schema, "stamped" if src == "stamp" else "ranges") as w:
+        for table in ctx.iter_table(src, "ranges", rows=PIECE_ROWS):
+            code = back.take(spill.group_ids(table))
+            rejected_mask = code >= 0
+            v_in = np.asarray(table.column("valid").to_numpy(zero_copy_only=False), dtype=bool)
+            valid = v_in & ~rejected_mask
+            w.add(_trimmed_table(table, valid, reasons[code], rejected_mask))
+            n += table.num_rows
+            valid_in += int(v_in.sum())
+            valid_out += int(valid.sum())
+    spill.remove()
+    return {"source_stage": src, "rows": n, "valid_in": valid_in, "valid_out": valid_out,
             "rejected": dict(sorted(rejected.items())),
             "rejected_by_node": {k: dict(sorted(v.items())) for k, v in sorted(per_node.items())}}
+
+
+PIECE_ROWS = 1 << 18   # rows per piece of the input, read twice: grouped by tag, then with the verdicts
+_READ = ["tag", "node", "t_node", "t_package", "distance_m", "valid"]   # what the rules read
+
+
+def _trim_group(tab: pa.Table, max_distance_m: float | dict, rules: TrimRules) -> tuple[np.ndarray, np.ndarray, list]:
+    """One tag's rows (in input order) -> (per row -1 or its REASONS index, node codes, node names)."""
+    n = tab.num_rows
+    d = tab.column("distance_m").to_numpy(zero_copy_only=False).astype(float)
+    valid_in = np.asarray(tab.column("valid").to_numpy(zero_copy_only=False), dtype=bool)
+    node_c, node_names = _factorize(tab.column("node"))
+    tcol = "t_node" if "t_node" in tab.column_names else "t_package"
+    t = tab.column(tcol).to_numpy(zero_copy_only=False).astype(float)
+    reason = trim(node_c, t, d, valid_in, _max_distances(max_distance_m, node_c, node_names), rules)
+    code = np.full(n, -1, np.int8)
+    for r, name in enumerate(REASONS):
+        code[reason == name] = r
+    return code, node_c, node_names
 
 
 def _max_distances(md: float | dict, node_c: np.ndarray, node_names: list[str]) -> float | np.ndarray:

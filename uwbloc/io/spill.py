@@ -1,0 +1,206 @@
+"""A long table grouped by one key column on disk, in one streaming pass (an external group-by).
+
+A stage that works one tag at a time on a table of every tag (trim's series, localize's
+estimator input) would otherwise hold the whole table: 10^7 ranges of a building-day. A
+:class:`Spill` reads the table in pieces and writes each group's rows to a file of its own;
+the stage then reads one group at a time, and :class:`Ungroup` puts per-group results back
+in the table's row order, piece by piece. Memory: a piece, one group and the writer's
+buffers, however long the recording.
+
+The files are Arrow IPC (lz4), one per group, written here with pyarrow's IPC writer rather
+than its dataset writer (``pyarrow.dataset.write_dataset``, partitioned): fed a stream of
+pieces for 10^6 sets of 100 tags that writer stopped, idle, without an error (pyarrow 26;
+the partitioned writer's open hang reports: apache/arrow#35156, #45516), and a stage must
+not hang. Group ids are numbered in order of first appearance (a group's file name is its
+number, so no id from the data becomes a path); each row keeps its number in the input
+(``_row``). Dictionary columns are written as plain strings: each piece has its own
+dictionary, which Arrow's IPC file format cannot replace mid-file.
+
+These are scratch files of one run (inside the stage folder's partition store, removed with
+it): not artifacts, read back only by the same code.
+"""
+
+from __future__ import annotations
+
+import itertools
+import shutil
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+from uwbloc.core.groups import first_seen
+from uwbloc.io.parquet import dictionary_codes
+
+ROW = "_row"       # each row's number in the input table
+
+
+
+def _plain(field: pa.Field) -> pa.Field:
+    return field.with_type(field.type.value_type) if pa.types.is_dictionary(field.type) else field
+
+
+class Spill:
+    """The groups of a table by ``key``: ``values[i]`` is group i's key value (``None`` for rows
+    without one), ``counts[i]`` its number of rows; :meth:`read` gives its rows."""
+
+    def __init__(self, folder: Path, key: str, ids: dict, counts: list[int], schema: pa.Schema):
+        self.folder, self.key, self.ids, self.counts, self.schema = Path(folder), key, ids, counts, schema
+        self.values = list(ids)
+
+    MAX_OPEN = 256   # group files open at once; a group past that starts a new segment file
+
+    @classmethod
+    def write(cls, pieces: Iterable[pa.Table], key: str, folder: str | Path) -> "Spill":
+        """Group ``pieces`` (a table's consecutive pieces, at least one, all of one schema) by
+        the string column ``key`` into ``folder`` (replaced)."""
+        folder = Path(folder)
+        if folder.exists():
+            shutil.rmtree(folder)
+        folder.mkdir(parents=True)
+        it = iter(pieces)
+        first = next(it)
+        plain = pa.schema([_plain(f) for f in first.schema.remove_metadata()])
+        spill = cls(folder, key, {}, [], plain.append(pa.field(ROW, pa.int64())))
+        files = _GroupFiles(folder, spill.schema, cls.MAX_OPEN)
+        row = 0
+        try:
+            for piece in itertools.chain([first], it):
+                n = piece.num_rows
+                g = spill._assign(piece)
+                t = piece.cast(plain).append_column(ROW, pa.array(np.arange(row, row + n, dtype=np.int64)))
+                row += n
+                order = np.argsort(g, kind="stable")
+                gs = g[order]
+                t = t.take(pa.array(order))
+                starts = np.flatnonzero(np.r_[True, gs[1:] != gs[:-1]]) if n else np.zeros(0, np.int64)
+                for s_, e in zip(starts.tolist(), np.r_[starts[1:], n].tolist()):
+                    files.write(int(gs[s_]), t.slice(s_, e - s_))
+        finally:
+            files.close()
+        return spill
+
+    def _assign(self, piece: pa.Table) -> np.ndarray:
+        """Each row's group id, new key values numbered as they first appear."""
+        codes, values = dictionary_codes(piece, self.key)
+        lut = np.full(len(values), -1, np.int64)
+        for c in first_seen(np.where(codes < 0, len(values) - 1, codes)):
+            v = values[c]
+            if v not in self.ids:
+                self.ids[v] = len(self.ids)
+                self.counts.append(0)
+            lut[c] = self.ids[v]
+        g = lut[np.where(codes < 0, len(values) - 1, codes)]
+        for i, c in enumerate(np.bincount(g, minlength=len(self.ids)).tolist()):
+            self.counts[i] += c
+        self.values = list(self.ids)
+        return g
+
+    def group_ids(self, piece: pa.Table) -> np.ndarray:
+        """Each row's group id for a piece of the same table (read again, in the same order)."""
+        codes, values = dictionary_codes(piece, self.key)
+        lut = np.array([self.ids.get(v, -1) for v in values], np.int64)
+        g = lut[np.where(codes < 0, len(values) - 1, codes)]
+        if len(g) and g.min() < 0:
+            raise ValueError(f"{self.folder}: a {self.key} value the spill has not seen")
+        return g
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def read(self, i: int, columns: list[str] | None = None) -> pa.Table:
+        """Group i's rows in input order, with ``_row``; only ``columns`` (and ``_row``) when given."""
+        files = sorted(self.folder.glob(f"{i}.*.arrow"), key=lambda p: int(p.name.split(".")[1]))
+        cols = None if columns is None else [c for c in self.schema.names if c in columns or c == ROW]
+        tabs = []
+        for f in files:
+            with pa.OSFile(str(f)) as src:
+                t = pa.ipc.open_file(src).read_all()
+            tabs.append(t if cols is None else t.select(cols))
+        t = pa.concat_tables(tabs) if tabs else self.schema.empty_table()
+        row = t.column(ROW).to_numpy()
+        if len(row) > 1 and np.any(np.diff(row) < 0):   # the writer keeps input order; never rely on it blindly
+            t = t.take(pa.array(np.argsort(row, kind="stable")))
+        if t.num_rows != self.counts[i]:
+            raise ValueError(f"{self.folder}: group {i} has {t.num_rows} rows on disk, {self.counts[i]} written")
+        return t.combine_chunks()
+
+    def remove(self) -> None:
+        shutil.rmtree(self.folder, ignore_errors=True)
+
+
+class _GroupFiles:
+    """One Arrow IPC file per group (``<i>.<segment>.arrow``, lz4), at most ``max_open`` open:
+    the least recently written is closed when another must open, and its group continues
+    in a new segment."""
+
+    def __init__(self, folder: Path, schema: pa.Schema, max_open: int):
+        self.folder, self.schema, self.max_open = folder, schema, max_open
+        self.open: dict[int, tuple] = {}          # insertion order = least recently written first
+        self.segments: dict[int, int] = {}
+        self.options = pa.ipc.IpcWriteOptions(compression="lz4")
+
+    def write(self, i: int, t: pa.Table) -> None:
+        w = self.open.pop(i, None)
+        if w is None:
+            if len(self.open) >= self.max_open:
+                self._close(next(iter(self.open)))
+            seg = self.segments.get(i, -1) + 1
+            self.segments[i] = seg
+            sink = pa.OSFile(str(self.folder / f"{i}.{seg}.arrow"), "wb")
+            w = (sink, pa.ipc.new_file(sink, self.schema, options=self.options))
+        self.open[i] = w
+        w[1].write_table(t)
+
+    def _close(self, i: int) -> None:
+        sink, writer = self.open.pop(i)
+        writer.close()
+        sink.close()
+
+    def close(self) -> None:
+        for i in list(self.open):
+            self._close(i)
+
+
+class Ungroup:
+    """Per-group results back in the input's row order, one piece at a time: ``source(i)``
+    gives group i's array (in group row order: :meth:`Spill.read`'s), and :meth:`take`
+    hands out each group's next entries as the input's pieces come again."""
+
+    def __init__(self, n_groups: int, source, dtype):
+        self.source, self.dtype = source, dtype
+        self.cursor = np.zeros(n_groups, np.int64)
+
+    def take(self, g: np.ndarray) -> np.ndarray:
+        """The results of the next piece's rows, whose group ids are ``g``."""
+        out = np.empty(len(g), self.dtype)
+        if not len(g):
+            return out
+        order = np.argsort(g, kind="stable")
+        gs = g[order]
+        starts = np.flatnonzero(np.r_[True, gs[1:] != gs[:-1]])
+        ends = np.r_[starts[1:], len(gs)]
+        for s, e in zip(starts.tolist(), ends.tolist()):
+            i = int(gs[s])
+            c = int(self.cursor[i])
+            out[order[s:e]] = self.source(i, c, c + e - s)
+            self.cursor[i] = c + e - s
+        return out
+
+
+class GroupArrays:
+    """One raw array file per group (``<folder>/<i>.<name>``), read back in slices without
+    holding or mapping the whole array: :class:`Ungroup`'s source."""
+
+    def __init__(self, folder: str | Path, name: str, dtype):
+        self.folder, self.name, self.dtype = Path(folder), name, np.dtype(dtype)
+
+    def save(self, i: int, a: np.ndarray) -> None:
+        np.ascontiguousarray(a, self.dtype).tofile(self.folder / f"{i}.{self.name}")
+
+    def __call__(self, i: int, lo: int, hi: int) -> np.ndarray:
+        a = np.fromfile(self.folder / f"{i}.{self.name}", self.dtype, count=hi - lo, offset=lo * self.dtype.itemsize)
+        if len(a) != hi - lo:
+            raise ValueError(f"{self.folder}/{i}.{self.name}: {len(a)} entries from {lo}, {hi - lo} asked")
+        return a
