@@ -48,13 +48,15 @@ class Spill:
     def __init__(self, folder: Path, key: str, ids: dict, counts: list[int], schema: pa.Schema):
         self.folder, self.key, self.ids, self.counts, self.schema = Path(folder), key, ids, counts, schema
         self.values = list(ids)
+        self.distinct: dict[str, set] = {}
 
     MAX_OPEN = 256   # group files open at once; a group past that starts a new segment file
 
     @classmethod
-    def write(cls, pieces: Iterable[pa.Table], key: str, folder: str | Path) -> "Spill":
+    def write(cls, pieces: Iterable[pa.Table], key: str, folder: str | Path, distinct: tuple[str, ...] = ()) -> "Spill":
         """Group ``pieces`` (a table's consecutive pieces, at least one, all of one schema) by
-        the string column ``key`` into ``folder`` (replaced)."""
+        the string column ``key`` into ``folder`` (replaced); ``distinct``: string columns whose
+        values (nulls aside) are gathered on the way, as ``spill.distinct[column]``."""
         folder = Path(folder)
         if folder.exists():
             shutil.rmtree(folder)
@@ -63,12 +65,16 @@ class Spill:
         first = next(it)
         plain = pa.schema([_plain(f) for f in first.schema.remove_metadata()])
         spill = cls(folder, key, {}, [], plain.append(pa.field(ROW, pa.int64())))
+        spill.distinct = {c: set() for c in distinct}
         files = _GroupFiles(folder, spill.schema, cls.MAX_OPEN)
         row = 0
         try:
             for piece in itertools.chain([first], it):
                 n = piece.num_rows
                 g = spill._assign(piece)
+                for c, seen in spill.distinct.items():
+                    codes, values = dictionary_codes(piece, c)
+                    seen.update(values[np.unique(codes[codes >= 0])].tolist())
                 t = piece.cast(plain).append_column(ROW, pa.array(np.arange(row, row + n, dtype=np.int64)))
                 row += n
                 order = np.argsort(g, kind="stable")

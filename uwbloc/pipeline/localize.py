@@ -39,7 +39,6 @@ import numpy as np
 import pyarrow as pa
 
 from uwbloc.config import Experiment, GroundTruth
-from uwbloc.core.groups import group_rows
 from uwbloc.core.estimators import api, losses
 from uwbloc.core.estimators.api import STATUS as _STATUS_NAMES
 from uwbloc.core.estimators.api import EstimatorInput
@@ -49,6 +48,7 @@ from uwbloc.errors import ConfigError, StageInputError
 from uwbloc.io import parquet
 from uwbloc.io.parquet import dictionary_codes
 from uwbloc.io.partitions import PartitionStore
+from uwbloc.io.spill import Spill
 from uwbloc.io import mcap_encode as menc
 from uwbloc.io.formats import get_truth_reader
 from uwbloc.io.mcap_io import to_ns
@@ -200,65 +200,61 @@ def range_times(tab: pa.Table, slot_s: float) -> np.ndarray:
 
 
 class TagInputs:
-    """The tags of apply's table (anchors' own ranges aside), each one's estimator input built
-    when asked (:meth:`build`), so a stage working tag by tag holds one tag's at a time.
+    """The tags of apply's table (anchors' own ranges aside), grouped by tag on disk
+    (:class:`uwbloc.io.spill.Spill`), each one's estimator input built when asked
+    (:meth:`build`), so the stage holds one tag's rows at a time however long the recording.
     ``anchor_ids``, ``anchors``, ``anchor_known``: the input's anchor columns, shared by all."""
 
-    def __init__(self, exp: Experiment, tab: pa.Table):
+    def __init__(self, exp: Experiment, spill):
         for c in ("set_index", "t_package", "tag", "node", "distance_m", "valid", "sigma_m"):
-            if c not in tab.column_names:
-                raise StageInputError(f"apply/ranges.parquet has no column {c!r} (columns: {tab.column_names})")
-        self.exp = exp
-        tag_c, tag_v = dictionary_codes(tab, "tag")
-        self.node_c, node_v = dictionary_codes(tab, "node")
-        self.set_index = _col(tab, "set_index").astype(np.int64)
-        self.source_c = (dictionary_codes(tab, "source")[0] if "source" in tab.column_names
-                         else np.zeros(len(tag_c), np.int64))
-        self.t_pkg = _col(tab, "t_package").astype(float)
-        self.t_node = range_times(tab, exp.slot_s)
-        self.d = np.asarray(tab.column("distance_m").to_numpy(zero_copy_only=False), dtype=float)
-        self.valid = _col(tab, "valid").astype(bool)
-        self.sig = np.asarray(tab.column("sigma_m").to_numpy(zero_copy_only=False), dtype=float)
+            if c not in spill.schema.names:
+                raise StageInputError(f"apply/ranges.parquet has no column {c!r} (columns: {spill.schema.names})")
+        self.exp, self.spill = exp, spill
         anchor_ids = exp.anchor_ids()
         anchor_set = set(anchor_ids)
-        nc = self.node_c
-        present = node_v[np.flatnonzero(np.bincount(nc[nc >= 0], minlength=len(node_v)))]
-        self.anchor_ids = ids = anchor_ids + sorted(set(present.tolist()) - anchor_set)
-        col_of = {a: j for j, a in enumerate(ids)}
-        self.col_of_code = np.array([col_of.get(v, -1) for v in node_v], dtype=np.int64)
+        self.anchor_ids = ids = anchor_ids + sorted(spill.distinct["node"] - anchor_set)
+        self.col_of = {a: j for j, a in enumerate(ids)}
         self.anchors = np.full((len(ids), 3), np.nan)
         self.anchor_known = np.zeros(len(ids), bool)
         for j, an in enumerate(exp.anchors):
             self.anchors[j] = an.position
             self.anchor_known[j] = an.known
-        groups = [(tag_v[code], rows) for (code,), rows in group_rows(tag_c)]
-        self.groups = [(t, r) for t, r in groups if t not in anchor_set]  # anchors' ranges: the survey's
-        self.tags = [t for t, _ in self.groups]
-        self.anchor_rows = sum(len(r) for t, r in groups if t in anchor_set)
+        self.groups = [i for i, t in enumerate(spill.values) if t not in anchor_set]  # anchors' ranges: the survey's
+        self.tags = [spill.values[i] for i in self.groups]
+        self.anchor_rows = sum(c for t, c in zip(spill.values, spill.counts) if t in anchor_set)
 
     def build(self, i: int) -> tuple:
-        """Tag i's (EstimatorInput, its rows of the table, their set row k, node column j, later duplicates)."""
-        tag, rows = self.groups[i]
-        k, n = _set_rows(rows, self.source_c, self.set_index, self.t_pkg)
-        j = self.col_of_code[self.node_c[rows]]
+        """Tag i's (EstimatorInput, its rows of the table (the columns _Outputs reads), their set
+        row k, node column j, later duplicates)."""
+        tab = self.spill.read(self.groups[i])
+        tag = self.tags[i]
+        node_c, node_v = dictionary_codes(tab, "node")
+        source_c = dictionary_codes(tab, "source")[0] if "source" in tab.column_names else np.zeros(tab.num_rows, np.int64)
+        set_index = _col(tab, "set_index").astype(np.int64)
+        t_pkg = _col(tab, "t_package").astype(float)
+        rows = np.arange(tab.num_rows)
+        k, n = _set_rows(rows, source_c, set_index, t_pkg)
+        j = np.array([self.col_of.get(v, -1) for v in node_v], dtype=np.int64)[node_c]
         N = len(self.anchor_ids)
         D, T, SG = (np.full((n, N), np.nan) for _ in range(3))
-        ok = self.valid[rows] & np.isfinite(self.d[rows])
+        d = np.asarray(tab.column("distance_m").to_numpy(zero_copy_only=False), dtype=float)
+        ok = _col(tab, "valid").astype(bool) & np.isfinite(d)
         dup = _later_duplicates(ok, k * N + j)
         use = ok & ~dup
-        D[k[use], j[use]] = self.d[rows][use]
-        T[k[use], j[use]] = self.t_node[rows][use]
-        SG[k[use], j[use]] = self.sig[rows][use]
+        D[k[use], j[use]] = d[use]
+        T[k[use], j[use]] = range_times(tab, self.exp.slot_s)[use]
+        SG[k[use], j[use]] = np.asarray(tab.column("sigma_m").to_numpy(zero_copy_only=False), dtype=float)[use]
         t_set = np.full(n, np.nan)
-        t_set[k] = self.t_pkg[rows]
+        t_set[k] = t_pkg
         set_idx = np.zeros(n, np.int64)
-        set_idx[k] = self.set_index[rows]
+        set_idx[k] = set_index
         exp = self.exp
         tc = {t.id: t for t in exp.tags}.get(tag)
         inp = EstimatorInput(tag=str(tag), t_set=t_set, t_node=T, d=D, sigma=SG, anchors=self.anchors,
                              anchor_known=self.anchor_known, anchor_ids=self.anchor_ids, dimension=exp.dimension,
                              tag_height=tc.height if tc else None, slot_s=exp.slot_s, set_index=set_idx)
-        return inp, rows, k, j, dup
+        out_cols = [c for c in _OUTPUT_COLUMNS if c in tab.column_names]
+        return inp, tab.select(out_cols), k, j, dup
 
 
 def _set_rows(rows: np.ndarray, source: np.ndarray, set_index: np.ndarray, t_pkg: np.ndarray) -> tuple[np.ndarray, int]:
@@ -310,28 +306,31 @@ def _run(ctx: StageContext) -> dict:
     stage holds one tag's results at a time; the outputs are assembled from the partitions
     in tag order, the same bytes whatever was reused."""
     exp, p = ctx.exp, ctx.params
-    tab = ctx.read_table("apply", "ranges", columns=[*_OUTPUT_COLUMNS, "tag", "source"])   # what the stage reads
-    per_tag = TagInputs(exp, tab)
+    store = ctx.partitions()
+    have = set(parquet.read_schema(ctx.input_path("apply", "ranges.parquet")).names)
+    read = [c for c in (*_OUTPUT_COLUMNS, "tag", "source") if c in have]   # what the stage reads
+    spill = Spill.write(ctx.iter_table("apply", "ranges", rows=PIECE_ROWS, columns=read), "tag",
+                        store.scratch("spill"), distinct=("node",) if "node" in have else ())
+    per_tag = TagInputs(exp, spill)
     if not per_tag.tags:
         raise StageInputError(f"{exp.root}: apply/ranges.parquet has no ranges to localize")
     n_aa = per_tag.anchor_rows
     if n_aa:
         ctx.warn(f"{n_aa} anchor-to-anchor ranges (rows whose tag is an anchor) are not localized: "
                  "`uwbloc survey` estimates the anchors from them (docs/anchor-survey.md)")
-    if "t_node" not in tab.column_names:
+    if "t_node" not in have:
         ctx.warn("apply/ranges.parquet has no t_node (no stamp stage upstream): range times taken as "
                  "t_package - (n_slots - slot + 1) * slot_s (thesis 6.2)")
     summary: dict[str, Any] = {"algorithms": p["algorithms"], "tags": [], "estimates": {}, "tuning": {},
                                "noise": {}}
     if n_aa:
         summary["anchor_to_anchor_ranges"] = n_aa
-    store = ctx.partitions()
     keys = [f"{i:06d}" for i in range(len(per_tag.tags))]
     docs = {key: doc for key, tag in zip(keys, per_tag.tags) if (doc := store.done(key)) and doc["tag"] == tag}
     if docs and not ctx.quiet:   # not in the summary: a resumed run writes an uninterrupted run's bytes
         print(f"uwbloc: {exp.root}: localize resumes a killed run: {len(docs)} of {len(keys)} tags done, "
               "not computed again", file=sys.stderr, flush=True)
-    units = _Units(ctx, exp, p, store, tab)
+    units = _Units(ctx, exp, p, store)
     todo = [(key, i) for i, key in enumerate(keys) if key not in docs]
     if units.has_joint():   # a joint estimate needs every tag's input at once
         items = {key: per_tag.build(i) for key, i in todo}
@@ -343,7 +342,8 @@ def _run(ctx: StageContext) -> dict:
     for (key, _), doc in zip(todo, ctx.progress(done, total=len(todo), description="localize per tag")):
         docs[key] = doc
     anchors = _AnchorColumns(per_tag.anchor_ids, per_tag.anchors, per_tag.anchor_known)
-    del tab, units, per_tag
+    del units, per_tag
+    spill.remove()
     _assemble(ctx, exp, p, store, [(key, docs[key]) for key in keys], anchors, summary)
     return summary
 
@@ -370,12 +370,8 @@ class _Units:
     """The tags' partitions: each a job for :func:`_unit` (this process, or a cluster worker
     when the run gives the stage a unit map: ``uwbloc.pipeline.base.map_units``)."""
 
-    def __init__(self, ctx: StageContext, exp: Experiment, p: dict, store, tab: pa.Table):
+    def __init__(self, ctx: StageContext, exp: Experiment, p: dict, store):
         self.ctx, self.exp, self.p, self.store = ctx, exp, p, store
-        # the columns _Outputs reads, in one chunk: a take from a table of many row groups costs
-        # a pass over all of them (0.2 s a tag at 10^7 ranges; 0.01 s from one chunk)
-        keep = [c for c in _OUTPUT_COLUMNS if c in tab.column_names]
-        self.tab = tab.select(keep).unify_dictionaries().combine_chunks()
         self.joint: dict = {}
         self.pre: dict[str, tuple] = {}
         self.truths: dict[Path, Any] = {}   # one read per truth file in this process (one may serve every tag)
@@ -396,7 +392,7 @@ class _Units:
         """One tag's job: its input, its rows of apply's table, and where its partition goes."""
         inp, rows, k, j, dup = item
         job = {"exp": self.exp, "p": self.p, "stage_dir": str(self.store.dir.parent.parent), "store": self.store.dir.name,
-               "key": key, "inp": inp, "rows": self.tab.take(pa.array(rows)), "k": k, "j": j, "dup": dup}
+               "key": key, "inp": inp, "rows": rows, "k": k, "j": j, "dup": dup}
         if self.joint:
             job["pre"] = self.pre.pop(inp.tag)
             job["joint"] = {a: r for (a, g), r in self.joint.items() if g == inp.tag}
@@ -407,6 +403,7 @@ class _Units:
         return _unit(job, self.truths)
 
 
+PIECE_ROWS = 1 << 18   # rows per piece of apply's table while it is grouped by tag
 _OUTPUT_COLUMNS = ("set_index", "t_package", "slot", "n_slots", "t_node", "node", "distance_m", "valid", "reason",
                    "sigma_m")   # what _Outputs reads of apply's table (range_times: t_node, else the slots)
 
