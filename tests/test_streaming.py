@@ -193,3 +193,18 @@ def test_message_buffer_encodes_streams_lazily_in_the_eager_order(tmp_path, monk
     assert _messages(tmp_path / "eager.mcap") == _messages(tmp_path / "lazy.mcap")
     assert (tmp_path / "eager.mcap").read_bytes() == (tmp_path / "lazy.mcap").read_bytes()
     assert calls and max(hi - lo for lo, hi in calls) <= 3
+
+
+def test_apply_summary_median_from_counts_is_numpys():
+    """apply's per-node sigma median, kept as value counts piece by piece, is ``np.median`` of the
+    whole column: odd and even lengths, ties across the middle, one value."""
+    from uwbloc.pipeline.apply import _median_of_counts
+
+    rng = np.random.default_rng(4)
+    for n in (1, 2, 3, 10, 11, 1000, 1001):
+        x = rng.choice([0.05, 0.07, 0.1, 0.13, 0.2], size=n) if n > 3 else rng.normal(size=n)
+        counts: dict = {}
+        for piece in np.array_split(x, 3):
+            for v, c in zip(*(a.tolist() for a in np.unique(piece, return_counts=True))):
+                counts[v] = counts.get(v, 0) + c
+        assert _median_of_counts(counts) == float(np.median(x)), n

@@ -22,6 +22,7 @@ Reads ``trim/ranges.parquet`` (in pieces); writes ``apply/ranges.parquet`` = tri
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -104,14 +105,15 @@ PIECE_ROWS = 1 << 20   # rows per piece of trim's table
 
 
 class _Stats:
-    """The summary's figures, piece by piece: counts, and per node the valid ranges' corrections
-    and sigmas in row order (their mean and median are those of the whole table's)."""
+    """The summary's figures, piece by piece, in memory that does not grow with the recording:
+    counts; the valid ranges' correction sums (over all and per node); and per node each
+    distinct sigma with its count, so the median is exactly that of the whole column."""
 
     def __init__(self):
         self.rows = self.valid_out = self.below = 0
         self.missing: set[str] = set()
-        self.delta: list[np.ndarray] = []
-        self.per_node: dict[str, tuple[list, list]] = {}
+        self.delta = _Mean()
+        self.per_node: dict[str, tuple[_Mean, dict]] = {}
         self.rejected: dict[str, int] = {}
 
     def add(self, table: pa.Table, valid, below, corrected, d, sigma, missing, reason) -> None:
@@ -120,28 +122,55 @@ class _Stats:
         self.valid_out += int(valid.sum())
         self.below += int(below.sum())
         self.missing |= set(missing)
-        self.delta.append(corrected[valid] - d[valid])
+        self.delta.add(corrected[valid] - d[valid])
         nc, nn = cal._factorize(table.column("node"))
         for code, nd in enumerate(nn):
             m = valid & (nc == code)
             if m.any():
-                corr, sig = self.per_node.setdefault(nd, ([], []))
-                corr.append(corrected[m] - d[m])
-                sig.append(sigma[m])
+                corr, sig = self.per_node.setdefault(nd, (_Mean(), {}))
+                corr.add(corrected[m] - d[m])
+                for v, c in zip(*(x.tolist() for x in np.unique(sigma[m], return_counts=True))):
+                    sig[v] = sig.get(v, 0) + c
         for x in pc.value_counts(reason.drop_null()).to_pylist():
             self.rejected[x["values"]] = self.rejected.get(x["values"], 0) + x["counts"]
 
     def summary(self, p: dict) -> dict:
-        delta = np.concatenate(self.delta) if self.delta else np.zeros(0)
         per_node = {}
         for nd, (corr, sig) in sorted(self.per_node.items()):
-            c, s_ = np.concatenate(corr), np.concatenate(sig)
-            per_node[nd] = {"n_valid": int(c.size), "mean_correction_m": round(float(np.mean(c)), 4),
-                            "sigma_m": round(float(np.median(s_)), 4)}
+            per_node[nd] = {"n_valid": corr.n, "mean_correction_m": round(corr.mean(), 4),
+                            "sigma_m": round(_median_of_counts(sig), 4)}
         return {"calibration": p["calibration"], "rows": self.rows, "valid_out": self.valid_out,
                 "below_min_valid": self.below, "uncalibrated_nodes": sorted(self.missing),
-                "mean_correction_m": round(float(delta.mean()), 4) if delta.size else None,
+                "mean_correction_m": round(self.delta.mean(), 4) if self.delta.n else None,
                 "per_node": per_node, "rejected": self.rejected}
+
+
+class _Mean:
+    """A mean over pieces: each piece's sum (``np.sum``), the sums added with ``math.fsum``; it
+    may differ from ``np.mean`` of the whole column in the last bits (the summary rounds to
+    0.1 mm)."""
+
+    def __init__(self):
+        self.parts: list[float] = []
+        self.n = 0
+
+    def add(self, x: np.ndarray) -> None:
+        if x.size:
+            self.parts.append(float(np.sum(x)))
+            self.n += int(x.size)
+
+    def mean(self) -> float:
+        return math.fsum(self.parts) / self.n if self.n else float("nan")
+
+
+def _median_of_counts(counts: dict[float, int]) -> float:
+    """``np.median`` of the values each repeated its count of times, from the counts alone."""
+    vals = np.array(sorted(counts), float)
+    cum = np.cumsum([counts[v] for v in sorted(counts)])
+    n = int(cum[-1])
+    lo = vals[int(np.searchsorted(cum, (n - 1) // 2, side="right"))]
+    hi = vals[int(np.searchsorted(cum, n // 2, side="right"))]
+    return float(lo) if lo == hi else float((lo + hi) / 2)
 
 
 def _read_calibration(ctx: StageContext) -> pa.Table | None:
