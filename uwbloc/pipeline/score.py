@@ -41,7 +41,7 @@ from uwbloc.config import Experiment
 from uwbloc.core import association as asc
 from uwbloc.core import metrics
 from uwbloc.core.association import OffsetEstimate, TruthSeries
-from uwbloc.core.groups import factorize_coded, first_seen, group_rows
+from uwbloc.core.groups import factorize_coded, group_rows
 from uwbloc.errors import ConfigError, StageInputError, UwblocError
 from uwbloc.io import mcap_encode as menc
 from uwbloc.io import parquet
@@ -50,6 +50,7 @@ from uwbloc.io.formats import get_truth_reader
 from uwbloc.io.formats.tum import write_tum
 from uwbloc.io.mcap_io import MessageBuffer
 from uwbloc.io.safe_names import safe_name
+from uwbloc.io.spill import Spill
 from uwbloc.pipeline.base import Output, Stage, StageContext, register
 from uwbloc.schemas.score import ANCHOR_ERRORS, ERRORS, RANGE_RESIDUALS, TRUTH_TRACK
 
@@ -227,9 +228,8 @@ def _run(ctx: StageContext) -> dict:
         raise StageInputError(f"{exp.root}: localize/trajectory.parquet has no estimates to score")
     for g in dict.fromkeys(tr["tag"] for tr in tracks if tr["tag"] not in levers):
         ctx.warn(f"tag {g} is not in [[tags]]: scored with a zero lever arm")
-    applied = _applied_ranges(ctx, exp)  # apply/ranges.parquet, read once
-    truths = _truths(exp, p, list(dict.fromkeys([tr["tag"] for tr in tracks]
-                                                + ([] if applied is None else _first_seen(applied, "tag")))))
+    applied = _AppliedRanges.open(ctx, exp)  # apply/ranges.parquet, grouped by tag on disk
+    truths = _truths(exp, p, list(dict.fromkeys([tr["tag"] for tr in tracks] + ([] if applied is None else applied.tags))))
     unscored = sorted({tr["tag"] for tr in tracks} - set(truths))
     if unscored:
         ctx.warn(f"no ground truth file for tag(s) {', '.join(unscored)}: not scored")
@@ -246,7 +246,9 @@ def _run(ctx: StageContext) -> dict:
     sc.truth_tracks(truths, list(dict.fromkeys(tr["tag"] for tr in tracks)), len(tracks))
     anchor_summary = _anchor_errors(ctx, exp, p["dimension"], ANCHOR_ERRORS)  # self-localization (Table 7.1)
     residual_summary = _range_residuals(ctx, applied, truths, levers, offset, RANGE_RESIDUALS)
-    del applied, tracks   # ~10^7 ranges of a building-day: not held while the recording is written
+    del tracks
+    if applied is not None:
+        applied.spill.remove()
     sc.write_recording()
     ctx.write_json("scores.json", sc.scores)
     if sc.windows:
@@ -273,7 +275,7 @@ def _truth_summary(t: _Truth) -> dict:
 
 
 def _clock_offset(ctx: StageContext, exp: Experiment, p: dict, tracks: list[dict], truths: dict[str, _Truth],
-                  levers: dict, applied: dict | None) -> tuple[float, dict]:
+                  levers: dict, applied: "_AppliedRanges | None") -> tuple[float, dict]:
     """The UWB-to-truth clock offset: given, or estimated from the trajectories (and from the
     range residuals as the cross-check or the method); -> (offset, its summary)."""
     off_cfg = exp.ground_truth.clock_offset
@@ -469,32 +471,69 @@ def _masked(cols: dict[str, list], float_cols: tuple[str, ...]) -> pa.Table:
     return pa.table(parquet.columns(cols, float_cols))
 
 
-def _applied_ranges(ctx: StageContext, exp: Experiment) -> dict | None:
-    """The columns of apply/ranges.parquet the score stage uses (read once, for the clock
-    offset from ranges and for the range residuals), with the surveyed anchors; None when
-    the experiment has no apply stage output."""
-    if not (exp.stage_dir("apply") / "ranges.parquet").exists():
-        return None
-    tab = ctx.read_table("apply", "ranges", columns=["t_node", "t_package", "distance_m", "distance_raw_m", "valid",
-                                                     "tag", "node"])
-    n = tab.num_rows
-    return {"t": _col(tab, "t_node" if "t_node" in tab.column_names else "t_package", n),
-            "d": _col(tab, "distance_m", n),
-            "raw": _col(tab, "distance_raw_m", n) if "distance_raw_m" in tab.column_names else np.full(n, np.nan),
-            "valid": np.asarray(tab.column("valid").to_numpy(zero_copy_only=False), bool),
-            # ids as dictionary codes and their values (one Python string per id, not per range)
-            **dict(zip(("tag_c", "tag_v"), dictionary_codes(tab, "tag"))),
-            **dict(zip(("node_c", "node_v"), dictionary_codes(tab, "node"))),
-            "anchors": {a.id: a for a in exp.anchors if a.known and a.x is not None and a.y is not None}}
+class _AppliedRanges:
+    """apply/ranges.parquet as the stage reads it, never whole in memory: grouped by tag on disk
+    (:class:`uwbloc.io.spill.Spill`) for the range residuals, read in pieces for the clock
+    offset's sample; ``anchors``: the surveyed anchors."""
+
+    def __init__(self, ctx: StageContext, exp: Experiment, have: set[str]):
+        self.ctx = ctx
+        self.tcol = "t_node" if "t_node" in have else "t_package"
+        cols = [c for c in (self.tcol, "distance_m", "distance_raw_m", "valid", "tag", "node") if c in have]
+        self.spill = Spill.write(ctx.iter_table("apply", "ranges", rows=PIECE_ROWS, columns=cols), "tag",
+                                 ctx.partitions().scratch("spill"))
+        self.tags = list(self.spill.values)   # in order of first appearance
+        self.anchors = {a.id: a for a in exp.anchors if a.known and a.x is not None and a.y is not None}
+
+    @classmethod
+    def open(cls, ctx: StageContext, exp: Experiment) -> "_AppliedRanges | None":
+        """None when the experiment has no apply stage output."""
+        path = exp.stage_dir("apply") / "ranges.parquet"
+        if not path.exists():
+            return None
+        return cls(ctx, exp, set(parquet.read_schema(ctx.input_path("apply", "ranges.parquet")).names))
+
+    def sample(self, groups: list[list[str]], max_n: int) -> list[tuple | None]:
+        """Per group of tags: its valid ranges to surveyed anchors with finite time and distance, at
+        most ``max_n`` evenly spaced in the table's row order -> (t, d, tag, node) or None when
+        fewer than 10. Two passes over the table's pieces: count, then pick."""
+        group_of = {g: i for i, tags in enumerate(groups) for g in tags}
+        cols = [self.tcol, "distance_m", "valid", "tag", "node"]
+
+        def usable(piece: pa.Table):
+            n = piece.num_rows
+            t, d = _col(piece, self.tcol, n), _col(piece, "distance_m", n)
+            node_c, node_v = dictionary_codes(piece, "node")
+            tag_c, tag_v = dictionary_codes(piece, "tag")
+            gi = np.array([group_of.get(v, -1) for v in tag_v], np.int64)[tag_c]
+            ok = (np.asarray(piece.column("valid").to_numpy(zero_copy_only=False), bool) & np.isfinite(t)
+                  & np.isfinite(d) & np.isin(node_v, list(self.anchors))[node_c] & (gi >= 0))
+            return np.where(ok, gi, -1), t, d, tag_v[tag_c], node_v[node_c]
+
+        counts = np.zeros(len(groups), np.int64)
+        for piece in self.ctx.iter_table("apply", "ranges", rows=PIECE_ROWS, columns=cols):
+            g = usable(piece)[0]
+            counts += np.bincount(g[g >= 0], minlength=len(groups))
+        picks = [np.linspace(0, c - 1, max_n).astype(int) if c > max_n else np.arange(c) for c in counts.tolist()]
+        seen = np.zeros(len(groups), np.int64)
+        got: list[list] = [[] for _ in groups]
+        for piece in self.ctx.iter_table("apply", "ranges", rows=PIECE_ROWS, columns=cols):
+            g, t, d, tag, node = usable(piece)
+            for i in np.unique(g[g >= 0]).tolist():
+                rows = np.flatnonzero(g == i)
+                rank = seen[i] + np.arange(len(rows))
+                sel = rows[np.isin(rank, picks[i])]
+                seen[i] += len(rows)
+                got[i].append((t[sel], d[sel], tag[sel], node[sel]))
+        return [None if counts[i] < 10 else tuple(np.concatenate([x[k] for x in got[i]]) for k in range(4))
+                for i in range(len(groups))]
 
 
-def _first_seen(applied: dict, key: str) -> list[str]:
-    """The distinct ids of a coded column in order of first appearance."""
-    return applied[f"{key}_v"][first_seen(applied[f"{key}_c"])].tolist()
+PIECE_ROWS = 1 << 18   # rows per piece of apply's table
 
 
-def _offset_from_ranges(ctx: StageContext, exp: Experiment, applied: dict | None, truths: dict, levers: dict,
-                        p: dict, required: bool):
+def _offset_from_ranges(ctx: StageContext, exp: Experiment, applied: _AppliedRanges | None, truths: dict,
+                        levers: dict, p: dict, required: bool):
     """Clock offset from the valid ranges of apply/ranges.parquet against the true path
     (anchors with known positions only; at most ``offset_max_ranges`` ranges, evenly spaced;
     with one truth file per tag, per file and pooled)."""
@@ -502,18 +541,13 @@ def _offset_from_ranges(ctx: StageContext, exp: Experiment, applied: dict | None
         if required:
             raise StageInputError(f"{exp.root}: [score] offset_method = \"ranges\" needs apply/ranges.parquet")
         return None
-    t, d, valid, tag_c, tag_v, node_c, node_v, anchors = (applied[k] for k in (
-        "t", "d", "valid", "tag_c", "tag_v", "node_c", "node_v", "anchors"))
-    at_anchor = np.isin(node_v, list(anchors))[node_c]
+    anchors = applied.anchors
+    groups = _by_truth(truths, applied.tags)
     ests = []
-    for truth, tags in _by_truth(truths, _first_seen(applied, "tag")):
-        use = valid & np.isfinite(t) & np.isfinite(d) & at_anchor & np.isin(tag_v, tags)[tag_c]
-        idx = np.nonzero(use)[0]
-        if len(idx) > p["offset_max_ranges"]:
-            idx = idx[np.linspace(0, len(idx) - 1, p["offset_max_ranges"]).astype(int)]
-        if len(idx) < 10:
+    for (truth, _), smp in zip(groups, applied.sample([tags for _, tags in groups], p["offset_max_ranges"])):
+        if smp is None:
             continue
-        tag, node = tag_v[tag_c[idx]], node_v[node_c[idx]]
+        t, d, tag, node = smp
         dims_r = 3 if all(anchors[k].z is not None for k in set(node)) else 2
         A = np.array([anchors[k].position for k in node], float)
         A[:, 2] = np.nan_to_num(A[:, 2])
@@ -521,7 +555,7 @@ def _offset_from_ranges(ctx: StageContext, exp: Experiment, applied: dict | None
         link = np.array([f"{g}:{k}" for g, k in zip(tag, node)], dtype=object)
         try:
             ests.append(asc.estimate_offset_from_ranges(
-                truth.series, t[idx], d[idx], A, link, lev, search_s=p["offset_search_s"], max_gap_s=truth.gap,
+                truth.series, t, d, A, link, lev, search_s=p["offset_search_s"], max_gap_s=truth.gap,
                 n_boot=p["offset_bootstrap"], block_s=p["offset_block_s"], dims=dims_r))
         except ValueError as e:
             if required:
@@ -535,11 +569,12 @@ def _offset_from_ranges(ctx: StageContext, exp: Experiment, applied: dict | None
     return _pooled(ests)
 
 
-def _range_residuals(ctx: StageContext, applied: dict | None, truths: dict, levers: dict, offset: float,
+def _range_residuals(ctx: StageContext, applied: _AppliedRanges | None, truths: dict, levers: dict, offset: float,
                      schema) -> dict:
     """``range_residuals.parquet``: every range of apply/ranges.parquet to a surveyed anchor
-    against the true distance at its own time; returns per link (``tag:node``) the figures
-    of the valid ranges (n, median, robust sigma = 1.4826 MAD, RMS, p95 of |residual|).
+    against the true distance at its own time, tag by tag (tags in sorted order, each tag's
+    ranges in time order, then by node); returns per link (``tag:node``) the figures of the
+    valid ranges (n, median, robust sigma = 1.4826 MAD, RMS, p95 of |residual|).
     The true distance is 3D when the anchor's height is known: the tag's height from the
     truth's z (lever arm included), or, in a 2D experiment, the tag's configured ``height``
     (what the estimators assume); planar otherwise. A 2D truth whose z is 0 throughout, with
@@ -548,37 +583,46 @@ def _range_residuals(ctx: StageContext, applied: dict | None, truths: dict, leve
         return {}
     exp = ctx.exp
     tag_h = {tg.id: tg.height for tg in exp.tags if tg.height is not None} if exp.dimension == 2 else {}
-    t, d, raw, valid, anchors = (applied[k] for k in ("t", "d", "raw", "valid", "anchors"))
-    # ids as order-preserving integer codes (factorize_coded): no Python string per range compared
-    node_u, node_c = factorize_coded(applied["node_c"], applied["node_v"])
-    tag_u, tag_c = factorize_coded(applied["tag_c"], applied["tag_v"])
-    keep = np.nonzero(np.isin(node_u, list(anchors))[node_c] & np.isfinite(t) & np.isfinite(d)
-                      & np.isin(tag_u, list(truths))[tag_c])[0]
-    keep = keep[np.lexsort((node_c[keep], tag_c[keep], t[keep]))]
-    node_pos = np.array([anchors[k].position if k in anchors else (np.nan,) * 3 for k in node_u.tolist()],
-                        float).reshape(len(node_u), 3)
-    true_d = np.full(len(keep), np.nan)
-    status = np.zeros(len(keep), np.int64)   # codes into _STATUS
-    for (gc,), rows in group_rows(tag_c[keep]):
-        g = tag_u[gc]
-        a = asc.associate(truths[g].series, t[keep[rows]], offset_s=offset, max_gap_s=truths[g].gap,
-                          lever=levers.get(g, np.zeros(3)))
-        status[rows] = np.select([a.status == _STATUS[0], a.status == _STATUS[1]], [0, 1], 2)
-        A = node_pos[node_c[keep[rows]]]
-        pos = a.pos.copy()
-        if g in tag_h:
-            pos[:, 2] = tag_h[g]
-        elif (exp.dimension == 2 and np.any(np.nan_to_num(A[:, 2]) != 0) and a.ok.any()
-              and np.all(pos[a.ok, 2] == 0)):
-            ctx.warn(f"range residuals of {g}: the truth's z is 0 throughout and the tag has no height, while "
-                     "anchors have heights: the true distances take the tag at z = 0 (give [[tags]] height)")
-        diff = pos - np.nan_to_num(A)
-        has_z = np.isfinite(A[:, 2]) & np.isfinite(pos[:, 2])
-        diff[:, 2] = np.where(has_z, diff[:, 2], 0.0)
-        true_d[rows] = np.where(a.ok, np.sqrt(np.sum(diff * diff, axis=1)), np.nan)
-    res = d[keep] - true_d
-    _write_residuals(ctx, schema, keep, tag_c, tag_u, node_c, node_u, t, valid, d, raw, status, true_d, res)
-    return _link_figures(tag_c[keep] * len(node_u) + node_c[keep], np.isfinite(res) & valid[keep], res, tag_u, node_u)
+    anchors, sp = applied.anchors, applied.spill
+    figures: dict[str, dict] = {}
+    with ctx.table_writer("range_residuals", schema) as w:
+        for g, i in sorted((v, i) for i, v in enumerate(sp.values) if v is not None and v in truths):
+            tab = sp.read(i)
+            n = tab.num_rows
+            t, d = _col(tab, applied.tcol, n), _col(tab, "distance_m", n)
+            raw = _col(tab, "distance_raw_m", n)
+            valid = np.asarray(tab.column("valid").to_numpy(zero_copy_only=False), bool)
+            node_c, node_v = dictionary_codes(tab, "node")
+            keep = np.flatnonzero(np.isin(node_v, list(anchors))[node_c] & np.isfinite(t) & np.isfinite(d))
+            if not len(keep):
+                continue
+            # node ids as order-preserving integer codes (factorize_coded): no Python string per range compared
+            node_u, node_k = factorize_coded(node_c[keep], node_v)
+            o = np.lexsort((node_k, t[keep]))
+            keep, node_k = keep[o], node_k[o]
+            a = asc.associate(truths[g].series, t[keep], offset_s=offset, max_gap_s=truths[g].gap,
+                              lever=levers.get(g, np.zeros(3)))
+            status = np.select([a.status == _STATUS[0], a.status == _STATUS[1]], [0, 1], 2)
+            A = np.array([anchors[k].position for k in node_u.tolist()], float).reshape(len(node_u), 3)[node_k]
+            pos = a.pos.copy()
+            if g in tag_h:
+                pos[:, 2] = tag_h[g]
+            elif (exp.dimension == 2 and np.any(np.nan_to_num(A[:, 2]) != 0) and a.ok.any()
+                  and np.all(pos[a.ok, 2] == 0)):
+                ctx.warn(f"range residuals of {g}: the truth's z is 0 throughout and the tag has no height, while "
+                         "anchors have heights: the true distances take the tag at z = 0 (give [[tags]] height)")
+            diff = pos - np.nan_to_num(A)
+            has_z = np.isfinite(A[:, 2]) & np.isfinite(pos[:, 2])
+            diff[:, 2] = np.where(has_z, diff[:, 2], 0.0)
+            true_d = np.where(a.ok, np.sqrt(np.sum(diff * diff, axis=1)), np.nan)
+            res = d[keep] - true_d
+            w.add(_residual_piece(g, node_k, node_u, t[keep], valid[keep], d[keep], raw[keep], status, true_d, res))
+            figures.update(_link_figures(node_k, np.isfinite(res) & valid[keep], res, np.array([g], object), node_u))
+        if not figures:
+            e = np.zeros(0)
+            w.add(_residual_piece("", np.zeros(0, np.int64), np.zeros(0, object), e, np.zeros(0, bool), e, e,
+                                  np.zeros(0, np.int64), e, e))
+    return figures
 
 
 def _link_figures(link: np.ndarray, ok: np.ndarray, res: np.ndarray, tag_u, node_u) -> dict[str, dict]:
@@ -605,19 +649,15 @@ def _link_figures(link: np.ndarray, ok: np.ndarray, res: np.ndarray, tag_u, node
 _STATUS = np.array(asc.STATUSES, dtype=object)   # ok, outside_truth, truth_gap
 
 
-def _write_residuals(ctx: StageContext, schema, keep, tag_c, tag_u, node_c, node_u, t, valid, d, raw, status,
-                     true_d, res) -> None:
-    """range_residuals.parquet in pieces of a row group (2^20 rows), the rows in ``keep``'s order."""
+def _residual_piece(tag: str, node_k, node_u, t, valid, d, raw, status, true_d, res) -> pa.Table:
+    """One tag's rows of range_residuals.parquet (its node codes into ``node_u``)."""
     def masked(a):
         return pa.array(a, mask=~np.isfinite(a))
 
-    with ctx.table_writer("range_residuals", schema) as w:
-        for lo in range(0, max(len(keep), 1), 1 << 20):
-            o, sl = keep[lo:lo + (1 << 20)], slice(lo, lo + (1 << 20))
-            w.add(pa.table({"tag": dictionary_array(tag_c[o], tag_u), "node": dictionary_array(node_c[o], node_u),
-                            "t": t[o], "valid": valid[o], "distance_m": d[o], "distance_raw_m": masked(raw[o]),
-                            "status": dictionary_array(status[sl], _STATUS), "true_distance_m": masked(true_d[sl]),
-                            "residual_m": masked(res[sl])}))
+    return pa.table({"tag": dictionary_array(np.zeros(len(t), np.int64), np.array([tag], object)),
+                     "node": dictionary_array(node_k, node_u), "t": t, "valid": valid, "distance_m": d,
+                     "distance_raw_m": masked(raw), "status": dictionary_array(status, _STATUS),
+                     "true_distance_m": masked(true_d), "residual_m": masked(res)})
 
 
 def _anchor_errors(ctx: StageContext, exp: Experiment, dims: int, schema) -> dict:

@@ -10,7 +10,9 @@
 ``range_residuals`` every range to a surveyed anchor (``apply/ranges.parquet``) against the
                   true tag-antenna track: measured (calibrated) range minus the true
                   distance at the range's own time (clock offset and lever arm applied);
-                  the per-anchor error the estimators face (bias, NLOS, multipath).
+                  the per-anchor error the estimators face (bias, NLOS, multipath). Rows
+                  by tag (sorted), each tag's in time order, then by node: computed one tag
+                  at a time, so a building-day's ranges are never all in memory.
 ``anchor_errors`` for estimators that estimate anchor positions (self-localization):
                   each anchor's estimate, its surveyed position and the error (Table 7.1).
 
