@@ -208,3 +208,31 @@ def test_apply_summary_median_from_counts_is_numpys():
             for v, c in zip(*(a.tolist() for a in np.unique(piece, return_counts=True))):
                 counts[v] = counts.get(v, 0) + c
         assert _median_of_counts(counts) == float(np.median(x)), n
+
+
+@pytest.mark.parametrize("window", [16, 64, 1 << 16])
+def test_message_buffer_windows_give_the_whole_order(tmp_path, monkeypatch, window):
+    """Merged a time window at a time, the messages come out in exactly the order of sorting
+    every message by (time, group, topic name, order added): streams out of time order, many
+    ties on time (also across window ends), several topics per group, encoders and lists."""
+    from mcap.reader import make_reader
+
+    from uwbloc.io.mcap_io import MessageBuffer, Recording
+
+    monkeypatch.setattr(MessageBuffer, "WINDOW", window)
+    rng = np.random.default_rng(12)
+    buf, want = MessageBuffer(), []
+    for si in range(9):
+        topic = f"/s/{'zyx'[si % 3]}{si // 3}"
+        g = int(rng.integers(0, 3))
+        t = rng.integers(0, 40, int(rng.integers(1, 120))) * 1000
+        if si % 2:
+            t = np.sort(t)
+        msgs = [f"{si}:{i}".encode() for i in range(len(t))]
+        buf.add(g, topic, "uwbloc.Range", t, (lambda m: lambda lo, hi: m[lo:hi])(msgs) if si % 3 == 0 else msgs)
+        want += [(int(x), g, topic, si, i) for i, x in enumerate(t)]
+    with Recording(tmp_path / "w.mcap", stage="test") as rec:
+        buf.write(rec)
+    with open(tmp_path / "w.mcap", "rb") as f:
+        got = [(m.log_time, ch.topic, m.data.decode()) for _, ch, m in make_reader(f).iter_messages(log_time_order=False)]
+    assert got == [(t, topic, f"{si}:{i}") for t, _, topic, si, i in sorted(want)]

@@ -157,8 +157,8 @@ class MessageBuffer:
         self._schemas: list[str] = []
         self._names: list[str] = []
         self._t: list[np.ndarray] = []
-        self._g: list[np.ndarray] = []
-        self._k: list[np.ndarray] = []
+        self._g: list[int] = []     # per stream: its group
+        self._k: list[int] = []     # per stream: its topic number
         self._enc: list = []   # per stream: a list of bytes, or an encoder
         self._n = 0
 
@@ -172,30 +172,52 @@ class MessageBuffer:
         if not callable(msgs) and len(t) != len(msgs):
             raise ValueError(f"{topic}: {len(t)} times for {len(msgs)} messages")
         self._t.append(t)
-        self._g.append(np.full(len(t), group, np.int64))
-        self._k.append(np.full(len(t), k, np.int64))
+        self._g.append(int(group))
+        self._k.append(k)
         self._enc.append(msgs)
         self._n += len(t)
 
     def __len__(self) -> int:
         return self._n
 
+    WINDOW = 1 << 16   # messages ordered at a time
+
     def write(self, rec: "Recording") -> None:
+        """Every message in (log time, group, topic name) order, ties in the order added: the
+        streams are merged a time window at a time (windows end between distinct times, so the
+        order inside each is the whole order's), so the buffer never builds an order of every
+        message (a building-day's score writes millions)."""
         if not self._n:
             return
-        t, g, k = (np.concatenate(x) for x in (self._t, self._g, self._k))
-        sizes = [len(x) for x in self._t]
-        stream = np.repeat(np.arange(len(sizes)), sizes)
-        local = np.arange(len(t)) - np.repeat(np.cumsum(sizes) - sizes, sizes)
         rank = np.empty(len(self._names), np.int64)
         rank[sorted(range(len(self._names)), key=self._names.__getitem__)] = np.arange(len(self._names))
-        order = np.lexsort((rank[k], g, t))   # last key first; lexsort is stable
+        # each stream in time order (stable; a permutation only for a stream that is not)
+        perm = [None if len(t) < 2 or bool(np.all(t[1:] >= t[:-1])) else np.argsort(t, kind="stable")
+                for t in self._t]
+        ts = [t if q is None else t[q] for t, q in zip(self._t, perm)]
         logs = [rec.channel(n, s) for n, s in zip(self._names, self._schemas)]
+        sizes = [len(t) for t in ts]
+        cursor = [0] * len(ts)
         blocks: dict[int, tuple[int, list]] = {}
         enc, block = self._enc, self.BLOCK
-        for c0 in range(0, len(order), 1 << 16):   # Python ints for a slice of the order at a time
-            o = order[c0:c0 + (1 << 16)]
-            for i, si, li, ki in zip(t[o].tolist(), stream[o].tolist(), local[o].tolist(), k[o].tolist()):
+        for end in self._window_ends(ts):
+            parts = []
+            for si, t in enumerate(ts):
+                lo = cursor[si]
+                hi = len(t) if end is None else int(np.searchsorted(t, end, "left"))
+                if hi > lo:
+                    parts.append((si, lo, hi))
+                    cursor[si] = hi
+            if not parts:
+                continue
+            t = np.concatenate([ts[si][lo:hi] for si, lo, hi in parts])
+            stream = np.concatenate([np.full(hi - lo, si, np.int64) for si, lo, hi in parts])
+            local = np.concatenate([np.arange(lo, hi) if perm[si] is None else perm[si][lo:hi] for si, lo, hi in parts])
+            g = np.asarray(self._g, np.int64)[stream]
+            k = np.asarray(self._k, np.int64)[stream]
+            order = np.lexsort((rank[k], g, t))   # last key first; lexsort is stable
+            for i, si, li, ki in zip(t[order].tolist(), stream[order].tolist(), local[order].tolist(),
+                                     k[order].tolist()):
                 e = enc[si]
                 if not callable(e):
                     logs[ki](e[li], i, None)
@@ -205,7 +227,14 @@ class MessageBuffer:
                     lo, data = li, e(li, min(li + block, sizes[si]))
                     blocks[si] = (lo, data)
                 logs[ki](data[li - lo], i, None)
-        rec.count += len(order)
+        rec.count += self._n
+
+    def _window_ends(self, ts: list[np.ndarray]) -> list:
+        """Times that cut the merged, sorted times into windows of about ``WINDOW`` messages
+        (each end excluded from its window), then None (the rest)."""
+        stride = max(1, self.WINDOW // 16)   # each sampled time stands for about ``stride`` messages
+        sample = np.unique(np.concatenate([t[::stride] for t in ts]))
+        return [*sample[16::16].tolist(), None]
 
 
 def read_messages(path: str | Path, topics: list[str] | None = None):
