@@ -240,9 +240,9 @@ def _run(ctx: StageContext) -> dict:
         ctx.warn("lever arms configured but the ground truth has no orientation: applied as world-frame offsets")
     offset, offset_info = _clock_offset(ctx, exp, p, tracks, truths, levers, applied)
     sc = _Scoring(ctx, p, offset, levers)
-    for ti, tr in enumerate(ctx.progress(tracks, total=len(tracks), description="score")):
-        sc.add(ti, tr, truths[tr["tag"]])
-    sc.write_errors()
+    with ctx.table_writer("errors", ERRORS) as sc.errors:   # each track's rows as they are scored
+        for ti, tr in enumerate(ctx.progress(tracks, total=len(tracks), description="score")):
+            sc.add(ti, tr, truths[tr["tag"]])
     sc.truth_tracks(truths, list(dict.fromkeys(tr["tag"] for tr in tracks)), len(tracks))
     anchor_summary = _anchor_errors(ctx, exp, p["dimension"], ANCHOR_ERRORS)  # self-localization (Table 7.1)
     residual_summary = _range_residuals(ctx, applied, truths, levers, offset, RANGE_RESIDUALS)
@@ -360,7 +360,7 @@ class _Scoring:
         self.bounds, self.loc_estimates = _bound_tables(ctx, ctx.exp)
         self.scores: dict[str, dict] = {}
         self.windows: dict[str, list] = {}
-        self.err: dict[str, list] = {k: [] for k in ERRORS.names}
+        self.errors = None   # errors.parquet's writer while the tracks are scored
         self.truth_cols: dict[str, list] = {k: [] for k in TRUTH_TRACK.names}
         self.msgs = MessageBuffer()   # written in (time, group, topic) order
         self.tum_files: list[str] = []
@@ -387,7 +387,7 @@ class _Scoring:
         self._messages(ti, tr, a, ev, en, vn)
 
     def _errors(self, tr: dict, a, ev: np.ndarray, en: np.ndarray, vn: np.ndarray) -> None:
-        E, n, ok = self.err, len(a.t), a.ok
+        E, n, ok = {k: [] for k in ERRORS.names}, len(a.t), a.ok
         E["algorithm"] += [tr["algorithm"]] * n
         E["tag"] += [tr["tag"]] * n
         E["t"].append(a.t)
@@ -400,6 +400,7 @@ class _Scoring:
         for j, c in enumerate(("x", "y", "z")):
             E[c].append(tr["pos"][:, j])
             E[f"truth_{c}"].append(a.pos[:, j])
+        self.errors.add(_masked(E, _ERROR_FLOATS))
 
     def _tum(self, tr: dict, a) -> None:
         """The associated pairs for evo (2D: z = 0 in both, so evo's 3D APE is the 2D error)."""
@@ -425,11 +426,6 @@ class _Scoring:
 
         self.msgs.add(ti, f"{topic}/error", "uwbloc.PositionError", t_ns, errs)
         self.msgs.add(ti, f"{topic}/pose", "foxglove.PoseInFrame", t_ns, _pose_encoder(t_ns, pos, None))
-
-    def write_errors(self) -> None:
-        self.ctx.write_table("errors", _masked(self.err, ("error_m", "ex", "ey", "ez", "vel_error_mps", "z",
-                                                          "truth_x", "truth_y", "truth_z")), ERRORS)
-        self.err = {}   # written: not held for the rest of the stage
 
     def truth_tracks(self, truths: dict[str, _Truth], tags: list[str], channel: int) -> None:
         """truth_track.parquet: each tag's truth at the truth's own rate, on the UWB clock."""
@@ -457,6 +453,9 @@ class _Scoring:
     def write_recording(self) -> None:
         with self.ctx.recording("score") as rec:
             self.msgs.write(rec)
+
+
+_ERROR_FLOATS = ("error_m", "ex", "ey", "ez", "vel_error_mps", "z", "truth_x", "truth_y", "truth_z")  # NaN -> null
 
 
 def _pose_encoder(t_ns: np.ndarray, pos: np.ndarray, quat: np.ndarray | None):
