@@ -121,6 +121,10 @@ def _str_col(tab: pa.Table, name: str) -> np.ndarray:
     return np.asarray(tab.column(name).cast(pa.string()).to_pylist(), dtype=object)
 
 
+_TRACK_COLUMNS = ["algorithm", "tag", "t", "x", "y", "z", "vx", "vy", "vz"]   # what _tracks reads (the
+# trajectory's covariances and NIS are not scored: a building-day's would be gigabytes)
+
+
 def _tracks(tab: pa.Table, algorithms: list[str] | None) -> list[dict]:
     """Split trajectory.parquet into one track per (algorithm, tag), in a stable order."""
     for c in ("algorithm", "tag", "t", "x", "y"):
@@ -156,19 +160,30 @@ def _clean(d: dict) -> dict:
 
 
 def _bound_tables(ctx: StageContext, exp: Experiment) -> tuple[dict, dict]:
-    """Simulated experiments: localize/pcrlb.parquet as {(kind, tag): {t: bound mse}} and the
-    localize summary's estimates (each algorithm's bound kind); empty without a bound."""
+    """Simulated experiments: localize/pcrlb.parquet as {(kind, tag): (times rounded to the
+    microsecond, sorted and distinct (a repeated time keeps its last row), their bound mse)}
+    and the localize summary's estimates (each algorithm's bound kind); empty without a bound.
+    Arrays, not a Python float per set: a building-day has millions."""
     if "simulation" not in exp.data:
         return {}, {}
     try:
         loc = ctx.read_summary("localize")
-        tab = ctx.read_table("localize", "pcrlb").to_pydict()
+        tab = ctx.read_table("localize", "pcrlb", columns=["form", "tag", "t", "bound_mse_m2"])
     except (StageInputError, ValueError, OSError):
         return {}, {}
-    out: dict[tuple[str, str], dict] = {}
-    for kind, tag, t, b in zip(tab["form"], tab["tag"], tab["t"], tab["bound_mse_m2"]):
-        if b is not None:
-            out.setdefault((kind, tag), {})[round(float(t), 6)] = float(b)
+    n = tab.num_rows
+    t, b = np.round(_col(tab, "t", n), 6), _col(tab, "bound_mse_m2", n)
+    form_c, form_v = dictionary_codes(tab, "form")
+    tag_c, tag_v = dictionary_codes(tab, "tag")
+    out: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
+    for (fc, gc), rows in group_rows(form_c, tag_c):
+        rows = rows[np.isfinite(b[rows])]
+        if not len(rows):
+            continue
+        order = rows[np.argsort(t[rows], kind="stable")]
+        ts = t[order]
+        last = np.r_[ts[1:] != ts[:-1], True]
+        out[(form_v[fc], tag_v[gc])] = (ts[last], b[order][last])
     return out, loc.get("estimates", {})
 
 
@@ -180,9 +195,12 @@ def _pcrlb(bounds: dict, estimates: dict, track: dict, err: np.ndarray) -> dict:
     kind = (estimates.get(f"{track['algorithm']}/{track['tag']}") or {}).get("bound")
     kind = {"filter-normal": "filter", "filter-separated": "filter", "smoother": "smoother"}.get(kind)
     tb = bounds.get((kind, track["tag"])) if kind else None
-    if not tb:
+    if tb is None:
         return {}
-    b = np.array([tb.get(round(float(t), 6), np.nan) for t in track["t"]])
+    keys, vals = tb
+    q = np.round(np.asarray(track["t"], float), 6)
+    i = np.minimum(np.searchsorted(keys, q), len(keys) - 1)
+    b = np.where(keys[i] == q, vals[i], np.nan)
     ok = np.isfinite(b) & np.isfinite(err)
     if not ok.any():
         return {}
@@ -223,7 +241,7 @@ def _run(ctx: StageContext) -> dict:
     """apply/ranges + localize/trajectory + the truth -> clock offset -> per track metrics -> write."""
     exp, p = ctx.exp, ctx.params
     levers = {t.id: np.asarray(t.lever_arm, float) for t in exp.tags}
-    tracks = _tracks(ctx.read_table("localize", "trajectory"), p["algorithms"])
+    tracks = _tracks(ctx.read_table("localize", "trajectory", columns=_TRACK_COLUMNS), p["algorithms"])
     if not tracks:
         raise StageInputError(f"{exp.root}: localize/trajectory.parquet has no estimates to score")
     for g in dict.fromkeys(tr["tag"] for tr in tracks if tr["tag"] not in levers):
