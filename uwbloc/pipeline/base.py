@@ -519,11 +519,12 @@ def map_units(unit: Callable[[Any], Any], jobs: Iterable, n: int, local: bool = 
     """``unit(job)`` for every job, results in job order: through the context's unit map (a
     cluster's workers) when one is set, there are two or more jobs and ``local`` is False;
     else here, one job at a time, through ``here`` when given (the same unit with this
-    process's caches; jobs may then be a generator: one job in memory at a time)."""
+    process's caches). ``jobs`` may be a generator: the map takes jobs as it has room for them
+    (here one at a time; a cluster a few per worker), so they need not all be in memory."""
     m = _UNIT_MAP.get()
     if m is None or local or n < 2:
         return map(here or unit, jobs)
-    return m(unit, list(jobs))
+    return m(unit, iter(jobs))
 
 
 def load_stages() -> None:

@@ -93,24 +93,37 @@ def run_step(folder: str, stages: list[str], named: bool, force: bool = False, o
         return {"folder": folder, "error": str(e), "host": host}
 
 
-def _on_workers(unit, jobs: list) -> Iterator:
+def _on_workers(unit, jobs: Iterator) -> Iterator:
     """A stage's units (localize: one per tag) as tasks of the cluster this task runs on; the
     task leaves its worker thread while it waits (``worker_client``), so its own worker runs
     units too. Each unit writes its partition to the shared stage folder and returns its
-    document; results come back in job order, so the outputs are the serial run's."""
+    document; results come back in job order, so the outputs are the serial run's. Jobs are
+    taken from ``jobs`` as tasks finish, ``IN_FLIGHT`` per worker thread submitted at a time,
+    so this task holds a few tags' inputs, not every tag's."""
+    from collections import deque
+
     from distributed import worker_client  # lazy: only inside a Dask task
 
     with worker_client() as client:
         # one small graph per job (a tag's input, a few MB), placed by the scheduler on the least
         # busy worker: scattered data would stay on this worker and pull its tasks here
         code = code_hash()
-        futures = [client.submit(checked_unit, unit, code, job, pure=False) for job in jobs]
+        room = max(2, IN_FLIGHT * sum(client.nthreads().values()))
+        futures: deque = deque()
         try:
-            for f in futures:
-                yield f.result()
+            for job in jobs:
+                futures.append(client.submit(checked_unit, unit, code, job, pure=False))
+                del job
+                if len(futures) >= room:
+                    yield futures.popleft().result()
+            while futures:
+                yield futures.popleft().result()
         finally:
             for f in futures:
                 f.cancel()
+
+
+IN_FLIGHT = 2   # unit tasks submitted per worker thread: one running, one queued behind it
 
 
 def checked_unit(unit, expected_code: str, job):
