@@ -31,6 +31,7 @@ from __future__ import annotations
 import os
 import socket
 import uuid
+from collections import deque
 from collections.abc import Iterator
 from dataclasses import asdict
 from pathlib import Path
@@ -100,8 +101,6 @@ def _on_workers(unit, jobs: Iterator) -> Iterator:
     document; results come back in job order, so the outputs are the serial run's. Jobs are
     taken from ``jobs`` as tasks finish, ``IN_FLIGHT`` per worker thread submitted at a time,
     so this task holds a few tags' inputs, not every tag's."""
-    from collections import deque
-
     from distributed import worker_client  # lazy: only inside a Dask task
 
     with worker_client() as client:
