@@ -404,11 +404,14 @@ def run_ekf(inp: EstimatorInput, params: dict, form: str, algorithm: str, smooth
     rows = np.nonzero(e_k >= 0)[0]
     X = xs[e_k[rows]].copy()
     P = Ps[e_k[rows]].copy()
-    # predict each reported state over its (small) dt to the set time
-    for i in np.nonzero(dt[rows] > 0)[0]:
-        F = transition(dt[rows][i], D)
+    # predict each reported state over its (small) dt to the set time (dt of the reported rows
+    # taken once: indexing dt[rows] inside the loop made it quadratic in the sets, 11 s for one
+    # tag's 10^5 sets)
+    dt_r = dt[rows]
+    for i in np.nonzero(dt_r > 0)[0]:
+        F = transition(dt_r[i], D)
         X[i] = F @ X[i]
-        P[i] = F @ P[i] @ F.T + process_noise(dt[rows][i], D, sigma_a, model)
+        P[i] = F @ P[i] @ F.T + process_noise(dt_r[i], D, sigma_a, model)
     m = len(rows)
     pos = np.zeros((m, 3))
     vel = np.zeros((m, 3))
