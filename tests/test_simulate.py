@@ -75,11 +75,31 @@ def test_truth_round_trip_and_errors(tmp_path):
     assert r2.vel is None and r2.quat is None and r2.pos.shape == (2, 3)
     for body, msg in [("t,x,y\n0,1,2\n", "missing z"), ("t,x,y,z,vx\n0,1,2,3,4\n", "must come together"),
                       ("t,x,y,z\n0,1,2\n", ":2: expected 4 fields"), ("t,x,y,z\n0,1,a,3\n", ":2: not a number"),
-                      ("t,x,y,z\n1,1,2,3\n1,1,2,3\n", "not strictly increasing"), ("t,x,y,z\n", "no ground-truth rows")]:
+                      ("t,x,y,z\n1,1,2,3\n1,1,2,3\n", "not strictly increasing"), ("t,x,y,z\n", "no ground-truth rows"),
+                      ("t,x,y,z\n0,1,2,3 # a note\n", ":2: not a number"), ("t,x,y,z\n0,1,nan,3\n", ":2: non-finite"),
+                      ("t,x,y,z\n0,1,2,3\n1,1,2,3,4\n", ":3: expected 4 fields")]:
         bad = tmp_path / "bad.csv"
         bad.write_text(body)
         with pytest.raises(UwblocError, match=msg):
             read_truth_csv(bad)
+
+
+def test_truth_fast_reader_gives_the_line_parsers_floats(tmp_path, monkeypatch):
+    """The C reader a well-formed file goes through gives bit for bit the floats the line-by-line
+    parser (``float()``) gives: 6-decimal and 17-digit values, comments and blank lines."""
+    from uwbloc.io.formats import uwbloc_truth
+
+    rng = np.random.default_rng(5)
+    a = np.cumsum(np.abs(rng.normal(size=(3000, 7))) * 10.0 ** rng.integers(-3, 5, size=(3000, 7)), axis=0)
+    rows = [",".join(repr(float(v)) if i % 2 else f"{v:.6f}" for v in r) for i, r in enumerate(a)]
+    p = tmp_path / "t.csv"
+    p.write_text("# made here\nt,x,y,z,vx,vy,vz\n" + "\n".join(rows[:1500]) + "\n\n# half way\n" + "\n".join(rows[1500:]) + "\n")
+    fast = read_truth_csv(p)
+    monkeypatch.setattr(uwbloc_truth, "_parse_fast", lambda text: None)
+    slow = read_truth_csv(p)
+    for f in ("t", "pos", "vel"):
+        assert getattr(fast, f).tobytes() == getattr(slow, f).tobytes(), f
+    assert fast.t.shape == (3000,)
 
 
 # --- core simulator ---------------------------------------------------------------------------

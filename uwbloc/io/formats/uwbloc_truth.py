@@ -17,6 +17,8 @@ A header line naming the columns, then one row per truth sample::
 
 from __future__ import annotations
 
+import io
+import re
 from pathlib import Path
 
 import numpy as np
@@ -67,6 +69,9 @@ def read_truth_csv(path: str | Path) -> Truth:
         raise UwblocError(f"{path}: ground-truth file not found") from None
     except UnicodeDecodeError as e:
         raise UwblocError(f"{path}: not ASCII text at byte {e.start}") from None
+    fast = _parse_fast(text)
+    if fast is not None:
+        return _truth(path, *fast)
     header: list[str] | None = None
     rows: list[list[float]] = []
     for lineno, raw in enumerate(text.splitlines(), start=1):
@@ -97,7 +102,45 @@ def read_truth_csv(path: str | Path) -> Truth:
         rows.append(vals)
     if header is None or not rows:
         raise UwblocError(f"{path}: no ground-truth rows")
-    a = np.array(rows, dtype=float)
+    return _truth(path, header, np.array(rows, dtype=float))
+
+
+def _parse_fast(text: str) -> tuple[list[str], np.ndarray] | None:
+    """(header, rows) of a well-formed file through numpy's C reader (``np.loadtxt``: the same
+    correctly rounded floats as ``float()``), or None for anything else: the line-by-line
+    parser then reads it and names the file and line of what is wrong. A day's truth is
+    ~10^6 lines per tag, 0.6 s a tag line by line."""
+    lines = text.splitlines()
+    for i, raw in enumerate(lines):
+        line = raw.strip()
+        if line and not line.startswith("#"):
+            break
+    else:
+        return None
+    header = [f.strip() for f in line.split(",")]
+    if (any(c not in header for c in POS) or len(set(header)) != len(header)
+            or any(0 < sum(c in header for c in g) < len(g) for g in (VEL, QUAT))):
+        return None
+    body = "\n".join(lines[i + 1:])
+    if _COMMENT_INSIDE.search(body):   # np.loadtxt would cut "1,2 # x" at the '#'; the rules refuse it
+        return None
+    import warnings
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")   # "input contained no data": None below, then the line parser's error
+            a = np.loadtxt(io.StringIO(body), delimiter=",", comments="#", ndmin=2, dtype=float)
+    except ValueError:
+        return None
+    if not a.shape[0] or a.shape[1] != len(header) or not np.isfinite(a).all():
+        return None
+    return header, a
+
+
+_COMMENT_INSIDE = re.compile(r"^[ \t]*[^#\s][^\n]*#", re.M)
+
+
+def _truth(path: Path, header: list[str], a: np.ndarray) -> Truth:
     col = {c: i for i, c in enumerate(header)}
     t = a[:, col["t"]]
     bad = np.flatnonzero(np.diff(t) <= 0)
