@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import io
 import re
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -124,8 +125,6 @@ def _parse_fast(text: str) -> tuple[list[str], np.ndarray] | None:
     body = "\n".join(lines[i + 1:])
     if _COMMENT_INSIDE.search(body):   # np.loadtxt would cut "1,2 # x" at the '#'; the rules refuse it
         return None
-    import warnings
-
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")   # "input contained no data": None below, then the line parser's error
