@@ -36,7 +36,6 @@ from uwbloc.io.parquet import dictionary_codes
 ROW = "_row"       # each row's number in the input table
 
 
-
 def _plain(field: pa.Field) -> pa.Field:
     return field.with_type(field.type.value_type) if pa.types.is_dictionary(field.type) else field
 
@@ -126,7 +125,7 @@ class Spill:
             tabs.append(t if cols is None else t.select(cols))
         t = pa.concat_tables(tabs) if tabs else self.schema.empty_table()
         row = t.column(ROW).to_numpy()
-        if len(row) > 1 and np.any(np.diff(row) < 0):   # the writer keeps input order; never rely on it blindly
+        if len(row) > 1 and np.any(np.diff(row) < 0):   # written in input order, segment by segment: a check
             t = t.take(pa.array(np.argsort(row, kind="stable")))
         if t.num_rows != self.counts[i]:
             raise ValueError(f"{self.folder}: group {i} has {t.num_rows} rows on disk, {self.counts[i]} written")

@@ -41,7 +41,7 @@ from uwbloc.config import Experiment
 from uwbloc.core import association as asc
 from uwbloc.core import metrics
 from uwbloc.core.association import OffsetEstimate, TruthSeries
-from uwbloc.core.groups import factorize_coded, group_rows
+from uwbloc.core.groups import factorize_coded, first_seen, group_rows
 from uwbloc.errors import ConfigError, StageInputError, UwblocError
 from uwbloc.io import mcap_encode as menc
 from uwbloc.io import parquet
@@ -131,21 +131,22 @@ def _tracks(tab: pa.Table, algorithms: list[str] | None) -> list[dict]:
         if c not in tab.column_names:
             raise StageInputError(f"localize/trajectory.parquet has no column {c!r} (columns: {tab.column_names})")
     n = tab.num_rows
-    alg = _str_col(tab, "algorithm")
-    tag = _str_col(tab, "tag")
+    # ids as dictionary codes (one Python string per distinct id, not per estimate)
+    alg_c, alg_v = dictionary_codes(tab, "algorithm")
+    tag_c, tag_v = dictionary_codes(tab, "tag")
     t = _col(tab, "t", n)
     pos = np.c_[_col(tab, "x", n), _col(tab, "y", n), _col(tab, "z", n)]
     pos[:, 2] = np.where(np.isfinite(pos[:, 2]), pos[:, 2], 0.0)
     vel = np.c_[_col(tab, "vx", n), _col(tab, "vy", n), _col(tab, "vz", n)]
     out = []
-    names = list(dict.fromkeys(alg.tolist()))
+    names = alg_v[first_seen(alg_c)].tolist()
     if algorithms is not None:
         missing = [a for a in algorithms if a not in names]
         if missing:
             raise StageInputError(f"[score] algorithms: {missing} not in localize/trajectory.parquet (has {names})")
         names = [a for a in names if a in algorithms]
     rank = {a: i for i, a in enumerate(names)}
-    groups = [(key, rows) for key, rows in group_rows(alg, tag) if key[0] in rank]
+    groups = [((alg_v[a], tag_v[g]), rows) for (a, g), rows in group_rows(alg_c, tag_c) if alg_v[a] in rank]
     groups.sort(key=lambda kr: rank[kr[0][0]])   # stable: per algorithm, its tags in order of appearance
     for (a, g), rows in groups:
         idx = rows[np.isfinite(t[rows])]
@@ -379,7 +380,6 @@ class _Scoring:
         self.scores: dict[str, dict] = {}
         self.windows: dict[str, list] = {}
         self.errors = None   # errors.parquet's writer while the tracks are scored
-        self.truth_cols: dict[str, list] = {k: [] for k in TRUTH_TRACK.names}
         self.msgs = MessageBuffer()   # written in (time, group, topic) order
         self.tum_files: list[str] = []
 
@@ -446,27 +446,32 @@ class _Scoring:
         self.msgs.add(ti, f"{topic}/pose", "foxglove.PoseInFrame", t_ns, _pose_encoder(t_ns, pos, None))
 
     def truth_tracks(self, truths: dict[str, _Truth], tags: list[str], channel: int) -> None:
-        """truth_track.parquet: each tag's truth at the truth's own rate, on the UWB clock."""
-        T = self.truth_cols
-        for g in tags:
-            series = truths[g].series
-            t_uwb = series.t - self.offset
-            a = asc.associate(series, t_uwb, offset_s=self.offset, max_gap_s=truths[g].gap,
-                              lever=self.levers.get(g, np.zeros(3)))
-            m = a.ok
-            T["tag"] += [g] * int(m.sum())
-            T["t"].append(t_uwb[m])
-            T["t_truth"].append(series.t[m])
-            for j, c in enumerate(("x", "y", "z")):
-                T[c].append(a.pos[m, j])
-            for j, c in enumerate(("vx", "vy", "vz")):
-                T[c].append(a.vel[m, j])
-            idx = np.nonzero(m)[0]
-            q = a.quat[idx] if a.quat is not None else None
-            t_ns = menc.ns(t_uwb[idx])
-            self.msgs.add(channel, f"/score/truth/{g}/pose", "foxglove.PoseInFrame", t_ns,
-                          _pose_encoder(t_ns, a.pos[idx], q))
-        self.ctx.write_table("truth_track", _masked(T, ("vx", "vy", "vz")), TRUTH_TRACK)
+        """truth_track.parquet: each tag's truth at the truth's own rate, on the UWB clock (written
+        tag by tag)."""
+        with self.ctx.table_writer("truth_track", TRUTH_TRACK) as w:
+            for g in tags:
+                self._truth_track(w, truths[g], g, channel)
+
+    def _truth_track(self, w, truth: "_Truth", g: str, channel: int) -> None:
+        T: dict[str, list] = {k: [] for k in TRUTH_TRACK.names}
+        series = truth.series
+        t_uwb = series.t - self.offset
+        a = asc.associate(series, t_uwb, offset_s=self.offset, max_gap_s=truth.gap,
+                          lever=self.levers.get(g, np.zeros(3)))
+        m = a.ok
+        T["tag"] += [g] * int(m.sum())
+        T["t"].append(t_uwb[m])
+        T["t_truth"].append(series.t[m])
+        for j, c in enumerate(("x", "y", "z")):
+            T[c].append(a.pos[m, j])
+        for j, c in enumerate(("vx", "vy", "vz")):
+            T[c].append(a.vel[m, j])
+        idx = np.nonzero(m)[0]
+        q = a.quat[idx] if a.quat is not None else None
+        t_ns = menc.ns(t_uwb[idx])
+        self.msgs.add(channel, f"/score/truth/{g}/pose", "foxglove.PoseInFrame", t_ns,
+                      _pose_encoder(t_ns, a.pos[idx], q))
+        w.add(_masked(T, ("vx", "vy", "vz")))
 
     def write_recording(self) -> None:
         with self.ctx.recording("score") as rec:
