@@ -7,8 +7,14 @@ memory: target flat and <= 2 GB). Then the largest
 size again on a 2-worker LocalCluster (``--engine local --workers 2``: the folder's tags are
 tasks of their own), against the serial run, with the bytes of every artifact compared.
 
+Then one tag's growth, which the 100-tag sizes hide until 1e7 (there a tag has 10^5 sets):
+``uwbloc localize`` of a single-tag day of ``TAG_SETS`` sets, its time less a run with nothing
+to do (the process start-up), and the exponent between the two. A loop that indexed a whole
+array once per set made localize quadratic in a tag's length (one tag's 10^5 sets 17.4 s
+instead of 6.3 s) and showed only in a 10^7-set run; this entry shows it in a minute.
+
 The sizes are ``SETS``; ``UWBLOC_BENCH_BUILDING_SETS=10000,100000,1000000`` sets others (10^6
-sets take about 3 min and 3-4 GB here). Every run is a real CLI process importing a frozen
+sets take about 3 min here). Every run is a real CLI process importing a frozen
 copy of the package, on a fresh copy of the generated folder, after one untimed warm-up.
 """
 
@@ -26,6 +32,7 @@ from pathlib import Path
 from bench.bench_scale import _artifacts, _frozen
 
 SETS = (10_000, 100_000)
+TAG_SETS = (10_000, 100_000)   # one tag's sets (17 min and 2.8 h at 10 Hz)
 TAGS, RATE_HZ = 100, 10
 DAY_SETS = TAGS * RATE_HZ * 86_400
 
@@ -100,7 +107,25 @@ def run() -> list[dict]:
              "met": same, "detail": {"same_bytes": same, "files": len(x), "cluster_peak_rss_GB": rss_cl / 1e9,
                                      "loadavg": os.getloadavg(), "cpus": os.cpu_count()}},
         ]
+        out.append(_one_tag(pkg, d))
         return out
+
+
+def _one_tag(pkg: Path, d: Path) -> dict:
+    """One tag's localize at ``TAG_SETS`` sets: seconds above the start-up, and their exponent."""
+    secs = []
+    for i, n in enumerate(TAG_SETS):
+        src = d / f"tag{n}"
+        _timed(pkg, src, "simulate-building", str(src), "--seed", str(41 + i), "--tags", "1",
+               "--hours", repr(n / (RATE_HZ * 3600.0)), "-q")
+        _timed(pkg, src, "run", str(src), "--until", "localize", "-q")      # inputs, and the warm-up
+        t, _ = _timed(pkg, src, "localize", str(src), "--force", "-q")
+        t0, _ = _timed(pkg, src, "localize", str(src), "-q")                # fresh: start-up only
+        secs.append(max(t - t0, 1e-3))
+    exp = math.log(secs[1] / secs[0]) / math.log(TAG_SETS[1] / TAG_SETS[0])
+    return {"name": f"one tag's localize growth exponent, {TAG_SETS[0]} -> {TAG_SETS[1]} sets", "value": exp,
+            "unit": "", "target": "<= 1.05 (linear in a tag's length)", "met": bool(exp <= 1.05),
+            "detail": {"seconds_above_start_up": secs}}
 
 
 if __name__ == "__main__":
