@@ -3,7 +3,8 @@
 Reads ``stamp/ranges.parquet`` when the stamp stage applies to the experiment, else
 ``ingest/ranges.parquet``; writes ``trim/ranges.parquet`` with the same columns, every row
 kept, ``valid``/``reason`` updated (first reason wins). Rules: :mod:`uwbloc.core.trim`;
-options ``[trim]``: docs/calibration.md.
+options ``[trim]``: docs/calibration.md. A series never spans two tags, so the stage works
+one tag at a time (:func:`_run`): memory is one tag's rows and one piece of the input.
 """
 
 from __future__ import annotations
