@@ -197,6 +197,7 @@ class MessageBuffer:
         ts = [t if q is None else t[q] for t, q in zip(self._t, perm)]
         logs = [rec.channel(n, s) for n, s in zip(self._names, self._schemas)]
         sizes = [len(t) for t in ts]
+        group_of, topic_of = np.asarray(self._g, np.int64), np.asarray(self._k, np.int64)
         cursor = [0] * len(ts)
         blocks: dict[int, tuple[int, list]] = {}
         enc, block = self._enc, self.BLOCK
@@ -213,8 +214,7 @@ class MessageBuffer:
             t = np.concatenate([ts[si][lo:hi] for si, lo, hi in parts])
             stream = np.concatenate([np.full(hi - lo, si, np.int64) for si, lo, hi in parts])
             local = np.concatenate([np.arange(lo, hi) if perm[si] is None else perm[si][lo:hi] for si, lo, hi in parts])
-            g = np.asarray(self._g, np.int64)[stream]
-            k = np.asarray(self._k, np.int64)[stream]
+            g, k = group_of[stream], topic_of[stream]
             order = np.lexsort((rank[k], g, t))   # last key first; lexsort is stable
             for i, si, li, ki in zip(t[order].tolist(), stream[order].tolist(), local[order].tolist(),
                                      k[order].tolist()):

@@ -46,8 +46,12 @@ class Spill:
 
     def __init__(self, folder: Path, key: str, ids: dict, counts: list[int], schema: pa.Schema):
         self.folder, self.key, self.ids, self.counts, self.schema = Path(folder), key, ids, counts, schema
-        self.values = list(ids)
         self.distinct: dict[str, set] = {}
+
+    @property
+    def values(self) -> list:
+        """Each group's key value, by group id (ids are numbered in order of first appearance)."""
+        return list(self.ids)
 
     MAX_OPEN = 256   # group files open at once; a group past that starts a new segment file
 
@@ -99,7 +103,6 @@ class Spill:
         g = lut[np.where(codes < 0, len(values) - 1, codes)]
         for i, c in enumerate(np.bincount(g, minlength=len(self.ids)).tolist()):
             self.counts[i] += c
-        self.values = list(self.ids)
         return g
 
     def group_ids(self, piece: pa.Table) -> np.ndarray:

@@ -75,8 +75,7 @@ def apply_calibration(tags, nodes, d: np.ndarray, calib: pa.Table | None,
 
 def _run(ctx: StageContext) -> dict:
     """Streams trim's table piece by piece (every range is corrected on its own): the stage's
-    memory is one piece's plus, per node, the valid ranges' corrections and sigmas (for the
-    summary's mean and median)."""
+    memory is one piece's plus the summary's running figures (:class:`_Stats`)."""
     p = ctx.params
     calib = _read_calibration(ctx)
     schema = applied_schema(parquet.read_schema(ctx.input_path("trim", "ranges.parquet")))
@@ -165,8 +164,9 @@ class _Mean:
 
 def _median_of_counts(counts: dict[float, int]) -> float:
     """``np.median`` of the values each repeated its count of times, from the counts alone."""
-    vals = np.array(sorted(counts), float)
-    cum = np.cumsum([counts[v] for v in sorted(counts)])
+    keys = sorted(counts)
+    vals = np.array(keys, float)
+    cum = np.cumsum([counts[v] for v in keys])
     n = int(cum[-1])
     lo = vals[int(np.searchsorted(cum, (n - 1) // 2, side="right"))]
     hi = vals[int(np.searchsorted(cum, n // 2, side="right"))]

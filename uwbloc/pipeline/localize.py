@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import sys
 from collections import Counter
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -341,19 +340,10 @@ def _run(ctx: StageContext) -> dict:
     done = map_units(_unit, jobs, len(todo), local=units.has_joint(), here=units.here)
     for (key, _), doc in zip(todo, ctx.progress(done, total=len(todo), description="localize per tag")):
         docs[key] = doc
-    anchors = _AnchorColumns(per_tag.anchor_ids, per_tag.anchors, per_tag.anchor_known)
-    del units, per_tag
+    del units
     spill.remove()
-    _assemble(ctx, exp, p, store, [(key, docs[key]) for key in keys], anchors, summary)
+    _assemble(ctx, exp, p, store, [(key, docs[key]) for key in keys], per_tag, summary)
     return summary
-
-
-@dataclass
-class _AnchorColumns:
-    """The estimator inputs' anchor columns (the same for every tag)."""
-    anchor_ids: list[str]
-    anchors: np.ndarray
-    anchor_known: np.ndarray
 
 
 class _Collect:
@@ -444,9 +434,10 @@ def _unit(job: dict, truths: dict | None = None) -> dict:
     return doc
 
 
-def _assemble(ctx: StageContext, exp: Experiment, p: dict, store, parts: list[tuple[str, dict]], first, summary):
+def _assemble(ctx: StageContext, exp: Experiment, p: dict, store, parts: list[tuple[str, dict]], inputs, summary):
     """The stage's outputs from its partitions, in tag order, warnings in the stage's order
-    (every tag's set-up, then every result's, then the bound's)."""
+    (every tag's set-up, then every result's, then the bound's); ``inputs``: the tags' inputs
+    (:class:`TagInputs`), for their shared anchor columns."""
     for i in (0, 1):
         for _, d in parts:
             for m in d["warnings"][i]:
@@ -470,7 +461,7 @@ def _assemble(ctx: StageContext, exp: Experiment, p: dict, store, parts: list[tu
             if name == "trajectory" and ext_tracks:
                 w.add(ext.trajectory_table())
     anchor_est = {alg: store.load_array(key, f"anchor_est.{alg}") for key, d in parts for alg in d["anchor_est"]}
-    _write_anchors(ctx, exp, first, anchor_est)
+    _write_anchors(ctx, exp, inputs, anchor_est)
     for _, d in parts:
         for m in d["warnings"][2]:
             ctx.warn(m)
@@ -481,7 +472,7 @@ def _assemble(ctx: StageContext, exp: Experiment, p: dict, store, parts: list[tu
                 if d["bound"]:
                     w.add(store.read_table(key, "pcrlb"))
         summary["pcrlb_rmse_m"] = bound
-    _write_mcap(ctx, store, parts, first.anchor_ids, first.anchors, anchor_est, ext_tracks)
+    _write_mcap(ctx, store, parts, inputs.anchor_ids, inputs.anchors, anchor_est, ext_tracks)
     summary["range_status"] = counts
 
 

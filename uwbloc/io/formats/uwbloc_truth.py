@@ -82,15 +82,9 @@ def read_truth_csv(path: str | Path) -> Truth:
         fields = [f.strip() for f in line.split(",")]
         if header is None:
             header = fields
-            missing = [c for c in POS if c not in header]
-            if missing:
-                raise UwblocError(f"{path}:{lineno}: header must name columns t,x,y,z; missing {','.join(missing)}")
-            for group in (VEL, QUAT):
-                have = [c for c in group if c in header]
-                if have and len(have) != len(group):
-                    raise UwblocError(f"{path}:{lineno}: columns {','.join(group)} must come together")
-            if len(set(header)) != len(header):
-                raise UwblocError(f"{path}:{lineno}: duplicated column name in header")
+            problem = _header_problem(header)
+            if problem:
+                raise UwblocError(f"{path}:{lineno}: {problem}")
             continue
         if len(fields) != len(header):
             raise UwblocError(f"{path}:{lineno}: expected {len(header)} fields, got {len(fields)}")
@@ -106,6 +100,20 @@ def read_truth_csv(path: str | Path) -> Truth:
     return _truth(path, header, np.array(rows, dtype=float))
 
 
+def _header_problem(header: list[str]) -> str | None:
+    """What is wrong with a header line's column names, or None."""
+    missing = [c for c in POS if c not in header]
+    if missing:
+        return f"header must name columns t,x,y,z; missing {','.join(missing)}"
+    for group in (VEL, QUAT):
+        have = [c for c in group if c in header]
+        if have and len(have) != len(group):
+            return f"columns {','.join(group)} must come together"
+    if len(set(header)) != len(header):
+        return "duplicated column name in header"
+    return None
+
+
 def _parse_fast(text: str) -> tuple[list[str], np.ndarray] | None:
     """(header, rows) of a well-formed file through numpy's C reader (``np.loadtxt``: the same
     correctly rounded floats as ``float()``), or None for anything else: the line-by-line
@@ -119,8 +127,7 @@ def _parse_fast(text: str) -> tuple[list[str], np.ndarray] | None:
     else:
         return None
     header = [f.strip() for f in line.split(",")]
-    if (any(c not in header for c in POS) or len(set(header)) != len(header)
-            or any(0 < sum(c in header for c in g) < len(g) for g in (VEL, QUAT))):
+    if _header_problem(header):
         return None
     body = "\n".join(lines[i + 1:])
     if _COMMENT_INSIDE.search(body):   # np.loadtxt would cut "1,2 # x" at the '#'; the rules refuse it
