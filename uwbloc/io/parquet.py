@@ -116,10 +116,12 @@ class TableWriter:
         self.tmp = self._ctx.__enter__()
         return self
 
-    def add(self, t: pa.Table) -> None:
+    def add(self, t: pa.Table, flush: bool = True) -> None:
+        """Buffer ``t``; ``flush=False``: no row group ends after it (the caller's unit, e.g. one
+        tag's rows in pieces, stays in the row group it would fill as one table)."""
         self.buf.append(t)
         self.rows += t.num_rows
-        if self.rows >= self.row_group:
+        if flush and self.rows >= self.row_group:
             self._flush()
 
     def _flush(self) -> None:

@@ -89,6 +89,9 @@ class PartitionStore:
             with atomic_path(self.folder(key) / f"{name}.npy") as tmp, open(tmp, "wb") as f:
                 np.save(f, np.asarray(a), allow_pickle=False)
 
+    def has_array(self, key: str, name: str) -> bool:
+        return (self.folder(key) / f"{name}.npy").is_file()
+
     def load_array(self, key: str, name: str) -> np.ndarray:
         return np.load(self.folder(key) / f"{name}.npy", allow_pickle=False)
 

@@ -212,3 +212,36 @@ class GroupArrays:
         if len(a) != hi - lo:
             raise ValueError(f"{self.folder}/{i}.{self.name}: {len(a)} entries from {lo}, {hi - lo} asked")
         return a
+
+
+class ArrayShelf:
+    """Tuples of arrays by integer key in ``.npy`` files of a scratch folder, each file read
+    back and deleted by :meth:`pop`: a sequential pass's per-chunk results held on disk for a
+    pass in the other direction (the smoothing bound's backward pass over the forward one's
+    chunks, ``uwbloc.core.estimators.pcrlb.BoundChunks``). Used as a context manager: the
+    folder is removed on the way out, whatever happened."""
+
+    def __init__(self, folder: str | Path):
+        self.folder = Path(folder)
+        self.sizes: dict[int, int] = {}
+
+    def __enter__(self) -> "ArrayShelf":
+        shutil.rmtree(self.folder, ignore_errors=True)
+        self.folder.mkdir(parents=True)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        shutil.rmtree(self.folder, ignore_errors=True)
+
+    def __setitem__(self, key: int, arrays: tuple) -> None:
+        for i, a in enumerate(arrays):
+            np.save(self.folder / f"{int(key)}.{i}.npy", np.asarray(a), allow_pickle=False)
+        self.sizes[int(key)] = len(arrays)
+
+    def pop(self, key: int) -> tuple:
+        out = []
+        for i in range(self.sizes.pop(int(key))):
+            f = self.folder / f"{int(key)}.{i}.npy"
+            out.append(np.load(f, allow_pickle=False))
+            f.unlink()
+        return tuple(out)

@@ -47,7 +47,7 @@ from uwbloc.errors import ConfigError, StageInputError
 from uwbloc.io import parquet
 from uwbloc.io.parquet import dictionary_codes
 from uwbloc.io.partitions import PartitionStore
-from uwbloc.io.spill import Spill
+from uwbloc.io.spill import ArrayShelf, Spill
 from uwbloc.io import mcap_encode as menc
 from uwbloc.io.formats import get_truth_reader
 from uwbloc.io.mcap_io import to_ns
@@ -394,6 +394,7 @@ class _Units:
 
 
 PIECE_ROWS = 1 << 18   # rows per piece of apply's table while it is grouped by tag
+CHUNK_SETS = 1 << 15   # sets per time chunk of a tag's filters and bound (about 55 min at 10 Hz)
 _OUTPUT_COLUMNS = ("set_index", "t_package", "slot", "n_slots", "t_node", "node", "distance_m", "valid", "reason",
                    "sigma_m")   # what _Outputs reads of apply's table (range_times: t_node, else the slots)
 
@@ -413,22 +414,33 @@ def _unit(job: dict, truths: dict | None = None) -> dict:
     (inp, fprm, noise), w_setup, part, tune_rows = job.get("pre") or _setup(exp, p, job["inp"])
     joint = job.get("joint", {})
     w_result, w_bound = _Collect(), _Collect()
-    out = _Outputs(job["rows"], exp.slot_s)
-    rows = np.arange(job["rows"].num_rows)
-    for alg in p["algorithms"]:
-        res = joint.get(alg) or _estimate(exp, p, alg, inp, fprm, noise)
-        res.validate(inp)
-        _check_result(w_result, alg, inp, res, part, noise)
-        out.add(alg, inp, res, rows, job["k"], job["j"], job["dup"])
-    bound_cols, bound = _pcrlb_piece(w_bound, exp, inp, p, {} if truths is None else truths)
-    st.write_table(key, "trajectory", out.trajectory_table())
-    st.write_table(key, "ranges_used", out.ranges_used_table())
+    out = _Outputs(job["rows"], exp.slot_s, st, key)
+    k, j, dup = job["k"], job["j"], job["dup"]
+    in_set_order = bool(np.all(np.diff(k) >= 0))   # then a chunk's rows of the table are one slice
+    for m, alg in enumerate(p["algorithms"]):
+        ch = None if alg in joint else _chunks(exp, p, alg, inp, fprm, noise)
+        if ch is None:   # one piece: the whole recording
+            res = joint.get(alg) or _estimate(exp, p, alg, inp, fprm, noise)
+            res.validate(inp)
+            _check_result(w_result, alg, inp, len(res.t), res.extras, res.smoothed, part, noise)
+            out.add(alg, inp, res, np.arange(len(k)), k, j, dup)
+            out.flush(m, 0)
+            continue
+        cuts = ch.cuts(CHUNK_SETS) if in_set_order else [(0, inp.n_sets)]
+        n_est = 0
+        for c, (lo, hi) in enumerate(cuts):   # time chunks, the filter's state carried (EkfChunks)
+            res = ch.run(lo, hi)
+            inp_c = inp if len(cuts) == 1 else inp.rows(lo, hi)
+            res.validate(inp_c)
+            a, b = np.searchsorted(k, [lo, hi]) if len(cuts) > 1 else (0, len(k))
+            out.add(alg, inp_c, res, np.arange(a, b), k[a:b] - lo, j[a:b], dup[a:b])
+            out.flush(m, c)
+            n_est += len(res.t)
+        _check_result(w_result, alg, inp, n_est, ch.extras(), False, part, noise)
+    bound = _pcrlb_piece(w_bound, exp, inp, p, {} if truths is None else truths, st, key)
     st.write_table(key, "tuning", parquet.to_table({f.name: tune_rows.get(f.name, []) for f in TUNING}, TUNING))
-    if bound_cols is not None:
-        st.write_table(key, "pcrlb", parquet.to_table(bound_cols, PCRLB))
-    tracks, arrays = out.piece_arrays()
-    st.save_arrays(key, arrays)
-    doc = {"tag": inp.tag, "summary": part, "bound": bound, "counts": out.counts, "tracks": tracks,
+    st.save_arrays(key, {f"anchor_est.{alg}": est for alg, est in out.anchor_est.items()})
+    doc = {"tag": inp.tag, "summary": part, "bound": bound, "counts": out.counts, "tracks": out.tracks,
            "warnings": [w_setup.list, w_result.list, w_bound.list], "anchor_est": sorted(out.anchor_est)}
     st.commit(key, doc)
     return doc
@@ -456,8 +468,10 @@ def _assemble(ctx: StageContext, exp: Experiment, p: dict, store, parts: list[tu
     summary["external"] = [e["name"] for e in p["external"]]
     for name, schema in (("trajectory", TRAJECTORY), ("ranges_used", RANGES_USED), ("tuning", TUNING)):
         with ctx.table_writer(name, schema, name) as w:
-            for key, _ in parts:
-                w.add(store.read_table(key, name))
+            for key, d in parts:   # a tag's pieces, then a row group may end (as with one table per tag)
+                pieces = [name] if name == "tuning" else [f"{name}.{pc}" for tr in d["tracks"] for pc in tr[3]]
+                for i, piece in enumerate(pieces):
+                    w.add(store.read_table(key, piece), flush=i == len(pieces) - 1)
             if name == "trajectory" and ext_tracks:
                 w.add(ext.trajectory_table())
     anchor_est = {alg: store.load_array(key, f"anchor_est.{alg}") for key, d in parts for alg in d["anchor_est"]}
@@ -551,6 +565,18 @@ def _estimate(exp: Experiment, p: dict, alg: str, inp, fprm: dict, noise):
         raise ConfigError(exp.config_path, f"localize.{alg}", "valid parameters", str(e)) from None
 
 
+def _chunks(exp: Experiment, p: dict, alg: str, inp, fprm: dict, noise):
+    """The algorithm's runner over time chunks (registered ``chunks``: the causal EKF family,
+    :class:`uwbloc.core.estimators.filtering.EkfChunks`), or None (the whole recording at once)."""
+    make = api.info(alg).chunks
+    if make is None:
+        return None
+    try:
+        return make(inp, _algorithm_params(p, alg, fprm, noise))
+    except ValueError as e:
+        raise ConfigError(exp.config_path, f"localize.{alg}", "valid parameters", str(e)) from None
+
+
 def _run_joint(exp: Experiment, p: dict, inputs: list, fprms: list[dict]) -> dict:
     """Multi-tag algorithms (registered ``multi_tag``, e.g. rigid-rts, selfloc): one call with
     every tag's input (and the lever arms where declared); their per-tag results by (alg, tag)."""
@@ -570,22 +596,23 @@ def _run_joint(exp: Experiment, p: dict, inputs: list, fprms: list[dict]) -> dic
     return joint
 
 
-def _check_result(ctx: StageContext, alg: str, inp, res, summary: dict, noise=None) -> None:
-    """Summary figures of one result, and the warnings a user must see (no estimate, a solver
-    that did not converge, a filter whose NIS is outside its chi-square interval, with its
-    likely cause: a low NIS after the identification inflated R for correlated range errors is
-    that inflation, not a written value)."""
-    ex = {kk: v for kk, v in res.extras.items()
+def _check_result(ctx: StageContext, alg: str, inp, n: int, extras: dict, smoothed: bool, summary: dict,
+                  noise=None) -> None:
+    """Summary figures of one result (``n`` estimates, its ``extras``), and the warnings a user
+    must see (no estimate, a solver that did not converge, a filter whose NIS is outside its
+    chi-square interval, with its likely cause: a low NIS after the identification inflated R
+    for correlated range errors is that inflation, not a written value)."""
+    ex = {kk: v for kk, v in extras.items()
           if _json_scalar(v) or (isinstance(v, dict) and all(_json_scalar(vv) for vv in v.values()))}
-    summary["estimates"][f"{alg}/{inp.tag}"] = {"n": len(res.t), "bound": api.info(alg).bound, **ex}
-    if res.extras.get("converged") is False:
-        ctx.warn(f"{alg}/{inp.tag}: the solver stopped after {res.extras.get('iterations')} iterations "
+    summary["estimates"][f"{alg}/{inp.tag}"] = {"n": n, "bound": api.info(alg).bound, **ex}
+    if extras.get("converged") is False:
+        ctx.warn(f"{alg}/{inp.tag}: the solver stopped after {extras.get('iterations')} iterations "
                  "without converging (raise max_iters; the estimate is the last iterate)")
-    if len(res.t) == 0:
+    if n == 0:
         ctx.warn(f"{alg}/{inp.tag}: no estimate (the filter could not be initialised: no set or window of "
                  f"ranges fixes a position with {inp.dimension + 1} or more anchors)")
-    nis, lo, hi = (res.extras.get(k) for k in ("mean_nis_per_dof", "nis_interval_lo", "nis_interval_hi"))
-    if nis is not None and lo is not None and not (lo <= nis <= hi) and not res.smoothed:
+    nis, lo, hi = (extras.get(k) for k in ("mean_nis_per_dof", "nis_interval_lo", "nis_interval_hi"))
+    if nis is not None and lo is not None and not (lo <= nis <= hi) and not smoothed:
         cause = (_low_nis_cause(noise) if nis < lo else "the noise is under-stated or the ranges hold outliers (NLOS): R or Q too "
                  "small, or non-Gaussian errors (a robust variant copes with them)")
         ctx.warn(f"{alg}/{inp.tag}: NIS per dof {nis:.3f} outside its 95 % interval [{lo:.3f}, {hi:.3f}]: {cause}")
@@ -625,7 +652,11 @@ class _Outputs:
                  ("cov_yy", "cov_pos", 1, 1), ("cov_yz", "cov_pos", 1, 2), ("cov_zz", "cov_pos", 2, 2),
                  ("cov_vxvx", "cov_vel", 0, 0), ("cov_vyvy", "cov_vel", 1, 1), ("cov_vzvz", "cov_vel", 2, 2))
 
-    def __init__(self, tab: pa.Table | None, slot_s: float):
+    def __init__(self, tab: pa.Table | None, slot_s: float, store=None, key: str = ""):
+        self.store, self.key = store, key
+        self.counts: dict[str, dict[str, int]] = {}
+        self.anchor_est: dict[str, np.ndarray] = {}
+        self.tracks: list[list] = []   # [algorithm, estimates, first time, its pieces] per algorithm
         self.new_piece()
         if tab is None:   # external trajectories only
             return
@@ -639,12 +670,26 @@ class _Outputs:
         self.setidx_in = _col(tab, "set_index").astype(np.int64)
 
     def new_piece(self) -> None:
-        """Start one tag's piece (the rows of its tables, its results' arrays)."""
+        """Start a piece: the rows of its tables, its results' arrays."""
         self.traj: dict[str, list] = {f.name: [] for f in TRAJECTORY}
         self.used: dict[str, list] = {f.name: [] for f in RANGES_USED}
-        self.counts: dict[str, dict[str, int]] = {}
         self.results: list[tuple[str, Any, Any]] = []
-        self.anchor_est: dict[str, np.ndarray] = {}
+
+    def flush(self, m: int, c: int) -> None:
+        """The piece (algorithm number m, time chunk c: one result) into the tag's partition:
+        its trajectory and ranges_used rows and what the MCAP needs of it."""
+        name = f"{m}.{c}"
+        self.store.write_table(self.key, f"trajectory.{name}", self.trajectory_table())
+        self.store.write_table(self.key, f"ranges_used.{name}", self.ranges_used_table())
+        (alg, n, t0), arrays = self.piece_arrays()
+        self.store.save_arrays(self.key, {f"{name}.{a}": v for a, v in arrays.items()})
+        if c == 0:
+            self.tracks.append([alg, 0, None, []])
+        tr = self.tracks[-1]
+        tr[1] += n
+        tr[2] = t0 if tr[2] is None else tr[2]
+        tr[3].append(name)
+        self.new_piece()
 
     @classmethod
     def external_piece(cls) -> "_Outputs":
@@ -717,26 +762,22 @@ class _Outputs:
         used = parquet.columns(self.used, ["t_node", "distance_m", "sigma_m", "innovation_m", "weight"])
         return parquet.to_table(used, RANGES_USED)
 
-    def piece_arrays(self) -> tuple[list[list], dict[str, np.ndarray]]:
-        """What the MCAP needs of the piece's results, as arrays: -> ([[algorithm, estimates,
-        first time], ...], {name: array}) (partitions keep them; :func:`_write_mcap` reads them)."""
-        tracks, arrays = [], {}
-        for m, (alg, inp, r) in enumerate(self.results):
-            n = len(r.t)
-            tracks.append([alg, n, float(np.min(r.t)) if n else None])
-            if not n:
-                continue
-            k = np.asarray(r.set_row, np.int64)
-            tr = np.nansum(np.diagonal(r.cov_pos, axis1=1, axis2=2), axis=1)
-            with np.errstate(invalid="ignore"):
-                sig = np.where(np.isfinite(tr), np.sqrt(tr), np.nan)
-            for name, a in (("t", r.t), ("pos", r.pos), ("set_index", inp.set_index[k]), ("nis", r.nis),
-                            ("nis_dof", r.nis_dof), ("n_used", r.n_used), ("n_rejected", r.n_rejected),
-                            ("innovation", r.innovation[k]), ("status", r.status[k]), ("sigma", sig)):
-                arrays[f"{m}.{name}"] = np.asarray(a)
-        for alg, est in self.anchor_est.items():
-            arrays[f"anchor_est.{alg}"] = est
-        return tracks, arrays
+    def piece_arrays(self) -> tuple[tuple, dict[str, np.ndarray]]:
+        """What the MCAP needs of the piece's result, as arrays: -> ((algorithm, estimates,
+        first time), {name: array}) (partitions keep them; :func:`_write_mcap` reads them)."""
+        (alg, inp, r), = self.results
+        n = len(r.t)
+        if not n:
+            return (alg, 0, None), {}
+        k = np.asarray(r.set_row, np.int64)
+        tr = np.nansum(np.diagonal(r.cov_pos, axis1=1, axis2=2), axis=1)
+        with np.errstate(invalid="ignore"):
+            sig = np.where(np.isfinite(tr), np.sqrt(tr), np.nan)
+        arrays = {name: np.asarray(a) for name, a in (
+            ("t", r.t), ("pos", r.pos), ("set_index", inp.set_index[k]), ("nis", r.nis), ("nis_dof", r.nis_dof),
+            ("n_used", r.n_used), ("n_rejected", r.n_rejected), ("innovation", r.innovation[k]),
+            ("status", r.status[k]), ("sigma", sig))}
+        return (alg, n, float(np.min(r.t))), arrays
 
 
 def _write_anchors(ctx: StageContext, exp: Experiment, inp, anchor_est: dict) -> None:
@@ -759,35 +800,34 @@ def _write_anchors(ctx: StageContext, exp: Experiment, inp, anchor_est: dict) ->
     ctx.write_table("anchors", parquet.to_table(an, ANCHORS), ANCHORS, "anchors")
 
 
-def _pcrlb_piece(w, exp: Experiment, inp, p: dict, truths: dict) -> tuple[dict | None, dict]:
+def _pcrlb_piece(w, exp: Experiment, inp, p: dict, truths: dict, st, key: str) -> dict:
     """Simulated experiments: the bound of each estimator kind per set along the tag's true
     path (``filter``: causal PCRLB; ``smoother``: fixed-interval bound), with the simulation's
-    own process and noise (uwbloc.core.estimators.pcrlb.kind_bounds); -> (the pcrlb table's
-    columns of this tag, or None; {kind/tag: RMSE bound})."""
+    own process and noise (uwbloc.core.estimators.pcrlb.BoundChunks, in the filters' time
+    chunks, the forward steps kept on disk for the backward pass); the tag's rows of the pcrlb
+    table into its partition; -> {kind/tag: RMSE bound} ({}: no bound)."""
     from uwbloc.core.estimators import pcrlb  # lazy: the numba kernels (~0.2 s): score and report import this module
 
     sim = exp.data.get("simulation")
     if not isinstance(sim, dict) or exp.ground_truth is None:
-        return None, {}
+        return {}
     f = exp.ground_truth.file_for(inp.tag)
     if f not in truths:
         truths[f] = _sim_truth(w, exp, sim, inp.tag)
     truth_at = truths[f]
     if truth_at is None:
-        return None, {}
-    cols: dict[str, list] = {f.name: [] for f in PCRLB}
-    out = {}
-    bounds = pcrlb.kind_bounds(inp, truth_at, sim, {"init_vel_sigma": p["filter"].get(
-        "init_vel_sigma", DEFAULTS.init_vel_sigma)})
-    for kind, B in bounds.items():
-        out[f"{kind}/{inp.tag}"] = pcrlb.rmse_bound(B)
-        tr = np.trace(B, axis1=1, axis2=2)
-        cols["form"] += [kind] * inp.n_sets
-        cols["tag"] += [inp.tag] * inp.n_sets
-        cols["set_index"] += inp.set_index.tolist()
-        cols["t"] += inp.t_set.tolist()
-        cols["bound_mse_m2"] += [float(v) if np.isfinite(v) else None for v in tr]
-    return (cols if out else None), out
+        return {}
+    with ArrayShelf(st.folder(key) / ".bound") as keep:
+        bc = pcrlb.BoundChunks(inp, truth_at, sim, {"init_vel_sigma": p["filter"].get(
+            "init_vel_sigma", DEFAULTS.init_vel_sigma)}, keep)
+        traces = bc.traces(bc.cuts(CHUNK_SETS))
+    n = inp.n_sets
+    out = {f"{kind}/{inp.tag}": pcrlb.rmse_of_traces(tr) for kind, tr in traces.items()}
+    cols = {"form": [np.repeat(np.array(list(traces), dtype=object), n)],
+            "tag": [np.full(n * len(traces), inp.tag, object)], "set_index": [np.tile(inp.set_index, len(traces))],
+            "t": [np.tile(inp.t_set, len(traces))], "bound_mse_m2": list(traces.values())}
+    st.write_table(key, "pcrlb", parquet.to_table(parquet.columns(cols, ["bound_mse_m2"]), PCRLB))
+    return out
 
 
 def _sim_truth(w, exp: Experiment, sim: dict, tag: str):
@@ -810,9 +850,9 @@ def _sim_truth(w, exp: Experiment, sim: dict, tag: str):
 
 def _write_mcap(ctx: StageContext, store, parts: list[tuple[str, dict]], ids, A, anchor_est, ext_tracks=()) -> None:
     """localize.mcap from the partitions' arrays, one tag at a time, in tag then algorithm order."""
-    t_all = [t0 for _, d in parts for _, n, t0 in d["tracks"] if n]
+    t_all = [t0 for _, d in parts for _, n, t0, _ in d["tracks"] if n]
     t0 = min(t_all) if t_all else 0.0
-    names = sorted({a for _, d in parts for a, _, _ in d["tracks"]} | {x[0] for x in ext_tracks})
+    names = sorted({tr[0] for _, d in parts for tr in d["tracks"]} | {x[0] for x in ext_tracks})
     with ctx.recording("localize", {"algorithms": ",".join(names)}) as rec:
         tn0 = to_ns(t0)
         conf = [(aid, *map(float, np.nan_to_num(A[j]))) for j, aid in enumerate(ids) if np.all(np.isfinite(A[j, :2]))]
@@ -822,9 +862,11 @@ def _write_mcap(ctx: StageContext, store, parts: list[tuple[str, dict]], ids, A,
             rec.write(f"/localize/{alg}/anchors", "foxglove.SceneUpdate", tn0,
                       anchor_scene(tn0, pts, rgba=(0.1, 0.4, 0.9, 1.0), prefix=f"{alg}/anchor"))
         for key, d in parts:
-            for m, (alg, n, _) in enumerate(d["tracks"]):
+            for alg, n, _, pieces in d["tracks"]:
                 if n:
-                    _track_messages(rec, alg, d["tag"], ids, {x: store.load_array(key, f"{m}.{x}") for x in _TRACK_ARRAYS})
+                    _track_messages(rec, alg, d["tag"], ids, (
+                        {x: store.load_array(key, f"{pc}.{x}") for x in _TRACK_ARRAYS}
+                        for pc in pieces if store.has_array(key, f"{pc}.t")))
         for name, tag, t_e, pos_e in ext_tracks:  # [[localize.external]]: poses and path, no innovations
             if not len(t_e):
                 continue
@@ -839,18 +881,23 @@ def _write_mcap(ctx: StageContext, store, parts: list[tuple[str, dict]], ids, A,
 _TRACK_ARRAYS = ("t", "pos", "set_index", "nis", "nis_dof", "n_used", "n_rejected", "innovation", "status", "sigma")
 
 
-def _track_messages(rec, alg: str, tag: str, ids, a: dict) -> None:
-    """One estimator's track: pose and innovation per estimate, the path at its end
-    (pre-encoded from the arrays, uwbloc.io.mcap_encode)."""
+def _track_messages(rec, alg: str, tag: str, ids, pieces) -> None:
+    """One estimator's track: pose and innovation per estimate, a time chunk's arrays (``pieces``:
+    dicts of arrays, in time order) at a time, then the path at its end (pre-encoded,
+    uwbloc.io.mcap_encode): the same messages as from the whole track's arrays."""
     base = f"/localize/{alg}/{tag}"
-    t_ns = menc.ns(a["t"])
-    ts = menc.times(t_ns)
-    pose_texts = menc.poses(a["pos"])
-    inno = menc.innovations(ts, alg, tag, a["set_index"], a["nis"], a["nis_dof"], a["n_used"], a["n_rejected"],
-                            ids, a["innovation"], a["status"], _STATUS_NAMES, a["sigma"])
-    rec.write_many(t_ns.tolist(), (f"{base}/pose", "foxglove.PoseInFrame", menc.pose_in_frame(ts, pose_texts)),
-                   (f"{base}/innovation", "uwbloc.Innovation", inno))
-    rec.write(f"{base}/path", "foxglove.PosesInFrame", int(t_ns[-1]), menc.poses_in_frame(ts[-1], pose_texts))
+    pose_texts: list[str] = []
+    for a in pieces:
+        t_ns = menc.ns(a["t"])
+        ts = menc.times(t_ns)
+        texts = menc.poses(a["pos"])
+        inno = menc.innovations(ts, alg, tag, a["set_index"], a["nis"], a["nis_dof"], a["n_used"], a["n_rejected"],
+                                ids, a["innovation"], a["status"], _STATUS_NAMES, a["sigma"])
+        rec.write_many(t_ns.tolist(), (f"{base}/pose", "foxglove.PoseInFrame", menc.pose_in_frame(ts, texts)),
+                       (f"{base}/innovation", "uwbloc.Innovation", inno))
+        pose_texts += texts
+        t_last, ts_last = int(t_ns[-1]), ts[-1]
+    rec.write(f"{base}/path", "foxglove.PosesInFrame", t_last, menc.poses_in_frame(ts_last, pose_texts))
 
 
 def _table(s: dict) -> list[tuple[str, Any]]:

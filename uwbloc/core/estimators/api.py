@@ -37,7 +37,7 @@ from __future__ import annotations
 import importlib
 import pkgutil
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -96,6 +96,13 @@ class EstimatorInput:
 
     def anchor_usable(self) -> np.ndarray:
         return self.anchor_known & np.all(np.isfinite(self.anchors[:, :2]), axis=1)
+
+    def rows(self, lo: int, hi: int) -> "EstimatorInput":
+        """Sets lo..hi-1 (a time chunk; the per-set arrays are views, the rest shared)."""
+        per_set = {f: getattr(self, f)[lo:hi] for f in ("t_set", "t_node", "d", "sigma")}
+        if self.set_index is not None:
+            per_set["set_index"] = self.set_index[lo:hi]
+        return replace(self, **per_set)
 
     def validate(self) -> None:
         n, N = self.d.shape
@@ -173,6 +180,9 @@ class AlgorithmInfo:
     - ``bound``: the Cramer-Rao bound of its own kind that the score stage compares it with:
       ``"filter-normal"``, ``"filter-separated"`` (a causal filter's PCRLB), ``"smoother"``
       (the fixed-interval smoothing bound) or None (no bound: e.g. self-localization).
+    - ``chunks``: ``chunks(inp, params)`` -> a runner over time chunks with the state carried
+      (:class:`~uwbloc.core.estimators.filtering.EkfChunks`: ``cuts(size)``, ``run(lo, hi)``,
+      ``extras()``), for causal filters; None: the whole recording in one call.
     """
 
     name: str
@@ -182,6 +192,7 @@ class AlgorithmInfo:
     params: str | tuple[str, ...] = ()
     extra_params: tuple[str, ...] = ()
     bound: str | None = None
+    chunks: Callable | None = None
 
 
 ALGORITHMS: dict[str, Estimator] = {}
@@ -192,7 +203,7 @@ BOUND_KINDS = ("filter-normal", "filter-separated", "smoother")
 
 def register_algorithm(name: str, help: str = "", *, multi_tag: bool = False,
                        params: str | tuple[str, ...] = (), extra_params: tuple[str, ...] = (),
-                       bound: str | None = None) -> Callable[[Estimator], Estimator]:
+                       bound: str | None = None, chunks: Callable | None = None) -> Callable[[Estimator], Estimator]:
     """Decorator: ``@register_algorithm("ekf-normal", "one update per set", params="filter",
     bound="filter-normal")`` (see :class:`AlgorithmInfo`)."""
     if bound is not None and bound not in BOUND_KINDS:
@@ -202,7 +213,7 @@ def register_algorithm(name: str, help: str = "", *, multi_tag: bool = False,
         h = help or (fn.__doc__ or "").strip().split("\n")[0]
         ALGORITHMS[name] = fn
         ALGORITHM_HELP[name] = h
-        INFO[name] = AlgorithmInfo(name, fn, h, multi_tag, params, tuple(extra_params), bound)
+        INFO[name] = AlgorithmInfo(name, fn, h, multi_tag, params, tuple(extra_params), bound, chunks)
         return fn
 
     return deco

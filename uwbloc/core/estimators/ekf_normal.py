@@ -36,12 +36,13 @@ so numpy cannot vectorise it over time; a plain-Python loop with small numpy mat
 from __future__ import annotations
 
 from uwbloc.core.estimators.api import EstimatorInput, EstimatorResult, register_algorithm
-from uwbloc.core.estimators.filtering import run_ekf
+from uwbloc.core.estimators.filtering import chunked, run_ekf
 from uwbloc.core.estimators.kernels import update_nb  # noqa: F401  (re-export)
 from uwbloc.core.estimators.losses import LOG2PI  # noqa: F401  (re-export)
 
 
 @register_algorithm("ekf-normal", "EKF in normal form (thesis 6.1): all valid ranges of a set in one update",
-                    bound="filter-normal", params="filter")
+                    bound="filter-normal", params="filter",
+                    chunks=chunked("normal", "ekf-normal"))
 def ekf_normal(inp: EstimatorInput, params: dict) -> EstimatorResult:
     return run_ekf(inp, params, form="normal", algorithm="ekf-normal", variant="ekf-normal")

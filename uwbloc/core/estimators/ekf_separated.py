@@ -23,10 +23,11 @@ with nothing to contradict it in the same update (thesis 6.2, last paragraph): u
 from __future__ import annotations
 
 from uwbloc.core.estimators.api import EstimatorInput, EstimatorResult, register_algorithm
-from uwbloc.core.estimators.filtering import run_ekf
+from uwbloc.core.estimators.filtering import chunked, run_ekf
 
 
 @register_algorithm("ekf-separated", "EKF in separated form (thesis 6.2): one update per range at its own time",
-                    bound="filter-separated", params="filter")
+                    bound="filter-separated", params="filter",
+                    chunks=chunked("separated", "ekf-separated"))
 def ekf_separated(inp: EstimatorInput, params: dict) -> EstimatorResult:
     return run_ekf(inp, params, form="separated", algorithm="ekf-separated", variant="ekf-separated")

@@ -286,11 +286,12 @@ def initial_state(inp: EstimatorInput, p: FilterParams | dict, dz: np.ndarray) -
     return Init(x0, P0, kk, mask, t, kind, tries, relaxed=True)
 
 
-def _sets_from_epochs(inp, t_ep, ep_set, e_first, form):
-    """For each set k: the epoch whose state it reports (-1 if none) and the dt to t_set."""
+def _sets_from_epochs(inp, t_ep, ep_set, e_first, form, lead: int = 0):
+    """For each set k: the epoch whose state it reports (-1 if none) and the dt to t_set;
+    ``lead``: epochs before the sets' own (a chunk's carried epoch)."""
     n = inp.n_sets
     if form == "normal":
-        e_k = np.arange(n)
+        e_k = np.arange(n) + lead
     else:
         # last epoch (in time order) at or before the set's time
         e_k = np.searchsorted(t_ep, inp.t_set, side="right") - 1
@@ -322,15 +323,38 @@ class Pass:
     in_init: np.ndarray | None   # (M,) bool: ranges the initialisation used
 
 
+@dataclass
+class Carry:
+    """The filter at the end of a time chunk, what the next chunk starts from: the filtered
+    state (x, P) of the chunk's last epoch, that epoch's time ``t`` and the re-acquisition
+    counter (updates lost in a row, ``gate_reset``)."""
+
+    x: np.ndarray
+    P: np.ndarray
+    t: float
+    run: int
+
+
 def filter_pass(inp: EstimatorInput, p: FilterParams, form: str, smooth: bool = False,
-                init: Init | None = None, epochs: tuple | None = None) -> Pass | None:
+                init: Init | None = None, epochs: tuple | None = None, carry: Carry | None = None) -> Pass | None:
     """The epochs, the initial state and the filter (+ RTS) over them; None when the filter
     cannot be initialised. ``init`` and ``epochs`` (:func:`build_epochs`' tuple, e.g. with
-    rescaled sigmas) reuse what an earlier pass computed (the noise identification)."""
+    rescaled sigmas) reuse what an earlier pass computed (the noise identification).
+
+    ``carry``: the input is a later time chunk of a tag's sets (:class:`EkfChunks`); the pass
+    starts from the carried state at an extra first epoch (its time, no ranges), which
+    reports it to the chunk's sets that come before their first range."""
     D = inp.dimension
     dz = vertical_offsets(inp.anchors, D, inp.tag_height)
     t_ep, ep_ptr, ep_set, r_set, r_anchor, r_d, r_sigma = epochs if epochs is not None else build_epochs(inp, form)
-    if init is None:
+    if carry is not None:
+        if smooth:
+            raise ValueError("filter_pass: a smoother needs the whole recording, not a carried chunk")
+        t_ep = np.concatenate([[carry.t], t_ep])
+        ep_ptr = np.concatenate([[0], ep_ptr]).astype(np.int64)
+        ep_set = np.concatenate([[-1], ep_set]).astype(np.int64)
+        init = Init(carry.x, carry.P, -1, None, carry.t, "carried")
+    elif init is None:
         init = initial_state(inp, p, dz) if len(t_ep) else None
     if init is None:
         return None
@@ -340,7 +364,9 @@ def filter_pass(inp: EstimatorInput, p: FilterParams, form: str, smooth: bool = 
     sigma_a, model = kw["sigma_a"], kw["model"]
     r_var = r_sigma**2 * p.r_factor
     in_init = init_mask[r_set, r_anchor] if used_by_init else None
-    if used_by_init:
+    if carry is not None:
+        e0, t0 = 1, float(carry.t)
+    elif used_by_init:
         if form == "normal":
             # start after the initial set; a window fit's state is carried to that set's time
             e0, t0 = k_init + 1, float(inp.t_set[k_init])
@@ -356,9 +382,13 @@ def filter_pass(inp: EstimatorInput, p: FilterParams, form: str, smooth: bool = 
                      gate=gate_threshold(p.gate_prob), loss=losses.code(p.loss), loss_c=p.c, n_iter=p.irls_iters,
                      gate_reset=p.gate_reset, reset_var=p.reset_sigma ** 2, reset_vvar=p.init_vel_sigma ** 2,
                      min_full=D if form == "normal" else 1, store_pred=smooth,
-                     ep_set=ep_set if (form == "separated" and p.robust_set) else None, **kw)
+                     ep_set=ep_set if (form == "separated" and p.robust_set) else None,
+                     run0=carry.run if carry is not None else 0, **kw)
     xf, Pf, xp, Pp = out.xf, out.Pf, out.xp, out.Pp
-    if used_by_init:
+    if carry is not None:    # the extra epoch reports the carried state
+        e_first = 0
+        xf[0], Pf[0] = x0, P0
+    elif used_by_init:
         out.status[in_init] = api.USED
         # the initial set reports the initial state itself
         e_first = k_init if form == "normal" else e0 - 1
@@ -382,89 +412,195 @@ def run_ekf(inp: EstimatorInput, params: dict, form: str, algorithm: str, smooth
     """Run one EKF variant (and optionally the RTS smoother) on one tag's sets.
 
     ``variant`` (an entry of ``params.VARIANTS``) supplies the plain/robust defaults under
-    the caller's ``params``; without it ``params`` is taken as it is."""
-    inp.validate()
-    p = _variant(variant, params) if variant else FilterParams.from_dict(params, ignore=("smooth", "base"))
-    D = inp.dimension
-    n, N = inp.d.shape
-    res = api.empty_result(algorithm, inp, 0)
-    fp = filter_pass(inp, p, form, smooth)
-    if fp is None:
-        res.params = p.as_dict()
-        res.extras = {"initialised": False}
-        return res
-    init, out = fp.init, fp.out
-    k_init = init.k
-    t_ep, ep_set, e_first, xs, Ps = fp.t_ep, fp.ep_set, fp.e_first, fp.xs, fp.Ps
-    r_set, r_anchor = fp.r_set, fp.r_anchor
-    sigma_a, model = fp.sigma_a, fp.model
-    rstatus, rinnov, rweight = out.status, out.innovation, out.weight
-    ep_nis, ep_dof, ep_logdet = out.nis, out.dof, out.logdet
-    e_k, dt = _sets_from_epochs(inp, t_ep, ep_set, e_first, form)
-    rows = np.nonzero(e_k >= 0)[0]
-    X = xs[e_k[rows]].copy()
-    P = Ps[e_k[rows]].copy()
-    # predict each reported state over its (small) dt to the set time (dt of the reported rows
-    # taken once: indexing dt[rows] inside the loop made it quadratic in the sets, 11 s for one
-    # tag's 10^5 sets)
-    dt_r = dt[rows]
-    for i in np.nonzero(dt_r > 0)[0]:
-        F = transition(dt_r[i], D)
-        X[i] = F @ X[i]
-        P[i] = F @ P[i] @ F.T + process_noise(dt_r[i], D, sigma_a, model)
-    m = len(rows)
-    pos = np.zeros((m, 3))
-    vel = np.zeros((m, 3))
-    cov_pos = np.full((m, 3, 3), np.nan)
-    cov_vel = np.full((m, 3, 3), np.nan)
-    pos[:, :D] = X[:, :D]
-    vel[:, :D] = X[:, D:]
-    cov_pos[:, :D, :D] = P[:, :D, :D]
-    cov_vel[:, :D, :D] = P[:, D:, D:]
-    if D == 2:
-        pos[:, 2] = inp.tag_height if inp.tag_height is not None else 0.0
-        cov_pos[:, 2, 2] = cov_pos[:, 0, 2] = cov_pos[:, 2, 0] = cov_pos[:, 1, 2] = cov_pos[:, 2, 1] = 0.0
-        cov_vel[:, 2, :] = cov_vel[:, :, 2] = 0.0
-    # per-range arrays back to (n, N)
-    status = res.status
-    status[r_set, r_anchor] = rstatus
-    innovation = np.full((n, N), np.nan)
-    innovation[r_set, r_anchor] = rinnov
-    weight = np.full((n, N), np.nan)
-    weight[r_set, r_anchor] = rweight
-    # per-set NIS / counts
-    set_nis = np.zeros(n)
-    set_dof = np.zeros(n, np.int64)
-    ok = ep_dof > 0
-    np.add.at(set_nis, ep_set[ok], ep_nis[ok])
-    np.add.at(set_dof, ep_set[ok], ep_dof[ok])
-    n_used = (status == api.USED).sum(axis=1)
-    n_rej = ((status == api.GATED) | (status == api.DOWNWEIGHTED)).sum(axis=1)
-    nis = np.where(set_dof > 0, set_nis, np.nan)
-    ll = -0.5 * (ep_nis[ok] + ep_logdet[ok] + ep_dof[ok] * LOG2PI)
-    res.t = inp.t_set[rows].astype(float)
-    res.set_row = rows.astype(np.int64)
-    res.pos, res.vel, res.cov_pos, res.cov_vel = pos, vel, cov_pos, cov_vel
-    res.nis, res.nis_dof = nis[rows], set_dof[rows]
-    res.n_used, res.n_rejected = n_used[rows].astype(np.int64), n_rej[rows].astype(np.int64)
-    res.status, res.innovation, res.weight = status, innovation, weight
-    res.smoothed = smooth
-    res.params = p.as_dict()
-    tot_dof = int(ep_dof.sum())
-    res.extras = {
-        "initialised": True, "form": form, "init_set_row": int(k_init), "init_t": float(init.t),
-        "init": {"set": "multilateration", "window": "window"}.get(init.kind, init.kind)
-        + (" (relaxed)" if init.relaxed else ""), "init_tries": int(init.tries),
-        "n_updates": int(ok.sum()), "n_ranges_used": int((rstatus == api.USED).sum()),
-        "n_gated": int((rstatus == api.GATED).sum()), "n_downweighted": int((rstatus == api.DOWNWEIGHTED).sum()),
-        "gate_resets": int(out.resets), "mean_nis_per_dof": float(ep_nis[ok].sum() / tot_dof) if tot_dof else None,
-        "log_likelihood": float(ll.sum()) if len(ll) else None, "nis_total_dof": tot_dof,
-    }
-    if tot_dof:
-        lo, hi = nis_interval(tot_dof)
-        res.extras.update(nis_interval_lo=lo, nis_interval_hi=hi,
-                          nis_consistent=bool(lo <= res.extras["mean_nis_per_dof"] <= hi))
+    the caller's ``params``; without it ``params`` is taken as it is. The same as
+    :class:`EkfChunks` over one chunk."""
+    ch = EkfChunks(inp, params, form, algorithm, smooth, variant)
+    res = ch.run(0, inp.n_sets)
+    res.extras = ch.extras()
     return res
+
+
+def chunk_cuts(inp: EstimatorInput, size: int, first: int = 0) -> list[int]:
+    """Set rows where a tag's sets can be cut into time chunks of about ``size`` sets for a
+    filter that carries its state from one chunk to the next (:class:`EkfChunks`), with the
+    same numbers as one pass over all of them: every range time and set time before a cut is
+    earlier than every one after it, so the epochs of a chunk are the whole pass's epochs
+    between the cuts and a set's reporting epoch is in its own chunk or is the carried one.
+    No cut at or before ``first`` (the last set the initialisation uses). -> increasing rows
+    in (first, n)."""
+    n = inp.n_sets
+    if size <= 0 or n <= size:
+        return []
+    t_r = np.where(np.isfinite(inp.t_node) & inp.valid(), inp.t_node, -np.inf)
+    lo_t = np.where(np.isfinite(inp.t_node) & inp.valid(), inp.t_node, np.inf)
+    t_set = inp.t_set.astype(float)
+    before = np.maximum.accumulate(np.maximum(t_r.max(axis=1), t_set))            # max time of sets <= k
+    after = np.minimum.accumulate(np.minimum(lo_t.min(axis=1), t_set)[::-1])[::-1]  # min time of sets >= k
+    ok = np.zeros(n, bool)
+    ok[1:] = before[:-1] < after[1:]
+    ok[: first + 1] = False
+    cuts, nxt = [], size
+    for k in np.flatnonzero(ok):
+        if k >= nxt:
+            cuts.append(int(k))
+            nxt = k + size
+    return cuts
+
+
+class EkfChunks:
+    """One EKF variant over a tag's sets in time chunks, the state carried from one chunk to
+    the next (:class:`Carry`): :meth:`run` on the chunks in order, cut at
+    :func:`chunk_cuts`, gives for each chunk's sets exactly the numbers one pass over the
+    whole recording gives (tests/test_chunked_filter.py), holding one chunk's epochs and
+    results at a time; :meth:`extras` the whole pass's summary figures. The initialisation is
+    found on the whole input (it reads only its start); the smoother (``smooth``) runs over one
+    chunk, the whole input, only."""
+
+    def __init__(self, inp: EstimatorInput, params: dict, form: str, algorithm: str, smooth: bool = False,
+                 variant: str | None = None):
+        inp.validate()
+        self.inp, self.form, self.algorithm, self.smooth = inp, form, algorithm, smooth
+        self.p = _variant(variant, params) if variant else FilterParams.from_dict(params, ignore=("smooth", "base"))
+        self.init: Init | None = None
+        if (inp.n_sets > 0) if form == "normal" else bool(inp.valid().any()):   # one epoch or more
+            self.init = initial_state(inp, self.p, vertical_offsets(inp.anchors, inp.dimension, inp.tag_height))
+        self.carry: Carry | None = None
+        self.next_row = 0
+        self.resets = 0
+        self.counts = np.zeros(4, np.int64)     # updates, ranges used, gated, down-weighted
+        self.nis: list[np.ndarray] = []
+        self.dof: list[np.ndarray] = []
+        self.ll: list[np.ndarray] = []
+
+    def first_row(self) -> int:
+        """The last set row the initialisation uses (no cut at or before it)."""
+        if self.init is None or self.init.mask is None:
+            return max(self.init.k, 0) if self.init is not None else 0
+        rows = np.flatnonzero(self.init.mask.any(axis=1))
+        return int(max(rows.max(), self.init.k)) if len(rows) else int(self.init.k)
+
+    def cuts(self, size: int) -> list[tuple[int, int]]:
+        """The chunks (set rows lo, hi) of about ``size`` sets, in order."""
+        if self.smooth:
+            return [(0, self.inp.n_sets)]
+        b = [0, *chunk_cuts(self.inp, size, self.first_row()), self.inp.n_sets]
+        return list(zip(b[:-1], b[1:]))
+
+    def run(self, lo: int, hi: int) -> EstimatorResult:
+        """The result for sets lo..hi-1 (``set_row`` counts from lo); chunks in order, from 0."""
+        if lo != self.next_row:
+            raise ValueError(f"EkfChunks.run: chunk from set {lo}, expected {self.next_row}")
+        self.next_row = hi
+        inp = self.inp if (lo, hi) == (0, self.inp.n_sets) else self.inp.rows(lo, hi)
+        res = api.empty_result(self.algorithm, inp, 0)
+        res.params = self.p.as_dict()
+        if self.init is None or (self.carry is None and self.form == "separated" and not inp.valid().any()):
+            return res   # (a prior's start: no epoch in this chunk, the filter starts at the first range)
+        if self.carry is None:
+            init = self.init if inp is self.inp else _init_rows(self.init, lo, hi)
+            fp = filter_pass(inp, self.p, self.form, self.smooth, init=init)
+        else:
+            fp = filter_pass(inp, self.p, self.form, carry=self.carry)
+        out = fp.out
+        self._result(inp, fp, res)
+        ok = out.dof > 0
+        self.nis.append(out.nis[ok])
+        self.dof.append(out.dof[ok])
+        self.ll.append(-0.5 * (out.nis[ok] + out.logdet[ok] + out.dof[ok] * LOG2PI))
+        self.counts += [int(ok.sum()), int((out.status == api.USED).sum()), int((out.status == api.GATED).sum()),
+                        int((out.status == api.DOWNWEIGHTED).sum())]
+        self.resets += int(out.resets)
+        self.carry = Carry(fp.xs[-1].copy(), fp.Ps[-1].copy(), float(fp.t_ep[-1]), int(out.run))
+        return res
+
+    def _result(self, inp: EstimatorInput, fp: Pass, res: EstimatorResult) -> None:
+        """A pass's per-set estimates and per-range arrays into ``res`` (the chunk's)."""
+        D = inp.dimension
+        n, N = inp.d.shape
+        out, form = fp.out, self.form
+        t_ep, ep_set, e_first, xs, Ps = fp.t_ep, fp.ep_set, fp.e_first, fp.xs, fp.Ps
+        r_set, r_anchor = fp.r_set, fp.r_anchor
+        e_k, dt = _sets_from_epochs(inp, t_ep, ep_set, e_first, form, 1 if fp.init.kind == "carried" else 0)
+        rows = np.nonzero(e_k >= 0)[0]
+        X = xs[e_k[rows]].copy()
+        P = Ps[e_k[rows]].copy()
+        # predict each reported state over its (small) dt to the set time (dt of the reported rows
+        # taken once: indexing dt[rows] inside the loop made it quadratic in the sets, 11 s for one
+        # tag's 10^5 sets)
+        dt_r = dt[rows]
+        for i in np.nonzero(dt_r > 0)[0]:
+            F = transition(dt_r[i], D)
+            X[i] = F @ X[i]
+            P[i] = F @ P[i] @ F.T + process_noise(dt_r[i], D, fp.sigma_a, fp.model)
+        m = len(rows)
+        pos = np.zeros((m, 3))
+        vel = np.zeros((m, 3))
+        cov_pos = np.full((m, 3, 3), np.nan)
+        cov_vel = np.full((m, 3, 3), np.nan)
+        pos[:, :D] = X[:, :D]
+        vel[:, :D] = X[:, D:]
+        cov_pos[:, :D, :D] = P[:, :D, :D]
+        cov_vel[:, :D, :D] = P[:, D:, D:]
+        if D == 2:
+            pos[:, 2] = inp.tag_height if inp.tag_height is not None else 0.0
+            cov_pos[:, 2, 2] = cov_pos[:, 0, 2] = cov_pos[:, 2, 0] = cov_pos[:, 1, 2] = cov_pos[:, 2, 1] = 0.0
+            cov_vel[:, 2, :] = cov_vel[:, :, 2] = 0.0
+        # per-range arrays back to (n, N)
+        status = res.status
+        status[r_set, r_anchor] = out.status
+        innovation = np.full((n, N), np.nan)
+        innovation[r_set, r_anchor] = out.innovation
+        weight = np.full((n, N), np.nan)
+        weight[r_set, r_anchor] = out.weight
+        # per-set NIS / counts (the carried epoch has no update)
+        set_nis = np.zeros(n)
+        set_dof = np.zeros(n, np.int64)
+        ok = out.dof > 0
+        np.add.at(set_nis, ep_set[ok], out.nis[ok])
+        np.add.at(set_dof, ep_set[ok], out.dof[ok])
+        n_used = (status == api.USED).sum(axis=1)
+        n_rej = ((status == api.GATED) | (status == api.DOWNWEIGHTED)).sum(axis=1)
+        nis = np.where(set_dof > 0, set_nis, np.nan)
+        res.t = inp.t_set[rows].astype(float)
+        res.set_row = rows.astype(np.int64)
+        res.pos, res.vel, res.cov_pos, res.cov_vel = pos, vel, cov_pos, cov_vel
+        res.nis, res.nis_dof = nis[rows], set_dof[rows]
+        res.n_used, res.n_rejected = n_used[rows].astype(np.int64), n_rej[rows].astype(np.int64)
+        res.status, res.innovation, res.weight = status, innovation, weight
+        res.smoothed = self.smooth
+
+    def extras(self) -> dict[str, Any]:
+        """The whole pass's summary figures (after the last chunk): the sums over every chunk's
+        epochs taken as one pass takes them (numpy's pairwise sum of the same array)."""
+        if self.init is None:
+            return {"initialised": False}
+        init = self.init
+        nis, dof, ll = (np.concatenate(a) for a in (self.nis, self.dof, self.ll))
+        tot_dof = int(dof.sum())
+        ex = {
+            "initialised": True, "form": self.form, "init_set_row": int(init.k), "init_t": float(init.t),
+            "init": {"set": "multilateration", "window": "window"}.get(init.kind, init.kind)
+            + (" (relaxed)" if init.relaxed else ""), "init_tries": int(init.tries),
+            "n_updates": int(self.counts[0]), "n_ranges_used": int(self.counts[1]),
+            "n_gated": int(self.counts[2]), "n_downweighted": int(self.counts[3]),
+            "gate_resets": self.resets, "mean_nis_per_dof": float(nis.sum() / tot_dof) if tot_dof else None,
+            "log_likelihood": float(ll.sum()) if len(ll) else None, "nis_total_dof": tot_dof,
+        }
+        if tot_dof:
+            lo, hi = nis_interval(tot_dof)
+            ex.update(nis_interval_lo=lo, nis_interval_hi=hi, nis_consistent=bool(lo <= ex["mean_nis_per_dof"] <= hi))
+        return ex
+
+
+def chunked(form: str, algorithm: str):
+    """A registered EKF variant's ``chunks`` factory (api.AlgorithmInfo)."""
+    return lambda inp, params: EkfChunks(inp, params, form, algorithm, variant=algorithm)
+
+
+def _init_rows(init: Init, lo: int, hi: int) -> Init:
+    """The initialisation seen from the chunk of sets lo..hi-1 (the first: lo = 0)."""
+    mask = None if init.mask is None else init.mask[lo:hi]
+    return Init(init.x0, init.P0, init.k - lo, mask, init.t, init.kind, init.tries, init.relaxed)
 
 
 def nis_interval(dof: int, prob: float = 0.95) -> tuple[float, float]:

@@ -291,8 +291,9 @@ def set_weights_nb(x, P, t_now, t_ep, ep_ptr, e_lo, e_hi, r_anchor, r_d, r_var, 
 @nb.njit(cache=True)
 def filter_epochs(t_ep, ep_ptr, r_anchor, r_d, r_var, anchors, dz, dim, x0, P0, e0, t0,
                   sigma_a, model, gate, loss, loss_c, n_iter, gate_reset, reset_var, reset_vvar, min_full, store_pred,
-                  ep_set, by_set):
-    """Predict/update over epochs e0..E-1 starting from (x0, P0) at time t0.
+                  ep_set, by_set, run0):
+    """Predict/update over epochs e0..E-1 starting from (x0, P0) at time t0, with ``run0``
+    updates already lost in a row (the re-acquisition counter a chunk carries to the next).
 
     Per epoch e (time t_e, ranges ep_ptr[e]:ep_ptr[e+1]):
 
@@ -321,7 +322,7 @@ def filter_epochs(t_ep, ep_ptr, r_anchor, r_d, r_var, anchors, dz, dim, x0, P0, 
     x = x0.copy()
     P = P0.copy()
     t_prev = t0
-    run = 0
+    run = run0
     resets = 0
     wset = np.ones(M)
     set_end = e0          # by_set: epochs e < set_end belong to the set whose weights are in wset
@@ -386,7 +387,7 @@ def filter_epochs(t_ep, ep_ptr, r_anchor, r_d, r_var, anchors, dz, dim, x0, P0, 
                 logdet[e] = ld
         xf[e, :] = x
         Pf[e, :, :] = P
-    return xf, Pf, xp, Pp, status, innov, weight, rnis, rs, nis, dof, logdet, resets
+    return xf, Pf, xp, Pp, status, innov, weight, rnis, rs, nis, dof, logdet, resets, run
 
 
 class FilterOutput(NamedTuple):
@@ -405,18 +406,19 @@ class FilterOutput(NamedTuple):
     dof: np.ndarray       # (E,) scalar innovations in it
     logdet: np.ndarray    # (E,) log det S of the update
     resets: int           # re-acquisitions (gate_reset rule)
+    run: int              # updates lost in a row at the end (the counter of the gate_reset rule)
 
 
 def run_filter(*, t_ep, ep_ptr, r_anchor, r_d, r_var, anchors, dz, dim, x0, P0, e0, t0, sigma_a, model,
                gate=np.inf, loss=0, loss_c=0.0, n_iter=1, gate_reset=0, reset_var=0.0, reset_vvar=0.0,
-               min_full=1, store_pred=False, ep_set=None) -> FilterOutput:
+               min_full=1, store_pred=False, ep_set=None, run0=0) -> FilterOutput:
     """Keyword front of :func:`filter_epochs` (numba dispatches on positions)."""
     return FilterOutput(*filter_epochs(t_ep, ep_ptr, r_anchor, r_d, r_var, anchors, dz, int(dim), x0, P0, int(e0),
                                        float(t0), float(sigma_a), int(model), float(gate), int(loss), float(loss_c),
                                        int(n_iter), int(gate_reset), float(reset_var), float(reset_vvar),
                                        int(min_full), bool(store_pred),
                                        np.zeros(len(t_ep), np.int64) if ep_set is None else np.asarray(ep_set, np.int64),
-                                       ep_set is not None))
+                                       ep_set is not None, int(run0)))
 
 
 @nb.njit(cache=True)

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from uwbloc.core.estimators.filtering import chunk_cuts
 from uwbloc.core.estimators.kernels import bound_forward_nb, rts_nb
 from uwbloc.core.estimators.motion import CONTINUOUS, PIECEWISE, process_noise, transition
 from uwbloc.core.estimators.ranging import predicted_ranges, vertical_offsets
@@ -100,9 +101,7 @@ def pcrlb(t_set: np.ndarray, truth_at: "callable", present: np.ndarray, sigma: n
 
 def rmse_bound(B: np.ndarray) -> float:
     """sqrt(mean_k trace B_k) over the sets with a bound."""
-    tr = np.trace(B, axis1=1, axis2=2)
-    tr = tr[np.isfinite(tr)]
-    return float(np.sqrt(tr.mean())) if len(tr) else float("nan")
+    return rmse_of_traces(np.trace(B, axis1=1, axis2=2))
 
 
 # ------------------------------------------------------------------ pipeline helpers
@@ -149,7 +148,7 @@ def bound_for_input(inp, truth_at, sim: dict, fparams: dict, form: str) -> np.nd
 
 def kind_bounds(inp, truth_at, sim: dict, fparams: dict) -> dict[str, np.ndarray]:
     """The bound of each estimator kind per set, ``{"filter": (n, D, D), "smoother": (n, D, D)}``,
-    for a localize input of a simulated experiment.
+    for a localize input of a simulated experiment (:class:`BoundChunks` in one piece).
 
     One recursion over the true process of the simulation (``[simulation] motion_model``:
     ``cwna`` = the continuous WNA, exact on any grid; ``dwna`` = the thesis' piecewise
@@ -165,60 +164,143 @@ def kind_bounds(inp, truth_at, sim: dict, fparams: dict) -> dict[str, np.ndarray
     which is the inverse of the whole trajectory's Fisher information restricted to the step
     (the Bayesian CRLB of a smoother for a linear-Gaussian model with H at the truth).
     """
-    D = inp.dimension
-    S = 2 * D
-    n = inp.n_sets
-    valid = inp.valid()
-    sigma = _true_sigma(inp, sim)
-    dz = vertical_offsets(inp.anchors, D, inp.tag_height)
-    A = np.nan_to_num(inp.anchors)
-    model = CONTINUOUS if sim.get("motion_model") == "cwna" else PIECEWISE
-    acc = float(sim.get("accel_sigma_mps2", fparams.get("accel_sigma", 0.5)))
+    bc = BoundChunks(inp, truth_at, sim, fparams)
+    n, D = inp.n_sets, inp.dimension
     out = {"filter": np.full((n, D, D), np.nan), "smoother": np.full((n, D, D), np.nan)}
-    tn = np.where(np.isfinite(inp.t_node), inp.t_node, inp.t_set[:, None])
-    cand = np.nonzero(valid.sum(axis=1) >= D + 1)[0]
-    if len(cand):   # J_0 from the first set that fixes a position alone
-        k0 = int(cand[0])
-        ks0, js0 = np.full(int(valid[k0].sum()), k0), np.nonzero(valid[k0])[0]
-    else:           # no such set (one range per set): the ranges of the first second
-        ks_all, js_all = np.nonzero(valid)
-        if not len(ks_all):
-            return out
-        t_all = tn[ks_all, js_all]
-        first = t_all <= t_all.min() + float(fparams.get("init_window_s", 1.0))
-        if len(np.unique(js_all[first])) < D + 1:
-            return out
-        ks0, js0 = ks_all[first], js_all[first]
-        k0 = int(ks0.max())
-    t_init = float(np.mean(tn[ks0, js0]))
-    P0 = _initial_covariance(truth_at, t_init, ks0, js0, sigma, A, dz, D, fparams)
-    pres = valid.copy()
-    pres[: k0 + 1] = False
-    ks, js = np.nonzero(pres)
-    # steps: (time, set row, anchor or -1 for a set time); at equal times the ranges come
-    # before the set's step (lexsort's last key is the first: time, then ranges first), so the
-    # bound at a set time holds the ranges taken at that time (simultaneous ranges, slot_s = 0)
-    st = np.concatenate([tn[ks, js], inp.t_set[k0:]])
-    sk = np.concatenate([ks, np.arange(k0, n)])
-    sj = np.concatenate([js, np.full(n - k0, -1)])
-    order = np.lexsort((sj, sk, sj < 0, st))
-    st, sk, sj = st[order], sk[order], sj[order]
-    keep = st >= t_init
-    st, sk, sj = st[keep], sk[keep], sj[keep]
-    pos = truth_at(st) if len(st) else np.zeros((0, D))
-    # the recursions compiled (kernels.py): a building-day has ~10^6 steps per 100 tags, which
-    # cost ~30 us each as numpy matrix products in a Python loop
-    f64 = lambda a: np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
-    Pp, Pf = bound_forward_nb(f64(st), np.ascontiguousarray(sk, dtype=np.int64), np.ascontiguousarray(sj, dtype=np.int64),
-                              f64(np.asarray(pos).reshape(len(st), D)), f64(A), f64(dz), f64(sigma), f64(P0),
-                              float(t_init), D, acc, model)
-    zeros = np.zeros((len(st), S))
-    Ps = rts_nb(f64(st), zeros, Pf, zeros, Pp, 0, D, acc, model)[1]
-    at_set = np.nonzero(sj < 0)[0]
-    for i in at_set:
-        out["filter"][sk[i]] = Pf[i][:D, :D]
-        out["smoother"][sk[i]] = Ps[i][:D, :D]
+    if bc.k0 is None:
+        return out
+    out["filter"][:] = bc.forward(0, n)
+    for lo, hi, B in bc.backward([(0, n)]):
+        out["smoother"][lo:hi] = B
     return out
+
+
+def rmse_of_traces(tr: np.ndarray) -> float:
+    """sqrt(mean_k trace B_k) over the sets with a bound, from the traces (:func:`rmse_bound`)."""
+    tr = tr[np.isfinite(tr)]
+    return float(np.sqrt(tr.mean())) if len(tr) else float("nan")
+
+
+class BoundChunks:
+    """:func:`kind_bounds`' recursions over a tag's sets in time chunks (the cuts of
+    :func:`uwbloc.core.estimators.filtering.chunk_cuts`), with the same numbers as in one
+    piece: the forward (filter) recursion carries its covariance from one chunk to the next;
+    the backward (smoother) pass runs over the chunks in reverse, each chunk's steps followed
+    by the next chunk's first step with its smoothed covariance, which is exactly where the
+    one-piece pass is when it reaches them. The forward steps wait for the backward pass in
+    ``keep`` (a mapping: chunk number -> (times, P^-, P); the caller may keep them on disk).
+    ``k0 is None``: no set or first second of ranges starts the recursion (no bound)."""
+
+    def __init__(self, inp, truth_at, sim: dict, fparams: dict, keep=None):
+        self.inp, self.truth_at = inp, truth_at
+        self.keep = {} if keep is None else keep
+        D = self.D = inp.dimension
+        n = inp.n_sets
+        valid = inp.valid()
+        self.sigma = _true_sigma(inp, sim)
+        self.dz = vertical_offsets(inp.anchors, D, inp.tag_height)
+        self.A = np.nan_to_num(inp.anchors)
+        self.model = CONTINUOUS if sim.get("motion_model") == "cwna" else PIECEWISE
+        self.acc = float(sim.get("accel_sigma_mps2", fparams.get("accel_sigma", 0.5)))
+        self.tn = np.where(np.isfinite(inp.t_node), inp.t_node, inp.t_set[:, None])
+        self.k0 = None
+        cand = np.nonzero(valid.sum(axis=1) >= D + 1)[0]
+        if len(cand):   # J_0 from the first set that fixes a position alone
+            k0 = int(cand[0])
+            ks0, js0 = np.full(int(valid[k0].sum()), k0), np.nonzero(valid[k0])[0]
+        else:           # no such set (one range per set): the ranges of the first second
+            ks_all, js_all = np.nonzero(valid)
+            if not len(ks_all):
+                return
+            t_all = self.tn[ks_all, js_all]
+            first = t_all <= t_all.min() + float(fparams.get("init_window_s", 1.0))
+            if len(np.unique(js_all[first])) < D + 1:
+                return
+            ks0, js0 = ks_all[first], js_all[first]
+            k0 = int(ks0.max())
+        self.k0 = k0
+        self.t_init = float(np.mean(self.tn[ks0, js0]))
+        self.P = _initial_covariance(truth_at, self.t_init, ks0, js0, self.sigma, self.A, self.dz, D, fparams)
+        self.t = self.t_init
+        self.pres = valid
+        self.chunks: list[tuple[int, int]] = []
+
+    def cuts(self, size: int) -> list[tuple[int, int]]:
+        """Chunks (set rows lo, hi) of about ``size`` sets; the first holds the start (k0)."""
+        n = self.inp.n_sets
+        b = [0, *(chunk_cuts(self.inp, size, self.k0) if self.k0 is not None else []), n]
+        return list(zip(b[:-1], b[1:]))
+
+    def forward(self, lo: int, hi: int) -> np.ndarray:
+        """The filter bound (hi - lo, D, D) of sets lo..hi-1 (chunks in order, from 0); NaN
+        before the start."""
+        D, S, k0 = self.D, 2 * self.D, self.k0
+        B = np.full((hi - lo, D, D), np.nan)
+        pres = self.pres[lo:hi].copy()
+        pres[: max(k0 + 1 - lo, 0)] = False
+        ks, js = np.nonzero(pres)
+        ks = ks + lo
+        # steps: (time, set row, anchor or -1 for a set time); at equal times the ranges come
+        # before the set's step (lexsort's last key is the first: time, then ranges first), so the
+        # bound at a set time holds the ranges taken at that time (simultaneous ranges, slot_s = 0)
+        s0 = max(k0, lo)
+        st = np.concatenate([self.tn[ks, js], self.inp.t_set[s0:hi]])
+        sk = np.concatenate([ks, np.arange(s0, hi)])
+        sj = np.concatenate([js, np.full(max(hi - s0, 0), -1)])
+        order = np.lexsort((sj, sk, sj < 0, st))
+        st, sk, sj = st[order], sk[order], sj[order]
+        keep = st >= self.t_init
+        st, sk, sj = st[keep], sk[keep], sj[keep]
+        pos = self.truth_at(st) if len(st) else np.zeros((0, D))
+        # the recursions compiled (kernels.py): a building-day has ~10^6 steps per 100 tags, which
+        # cost ~30 us each as numpy matrix products in a Python loop
+        f64 = lambda a: np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
+        Pp, Pf = bound_forward_nb(f64(st), np.ascontiguousarray(sk, dtype=np.int64),
+                                  np.ascontiguousarray(sj, dtype=np.int64), f64(np.asarray(pos).reshape(len(st), D)),
+                                  f64(self.A), f64(self.dz), f64(self.sigma), f64(self.P), float(self.t), D, self.acc,
+                                  self.model)
+        at_set = np.nonzero(sj < 0)[0]
+        B[sk[at_set] - lo] = Pf[at_set][:, :D, :D]
+        if len(st):
+            self.P, self.t = Pf[-1].copy(), float(st[-1])
+        self.keep[len(self.chunks)] = (st, Pp, Pf, sk[at_set], at_set)
+        self.chunks.append((lo, hi))
+        return B
+
+    def backward(self, cuts: list[tuple[int, int]]):
+        """The smoother bound per chunk, last chunk first: yields (lo, hi, (hi - lo, D, D))
+        (after :meth:`forward` over every chunk of ``cuts``)."""
+        if self.chunks != list(cuts):
+            raise ValueError("BoundChunks.backward: run forward over the same chunks first")
+        D, S = self.D, 2 * self.D
+        nxt = None   # the next chunk's first step: (time, P^-, smoothed P)
+        for c in range(len(cuts) - 1, -1, -1):
+            lo, hi = cuts[c]
+            st, Pp, Pf, rows, at_set = self.keep.pop(c)
+            if nxt is not None:
+                st = np.concatenate([st, [nxt[0]]])
+                Pp = np.concatenate([Pp, nxt[1][None]])
+                Pf = np.concatenate([Pf, nxt[2][None]])
+            zeros = np.zeros((len(st), S))
+            Ps = rts_nb(np.ascontiguousarray(st, dtype=np.float64), zeros, Pf, zeros, Pp, 0, D, self.acc,
+                        self.model)[1]
+            B = np.full((hi - lo, D, D), np.nan)
+            B[rows - lo] = Ps[at_set][:, :D, :D]
+            if len(st):   # (a chunk without steps of its own passes the next one's on)
+                nxt = (st[0], Pp[0], Ps[0])
+            yield lo, hi, B
+
+    def traces(self, cuts: list[tuple[int, int]]) -> dict[str, np.ndarray]:
+        """Both bounds' trace per set, ``{"filter": (n,), "smoother": (n,)}`` (NaN: none)."""
+        n = self.inp.n_sets
+        out = {"filter": np.full(n, np.nan), "smoother": np.full(n, np.nan)}
+        if self.k0 is None:
+            return out
+        for lo, hi in cuts:
+            out["filter"][lo:hi] = np.trace(self.forward(lo, hi), axis1=1, axis2=2)
+        for lo, hi, B in self.backward(cuts):
+            out["smoother"][lo:hi] = np.trace(B, axis1=1, axis2=2)
+        return out
 
 
 def truth_interpolator(sim: dict, t: np.ndarray, pos: np.ndarray, vel: np.ndarray):

@@ -43,7 +43,7 @@ from __future__ import annotations
 
 from uwbloc.core.estimators import losses
 from uwbloc.core.estimators.api import EstimatorInput, EstimatorResult, register_algorithm
-from uwbloc.core.estimators.filtering import run_ekf
+from uwbloc.core.estimators.filtering import chunked, run_ekf
 from uwbloc.core.estimators.params import ROBUST
 
 # kept names (the loss module is the one definition)
@@ -54,12 +54,14 @@ ROBUST_DEFAULTS = ROBUST
 
 
 @register_algorithm("ekf-robust", "normal-form EKF with Hampel IRLS reweighting (gate optional)",
-                    bound="filter-normal", params="filter")
+                    bound="filter-normal", params="filter",
+                    chunks=chunked("normal", "ekf-robust"))
 def ekf_robust(inp: EstimatorInput, params: dict) -> EstimatorResult:
     return run_ekf(inp, params, form="normal", algorithm="ekf-robust", variant="ekf-robust")
 
 
 @register_algorithm("ekf-separated-robust", "separated-form EKF with Hampel IRLS reweighting (gate optional)",
-                    bound="filter-separated", params="filter")
+                    bound="filter-separated", params="filter",
+                    chunks=chunked("separated", "ekf-separated-robust"))
 def ekf_separated_robust(inp: EstimatorInput, params: dict) -> EstimatorResult:
     return run_ekf(inp, params, form="separated", algorithm="ekf-separated-robust", variant="ekf-separated-robust")

@@ -1,0 +1,148 @@
+"""The EKF family in time chunks, the state carried across them (filtering.EkfChunks), gives
+exactly, bit for bit, what one pass over the whole recording gives; and the bound recursion
+in chunks (pcrlb.BoundChunks) the same traces as in one piece."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from uwbloc.core.estimators import api, pcrlb
+from uwbloc.core.estimators.filtering import EkfChunks, chunk_cuts, run_ekf
+from uwbloc.core.estimators.synthetic import generate
+
+VARIANTS = [("separated", "ekf-separated"), ("normal", "ekf-normal"), ("normal", "ekf-robust"),
+            ("separated", "ekf-separated-robust")]
+PER_SET = ("t", "pos", "vel", "cov_pos", "cov_vel", "nis", "nis_dof", "n_used", "n_rejected")
+PER_RANGE = ("status", "innovation", "weight")
+
+
+def _chunked(inp, form, variant, size, params=None):
+    ch = EkfChunks(inp, params or {}, form, variant, variant=variant)
+    parts = []
+    cuts = ch.cuts(size)
+    for lo, hi in cuts:
+        r = ch.run(lo, hi)
+        r.set_row = r.set_row + lo
+        parts.append(r)
+    return cuts, parts, ch.extras()
+
+
+def _same(a, b) -> bool:
+    a, b = np.asarray(a), np.asarray(b)
+    return a.shape == b.shape and a.dtype == b.dtype and np.array_equal(a, b, equal_nan=a.dtype.kind == "f")
+
+
+@pytest.mark.parametrize("form,variant", VARIANTS)
+@pytest.mark.parametrize("slot_s,nlos", [(0.03, 0.0), (0.0, 0.0), (0.03, 0.15)])
+def test_chunks_give_the_whole_passs_numbers_bit_for_bit(form, variant, slot_s, nlos):
+    run = generate(seed=11, n_sets=900, dt=0.1, slot_s=slot_s, p_missing=0.3, nlos_rate=nlos, nlos_scale=3.0)
+    inp = run.inp
+    whole = run_ekf(inp, {}, form, variant, variant=variant)
+    assert len(whole.t) > 800
+    for size in (1, 7, 100, 450):
+        cuts, parts, extras = _chunked(inp, form, variant, size)
+        assert len(cuts) > 1 and cuts[0][0] == 0 and cuts[-1][1] == inp.n_sets
+        for name in PER_SET + ("set_row",):
+            assert _same(np.concatenate([getattr(p, name) for p in parts]), getattr(whole, name)), (size, name)
+        for name in PER_RANGE:
+            assert _same(np.concatenate([getattr(p, name) for p in parts]), getattr(whole, name)), (size, name)
+        assert extras == whole.extras, size
+
+
+def test_the_reacquisition_counter_is_carried():
+    """A robust filter that loses the track and re-acquires (gate_reset) across the cuts."""
+    run = generate(seed=3, n_sets=1200, dt=0.1, slot_s=0.03, p_missing=0.2, nlos_rate=0.4, nlos_scale=6.0)
+    prm = {"gate_prob": 0.99, "gate_reset": 3}
+    whole = run_ekf(run.inp, prm, "normal", "ekf-robust", variant="ekf-robust")
+    assert whole.extras["gate_resets"] > 0
+    _, parts, extras = _chunked(run.inp, "normal", "ekf-robust", 5, prm)
+    assert extras == whole.extras
+    assert _same(np.concatenate([p.pos for p in parts]), whole.pos)
+
+
+def test_cuts_keep_earlier_times_before_later_ones():
+    run = generate(seed=5, n_sets=400, dt=0.1, slot_s=0.02, p_missing=0.3)   # ranges 0.08 s before their set
+    inp = run.inp
+    cuts = chunk_cuts(inp, 50, first=120)
+    assert cuts and cuts[0] > 120 and all(b - a >= 50 for a, b in zip([0] + cuts, cuts))
+    valid = inp.valid()
+    for k in cuts:
+        t_before = np.concatenate([inp.t_node[:k][valid[:k]], inp.t_set[:k]])
+        t_after = np.concatenate([inp.t_node[k:][valid[k:]], inp.t_set[k:]])
+        assert t_before.max() < t_after.min()
+    # sets whose ranges reach back over the previous set's time: no cut between them
+    late = inp.rows(0, inp.n_sets)
+    late.t_node = inp.t_node.copy()
+    late.t_node[200, :] = inp.t_set[199] - 0.01
+    assert 200 not in chunk_cuts(late, 1)
+    assert 199 in chunk_cuts(late, 1) and 201 in chunk_cuts(late, 1)
+
+
+def test_an_uninitialisable_recording_gives_no_estimate_in_chunks_too():
+    run = generate(seed=2, n_sets=50, dt=0.1)
+    inp = run.inp.rows(0, 50)
+    inp.d = np.full_like(inp.d, np.nan)
+    ch = EkfChunks(inp, {}, "separated", "ekf-separated", variant="ekf-separated")
+    res = [ch.run(lo, hi) for lo, hi in ch.cuts(10)]
+    assert ch.extras() == {"initialised": False} and sum(len(r.t) for r in res) == 0
+    assert all((r.status == api.MISSING).all() for r in res)
+    with pytest.raises(ValueError, match="expected 0"):
+        EkfChunks(run.inp, {}, "separated", "ekf-separated").run(10, 20)
+
+
+@pytest.mark.parametrize("slot_s", [0.03, 0.0])
+def test_bound_chunks_give_the_whole_bound(slot_s):
+    run = generate(seed=7, n_sets=600, dt=0.1, slot_s=slot_s, p_missing=0.4)
+    sim = {"accel_sigma_mps2": 0.5, "sigma_m": 0.1}
+    whole = pcrlb.kind_bounds(run.inp, run.truth_at, sim, {})
+    for size in (1, 33, 250):
+        bc = pcrlb.BoundChunks(run.inp, run.truth_at, sim, {})
+        tr = bc.traces(bc.cuts(size))
+        for kind in ("filter", "smoother"):
+            ref = np.trace(whole[kind], axis1=1, axis2=2)
+            assert _same(tr[kind], ref), (size, kind)
+            assert pcrlb.rmse_of_traces(tr[kind]) == pcrlb.rmse_bound(whole[kind])
+        assert len(bc.cuts(size)) > 1
+
+
+def _localize_bytes(folder) -> dict[str, bytes]:
+    d = folder / "artifacts" / "localize"
+    return {f.name: f.read_bytes() for f in sorted(d.iterdir()) if f.is_file()}
+
+
+def test_the_localize_stage_in_time_chunks_writes_the_same_bytes(tmp_path, monkeypatch):
+    """A building-day slice whose tags are cut into chunks of 150 sets (the EKF family and the
+    bound carried across them; rts and batch over the whole recording) writes the artifacts of
+    a run with one chunk per tag, byte for byte."""
+    from uwbloc.core.estimators import filtering
+    from uwbloc.io.building_experiment import BuildingOptions, write_building
+    from uwbloc.pipeline import localize
+    from uwbloc.pipeline.base import load_stages, run_stage
+
+    load_stages()
+    e = tmp_path / "bd"
+    write_building(e, BuildingOptions(seed=4, tags=2, hours=100 / 3600))
+    cfg = e / "experiment.toml"
+    cfg.write_text(cfg.read_text().replace('algorithms = ["ekf-separated"]', 'algorithms = ["ekf-separated", '
+                                           '"ekf-normal", "ekf-separated-robust", "rts", "ekf-robust"]'))
+    for stage in ("ingest", "stamp", "trim", "apply", "localize"):
+        run_stage(e, stage, quiet=True)
+    want = _localize_bytes(e)
+    assert {"trajectory.parquet", "ranges_used.parquet", "pcrlb.parquet", "localize.mcap"} <= set(want)
+    chunks = []
+    run = filtering.EkfChunks.run
+
+    def counted(self, lo, hi):
+        chunks.append((self.algorithm, lo, hi))
+        return run(self, lo, hi)
+
+    monkeypatch.setattr(filtering.EkfChunks, "run", counted)
+    monkeypatch.setattr(localize, "CHUNK_SETS", 150)
+    run_stage(e, "localize", force=True, quiet=True)
+    per_alg = {a: sum(1 for c in chunks if c[0] == a) for a in ("ekf-separated", "ekf-normal", "ekf-robust")}
+    assert all(v >= 2 * 4 for v in per_alg.values()), per_alg     # 2 tags of 1000 sets: >= 4 chunks each
+    got = _localize_bytes(e)
+    assert got.keys() == want.keys()
+    assert [k for k in want if got[k] != want[k]] == []
+    assert not (e / "artifacts/localize/.parts").exists()
