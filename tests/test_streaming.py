@@ -236,3 +236,37 @@ def test_message_buffer_windows_give_the_whole_order(tmp_path, monkeypatch, wind
     with open(tmp_path / "w.mcap", "rb") as f:
         got = [(m.log_time, ch.topic, m.data.decode()) for _, ch, m in make_reader(f).iter_messages(log_time_order=False)]
     assert got == [(t, topic, f"{si}:{i}") for t, _, topic, si, i in sorted(want)]
+
+
+def test_message_buffer_windows_stay_near_their_size_with_many_short_streams():
+    """300 streams on one time grid (a building-day's score: 3 per tag), each shorter than a
+    window: the window ends cut the merged times into windows of about ``WINDOW`` messages
+    (an earlier sampling, one time per WINDOW / 16 messages of each stream, left one window of
+    most of the messages)."""
+    from uwbloc.io.mcap_io import MessageBuffer
+
+    rng = np.random.default_rng(2)
+    ts = [np.sort(rng.integers(0, 10_000, 10_000)) * 1000 for _ in range(300)]
+    ends = MessageBuffer()._window_ends(ts)
+    allt = np.sort(np.concatenate(ts))
+    cuts = np.searchsorted(allt, np.array(ends[:-1]), "left")
+    sizes = np.diff(np.r_[0, cuts, len(allt)])
+    assert len(sizes) > 30
+    assert sizes.max() <= MessageBuffer.WINDOW * 1.25, sizes.max()
+
+
+def test_stream_columns_on_disk_encode_what_they_encode_in_memory(tmp_path):
+    """StreamColumns read back from their raw files (1-D and 2-D columns, ints and floats) give
+    the encoder the same slices as the arrays in memory."""
+    from uwbloc.io.mcap_io import StreamColumns
+
+    rng = np.random.default_rng(3)
+    cols = {"t": np.arange(1000, dtype=np.int64) * 7, "pos": rng.normal(size=(1000, 3)), "q": rng.normal(size=(1000, 4))}
+
+    def enc(c):
+        return [f"{a}|{b.tolist()}|{q.tolist()}".encode() for a, b, q in zip(c["t"].tolist(), c["pos"], c["q"])]
+
+    mem, disk = StreamColumns(enc, cols), StreamColumns(enc, cols, tmp_path, "s1")
+    for lo, hi in ((0, 1), (0, 1000), (17, 530), (999, 1000), (5, 5)):
+        assert disk(lo, hi) == mem(lo, hi) == enc({k: v[lo:hi] for k, v in cols.items()})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s1.pos", "s1.q", "s1.t"]

@@ -200,7 +200,9 @@ class MessageBuffer:
         group_of, topic_of = np.asarray(self._g, np.int64), np.asarray(self._k, np.int64)
         cursor = [0] * len(ts)
         blocks: dict[int, tuple[int, list]] = {}
-        enc, block = self._enc, self.BLOCK
+        # every stream holds one encoded block while the file is written: with many streams
+        # (a building-day's score: 3 per tag) smaller blocks keep the sum near a window
+        enc, block = self._enc, min(self.BLOCK, max(64, 2 * self.WINDOW // max(len(ts), 1)))
         for end in self._window_ends(ts):
             parts = []
             for si, t in enumerate(ts):
@@ -232,9 +234,46 @@ class MessageBuffer:
     def _window_ends(self, ts: list[np.ndarray]) -> list:
         """Times that cut the merged, sorted times into windows of about ``WINDOW`` messages
         (each end excluded from its window), then None (the rest)."""
-        stride = max(1, self.WINDOW // 16)   # each sampled time stands for about ``stride`` messages
-        sample = np.unique(np.concatenate([t[::stride] for t in ts]))
-        return [*sample[16::16].tolist(), None]
+        # each sampled time stands for ``stride`` messages of its stream, so a window's count is
+        # off by at most ``stride`` per stream: WINDOW / 16 in all, however many streams (a
+        # stride of WINDOW / 16 per stream made a building-day's 300 streams, each sampled 3
+        # times, end in windows of a million messages)
+        stride = max(1, self.WINDOW // (16 * max(len(ts), 1)))
+        sample = np.sort(np.concatenate([t[::stride] for t in ts]))   # with repeats: they count
+        step = max(1, self.WINDOW // stride)
+        return [*np.unique(sample[step::step]).tolist(), None]
+
+
+class StreamColumns:
+    """A stream's columns (numpy arrays of equal length), encoded into messages a block of
+    entries at a time while :class:`MessageBuffer` writes the file: ``encode(cols) -> [bytes]``
+    gets each column's entries ``lo:hi``. With a ``folder`` the columns wait in raw files
+    there (read back slice by slice, never mapped), so a buffer of millions of messages holds
+    only their times; without one, in memory."""
+
+    def __init__(self, encode, cols: dict[str, np.ndarray], folder: str | Path | None = None, name: str = ""):
+        self.encode = encode
+        self.cols: dict[str, Any] = {}
+        for c, a in cols.items():
+            if folder is None:
+                self.cols[c] = a
+                continue
+            a = np.ascontiguousarray(a)
+            f = Path(folder) / f"{name}.{c}"
+            a.tofile(f)
+            self.cols[c] = (f, a.dtype, a.shape[1:])
+
+    def __call__(self, lo: int, hi: int) -> list[bytes]:
+        out = {}
+        for c, a in self.cols.items():
+            if isinstance(a, tuple):
+                f, dt, tail = a
+                width = int(np.prod(tail)) if tail else 1
+                v = np.fromfile(f, dt, count=(hi - lo) * width, offset=lo * width * dt.itemsize)
+                out[c] = v.reshape((hi - lo, *tail))
+            else:
+                out[c] = a[lo:hi]
+        return self.encode(out)
 
 
 def read_messages(path: str | Path, topics: list[str] | None = None):

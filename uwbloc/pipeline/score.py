@@ -32,6 +32,7 @@ the exclusion counts), ``errors.parquet``, ``truth_track.parquet``, ``anchor_err
 from __future__ import annotations
 
 import math
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -48,7 +49,7 @@ from uwbloc.io import parquet
 from uwbloc.io.parquet import dictionary_array, dictionary_codes
 from uwbloc.io.formats import get_truth_reader
 from uwbloc.io.formats.tum import write_tum
-from uwbloc.io.mcap_io import MessageBuffer
+from uwbloc.io.mcap_io import MessageBuffer, StreamColumns
 from uwbloc.io.safe_names import safe_name
 from uwbloc.io.spill import Spill
 from uwbloc.pipeline.base import Output, Stage, StageContext, register
@@ -247,7 +248,8 @@ def _run(ctx: StageContext) -> dict:
         raise StageInputError(f"{exp.root}: localize/trajectory.parquet has no estimates to score")
     for g in dict.fromkeys(tr["tag"] for tr in tracks if tr["tag"] not in levers):
         ctx.warn(f"tag {g} is not in [[tags]]: scored with a zero lever arm")
-    applied = _AppliedRanges.open(ctx, exp)  # apply/ranges.parquet, grouped by tag on disk
+    store = ctx.partitions()   # scratch files of this run (one store: a second would clear a forced run's)
+    applied = _AppliedRanges.open(ctx, exp, store)  # apply/ranges.parquet, grouped by tag on disk
     truths = _truths(exp, p, list(dict.fromkeys([tr["tag"] for tr in tracks] + ([] if applied is None else applied.tags))))
     unscored = sorted({tr["tag"] for tr in tracks} - set(truths))
     if unscored:
@@ -258,7 +260,7 @@ def _run(ctx: StageContext) -> dict:
     if any(np.any(v != 0) for v in levers.values()) and any(t.series.quat is None for t in truths.values()):
         ctx.warn("lever arms configured but the ground truth has no orientation: applied as world-frame offsets")
     offset, offset_info = _clock_offset(ctx, exp, p, tracks, truths, levers, applied)
-    sc = _Scoring(ctx, p, offset, levers)
+    sc = _Scoring(ctx, p, offset, levers, store)
     with ctx.table_writer("errors", ERRORS) as sc.errors:   # each track's rows as they are scored
         for ti, tr in enumerate(ctx.progress(tracks, total=len(tracks), description="score")):
             sc.add(ti, tr, truths[tr["tag"]])
@@ -374,13 +376,16 @@ class _Scoring:
     """Scores each (algorithm, tag) track against its truth and gathers what the stage writes:
     scores.json, windows.json, errors.parquet, truth_track.parquet, tum/ pairs, score.mcap."""
 
-    def __init__(self, ctx: StageContext, p: dict, offset: float, levers: dict):
+    def __init__(self, ctx: StageContext, p: dict, offset: float, levers: dict, store):
         self.ctx, self.p, self.offset, self.levers, self.dims = ctx, p, offset, levers, p["dimension"]
         self.bounds, self.loc_estimates = _bound_tables(ctx, ctx.exp)
         self.scores: dict[str, dict] = {}
         self.windows: dict[str, list] = {}
         self.errors = None   # errors.parquet's writer while the tracks are scored
         self.msgs = MessageBuffer()   # written in (time, group, topic) order
+        self.scratch = store.scratch("streams")   # the messages' columns until score.mcap is written
+        self.scratch.mkdir(parents=True, exist_ok=True)
+        self.n_streams = 0
         self.tum_files: list[str] = []
 
     def add(self, ti: int, tr: dict, truth: _Truth) -> None:
@@ -432,18 +437,25 @@ class _Scoring:
         write_tum(self.ctx.path(f"tum/{safe}_ref.tum"), a.t[ok], ref_p, a.quat[ok] if a.quat is not None else None)
         self.tum_files.append(safe)
 
+    def _stream(self, encode, cols: dict) -> StreamColumns:
+        """A stream's columns, kept in the scratch folder until score.mcap is written."""
+        self.n_streams += 1
+        return StreamColumns(encode, cols, self.scratch, str(self.n_streams))
+
     def _messages(self, ti: int, tr: dict, a, ev: np.ndarray, en: np.ndarray, vn: np.ndarray) -> None:
         topic = f"/score/{tr['algorithm']}/{tr['tag']}"
         idx = np.nonzero(a.ok)[0]
         t_ns = menc.ns(a.t[idx])
-        alg, tag, e, ex, ey, ez, v, pos = tr["algorithm"], tr["tag"], en[idx], *ev[idx].T[:3], vn[idx], tr["pos"][idx]
+        alg, tag = tr["algorithm"], tr["tag"]
 
-        def errs(lo: int, hi: int) -> list[bytes]:   # encoded block by block while the MCAP is written
-            return menc.position_errors(menc.times(t_ns[lo:hi]), alg, tag, e[lo:hi], ex[lo:hi], ey[lo:hi], ez[lo:hi],
-                                        v[lo:hi])
+        def errs(c: dict) -> list[bytes]:   # encoded block by block while the MCAP is written
+            return menc.position_errors(menc.times(c["t"]), alg, tag, c["e"], c["ex"], c["ey"], c["ez"], c["v"])
 
-        self.msgs.add(ti, f"{topic}/error", "uwbloc.PositionError", t_ns, errs)
-        self.msgs.add(ti, f"{topic}/pose", "foxglove.PoseInFrame", t_ns, _pose_encoder(t_ns, pos, None))
+        ex, ey, ez = ev[idx].T[:3]
+        self.msgs.add(ti, f"{topic}/error", "uwbloc.PositionError", t_ns,
+                      self._stream(errs, {"t": t_ns, "e": en[idx], "ex": ex, "ey": ey, "ez": ez, "v": vn[idx]}))
+        self.msgs.add(ti, f"{topic}/pose", "foxglove.PoseInFrame", t_ns,
+                      self._stream(_encode_poses, {"t": t_ns, "pos": tr["pos"][idx]}))
 
     def truth_tracks(self, truths: dict[str, _Truth], tags: list[str], channel: int) -> None:
         """truth_track.parquet: each tag's truth at the truth's own rate, on the UWB clock (written
@@ -470,22 +482,21 @@ class _Scoring:
         q = a.quat[idx] if a.quat is not None else None
         t_ns = menc.ns(t_uwb[idx])
         self.msgs.add(channel, f"/score/truth/{g}/pose", "foxglove.PoseInFrame", t_ns,
-                      _pose_encoder(t_ns, a.pos[idx], q))
+                      self._stream(_encode_poses, {"t": t_ns, "pos": a.pos[idx], **({} if q is None else {"q": q})}))
         w.add(_masked(T, ("vx", "vy", "vz")))
 
     def write_recording(self) -> None:
         with self.ctx.recording("score") as rec:
             self.msgs.write(rec)
+        shutil.rmtree(self.scratch, ignore_errors=True)
 
 
 _ERROR_FLOATS = ("error_m", "ex", "ey", "ez", "vel_error_mps", "z", "truth_x", "truth_y", "truth_z")  # NaN -> null
 
 
-def _pose_encoder(t_ns: np.ndarray, pos: np.ndarray, quat: np.ndarray | None):
-    """foxglove.PoseInFrame messages of entries lo:hi, encoded when the MCAP is written."""
-    def encode(lo: int, hi: int) -> list[bytes]:
-        return menc.pose_in_frame(menc.times(t_ns[lo:hi]), menc.poses(pos[lo:hi], None if quat is None else quat[lo:hi]))
-    return encode
+def _encode_poses(c: dict) -> list[bytes]:
+    """foxglove.PoseInFrame messages of a block of a stream's columns (t, pos, optional q)."""
+    return menc.pose_in_frame(menc.times(c["t"]), menc.poses(c["pos"], c.get("q")))
 
 
 def _masked(cols: dict[str, list], float_cols: tuple[str, ...]) -> pa.Table:
@@ -498,22 +509,22 @@ class _AppliedRanges:
     (:class:`uwbloc.io.spill.Spill`) for the range residuals, read in pieces for the clock
     offset's sample; ``anchors``: the surveyed anchors."""
 
-    def __init__(self, ctx: StageContext, exp: Experiment, have: set[str]):
+    def __init__(self, ctx: StageContext, exp: Experiment, have: set[str], store):
         self.ctx = ctx
         self.tcol = "t_node" if "t_node" in have else "t_package"
         cols = [c for c in (self.tcol, "distance_m", "distance_raw_m", "valid", "tag", "node") if c in have]
         self.spill = Spill.write(ctx.iter_table("apply", "ranges", rows=PIECE_ROWS, columns=cols), "tag",
-                                 ctx.partitions().scratch("spill"))
+                                 store.scratch("spill"))
         self.tags = list(self.spill.values)   # in order of first appearance
         self.anchors = {a.id: a for a in exp.anchors if a.known and a.x is not None and a.y is not None}
 
     @classmethod
-    def open(cls, ctx: StageContext, exp: Experiment) -> "_AppliedRanges | None":
+    def open(cls, ctx: StageContext, exp: Experiment, store) -> "_AppliedRanges | None":
         """None when the experiment has no apply stage output."""
         path = exp.stage_dir("apply") / "ranges.parquet"
         if not path.exists():
             return None
-        return cls(ctx, exp, set(parquet.read_schema(ctx.input_path("apply", "ranges.parquet")).names))
+        return cls(ctx, exp, set(parquet.read_schema(ctx.input_path("apply", "ranges.parquet")).names), store)
 
     def sample(self, groups: list[list[str]], max_n: int) -> list[tuple | None]:
         """Per group of tags: its valid ranges to surveyed anchors with finite time and distance, at
