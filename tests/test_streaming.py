@@ -270,3 +270,33 @@ def test_stream_columns_on_disk_encode_what_they_encode_in_memory(tmp_path):
     for lo, hi in ((0, 1), (0, 1000), (17, 530), (999, 1000), (5, 5)):
         assert disk(lo, hi) == mem(lo, hi) == enc({k: v[lo:hi] for k, v in cols.items()})
     assert sorted(p.name for p in tmp_path.iterdir()) == ["s1.pos", "s1.q", "s1.t"]
+
+
+def test_score_in_small_pieces_writes_the_same_bytes(tmp_path, monkeypatch):
+    """score on a 3-tag building-day with three algorithms, its inputs (trajectory, pcrlb, apply's
+    ranges) read in pieces of 997 rows and its MCAP merged in windows of 500 messages, writes
+    byte for byte what it writes with the default sizes: the tracks found in pieces keep their
+    order, each tag's bound and truth are read when its tracks are scored."""
+    from uwbloc.io.mcap_io import MessageBuffer
+    from uwbloc.pipeline import score as score_stage
+
+    load_stages()
+    e = tmp_path / "bd"
+    write_building(e, BuildingOptions(seed=8, tags=3, hours=40 / 3600))
+    cfg = e / "experiment.toml"
+    cfg.write_text(cfg.read_text().replace('algorithms = ["ekf-separated"]',
+                                           'algorithms = ["ekf-separated", "ekf-normal", "rts"]'))
+    for stage in ("ingest", "stamp", "trim", "apply", "localize", "score"):
+        run_stage(e, stage, quiet=True)
+    d = e / "artifacts" / "score"
+    want = {f.relative_to(d): f.read_bytes() for f in sorted(d.rglob("*")) if f.is_file()}
+    assert pq.read_metadata(e / "artifacts/localize/trajectory.parquet").num_rows > 3 * 997
+    monkeypatch.setattr(score_stage, "PIECE_ROWS", 997)
+    monkeypatch.setattr(MessageBuffer, "WINDOW", 500)
+    run_stage(e, "score", force=True, quiet=True)
+    got = {f.relative_to(d): f.read_bytes() for f in sorted(d.rglob("*")) if f.is_file()}
+    assert got.keys() == want.keys()
+    assert [str(k) for k in want if got[k] != want[k]] == []
+    s = json.loads((d / "summary.json").read_text())
+    assert s["estimators"] == 9 and len(s["truth_per_tag"]) == 3
+    assert not (e / "artifacts/score/.parts").exists()

@@ -126,34 +126,55 @@ _TRACK_COLUMNS = ["algorithm", "tag", "t", "x", "y", "z", "vx", "vy", "vz"]   # 
 # trajectory's covariances and NIS are not scored: a building-day's would be gigabytes)
 
 
-def _tracks(tab: pa.Table, algorithms: list[str] | None) -> list[dict]:
-    """Split trajectory.parquet into one track per (algorithm, tag), in a stable order."""
-    for c in ("algorithm", "tag", "t", "x", "y"):
-        if c not in tab.column_names:
-            raise StageInputError(f"localize/trajectory.parquet has no column {c!r} (columns: {tab.column_names})")
-    n = tab.num_rows
-    # ids as dictionary codes (one Python string per distinct id, not per estimate)
-    alg_c, alg_v = dictionary_codes(tab, "algorithm")
-    tag_c, tag_v = dictionary_codes(tab, "tag")
-    t = _col(tab, "t", n)
-    pos = np.c_[_col(tab, "x", n), _col(tab, "y", n), _col(tab, "z", n)]
-    pos[:, 2] = np.where(np.isfinite(pos[:, 2]), pos[:, 2], 0.0)
-    vel = np.c_[_col(tab, "vx", n), _col(tab, "vy", n), _col(tab, "vz", n)]
-    out = []
-    names = alg_v[first_seen(alg_c)].tolist()
-    if algorithms is not None:
-        missing = [a for a in algorithms if a not in names]
-        if missing:
-            raise StageInputError(f"[score] algorithms: {missing} not in localize/trajectory.parquet (has {names})")
-        names = [a for a in names if a in algorithms]
-    rank = {a: i for i, a in enumerate(names)}
-    groups = [((alg_v[a], tag_v[g]), rows) for (a, g), rows in group_rows(alg_c, tag_c) if alg_v[a] in rank]
-    groups.sort(key=lambda kr: rank[kr[0][0]])   # stable: per algorithm, its tags in order of appearance
-    for (a, g), rows in groups:
+class _Tracks:
+    """trajectory.parquet as one track per (algorithm, tag), in a stable order (per algorithm,
+    in order of first appearance, its tags in order of their first row), never whole in
+    memory: the table is read in pieces and grouped by tag on disk
+    (:class:`uwbloc.io.spill.Spill`); ``tracks``: each track's algorithm and tag; :meth:`load`
+    reads one track's estimates (finite times, sorted stably by time)."""
+
+    def __init__(self, ctx: StageContext, algorithms: list[str] | None, store):
+        have = parquet.read_schema(ctx.input_path("localize", "trajectory.parquet")).names
+        for c in ("algorithm", "tag", "t", "x", "y"):
+            if c not in have:
+                raise StageInputError(f"localize/trajectory.parquet has no column {c!r} (columns: {have})")
+        pairs: dict[tuple[str, str], None] = {}   # (algorithm, tag) in order of first appearance
+
+        def seen(pieces):
+            for piece in pieces:
+                alg_c, alg_v = dictionary_codes(piece, "algorithm")
+                tag_c, tag_v = dictionary_codes(piece, "tag")
+                for (a, g), _ in group_rows(alg_c, tag_c):
+                    pairs.setdefault((alg_v[a], tag_v[g]))
+                yield piece
+
+        cols = [c for c in _TRACK_COLUMNS if c in have]
+        self.spill = Spill.write(seen(ctx.iter_table("localize", "trajectory", rows=PIECE_ROWS, columns=cols)), "tag",
+                                 store.scratch("tracks"))
+        self.group = {g: i for i, g in enumerate(self.spill.values)}
+        names = list(dict.fromkeys(a for a, _ in pairs))
+        if algorithms is not None:
+            missing = [a for a in algorithms if a not in names]
+            if missing:
+                raise StageInputError(f"[score] algorithms: {missing} not in localize/trajectory.parquet (has {names})")
+            names = [a for a in names if a in algorithms]
+        rank = {a: i for i, a in enumerate(names)}
+        self.tracks = sorted(({"algorithm": a, "tag": g} for a, g in pairs if a in rank),
+                             key=lambda tr: rank[tr["algorithm"]])   # stable: per algorithm, its tags in order
+
+    def load(self, tr: dict) -> dict:
+        """The track's estimates: {"algorithm", "tag", "t", "pos" (z = 0 where missing), "vel"}."""
+        tab = self.spill.read(self.group[tr["tag"]])
+        n = tab.num_rows
+        alg_c, alg_v = dictionary_codes(tab, "algorithm")
+        rows = np.flatnonzero(alg_c == int(np.flatnonzero(alg_v == tr["algorithm"])[0]))
+        t = _col(tab, "t", n)
+        pos = np.c_[_col(tab, "x", n), _col(tab, "y", n), _col(tab, "z", n)]
+        pos[:, 2] = np.where(np.isfinite(pos[:, 2]), pos[:, 2], 0.0)
+        vel = np.c_[_col(tab, "vx", n), _col(tab, "vy", n), _col(tab, "vz", n)]
         idx = rows[np.isfinite(t[rows])]
         idx = idx[np.argsort(t[idx], kind="stable")]
-        out.append({"algorithm": a, "tag": g, "t": t[idx], "pos": pos[idx], "vel": vel[idx]})
-    return out
+        return {"algorithm": tr["algorithm"], "tag": tr["tag"], "t": t[idx], "pos": pos[idx], "vel": vel[idx]}
 
 
 def _clean(d: dict) -> dict:
@@ -161,32 +182,61 @@ def _clean(d: dict) -> dict:
     return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
 
 
-def _bound_tables(ctx: StageContext, exp: Experiment) -> tuple[dict, dict]:
-    """Simulated experiments: localize/pcrlb.parquet as {(kind, tag): (times rounded to the
-    microsecond, sorted and distinct (a repeated time keeps its last row), their bound mse)}
-    and the localize summary's estimates (each algorithm's bound kind); empty without a bound.
-    Arrays, not a Python float per set: a building-day has millions."""
+class _Bounds:
+    """Simulated experiments: localize/pcrlb.parquet grouped by tag on disk, each tag's bound
+    read when a track of it is scored: ``get((kind, tag))`` -> (times rounded to the
+    microsecond, sorted and distinct (a repeated time keeps its last row), their bound mse) or
+    None. Arrays, not a Python float per set, and one tag at a time: a building-day has
+    millions of sets."""
+
+    def __init__(self, ctx: StageContext, store):
+        self.spill, self.group, self._last = None, {}, (None, {})
+        have = set(parquet.read_schema(ctx.input_path("localize", "pcrlb.parquet")).names)
+        cols = ["form", "tag", "t", "bound_mse_m2"]
+        if not set(cols) <= have:
+            raise ValueError(f"localize/pcrlb.parquet has no columns {sorted(set(cols) - have)}")
+        self.spill = Spill.write(ctx.iter_table("localize", "pcrlb", rows=PIECE_ROWS, columns=cols), "tag",
+                                 store.scratch("pcrlb"))
+        self.group = {g: i for i, g in enumerate(self.spill.values)}
+
+    def get(self, key: tuple[str, str]):
+        kind, tag = key
+        if self._last[0] != tag:
+            self._last = (tag, self._read(tag) if tag in self.group else {})
+        return self._last[1].get(kind)
+
+    def _read(self, tag: str) -> dict:
+        tab = self.spill.read(self.group[tag])
+        n = tab.num_rows
+        t, b = np.round(_col(tab, "t", n), 6), _col(tab, "bound_mse_m2", n)
+        form_c, form_v = dictionary_codes(tab, "form")
+        out = {}
+        for (fc,), rows in group_rows(form_c):
+            rows = rows[np.isfinite(b[rows])]
+            if not len(rows):
+                continue
+            order = rows[np.argsort(t[rows], kind="stable")]
+            ts = t[order]
+            last = np.r_[ts[1:] != ts[:-1], True]
+            out[form_v[fc]] = (ts[last], b[order][last])
+        return out
+
+    def remove(self) -> None:
+        if self.spill is not None:
+            self.spill.remove()
+
+
+def _bound_tables(ctx: StageContext, exp: Experiment, store) -> tuple[dict | _Bounds, dict]:
+    """Simulated experiments: the bound per (kind, tag) (:class:`_Bounds`) and the localize
+    summary's estimates (each algorithm's bound kind); empty without a bound."""
     if "simulation" not in exp.data:
         return {}, {}
     try:
         loc = ctx.read_summary("localize")
-        tab = ctx.read_table("localize", "pcrlb", columns=["form", "tag", "t", "bound_mse_m2"])
+        bounds = _Bounds(ctx, store)
     except (StageInputError, ValueError, OSError):
         return {}, {}
-    n = tab.num_rows
-    t, b = np.round(_col(tab, "t", n), 6), _col(tab, "bound_mse_m2", n)
-    form_c, form_v = dictionary_codes(tab, "form")
-    tag_c, tag_v = dictionary_codes(tab, "tag")
-    out: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
-    for (fc, gc), rows in group_rows(form_c, tag_c):
-        rows = rows[np.isfinite(b[rows])]
-        if not len(rows):
-            continue
-        order = rows[np.argsort(t[rows], kind="stable")]
-        ts = t[order]
-        last = np.r_[ts[1:] != ts[:-1], True]
-        out[(form_v[fc], tag_v[gc])] = (ts[last], b[order][last])
-    return out, loc.get("estimates", {})
+    return bounds, loc.get("estimates", {})
 
 
 def _pcrlb(bounds: dict, estimates: dict, track: dict, err: np.ndarray) -> dict:
@@ -213,61 +263,110 @@ def _pcrlb(bounds: dict, estimates: dict, track: dict, err: np.ndarray) -> dict:
 
 
 class _Truth:
-    """One ground-truth file: the reader's result, its series and the gap threshold used."""
+    """One ground-truth file: its series and the gap threshold used."""
 
-    def __init__(self, truth, series, gap: float):
-        self.truth, self.series, self.gap = truth, series, gap
+    def __init__(self, series, gap: float):
+        self.series, self.gap = series, gap
 
 
-def _truths(exp: Experiment, p: dict, tags: list[str]) -> dict[str, _Truth]:
-    """{tag: its truth}. One ``[ground_truth] file`` serves every tag; a file name holding
-    ``{tag}`` (``"truth/{tag}.csv"``) is one file per tag, with the tag's safe file name put in
-    (an id from the data never becomes a path on its own). Tags without a file are left out."""
-    out: dict[str, _Truth] = {}
-    shared = None
-    for g in tags:
-        if shared is not None:
-            out[g] = shared
-            continue
-        if not exp.ground_truth.file_for(g).is_file():
-            continue
-        truth, series = load_truth(exp, g)
-        t = _Truth(truth, series, p["max_gap_s"] if p["max_gap_s"] is not None else asc.default_max_gap(series))
-        out[g] = t
-        if not exp.ground_truth.per_tag:
-            shared = t
-    return out
+class _Truths:
+    """{tag: its truth}, read when asked, one file in memory at a time. One ``[ground_truth]
+    file`` serves every tag; a file name holding ``{tag}`` (``"truth/{tag}.csv"``) is one file
+    per tag, with the tag's safe file name put in (an id from the data never becomes a path on
+    its own). Tags without a file are left out. A file's reader's arrays are kept in the
+    stage's scratch folder after its first read (the stage reads a tag's truth once per pass:
+    scoring, the truth track, the range residuals), and its summary from that read."""
+
+    def __init__(self, exp: Experiment, p: dict, tags: list[str], scratch: Path):
+        self.exp, self.p, self.scratch = exp, p, scratch
+        self.file_of: dict[str, Path] = {}
+        shared = None
+        for g in tags:
+            if shared is not None:
+                self.file_of[g] = shared
+                continue
+            f = exp.ground_truth.file_for(g)
+            if not f.is_file():
+                continue
+            self.file_of[g] = f
+            if not exp.ground_truth.per_tag:
+                shared = f
+        self.summaries: dict[Path, dict] = {}
+        self._kept: dict[Path, tuple[str, ...]] = {}   # file -> its arrays kept in the scratch folder
+        self._last: tuple[Path | None, _Truth | None] = (None, None)
+
+    def __contains__(self, g) -> bool:
+        return g in self.file_of
+
+    def __iter__(self):
+        return iter(self.file_of)
+
+    def file(self, g: str) -> Path:
+        return self.file_of[g]
+
+    def __getitem__(self, g: str) -> _Truth:
+        f = self.file_of[g]
+        if self._last[0] == f:
+            return self._last[1]
+        stem = self.scratch / str(list(dict.fromkeys(self.file_of.values())).index(f))
+        gap = self.p["max_gap_s"]
+        if f in self._kept:
+            arrays = {k: np.load(f"{stem}.{k}.npy", allow_pickle=False) for k in self._kept[f]}
+            series = TruthSeries(arrays["t"], arrays["pos"], arrays.get("quat"), arrays.get("vel"))
+            t = _Truth(series, gap if gap is not None else asc.default_max_gap(series))
+        else:
+            truth, series = load_truth(self.exp, g)
+            arrays = {k: getattr(truth, k) for k in ("t", "pos", "quat", "vel") if getattr(truth, k) is not None}
+            self.scratch.mkdir(parents=True, exist_ok=True)
+            for k, v in arrays.items():
+                np.save(f"{stem}.{k}.npy", np.asarray(v), allow_pickle=False)
+            self._kept[f] = tuple(arrays)
+            t = _Truth(series, gap if gap is not None else asc.default_max_gap(series))
+            self.summaries[f] = _truth_summary(t, truth.extras)
+        self._last = (f, t)
+        return t
+
+    def summary(self, g: str) -> dict:
+        f = self.file_of[g]
+        if f not in self.summaries:
+            self[g]
+        return self.summaries[f]
 
 
 def _run(ctx: StageContext) -> dict:
     """apply/ranges + localize/trajectory + the truth -> clock offset -> per track metrics -> write."""
     exp, p = ctx.exp, ctx.params
     levers = {t.id: np.asarray(t.lever_arm, float) for t in exp.tags}
-    tracks = _tracks(ctx.read_table("localize", "trajectory", columns=_TRACK_COLUMNS), p["algorithms"])
+    store = ctx.partitions()   # scratch files of this run (one store: a second would clear a forced run's)
+    source = _Tracks(ctx, p["algorithms"], store)
+    tracks = source.tracks
     if not tracks:
         raise StageInputError(f"{exp.root}: localize/trajectory.parquet has no estimates to score")
     for g in dict.fromkeys(tr["tag"] for tr in tracks if tr["tag"] not in levers):
         ctx.warn(f"tag {g} is not in [[tags]]: scored with a zero lever arm")
-    store = ctx.partitions()   # scratch files of this run (one store: a second would clear a forced run's)
     applied = _AppliedRanges.open(ctx, exp, store)  # apply/ranges.parquet, grouped by tag on disk
-    truths = _truths(exp, p, list(dict.fromkeys([tr["tag"] for tr in tracks] + ([] if applied is None else applied.tags))))
+    truths = _Truths(exp, p, list(dict.fromkeys([tr["tag"] for tr in tracks] + ([] if applied is None else applied.tags))),
+                     store.scratch("truth"))
     unscored = sorted({tr["tag"] for tr in tracks} - set(truths))
     if unscored:
         ctx.warn(f"no ground truth file for tag(s) {', '.join(unscored)}: not scored")
     tracks = [tr for tr in tracks if tr["tag"] in truths]
     if not tracks:
         raise StageInputError(f"{exp.root}: no ground truth for any estimated tag ({exp.ground_truth.file})")
-    if any(np.any(v != 0) for v in levers.values()) and any(t.series.quat is None for t in truths.values()):
+    if any(np.any(v != 0) for v in levers.values()) and any(truths[g].series.quat is None for g in truths):
         ctx.warn("lever arms configured but the ground truth has no orientation: applied as world-frame offsets")
-    offset, offset_info = _clock_offset(ctx, exp, p, tracks, truths, levers, applied)
+    offset, offset_info = _clock_offset(ctx, exp, p, tracks, source, truths, levers, applied)
     sc = _Scoring(ctx, p, offset, levers, store)
     with ctx.table_writer("errors", ERRORS) as sc.errors:   # each track's rows as they are scored
         for ti, tr in enumerate(ctx.progress(tracks, total=len(tracks), description="score")):
-            sc.add(ti, tr, truths[tr["tag"]])
+            sc.add(ti, source.load(tr), truths[tr["tag"]])
+    if isinstance(sc.bounds, _Bounds):
+        sc.bounds.remove()
     sc.truth_tracks(truths, list(dict.fromkeys(tr["tag"] for tr in tracks)), len(tracks))
     anchor_summary = _anchor_errors(ctx, exp, p["dimension"], ANCHOR_ERRORS)  # self-localization (Table 7.1)
     residual_summary = _range_residuals(ctx, applied, truths, levers, offset, RANGE_RESIDUALS)
     del tracks
+    source.spill.remove()
     if applied is not None:
         applied.spill.remove()
     sc.write_recording()
@@ -275,9 +374,9 @@ def _run(ctx: StageContext) -> dict:
     if sc.windows:
         ctx.write_json("windows.json", sc.windows)
     return {
-        "estimators": len(sc.scores), "dimension": p["dimension"], "max_gap_s": next(iter(truths.values())).gap,
-        "clock_offset": _clean(offset_info), "truth": _truth_summary(next(iter(truths.values()))),
-        **({"truth_per_tag": {g: _truth_summary(t) for g, t in truths.items()}, "unscored_tags": unscored}
+        "estimators": len(sc.scores), "dimension": p["dimension"], "max_gap_s": truths[next(iter(truths))].gap,
+        "clock_offset": _clean(offset_info), "truth": truths.summary(next(iter(truths))),
+        **({"truth_per_tag": {g: truths.summary(g) for g in truths}, "unscored_tags": unscored}
            if exp.ground_truth.per_tag else {}),
         "rmse_m": {k: v["rmse_m"] for k, v in sc.scores.items()},
         "anchors": anchor_summary, "range_residuals": residual_summary, "windows": len(p["windows"]),
@@ -285,9 +384,9 @@ def _run(ctx: StageContext) -> dict:
     }
 
 
-def _truth_summary(t: _Truth) -> dict:
+def _truth_summary(t: _Truth, extras: dict | None) -> dict:
     s = t.series
-    rej = t.truth.extras.get("rejected", []) if t.truth.extras else []
+    rej = extras.get("rejected", []) if extras else []
     gaps = asc.find_gaps(s.t, t.gap)
     return {"samples": len(s.t), "period_s": s.period_s, "span_s": [float(s.t[0]), float(s.t[-1])],
             "gaps": len(gaps), "gap_list": [list(g) for g in gaps[:50]],
@@ -295,16 +394,17 @@ def _truth_summary(t: _Truth) -> dict:
             "has_orientation": s.quat is not None, "has_velocity": s.vel is not None}
 
 
-def _clock_offset(ctx: StageContext, exp: Experiment, p: dict, tracks: list[dict], truths: dict[str, _Truth],
-                  levers: dict, applied: "_AppliedRanges | None") -> tuple[float, dict]:
+def _clock_offset(ctx: StageContext, exp: Experiment, p: dict, tracks: list[dict], source: _Tracks,
+                  truths: _Truths, levers: dict, applied: "_AppliedRanges | None") -> tuple[float, dict]:
     """The UWB-to-truth clock offset: given, or estimated from the trajectories (and from the
-    range residuals as the cross-check or the method); -> (offset, its summary)."""
+    range residuals as the cross-check or the method); -> (offset, its summary). Estimated, the
+    source tracks are held together (the estimate pools them)."""
     off_cfg = exp.ground_truth.clock_offset
     if off_cfg != "estimate":
         return float(off_cfg), {"mode": "given", "offset_s": float(off_cfg), "std_s": None}
     external = set(ctx.read_summary("localize").get("external", []))
-    src = [tr for tr in tracks if (tr["algorithm"] in p["offset_from"] if p["offset_from"] is not None
-                                   else tr["algorithm"] not in external)]
+    src = [source.load(tr) for tr in tracks if (tr["algorithm"] in p["offset_from"] if p["offset_from"] is not None
+                                                else tr["algorithm"] not in external)]
     if not src:
         raise ConfigError(exp.config_path, "score.offset_from", "algorithms present in trajectory.parquet",
                           p["offset_from"])
@@ -329,12 +429,13 @@ def _clock_offset(ctx: StageContext, exp: Experiment, p: dict, tracks: list[dict
     return est.offset_s, info
 
 
-def _by_truth(truths: dict[str, _Truth], tags) -> list[tuple[_Truth, list[str]]]:
-    """Tags grouped by the truth file they share, in first-seen order (one group: one file)."""
-    groups: dict[int, tuple[_Truth, list[str]]] = {}
+def _by_truth(truths: "_Truths", tags) -> list[list[str]]:
+    """Tags grouped by the truth file they share, in first-seen order (one group: one file;
+    its truth: ``truths[group[0]]``)."""
+    groups: dict[Path, list[str]] = {}
     for g in dict.fromkeys(tags):
         if g in truths:
-            groups.setdefault(id(truths[g]), (truths[g], []))[1].append(g)
+            groups.setdefault(truths.file(g), []).append(g)
     return list(groups.values())
 
 
@@ -353,9 +454,10 @@ def _pooled(ests: list):
                           at_bound=any(e.at_bound for e in ests))
 
 
-def _offset_from_tracks(exp: Experiment, p: dict, src: list[dict], truths: dict[str, _Truth], levers: dict):
+def _offset_from_tracks(exp: Experiment, p: dict, src: list[dict], truths: "_Truths", levers: dict):
     ests = []
-    for truth, tags in _by_truth(truths, [tr["tag"] for tr in src]):
+    for tags in _by_truth(truths, [tr["tag"] for tr in src]):
+        truth = truths[tags[0]]
         mine = [tr for tr in src if tr["tag"] in tags]
         try:
             ests.append(asc.estimate_offset(
@@ -378,7 +480,7 @@ class _Scoring:
 
     def __init__(self, ctx: StageContext, p: dict, offset: float, levers: dict, store):
         self.ctx, self.p, self.offset, self.levers, self.dims = ctx, p, offset, levers, p["dimension"]
-        self.bounds, self.loc_estimates = _bound_tables(ctx, ctx.exp)
+        self.bounds, self.loc_estimates = _bound_tables(ctx, ctx.exp, store)
         self.scores: dict[str, dict] = {}
         self.windows: dict[str, list] = {}
         self.errors = None   # errors.parquet's writer while the tracks are scored
@@ -457,7 +559,7 @@ class _Scoring:
         self.msgs.add(ti, f"{topic}/pose", "foxglove.PoseInFrame", t_ns,
                       self._stream(_encode_poses, {"t": t_ns, "pos": tr["pos"][idx]}))
 
-    def truth_tracks(self, truths: dict[str, _Truth], tags: list[str], channel: int) -> None:
+    def truth_tracks(self, truths: "_Truths", tags: list[str], channel: int) -> None:
         """truth_track.parquet: each tag's truth at the truth's own rate, on the UWB clock (written
         tag by tag)."""
         with self.ctx.table_writer("truth_track", TRUTH_TRACK) as w:
@@ -565,7 +667,7 @@ class _AppliedRanges:
 PIECE_ROWS = 1 << 18   # rows per piece of apply's table
 
 
-def _offset_from_ranges(ctx: StageContext, exp: Experiment, applied: _AppliedRanges | None, truths: dict,
+def _offset_from_ranges(ctx: StageContext, exp: Experiment, applied: _AppliedRanges | None, truths: "_Truths",
                         levers: dict, p: dict, required: bool):
     """Clock offset from the valid ranges of apply/ranges.parquet against the true path
     (anchors with known positions only; at most ``offset_max_ranges`` ranges, evenly spaced;
@@ -577,9 +679,10 @@ def _offset_from_ranges(ctx: StageContext, exp: Experiment, applied: _AppliedRan
     anchors = applied.anchors
     groups = _by_truth(truths, applied.tags)
     ests = []
-    for (truth, _), smp in zip(groups, applied.sample([tags for _, tags in groups], p["offset_max_ranges"])):
+    for tags, smp in zip(groups, applied.sample(groups, p["offset_max_ranges"])):
         if smp is None:
             continue
+        truth = truths[tags[0]]
         t, d, tag, node = smp
         dims_r = 3 if all(anchors[k].z is not None for k in set(node)) else 2
         A = np.array([anchors[k].position for k in node], float)
@@ -602,7 +705,7 @@ def _offset_from_ranges(ctx: StageContext, exp: Experiment, applied: _AppliedRan
     return _pooled(ests)
 
 
-def _range_residuals(ctx: StageContext, applied: _AppliedRanges | None, truths: dict, levers: dict, offset: float,
+def _range_residuals(ctx: StageContext, applied: _AppliedRanges | None, truths: "_Truths", levers: dict, offset: float,
                      schema) -> dict:
     """``range_residuals.parquet``: every range of apply/ranges.parquet to a surveyed anchor
     against the true distance at its own time, tag by tag (tags in sorted order, each tag's
