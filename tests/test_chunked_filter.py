@@ -50,6 +50,30 @@ def test_chunks_give_the_whole_passs_numbers_bit_for_bit(form, variant, slot_s, 
         assert extras == whole.extras, size
 
 
+@pytest.mark.parametrize("base", ["ekf-separated-robust", "ekf-normal"])
+@pytest.mark.parametrize("slot_s,nlos", [(0.03, 0.0), (0.03, 0.15)])
+def test_the_smoother_in_chunks_gives_the_whole_smoothers_numbers(base, slot_s, nlos):
+    """rts over time chunks: the forward pass per chunk, its epochs kept, then the backward
+    pass over the chunks in reverse (each followed by the next one's first epoch): bit for bit
+    the one-pass smoother, also with chunks of one set (some without ranges of their own)."""
+    from uwbloc.core.estimators.rts import rts, rts_chunks
+
+    run = generate(seed=13, n_sets=700, dt=0.1, slot_s=slot_s, p_missing=0.4, nlos_rate=nlos, nlos_scale=3.0)
+    whole = rts(run.inp, {"base": base})
+    assert whole.smoothed and len(whole.t) > 600
+    for size in (1, 9, 300):
+        ch = rts_chunks(run.inp, {"base": base})
+        keep: dict = {}
+        got = {c: r for c, _, _, r in ch.results(ch.cuts(size), keep)}
+        assert len(got) > 2 and not keep
+        parts = [got[c] for c in sorted(got)]
+        for p, (lo, _) in zip(parts, ch.cuts(size)):
+            p.set_row = p.set_row + lo
+        for name in PER_SET + ("set_row",) + PER_RANGE:
+            assert _same(np.concatenate([getattr(p, name) for p in parts]), getattr(whole, name)), (size, name)
+        assert ch.extras() == whole.extras and all(p.params == whole.params and p.smoothed for p in parts)
+
+
 def test_the_reacquisition_counter_is_carried():
     """A robust filter that loses the track and re-acquires (gate_reset) across the cuts."""
     run = generate(seed=3, n_sets=1200, dt=0.1, slot_s=0.03, p_missing=0.2, nlos_rate=0.4, nlos_scale=6.0)

@@ -238,6 +238,12 @@ class ArrayShelf:
             np.save(self.folder / f"{int(key)}.{i}.npy", np.asarray(a), allow_pickle=False)
         self.sizes[int(key)] = len(arrays)
 
+    def __contains__(self, key) -> bool:
+        return int(key) in self.sizes
+
+    def __len__(self) -> int:
+        return len(self.sizes)
+
     def pop(self, key: int) -> tuple:
         out = []
         for i in range(self.sizes.pop(int(key))):

@@ -428,15 +428,15 @@ def _unit(job: dict, truths: dict | None = None) -> dict:
             continue
         cuts = ch.cuts(CHUNK_SETS) if in_set_order else [(0, inp.n_sets)]
         n_est = 0
-        for c, (lo, hi) in enumerate(cuts):   # time chunks, the filter's state carried (EkfChunks)
-            res = ch.run(lo, hi)
-            inp_c = inp if len(cuts) == 1 else inp.rows(lo, hi)
-            res.validate(inp_c)
-            a, b = np.searchsorted(k, [lo, hi]) if len(cuts) > 1 else (0, len(k))
-            out.add(alg, inp_c, res, np.arange(a, b), k[a:b] - lo, j[a:b], dup[a:b])
-            out.flush(m, c)
-            n_est += len(res.t)
-        _check_result(w_result, alg, inp, n_est, ch.extras(), False, part, noise)
+        with ArrayShelf(st.folder(key) / f".chunks.{m}") as keep:   # a smoother's forward pass, per chunk
+            for c, lo, hi, res in ch.results(cuts, keep):   # time chunks, the filter's state carried (EkfChunks)
+                inp_c = inp if len(cuts) == 1 else inp.rows(lo, hi)
+                res.validate(inp_c)
+                a, b = np.searchsorted(k, [lo, hi]) if len(cuts) > 1 else (0, len(k))
+                out.add(alg, inp_c, res, np.arange(a, b), k[a:b] - lo, j[a:b], dup[a:b])
+                out.flush(m, c)
+                n_est += len(res.t)
+        _check_result(w_result, alg, inp, n_est, ch.extras(), ch.smooth, part, noise)
     bound = _pcrlb_piece(w_bound, exp, inp, p, {} if truths is None else truths, st, key)
     st.write_table(key, "tuning", parquet.to_table({f.name: tune_rows.get(f.name, []) for f in TUNING}, TUNING))
     st.save_arrays(key, {f"anchor_est.{alg}": est for alg, est in out.anchor_est.items()})
@@ -654,9 +654,9 @@ class _Outputs:
 
     def __init__(self, tab: pa.Table | None, slot_s: float, store=None, key: str = ""):
         self.store, self.key = store, key
-        self.counts: dict[str, dict[str, int]] = {}
         self.anchor_est: dict[str, np.ndarray] = {}
-        self.tracks: list[list] = []   # [algorithm, estimates, first time, its pieces] per algorithm
+        self._tracks: dict[int, list] = {}    # algorithm number -> [algorithm, estimates, first time, {chunk: piece}]
+        self._counts: dict[tuple[int, int], tuple[str, Counter]] = {}   # (algorithm, chunk) -> its ranges' statuses
         self.new_piece()
         if tab is None:   # external trajectories only
             return
@@ -674,22 +674,39 @@ class _Outputs:
         self.traj: dict[str, list] = {f.name: [] for f in TRAJECTORY}
         self.used: dict[str, list] = {f.name: [] for f in RANGES_USED}
         self.results: list[tuple[str, Any, Any]] = []
+        self.piece_counts: Counter = Counter()
 
     def flush(self, m: int, c: int) -> None:
         """The piece (algorithm number m, time chunk c: one result) into the tag's partition:
-        its trajectory and ranges_used rows and what the MCAP needs of it."""
+        its trajectory and ranges_used rows and what the MCAP needs of it (chunks in any order:
+        a smoother's come last first)."""
         name = f"{m}.{c}"
         self.store.write_table(self.key, f"trajectory.{name}", self.trajectory_table())
         self.store.write_table(self.key, f"ranges_used.{name}", self.ranges_used_table())
         (alg, n, t0), arrays = self.piece_arrays()
         self.store.save_arrays(self.key, {f"{name}.{a}": v for a, v in arrays.items()})
-        if c == 0:
-            self.tracks.append([alg, 0, None, []])
-        tr = self.tracks[-1]
+        tr = self._tracks.setdefault(m, [alg, 0, None, {}])
         tr[1] += n
-        tr[2] = t0 if tr[2] is None else tr[2]
-        tr[3].append(name)
+        tr[2] = t0 if tr[2] is None else (tr[2] if t0 is None else min(tr[2], t0))
+        tr[3][c] = name
+        self._counts[(m, c)] = (alg, self.piece_counts)
         self.new_piece()
+
+    @property
+    def tracks(self) -> list[list]:
+        """[algorithm, estimates, first time, its pieces in time order] per algorithm, in order."""
+        return [[a, n, t0, [p[c] for c in sorted(p)]] for a, n, t0, p in (self._tracks[m] for m in sorted(self._tracks))]
+
+    @property
+    def counts(self) -> dict[str, dict[str, int]]:
+        """Per algorithm, its ranges' statuses counted, in the order the table has them."""
+        out: dict[str, dict[str, int]] = {}
+        for key in sorted(self._counts):
+            alg, cnt = self._counts[key]
+            total = out.setdefault(alg, {})
+            for s_, n in cnt.items():
+                total[s_] = total.get(s_, 0) + n
+        return out
 
     @classmethod
     def external_piece(cls) -> "_Outputs":
@@ -745,9 +762,7 @@ class _Outputs:
             U[c].append(a[rows])
         status_list = names.tolist()
         U["status"] += status_list
-        counts = self.counts.setdefault(alg, {})
-        for s_, c in Counter(status_list).items():   # in first-seen order, as the table has them
-            counts[s_] = counts.get(s_, 0) + c
+        self.piece_counts.update(status_list)   # in first-seen order, as the table has them
         U["used"] += (names == "used").tolist()
         U["reason"] += [None if r is None else str(r) for r in rs]
         U["innovation_m"].append(np.where(~bad & ~dup, res.innovation[k, j], np.nan))

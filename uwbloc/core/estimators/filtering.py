@@ -31,7 +31,7 @@ resolved by a plain-EKF look-ahead of ``init_lookahead_s`` (:func:`_pick_hypothe
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -322,6 +322,38 @@ class Pass:
     model: int
     in_init: np.ndarray | None   # (M,) bool: ranges the initialisation used
 
+    @property
+    def lead(self) -> int:
+        """Epochs before the sets' own: 1 for a chunk's carried epoch."""
+        return 1 if self.init.kind == "carried" else 0
+
+
+class _Moments(NamedTuple):
+    """What a smoothed chunk's result needs of its forward pass (kernels.FilterOutput's names)."""
+
+    status: np.ndarray
+    innovation: np.ndarray
+    weight: np.ndarray
+    nis: np.ndarray
+    dof: np.ndarray
+
+
+@dataclass
+class _Smoothed:
+    """A chunk of a chunked smoother after its backward pass (what :meth:`EkfChunks._result` reads of a Pass)."""
+
+    t_ep: np.ndarray
+    ep_set: np.ndarray
+    e_first: int
+    xs: np.ndarray
+    Ps: np.ndarray
+    r_set: np.ndarray
+    r_anchor: np.ndarray
+    out: _Moments
+    sigma_a: float
+    model: int
+    lead: int
+
 
 @dataclass
 class Carry:
@@ -336,14 +368,16 @@ class Carry:
 
 
 def filter_pass(inp: EstimatorInput, p: FilterParams, form: str, smooth: bool = False,
-                init: Init | None = None, epochs: tuple | None = None, carry: Carry | None = None) -> Pass | None:
+                init: Init | None = None, epochs: tuple | None = None, carry: Carry | None = None,
+                store_pred: bool = False) -> Pass | None:
     """The epochs, the initial state and the filter (+ RTS) over them; None when the filter
     cannot be initialised. ``init`` and ``epochs`` (:func:`build_epochs`' tuple, e.g. with
     rescaled sigmas) reuse what an earlier pass computed (the noise identification).
 
     ``carry``: the input is a later time chunk of a tag's sets (:class:`EkfChunks`); the pass
     starts from the carried state at an extra first epoch (its time, no ranges), which
-    reports it to the chunk's sets that come before their first range."""
+    reports it to the chunk's sets that come before their first range. ``store_pred``: keep
+    the predicted moments without smoothing (a chunked smoother's forward pass)."""
     D = inp.dimension
     dz = vertical_offsets(inp.anchors, D, inp.tag_height)
     t_ep, ep_ptr, ep_set, r_set, r_anchor, r_d, r_sigma = epochs if epochs is not None else build_epochs(inp, form)
@@ -381,7 +415,7 @@ def filter_pass(inp: EstimatorInput, p: FilterParams, form: str, smooth: bool = 
     out = run_filter(t_ep=t_ep, ep_ptr=ep_ptr, r_anchor=r_anchor, r_d=r_d, r_var=r_var, x0=x0, P0=P0, e0=e0, t0=t0,
                      gate=gate_threshold(p.gate_prob), loss=losses.code(p.loss), loss_c=p.c, n_iter=p.irls_iters,
                      gate_reset=p.gate_reset, reset_var=p.reset_sigma ** 2, reset_vvar=p.init_vel_sigma ** 2,
-                     min_full=D if form == "normal" else 1, store_pred=smooth,
+                     min_full=D if form == "normal" else 1, store_pred=smooth or store_pred,
                      ep_set=ep_set if (form == "separated" and p.robust_set) else None,
                      run0=carry.run if carry is not None else 0, **kw)
     xf, Pf, xp, Pp = out.xf, out.Pf, out.xp, out.Pp
@@ -393,7 +427,7 @@ def filter_pass(inp: EstimatorInput, p: FilterParams, form: str, smooth: bool = 
         # the initial set reports the initial state itself
         e_first = k_init if form == "normal" else e0 - 1
         xf[e_first], Pf[e_first] = x0, P0
-        if smooth:
+        if smooth or store_pred:
             xp[e_first], Pp[e_first] = x0, P0
         if form == "separated":
             t_ep = t_ep.copy()
@@ -453,8 +487,13 @@ class EkfChunks:
     :func:`chunk_cuts`, gives for each chunk's sets exactly the numbers one pass over the
     whole recording gives (tests/test_chunked_filter.py), holding one chunk's epochs and
     results at a time; :meth:`extras` the whole pass's summary figures. The initialisation is
-    found on the whole input (it reads only its start); the smoother (``smooth``) runs over one
-    chunk, the whole input, only."""
+    found on the whole input (it reads only its start).
+
+    The smoother (``smooth``, :meth:`results`): the forward pass over the chunks in order, each
+    chunk's epochs (filtered and predicted moments) kept in ``keep`` (a mapping, e.g. on disk),
+    then the backward pass over them in reverse, each chunk's epochs followed by the next
+    chunk's first epoch with its smoothed moments: exactly the one-pass smoother's numbers
+    (no seam: the backward recursion is the same, only where it is held changes)."""
 
     def __init__(self, inp: EstimatorInput, params: dict, form: str, algorithm: str, smooth: bool = False,
                  variant: str | None = None):
@@ -471,6 +510,8 @@ class EkfChunks:
         self.nis: list[np.ndarray] = []
         self.dof: list[np.ndarray] = []
         self.ll: list[np.ndarray] = []
+        self.extra_params: dict[str, Any] = {}   # the caller's additions to each result's params and the extras
+        self.extra_extras: dict[str, Any] = {}
 
     def first_row(self) -> int:
         """The last set row the initialisation uses (no cut at or before it)."""
@@ -481,28 +522,78 @@ class EkfChunks:
 
     def cuts(self, size: int) -> list[tuple[int, int]]:
         """The chunks (set rows lo, hi) of about ``size`` sets, in order."""
-        if self.smooth:
-            return [(0, self.inp.n_sets)]
         b = [0, *chunk_cuts(self.inp, size, self.first_row()), self.inp.n_sets]
         return list(zip(b[:-1], b[1:]))
 
     def run(self, lo: int, hi: int) -> EstimatorResult:
-        """The result for sets lo..hi-1 (``set_row`` counts from lo); chunks in order, from 0."""
+        """The result for sets lo..hi-1 (``set_row`` counts from lo); chunks in order, from 0
+        (a smoother: the whole input only; in chunks, :meth:`results`)."""
+        whole = (lo, hi) == (0, self.inp.n_sets)
+        if self.smooth and not whole:
+            raise ValueError("EkfChunks.run: a smoother's chunks come from results()")
+        inp, res, fp = self._forward(lo, hi, False)
+        if fp is not None:
+            self._result(inp, fp, res)
+        return res
+
+    def results(self, cuts: list[tuple[int, int]], keep=None):
+        """Every chunk's result: yields (chunk number, lo, hi, result); a filter's in order, a
+        smoother's (more than one chunk) last first, after the forward pass over all."""
+        if not self.smooth or len(cuts) == 1:
+            for c, (lo, hi) in enumerate(cuts):
+                yield c, lo, hi, self.run(lo, hi)
+            return
+        keep = {} if keep is None else keep
+        heads = []
+        for c, (lo, hi) in enumerate(cuts):
+            _, res, fp = self._forward(lo, hi, True)
+            heads.append(res)
+            if fp is not None:
+                o = fp.out
+                keep[c] = (fp.t_ep, fp.ep_set, fp.r_set, fp.r_anchor, o.xf, o.Pf, o.xp, o.Pp, o.status, o.innovation,
+                           o.weight, o.nis, o.dof, np.array([fp.e_first, 1 if fp.init.kind == "carried" else 0]))
+        D = self.inp.dimension
+        kw = filter_args(self.inp, self.p, np.zeros(0))
+        nxt = None   # the next chunk's first epoch: (t, x^s, P^s, x^-, P^-)
+        for c in range(len(cuts) - 1, -1, -1):
+            lo, hi = cuts[c]
+            res = heads[c]
+            if c not in keep:
+                yield c, lo, hi, res
+                continue
+            t_ep, ep_set, r_set, r_anchor, xf, Pf, xp, Pp, st, inn, w, nis, dof, (e_first, lead) = keep.pop(c)
+            m = len(t_ep)
+            if nxt is not None:
+                t_ep, xf, Pf, xp, Pp = (np.concatenate([a, b[None] if a.ndim > 1 else [b]])
+                                        for a, b in zip((t_ep, xf, Pf, xp, Pp), nxt))
+            xs, Ps = rts_nb(np.ascontiguousarray(t_ep, dtype=np.float64), xf, Pf, xp, Pp, int(e_first), D,
+                            kw["sigma_a"], kw["model"])
+            if m > lead:   # the chunk's first epoch of its own, for the chunk before
+                nxt = (t_ep[lead], xs[lead], Ps[lead], xp[lead], Pp[lead])
+            out = _Moments(st, inn, w, nis, dof)
+            fp = _Smoothed(t_ep[:m], ep_set, int(e_first), xs[:m], Ps[:m], r_set, r_anchor, out, kw["sigma_a"],
+                           kw["model"], int(lead))
+            self._result(self.inp.rows(lo, hi), fp, res)
+            yield c, lo, hi, res
+
+    def _forward(self, lo: int, hi: int, store_pred: bool):
+        """The forward pass over sets lo..hi-1 (chunks in order): -> (the chunk's input, its
+        result without estimates yet, the Pass or None), the summary figures and the carry updated."""
         if lo != self.next_row:
             raise ValueError(f"EkfChunks.run: chunk from set {lo}, expected {self.next_row}")
         self.next_row = hi
         inp = self.inp if (lo, hi) == (0, self.inp.n_sets) else self.inp.rows(lo, hi)
         res = api.empty_result(self.algorithm, inp, 0)
-        res.params = self.p.as_dict()
+        res.params = {**self.p.as_dict(), **self.extra_params}
+        res.smoothed = self.smooth
         if self.init is None or (self.carry is None and self.form == "separated" and not inp.valid().any()):
-            return res   # (a prior's start: no epoch in this chunk, the filter starts at the first range)
+            return inp, res, None   # (a prior's start: no epoch in this chunk, the filter starts at the first range)
         if self.carry is None:
             init = self.init if inp is self.inp else _init_rows(self.init, lo, hi)
-            fp = filter_pass(inp, self.p, self.form, self.smooth, init=init)
+            fp = filter_pass(inp, self.p, self.form, self.smooth and not store_pred, init=init, store_pred=store_pred)
         else:
-            fp = filter_pass(inp, self.p, self.form, carry=self.carry)
+            fp = filter_pass(inp, self.p, self.form, carry=self.carry, store_pred=store_pred)
         out = fp.out
-        self._result(inp, fp, res)
         ok = out.dof > 0
         self.nis.append(out.nis[ok])
         self.dof.append(out.dof[ok])
@@ -510,8 +601,8 @@ class EkfChunks:
         self.counts += [int(ok.sum()), int((out.status == api.USED).sum()), int((out.status == api.GATED).sum()),
                         int((out.status == api.DOWNWEIGHTED).sum())]
         self.resets += int(out.resets)
-        self.carry = Carry(fp.xs[-1].copy(), fp.Ps[-1].copy(), float(fp.t_ep[-1]), int(out.run))
-        return res
+        self.carry = Carry(out.xf[-1].copy(), out.Pf[-1].copy(), float(fp.t_ep[-1]), int(out.run))
+        return inp, res, fp
 
     def _result(self, inp: EstimatorInput, fp: Pass, res: EstimatorResult) -> None:
         """A pass's per-set estimates and per-range arrays into ``res`` (the chunk's)."""
@@ -520,7 +611,7 @@ class EkfChunks:
         out, form = fp.out, self.form
         t_ep, ep_set, e_first, xs, Ps = fp.t_ep, fp.ep_set, fp.e_first, fp.xs, fp.Ps
         r_set, r_anchor = fp.r_set, fp.r_anchor
-        e_k, dt = _sets_from_epochs(inp, t_ep, ep_set, e_first, form, 1 if fp.init.kind == "carried" else 0)
+        e_k, dt = _sets_from_epochs(inp, t_ep, ep_set, e_first, form, fp.lead)
         rows = np.nonzero(e_k >= 0)[0]
         X = xs[e_k[rows]].copy()
         P = Ps[e_k[rows]].copy()
@@ -567,13 +658,12 @@ class EkfChunks:
         res.nis, res.nis_dof = nis[rows], set_dof[rows]
         res.n_used, res.n_rejected = n_used[rows].astype(np.int64), n_rej[rows].astype(np.int64)
         res.status, res.innovation, res.weight = status, innovation, weight
-        res.smoothed = self.smooth
 
     def extras(self) -> dict[str, Any]:
         """The whole pass's summary figures (after the last chunk): the sums over every chunk's
         epochs taken as one pass takes them (numpy's pairwise sum of the same array)."""
         if self.init is None:
-            return {"initialised": False}
+            return {"initialised": False, **self.extra_extras}
         init = self.init
         nis, dof, ll = (np.concatenate(a) for a in (self.nis, self.dof, self.ll))
         tot_dof = int(dof.sum())
@@ -589,7 +679,7 @@ class EkfChunks:
         if tot_dof:
             lo, hi = nis_interval(tot_dof)
             ex.update(nis_interval_lo=lo, nis_interval_hi=hi, nis_consistent=bool(lo <= ex["mean_nis_per_dof"] <= hi))
-        return ex
+        return {**ex, **self.extra_extras}
 
 
 def chunked(form: str, algorithm: str):

@@ -21,16 +21,16 @@ rejected/down-weighted ranges are those of the forward pass.
 from __future__ import annotations
 
 from uwbloc.core.estimators.api import EstimatorInput, EstimatorResult, register_algorithm
-from uwbloc.core.estimators.filtering import run_ekf
+from uwbloc.core.estimators.filtering import EkfChunks
 from uwbloc.core.estimators.kernels import rts_nb  # noqa: F401  (re-export)
 from uwbloc.core.estimators.params import VARIANTS
 
 BASES = VARIANTS
 
 
-@register_algorithm("rts", "RTS smoother over the robust separated-form EKF (base configurable)",
-                    bound="smoother", params="filter", extra_params=("base",))
-def rts(inp: EstimatorInput, params: dict) -> EstimatorResult:
+def rts_chunks(inp: EstimatorInput, params: dict) -> EkfChunks:
+    """The smoother over time chunks (:class:`~uwbloc.core.estimators.filtering.EkfChunks`:
+    the forward pass's epochs kept per chunk, the backward pass over them in reverse)."""
     params = dict(params)
     base = params.pop("base", "ekf-separated-robust")
     if base not in BASES:
@@ -39,7 +39,15 @@ def rts(inp: EstimatorInput, params: dict) -> EstimatorResult:
     # set weights of ekf-separated-robust are not yet measured under the smoother on the
     # real recordings, whose regression figures were taken with per-range weights
     params = {"robust_set": False, **params}
-    res = run_ekf(inp, params, form=BASES[base][0], algorithm="rts", smooth=True, variant=base)
-    res.extras["base"] = base
-    res.params["base"] = base
+    ch = EkfChunks(inp, params, BASES[base][0], "rts", smooth=True, variant=base)
+    ch.extra_params["base"] = ch.extra_extras["base"] = base
+    return ch
+
+
+@register_algorithm("rts", "RTS smoother over the robust separated-form EKF (base configurable)",
+                    bound="smoother", params="filter", extra_params=("base",), chunks=rts_chunks)
+def rts(inp: EstimatorInput, params: dict) -> EstimatorResult:
+    ch = rts_chunks(inp, params)
+    res = ch.run(0, inp.n_sets)
+    res.extras = ch.extras()
     return res
