@@ -112,20 +112,23 @@ def run() -> list[dict]:
 
 
 def _one_tag(pkg: Path, d: Path) -> dict:
-    """One tag's localize at ``TAG_SETS`` sets: seconds above the start-up, and their exponent."""
-    secs = []
+    """One tag's localize at ``TAG_SETS`` sets: seconds above the start-up, and their exponent;
+    the peak RSS of each (informational: the tag's input is held whole, its estimators run in
+    time chunks)."""
+    secs, peaks = [], []
     for i, n in enumerate(TAG_SETS):
         src = d / f"tag{n}"
         _timed(pkg, src, "simulate-building", str(src), "--seed", str(41 + i), "--tags", "1",
                "--hours", repr(n / (RATE_HZ * 3600.0)), "-q")
         _timed(pkg, src, "run", str(src), "--until", "localize", "-q")      # inputs, and the warm-up
-        t, _ = _timed(pkg, src, "localize", str(src), "--force", "-q")
+        t, peak = _timed(pkg, src, "localize", str(src), "--force", "-q")
         t0, _ = _timed(pkg, src, "localize", str(src), "-q")                # fresh: start-up only
         secs.append(max(t - t0, 1e-3))
+        peaks.append(round(peak / 2**20, 1))
     exp = math.log(secs[1] / secs[0]) / math.log(TAG_SETS[1] / TAG_SETS[0])
     return {"name": f"one tag's localize growth exponent, {TAG_SETS[0]} -> {TAG_SETS[1]} sets", "value": exp,
             "unit": "", "target": "<= 1.05 (linear in a tag's length)", "met": bool(exp <= 1.05),
-            "detail": {"seconds_above_start_up": secs}}
+            "detail": {"seconds_above_start_up": secs, "peak_rss_mib": peaks}}
 
 
 if __name__ == "__main__":
