@@ -465,8 +465,9 @@ def chunk_cuts(inp: EstimatorInput, size: int, first: int = 0) -> list[int]:
     n = inp.n_sets
     if size <= 0 or n <= size:
         return []
-    t_r = np.where(np.isfinite(inp.t_node) & inp.valid(), inp.t_node, -np.inf)
-    lo_t = np.where(np.isfinite(inp.t_node) & inp.valid(), inp.t_node, np.inf)
+    has_t = np.isfinite(inp.t_node) & inp.valid()
+    t_r = np.where(has_t, inp.t_node, -np.inf)
+    lo_t = np.where(has_t, inp.t_node, np.inf)
     t_set = inp.t_set.astype(float)
     before = np.maximum.accumulate(np.maximum(t_r.max(axis=1), t_set))            # max time of sets <= k
     after = np.minimum.accumulate(np.minimum(lo_t.min(axis=1), t_set)[::-1])[::-1]  # min time of sets >= k
@@ -551,7 +552,7 @@ class EkfChunks:
             if fp is not None:
                 o = fp.out
                 keep[c] = (fp.t_ep, fp.ep_set, fp.r_set, fp.r_anchor, o.xf, o.Pf, o.xp, o.Pp, o.status, o.innovation,
-                           o.weight, o.nis, o.dof, np.array([fp.e_first, 1 if fp.init.kind == "carried" else 0]))
+                           o.weight, o.nis, o.dof, np.array([fp.e_first, fp.lead]))
         D = self.inp.dimension
         kw = filter_args(self.inp, self.p, np.zeros(0))
         nxt = None   # the next chunk's first epoch: (t, x^s, P^s, x^-, P^-)
@@ -562,17 +563,12 @@ class EkfChunks:
                 yield c, lo, hi, res
                 continue
             t_ep, ep_set, r_set, r_anchor, xf, Pf, xp, Pp, st, inn, w, nis, dof, (e_first, lead) = keep.pop(c)
-            m = len(t_ep)
-            if nxt is not None:
-                t_ep, xf, Pf, xp, Pp = (np.concatenate([a, b[None] if a.ndim > 1 else [b]])
-                                        for a, b in zip((t_ep, xf, Pf, xp, Pp), nxt))
-            xs, Ps = rts_nb(np.ascontiguousarray(t_ep, dtype=np.float64), xf, Pf, xp, Pp, int(e_first), D,
-                            kw["sigma_a"], kw["model"])
-            if m > lead:   # the chunk's first epoch of its own, for the chunk before
+            xs, Ps = rts_continued(t_ep, xf, Pf, xp, Pp, int(e_first), nxt, D, kw["sigma_a"], kw["model"])
+            if len(t_ep) > lead:   # the chunk's first epoch of its own, for the chunk before
                 nxt = (t_ep[lead], xs[lead], Ps[lead], xp[lead], Pp[lead])
             out = _Moments(st, inn, w, nis, dof)
-            fp = _Smoothed(t_ep[:m], ep_set, int(e_first), xs[:m], Ps[:m], r_set, r_anchor, out, kw["sigma_a"],
-                           kw["model"], int(lead))
+            fp = _Smoothed(t_ep, ep_set, int(e_first), xs, Ps, r_set, r_anchor, out, kw["sigma_a"], kw["model"],
+                           int(lead))
             self._result(self.inp.rows(lo, hi), fp, res)
             yield c, lo, hi, res
 
@@ -680,6 +676,17 @@ class EkfChunks:
             lo, hi = nis_interval(tot_dof)
             ex.update(nis_interval_lo=lo, nis_interval_hi=hi, nis_consistent=bool(lo <= ex["mean_nis_per_dof"] <= hi))
         return {**ex, **self.extra_extras}
+
+
+def rts_continued(t_ep, xf, Pf, xp, Pp, e_first: int, nxt, dim: int, sigma_a: float, model: int):
+    """:func:`~uwbloc.core.estimators.kernels.rts_nb` over one time chunk's epochs followed by
+    the next chunk's first epoch, ``nxt = (t, x^s, P^s, x^-, P^-)`` (None: the last chunk),
+    which is where the one-pass recursion is when it reaches them -> the chunk's (x^s, P^s)."""
+    m = len(t_ep)
+    if nxt is not None:
+        t_ep, xf, Pf, xp, Pp = (np.concatenate([a, np.asarray(b)[None]]) for a, b in zip((t_ep, xf, Pf, xp, Pp), nxt))
+    xs, Ps = rts_nb(np.ascontiguousarray(t_ep, dtype=np.float64), xf, Pf, xp, Pp, e_first, dim, sigma_a, model)
+    return xs[:m], Ps[:m]
 
 
 def chunked(form: str, algorithm: str):

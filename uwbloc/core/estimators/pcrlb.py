@@ -33,8 +33,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from uwbloc.core.estimators.filtering import chunk_cuts
-from uwbloc.core.estimators.kernels import bound_forward_nb, rts_nb
+from uwbloc.core.estimators.filtering import chunk_cuts, rts_continued
+from uwbloc.core.estimators.kernels import bound_forward_nb
 from uwbloc.core.estimators.motion import CONTINUOUS, PIECEWISE, process_noise, transition
 from uwbloc.core.estimators.ranging import predicted_ranges, vertical_offsets
 
@@ -195,7 +195,6 @@ class BoundChunks:
         self.inp, self.truth_at = inp, truth_at
         self.keep = {} if keep is None else keep
         D = self.D = inp.dimension
-        n = inp.n_sets
         valid = inp.valid()
         self.sigma = _true_sigma(inp, sim)
         self.dz = vertical_offsets(inp.anchors, D, inp.tag_height)
@@ -234,7 +233,7 @@ class BoundChunks:
     def forward(self, lo: int, hi: int) -> np.ndarray:
         """The filter bound (hi - lo, D, D) of sets lo..hi-1 (chunks in order, from 0); NaN
         before the start."""
-        D, S, k0 = self.D, 2 * self.D, self.k0
+        D, k0 = self.D, self.k0
         B = np.full((hi - lo, D, D), np.nan)
         pres = self.pres[lo:hi].copy()
         pres[: max(k0 + 1 - lo, 0)] = False
@@ -273,21 +272,17 @@ class BoundChunks:
         if self.chunks != list(cuts):
             raise ValueError("BoundChunks.backward: run forward over the same chunks first")
         D, S = self.D, 2 * self.D
-        nxt = None   # the next chunk's first step: (time, P^-, smoothed P)
+        nxt = None   # the next chunk's first step: (time, x^s, P^s, x^-, P^-); the states stay zero
+        zero = np.zeros(S)
         for c in range(len(cuts) - 1, -1, -1):
             lo, hi = cuts[c]
             st, Pp, Pf, rows, at_set = self.keep.pop(c)
-            if nxt is not None:
-                st = np.concatenate([st, [nxt[0]]])
-                Pp = np.concatenate([Pp, nxt[1][None]])
-                Pf = np.concatenate([Pf, nxt[2][None]])
             zeros = np.zeros((len(st), S))
-            Ps = rts_nb(np.ascontiguousarray(st, dtype=np.float64), zeros, Pf, zeros, Pp, 0, D, self.acc,
-                        self.model)[1]
+            Ps = rts_continued(st, zeros, Pf, zeros, Pp, 0, nxt, D, self.acc, self.model)[1]
             B = np.full((hi - lo, D, D), np.nan)
             B[rows - lo] = Ps[at_set][:, :D, :D]
             if len(st):   # (a chunk without steps of its own passes the next one's on)
-                nxt = (st[0], Pp[0], Ps[0])
+                nxt = (st[0], zero, Ps[0], zero, Pp[0])
             yield lo, hi, B
 
     def traces(self, cuts: list[tuple[int, int]]) -> dict[str, np.ndarray]:
