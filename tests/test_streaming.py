@@ -258,7 +258,7 @@ def test_message_buffer_windows_stay_near_their_size_with_many_short_streams():
 def test_stream_columns_on_disk_encode_what_they_encode_in_memory(tmp_path):
     """StreamColumns read back from their raw files (1-D and 2-D columns, ints and floats) give
     the encoder the same slices as the arrays in memory."""
-    from uwbloc.io.mcap_io import StreamColumns
+    from uwbloc.io.spill import StreamColumns
 
     rng = np.random.default_rng(3)
     cols = {"t": np.arange(1000, dtype=np.int64) * 7, "pos": rng.normal(size=(1000, 3)), "q": rng.normal(size=(1000, 4))}

@@ -244,38 +244,6 @@ class MessageBuffer:
         return [*np.unique(sample[step::step]).tolist(), None]
 
 
-class StreamColumns:
-    """A stream's columns (numpy arrays of equal length), encoded into messages a block of
-    entries at a time while :class:`MessageBuffer` writes the file: ``encode(cols) -> [bytes]``
-    gets each column's entries ``lo:hi``. With a ``folder`` the columns wait in raw files
-    there (read back slice by slice, never mapped), so a buffer of millions of messages holds
-    only their times; without one, in memory."""
-
-    def __init__(self, encode, cols: dict[str, np.ndarray], folder: str | Path | None = None, name: str = ""):
-        self.encode = encode
-        self.cols: dict[str, Any] = {}
-        for c, a in cols.items():
-            if folder is None:
-                self.cols[c] = a
-                continue
-            a = np.ascontiguousarray(a)
-            f = Path(folder) / f"{name}.{c}"
-            a.tofile(f)
-            self.cols[c] = (f, a.dtype, a.shape[1:])
-
-    def __call__(self, lo: int, hi: int) -> list[bytes]:
-        out = {}
-        for c, a in self.cols.items():
-            if isinstance(a, tuple):
-                f, dt, tail = a
-                width = int(np.prod(tail)) if tail else 1
-                v = np.fromfile(f, dt, count=(hi - lo) * width, offset=lo * width * dt.itemsize)
-                out[c] = v.reshape((hi - lo, *tail))
-            else:
-                out[c] = a[lo:hi]
-        return self.encode(out)
-
-
 def read_messages(path: str | Path, topics: list[str] | None = None):
     """Yield (topic, schema_name, log_time_ns, decoded dict) with the Python reader."""
     from mcap.reader import make_reader  # lazy: mcap's reader (~0.02 s), only to read back; ingest imports to_ns

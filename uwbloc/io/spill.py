@@ -204,14 +204,45 @@ class GroupArrays:
     def __init__(self, folder: str | Path, name: str, dtype):
         self.folder, self.name, self.dtype = Path(folder), name, np.dtype(dtype)
 
-    def save(self, i: int, a: np.ndarray) -> None:
+    def save(self, i: int | str, a: np.ndarray) -> None:
         np.ascontiguousarray(a, self.dtype).tofile(self.folder / f"{i}.{self.name}")
 
-    def __call__(self, i: int, lo: int, hi: int) -> np.ndarray:
+    def __call__(self, i: int | str, lo: int, hi: int) -> np.ndarray:
         a = np.fromfile(self.folder / f"{i}.{self.name}", self.dtype, count=hi - lo, offset=lo * self.dtype.itemsize)
         if len(a) != hi - lo:
             raise ValueError(f"{self.folder}/{i}.{self.name}: {len(a)} entries from {lo}, {hi - lo} asked")
         return a
+
+
+class StreamColumns:
+    """A message stream's columns (numpy arrays of equal length) for
+    :class:`uwbloc.io.mcap_io.MessageBuffer`, encoded a block of entries at a time while it
+    writes the file: ``encode(cols) -> [bytes]`` gets each column's entries ``lo:hi``. With a
+    ``folder`` the columns wait there in raw files (:class:`GroupArrays`, read back slice by
+    slice, never mapped), so a buffer of millions of messages holds only their times; without
+    one, in memory."""
+
+    def __init__(self, encode, cols: dict[str, np.ndarray], folder: str | Path | None = None, name: str = ""):
+        self.encode, self.name = encode, name
+        self.cols: dict[str, np.ndarray | tuple[GroupArrays, tuple]] = {}
+        for c, a in cols.items():
+            if folder is None:
+                self.cols[c] = a
+                continue
+            raw = GroupArrays(folder, c, a.dtype)
+            raw.save(name, a)   # row-major: a row is prod(shape[1:]) entries
+            self.cols[c] = (raw, a.shape[1:])
+
+    def __call__(self, lo: int, hi: int) -> list[bytes]:
+        out = {}
+        for c, a in self.cols.items():
+            if isinstance(a, tuple):
+                raw, tail = a
+                width = int(np.prod(tail))
+                out[c] = raw(self.name, lo * width, hi * width).reshape((hi - lo, *tail))
+            else:
+                out[c] = a[lo:hi]
+        return self.encode(out)
 
 
 class ArrayShelf:

@@ -42,16 +42,16 @@ from uwbloc.config import Experiment
 from uwbloc.core import association as asc
 from uwbloc.core import metrics
 from uwbloc.core.association import OffsetEstimate, TruthSeries
-from uwbloc.core.groups import factorize_coded, first_seen, group_rows
+from uwbloc.core.groups import factorize_coded, group_rows
 from uwbloc.errors import ConfigError, StageInputError, UwblocError
 from uwbloc.io import mcap_encode as menc
 from uwbloc.io import parquet
 from uwbloc.io.parquet import dictionary_array, dictionary_codes
 from uwbloc.io.formats import get_truth_reader
 from uwbloc.io.formats.tum import write_tum
-from uwbloc.io.mcap_io import MessageBuffer, StreamColumns
+from uwbloc.io.mcap_io import MessageBuffer
 from uwbloc.io.safe_names import safe_name
-from uwbloc.io.spill import Spill
+from uwbloc.io.spill import Spill, StreamColumns
 from uwbloc.pipeline.base import Output, Stage, StageContext, register
 from uwbloc.schemas.score import ANCHOR_ERRORS, ERRORS, RANGE_RESIDUALS, TRUTH_TRACK
 
@@ -151,7 +151,6 @@ class _Tracks:
         cols = [c for c in _TRACK_COLUMNS if c in have]
         self.spill = Spill.write(seen(ctx.iter_table("localize", "trajectory", rows=PIECE_ROWS, columns=cols)), "tag",
                                  store.scratch("tracks"))
-        self.group = {g: i for i, g in enumerate(self.spill.values)}
         names = list(dict.fromkeys(a for a, _ in pairs))
         if algorithms is not None:
             missing = [a for a in algorithms if a not in names]
@@ -164,7 +163,7 @@ class _Tracks:
 
     def load(self, tr: dict) -> dict:
         """The track's estimates: {"algorithm", "tag", "t", "pos" (z = 0 where missing), "vel"}."""
-        tab = self.spill.read(self.group[tr["tag"]])
+        tab = self.spill.read(self.spill.ids[tr["tag"]])
         n = tab.num_rows
         alg_c, alg_v = dictionary_codes(tab, "algorithm")
         rows = np.flatnonzero(alg_c == int(np.flatnonzero(alg_v == tr["algorithm"])[0]))
@@ -190,23 +189,22 @@ class _Bounds:
     millions of sets."""
 
     def __init__(self, ctx: StageContext, store):
-        self.spill, self.group, self._last = None, {}, (None, {})
+        self._last: tuple[str | None, dict] = (None, {})
         have = set(parquet.read_schema(ctx.input_path("localize", "pcrlb.parquet")).names)
         cols = ["form", "tag", "t", "bound_mse_m2"]
         if not set(cols) <= have:
             raise ValueError(f"localize/pcrlb.parquet has no columns {sorted(set(cols) - have)}")
         self.spill = Spill.write(ctx.iter_table("localize", "pcrlb", rows=PIECE_ROWS, columns=cols), "tag",
                                  store.scratch("pcrlb"))
-        self.group = {g: i for i, g in enumerate(self.spill.values)}
 
     def get(self, key: tuple[str, str]):
         kind, tag = key
         if self._last[0] != tag:
-            self._last = (tag, self._read(tag) if tag in self.group else {})
+            self._last = (tag, self._read(tag) if tag in self.spill.ids else {})
         return self._last[1].get(kind)
 
     def _read(self, tag: str) -> dict:
-        tab = self.spill.read(self.group[tag])
+        tab = self.spill.read(self.spill.ids[tag])
         n = tab.num_rows
         t, b = np.round(_col(tab, "t", n), 6), _col(tab, "bound_mse_m2", n)
         form_c, form_v = dictionary_codes(tab, "form")
@@ -222,8 +220,7 @@ class _Bounds:
         return out
 
     def remove(self) -> None:
-        if self.spill is not None:
-            self.spill.remove()
+        self.spill.remove()
 
 
 def _bound_tables(ctx: StageContext, exp: Experiment, store) -> tuple[dict | _Bounds, dict]:
@@ -291,6 +288,7 @@ class _Truths:
             self.file_of[g] = f
             if not exp.ground_truth.per_tag:
                 shared = f
+        self._number = {f: i for i, f in enumerate(dict.fromkeys(self.file_of.values()))}   # names its scratch files
         self.summaries: dict[Path, dict] = {}
         self._kept: dict[Path, tuple[str, ...]] = {}   # file -> its arrays kept in the scratch folder
         self._last: tuple[Path | None, _Truth | None] = (None, None)
@@ -308,20 +306,21 @@ class _Truths:
         f = self.file_of[g]
         if self._last[0] == f:
             return self._last[1]
-        stem = self.scratch / str(list(dict.fromkeys(self.file_of.values())).index(f))
-        gap = self.p["max_gap_s"]
-        if f in self._kept:
-            arrays = {k: np.load(f"{stem}.{k}.npy", allow_pickle=False) for k in self._kept[f]}
-            series = TruthSeries(arrays["t"], arrays["pos"], arrays.get("quat"), arrays.get("vel"))
-            t = _Truth(series, gap if gap is not None else asc.default_max_gap(series))
-        else:
+        stem = self.scratch / str(self._number[f])
+        first = f not in self._kept
+        if first:
             truth, series = load_truth(self.exp, g)
             arrays = {k: getattr(truth, k) for k in ("t", "pos", "quat", "vel") if getattr(truth, k) is not None}
             self.scratch.mkdir(parents=True, exist_ok=True)
             for k, v in arrays.items():
                 np.save(f"{stem}.{k}.npy", np.asarray(v), allow_pickle=False)
             self._kept[f] = tuple(arrays)
-            t = _Truth(series, gap if gap is not None else asc.default_max_gap(series))
+        else:
+            arrays = {k: np.load(f"{stem}.{k}.npy", allow_pickle=False) for k in self._kept[f]}
+            series = TruthSeries(arrays["t"], arrays["pos"], arrays.get("quat"), arrays.get("vel"))
+        gap = self.p["max_gap_s"]
+        t = _Truth(series, gap if gap is not None else asc.default_max_gap(series))
+        if first:
             self.summaries[f] = _truth_summary(t, truth.extras)
         self._last = (f, t)
         return t
