@@ -90,13 +90,16 @@ def test_range_messages_equal_json_dumps():
     valid = [True, False, True, True, False, True]
     nodes = ["A", "B\u00e9", "C", "D", "E", "F"]
     ts = menc.times(np.array([123_456_789_012]))[0]
-    got = menc.range_set(ts, 7, menc.jstr("T\"1"), ",".join(menc.jstr(x) for x in nodes), d, valid, 42)
+    got = menc.range_set(ts, 7, menc.jstr("T\"1"), ",".join(menc.jstr(x) for x in nodes), menc.nums(d),
+                         ["true" if v else "false" for v in valid], 42)
     assert got == encode({"timestamp": time_msg(123_456_789_012), "set_index": 7, "tag": "T\"1", "nodes": nodes,
                           "distance_m": d, "valid": valid, "line": 42})
-    for x, v, r in zip(d, valid, ["late", None, "x\ty", None, "a", "b"]):
-        got = menc.range_msg(ts, 3, menc.jstr("T1"), menc.jstr("A\u00e9"), x, v, "null" if r is None else menc.jstr(r))
-        assert got == encode({"timestamp": time_msg(123_456_789_012), "set_index": 3, "tag": "T1", "node": "A\u00e9",
-                              "distance_m": x, "valid": v, "reason": r})
+    reasons = ["late", None, "x\ty", None, "a", "b"]
+    tag_node = '"tag":' + menc.jstr("T1") + ',"node":' + menc.jstr("A\u00e9")
+    got = menc.range_msgs([ts] * 6, [3] * 6, [tag_node] * 6, d,
+                          ["true" if v else "false" for v in valid], ["null" if r is None else menc.jstr(r) for r in reasons])
+    assert got == [encode({"timestamp": time_msg(123_456_789_012), "set_index": 3, "tag": "T1", "node": "A\u00e9",
+                           "distance_m": x, "valid": v, "reason": r}) for x, v, r in zip(d, valid, reasons)]
 
 
 @pytest.mark.parametrize("threshold", [1000, 10 ** 9])   # polars, repr (unless polars is loaded)

@@ -124,6 +124,37 @@ def test_fast_and_exact_paths_identical(tmp_path, seed, engine):
             "truncated_line"} <= reasons
 
 
+def test_many_tags_and_nodes_stay_on_the_fast_path(tmp_path):
+    """A building's ids: 300 tags and 90 nodes interleaved in every chunk (more than the first
+    kernel's 64-entry id tables, which sent a third of a 100-tag log to the exact path), and
+    past the kernel's MAX_KEYS (1024) tags in one chunk: every line the kernel can hold is
+    on the fast path, and the columns are the exact path's."""
+    from uwbloc.io.formats import _serial_jit
+
+    rng = np.random.default_rng(5)
+    nodes = [f"0x{k:x}" for k in range(1, 91)]
+    for n_tags, n_lines, want_all in ((300, 6000, True), (_serial_jit.MAX_KEYS + 200, 3000, False)):
+        tags = [f"T{k:04d}" for k in range(n_tags)]
+        body = [header(None, nodes)]
+        for i in range(n_lines):
+            sel = sorted(rng.choice(len(nodes), 6, replace=False).tolist())
+            mm = [None if rng.random() < 0.2 else int(rng.integers(0, 60_000)) for _ in sel]
+            body.append(format_d_record(1000.0 + 0.001 * i, tags[i % n_tags], i, [nodes[k] for k in sel], mm))
+        p = tmp_path / f"many{n_tags}.txt"
+        p.write_bytes(b"".join(body))
+        fast = parse(p, nodes, None, 500.0, fast=True, engine="numba", chunk_bytes=1 << 26)   # one chunk
+        exact = parse(p, nodes, None, 500.0, fast=False)
+        assert fast.lines_accepted == exact.lines_accepted == n_lines
+        # a chunk's first MAX_KEYS tags are the kernel's; lines of the others go to the exact path
+        want = sum(i % n_tags < _serial_jit.MAX_KEYS for i in range(n_lines))
+        assert fast.extras["fast_path_lines"] == want
+        assert (want == n_lines) == want_all
+        fc, ec = _as_py(fast), _as_py(exact)
+        for k in fc:
+            assert fc[k] == ec[k] if k != "distance_m" else np.array_equal(
+                np.array(fc[k]), np.array(ec[k]), equal_nan=True), k
+
+
 def test_times_parse_like_float(tmp_path):
     """Fast-path times equal Python's float() of the text, digit for digit."""
     rng = np.random.default_rng(3)

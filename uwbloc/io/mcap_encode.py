@@ -143,21 +143,24 @@ def position_errors(ts: Sequence[str], algorithm: str, tag: str, error_m, ex, ey
             for t, e, a, b, c, v in zip(ts, nums(error_m), nums(ex), nums(ey), nums(ez), nums(vel_error_mps))]
 
 
-def range_set(ts: str, set_index: int, tag_json: str, nodes_json: str, distances: Sequence[float],
-              valid: Sequence[bool], line: int) -> bytes:
+def range_set(ts: str, set_index: int, tag_json: str, nodes_json: str, distances: Sequence[str],
+              valid: Sequence[str], line: int) -> bytes:
     """One uwbloc.RangeSet message (ingest); ``tag_json`` and ``nodes_json`` (the comma-joined
-    JSON strings) are encoded once per tag and node list by the caller."""
-    d = ",".join(num(x) for x in distances)
-    v = ",".join("true" if x else "false" for x in valid)
+    JSON strings) are encoded once per tag and node list by the caller, the distances (as
+    :func:`nums` gives them) and the valid flags (``"true"`` / ``"false"``) once per column."""
+    d = ",".join(distances)
+    v = ",".join(valid)
     return (f'{{"timestamp":{ts},"set_index":{set_index},"tag":{tag_json},"nodes":[{nodes_json}],'
             f'"distance_m":[{d}],"valid":[{v}],"line":{line}}}').encode()
 
 
-def range_msg(ts: str, set_index: int, tag_json: str, node_json: str, distance: float, valid: bool,
-              reason_json: str) -> bytes:
-    """One uwbloc.Range message (stamp); the JSON strings are encoded once by the caller."""
-    return (f'{{"timestamp":{ts},"set_index":{set_index},"tag":{tag_json},"node":{node_json},'
-            f'"distance_m":{num(distance)},"valid":{"true" if valid else "false"},"reason":{reason_json}}}').encode()
+def range_msgs(ts: Sequence[str], set_index: Sequence[int], tag_node: Sequence[str], distance,
+               valid: Sequence[str], reason_json: Sequence[str]) -> list[bytes]:
+    """uwbloc.Range messages (stamp), one per range: ``tag_node`` is each range's
+    ``"tag":<json>,"node":<json>``, ``valid`` ``"true"`` / ``"false"`` and ``reason_json`` its reason
+    as JSON (``null`` for none), encoded once per distinct value by the caller."""
+    return [f'{{"timestamp":{t},"set_index":{k},{tn},"distance_m":{d},"valid":{v},"reason":{r}}}'.encode()
+            for t, k, tn, d, v, r in zip(ts, set_index, tag_node, nums(distance), valid, reason_json)]
 
 
 def _joined_rows(flat: list[str], width: int, n: int) -> list[str]:

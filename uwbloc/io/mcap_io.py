@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -129,6 +130,19 @@ class Recording:
                 log(m, t, None)
             n += len(ms)
         self.count += n
+
+    def write_rows(self, schema_name: str, topics: Sequence[str], topic_of, log_times_ns, msgs) -> None:
+        """Pre-encoded messages of one schema on many topics, in the given order: message i on
+        ``topics[topic_of[i]]`` at ``log_times_ns[i]`` (ints). The same file as ``write`` called
+        message by message (a channel is created when its first message comes); without its
+        per-message lookups, which were a third of a stage's time at a message per range."""
+        logs: list = [None] * len(topics)
+        for k, t, m in zip(topic_of, log_times_ns, msgs, strict=True):
+            log = logs[k]
+            if log is None:
+                log = logs[k] = self.channel(topics[k], schema_name)
+            log(m, t, None)
+        self.count += len(msgs)
 
     def __exit__(self, et, ev, tb) -> None:
         try:

@@ -32,6 +32,7 @@ import pyarrow as pa
 
 from uwbloc.config import Experiment, RawLog, check_input_file
 from uwbloc.io import mcap_encode as menc
+from uwbloc.io import parquet
 from uwbloc.io.formats import _rules, get_range_reader
 from uwbloc.io.mcap_io import to_ns
 from uwbloc.io.parquet import TableWriter, to_table
@@ -299,16 +300,17 @@ class _McapSets:
 
     def __init__(self, ctx: StageContext, rec):
         self.ctx, self.rec = ctx, rec
-        self.topics: dict[str, tuple[str, str]] = {}
-        self.node_lists: dict[tuple, str] = {}
+        self.topic_names: list[str] = []            # /ranges/<tag>, in first-seen order
+        self.tag_json: list[str] = []               # each topic's tag as JSON
+        self.topic_ix: dict[str, int] = {}
+        self.node_ix: dict[str | None, int] = {}
+        self.node_json: list[str] = []
+        self.node_lists: dict[tuple, str] = {}      # node numbers -> the node list as JSON
 
     def write_sets(self, ranges: pa.Table) -> None:
-        import pyarrow.compute as pc  # lazy: 0.09 s of every command's start-up
         n = ranges.num_rows
         if not n:
             return
-        rec, enc = self.rec, menc.jstr
-        topics, node_lists = self.topics, self.node_lists
         si = ranges.column("set_index").to_numpy()
         bounds = np.flatnonzero(np.diff(si)) + 1
         starts = np.concatenate([[0], bounds]).astype(np.int64)
@@ -320,22 +322,47 @@ class _McapSets:
         t_l = t_ns.tolist()
         si_l = si[starts].tolist()
         line_l = ranges.column("line").to_numpy()[starts].tolist()
-        tag_l = pc.take(pc.cast(ranges.column("tag"), pa.string()), pa.array(starts)).to_pylist()
-        nodes = pc.cast(ranges.column("node"), pa.string()).to_pylist()
-        dist = ranges.column("distance_m").to_numpy(zero_copy_only=False).tolist()
-        valid = ranges.column("valid").to_numpy(zero_copy_only=False).tolist()
-        for j, (s, e) in self.ctx.progress(enumerate(zip(starts.tolist(), ends.tolist())), total=len(starts),
-                                           description="ingest.mcap"):
-            tag = tag_l[j]
-            tp = topics.get(tag)
-            if tp is None:
-                tp = topics[tag] = (f"/ranges/{tag}", enc(tag))
-            key = tuple(nodes[s:e])
-            nl = node_lists.get(key)
-            if nl is None:
-                nl = node_lists[key] = ",".join(enc(x) for x in key)
-            rec.write(tp[0], "uwbloc.RangeSet", t_l[j], menc.range_set(ts[j], si_l[j], tp[1], nl, dist[s:e], valid[s:e],
-                                                                        line_l[j]))
+        tc, tv = parquet.dictionary_codes(ranges, "tag")
+        topic = [self._topic(t) for t in tv[:-1]]
+        tag_json = [self.tag_json[k] for k in topic]
+        set_tag = tc[starts].tolist()
+        nc, nv = parquet.dictionary_codes(ranges, "node")   # this part's codes -> the file's
+        nc = np.array([self._node(x) for x in nv], np.int64)[nc].tolist()
+        node_json = self.node_json
+        dist_col = ranges.column("distance_m").to_numpy(zero_copy_only=False)
+        valid_col = ranges.column("valid").to_numpy(zero_copy_only=False)
+        node_lists, starts_l, ends_l = self.node_lists, starts.tolist(), ends.tolist()
+        block = 1 << 14    # sets per progress step
+        for lo in self.ctx.progress(range(0, len(starts), block), total=-(-len(starts) // block),
+                                    description="ingest.mcap"):
+            msgs, hi = [], min(lo + block, len(starts))
+            r0, r1 = starts_l[lo], ends_l[hi - 1]     # this block's ranges, as texts
+            dist = menc.nums(dist_col[r0:r1])
+            valid = np.where(valid_col[r0:r1], "true", "false").tolist()
+            for j in range(lo, hi):
+                s, e = starts_l[j], ends_l[j]
+                key = tuple(nc[s:e])
+                nl = node_lists.get(key)
+                if nl is None:
+                    nl = node_lists[key] = ",".join(node_json[x] for x in key)
+                s, e = s - r0, e - r0
+                msgs.append(menc.range_set(ts[j], si_l[j], tag_json[set_tag[j]], nl, dist[s:e], valid[s:e], line_l[j]))
+            self.rec.write_rows("uwbloc.RangeSet", self.topic_names, [topic[k] for k in set_tag[lo:hi]], t_l[lo:hi], msgs)
+
+    def _node(self, node: str | None) -> int:
+        k = self.node_ix.get(node)
+        if k is None:
+            k = self.node_ix[node] = len(self.node_json)
+            self.node_json.append("null" if node is None else menc.jstr(node))
+        return k
+
+    def _topic(self, tag: str) -> int:
+        k = self.topic_ix.get(tag)
+        if k is None:
+            k = self.topic_ix[tag] = len(self.topic_names)
+            self.topic_names.append(f"/ranges/{tag}")
+            self.tag_json.append(menc.jstr(tag))
+        return k
 
     def write_quarantine(self, qrows: list, qtimes: list[float]) -> None:
         for (sname, ln, rawb, reason, detail), qt in zip(qrows, qtimes):

@@ -57,35 +57,41 @@ PIECE_ROWS = 1 << 17   # rows per piece: ~0.1 GB of Python objects for the MCAP'
 
 class _McapRanges:
     """stamp.mcap: a ``uwbloc.Range`` per range at its node time on ``/ranges/<tag>/node``,
-    piece by piece (one topic and encoded id cache across pieces)."""
+    piece by piece (one topic list across pieces). Ids and reasons are encoded once per
+    distinct value and the messages from columns: at a message per range, this is most of
+    the stage's time."""
 
     def __init__(self, rec):
         self.rec = rec
-        self.cache: dict = {}
+        self.topics: list[str] = []
+        self.topic_ix: dict[str, int] = {}
 
     def add(self, r: pa.Table, t_node: np.ndarray) -> None:
-        import pyarrow.compute as pc  # lazy: 0.09 s of every command's start-up
         if not r.num_rows:
             return
-        # pre-encoded JSON (one message per range: the bulk of the stage's time)
         # ingest bounds times (|t| < 9.2e9 s); the clip keeps the int64 cast safe whatever the slot options
         t_ns = np.round(np.clip(np.nan_to_num(t_node, nan=0.0), 0.0, MAX_ABS_TIME_S) * 1e9).astype(np.int64)
-        t_l = t_ns.tolist()
-        ts = menc.times(t_ns)
-        si = r.column("set_index").to_numpy().tolist()
-        tags = pc.cast(r.column("tag"), pa.string()).to_pylist()
-        nodes = pc.cast(r.column("node"), pa.string()).to_pylist()
-        dist = r.column("distance_m").to_numpy(zero_copy_only=False).tolist()
-        valid = r.column("valid").to_numpy(zero_copy_only=False).tolist()
-        reason = pc.cast(r.column("reason"), pa.string()).to_pylist()
-        enc, cache, write = menc.jstr, self.cache, self.rec.write
-        for i in range(r.num_rows):
-            tag, node, rs = tags[i], nodes[i], reason[i]
-            k = (tag, node, rs)
-            c = cache.get(k)
-            if c is None:
-                c = cache[k] = (f"/ranges/{tag}/node", enc(tag), enc(node), "null" if rs is None else enc(rs))
-            write(c[0], "uwbloc.Range", t_l[i], menc.range_msg(ts[i], si[i], c[1], c[2], dist[i], valid[i], c[3]))
+        tc, tv = parquet.dictionary_codes(r, "tag")
+        nc, nv = parquet.dictionary_codes(r, "node")
+        rc, rv = parquet.dictionary_codes(r, "reason")
+        enc = menc.jstr
+        topic = np.array([self._topic(f"/ranges/{t}/node") for t in tv[:-1]] + [-1], np.int64)
+        key = tc * len(nv) + nc
+        uniq, inv = np.unique(key, return_inverse=True)
+        tag_node = np.array([f'"tag":{enc(tv[u // len(nv)])},"node":{enc(nv[u % len(nv)])}' for u in uniq.tolist()],
+                            object)[inv]
+        reason = np.array([enc(v) if v is not None else "null" for v in rv], object)[rc]
+        valid = np.where(r.column("valid").to_numpy(zero_copy_only=False), "true", "false")
+        msgs = menc.range_msgs(menc.times(t_ns), r.column("set_index").to_numpy().tolist(), tag_node.tolist(),
+                               r.column("distance_m").to_numpy(zero_copy_only=False), valid.tolist(), reason.tolist())
+        self.rec.write_rows("uwbloc.Range", self.topics, topic[tc].tolist(), t_ns.tolist(), msgs)
+
+    def _topic(self, name: str) -> int:
+        k = self.topic_ix.get(name)
+        if k is None:
+            k = self.topic_ix[name] = len(self.topics)
+            self.topics.append(name)
+        return k
 
 
 register(Stage(

@@ -10,18 +10,23 @@ of the common shape that the exact parser would accept with the same values:
 
 (time with at most 15 digits, a valid checksum, no node twice); every other line is left
 to the exact path. Ids are returned as keys (bytes + length in one uint64) indexing
-small per-chunk tables (at most 64 distinct tags and nodes per chunk, else the line is
+small per-chunk tables (at most ``MAX_KEYS`` distinct tags and nodes per chunk, else the line is
 left to the exact path). Numbers: time = integer / 10**frac in float64, as the exact path.
+
+The per-chunk id tables are open-addressed hash tables (``MAX_KEYS`` ids, twice as many
+slots): a building's 100 tags used to overflow a 64-entry table searched linearly, which
+sent a third of every chunk's lines to the exact path (Python, ~20x slower per line).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-MAX_KEYS = 64
+MAX_KEYS = 1024
+_SLOT_BITS = 11                # 2048 slots: the tables stay at most half full
 
 
-def _kernel(buf, starts, ends, pow10, tag_keys, n_tag, node_keys, n_node,
+def _kernel(buf, starts, ends, pow10, tag_keys, tag_slots, n_tag, node_keys, node_slots, n_node,
             ok, t_out, seq_out, tag_out, nrows_out, node_out, mm_out):
     """Parse every line [starts[i], ends[i]) of ``buf``; returns (rows, n_tag, n_node)."""
     rows = 0
@@ -74,17 +79,9 @@ def _kernel(buf, starts, ends, pow10, tag_keys, n_tag, node_keys, n_node,
         if key == 0:
             continue
         x ^= xi ^ 44
-        tcode = -1
-        for k in range(n_tag):
-            if tag_keys[k] == key:
-                tcode = k
-                break
+        tcode, n_tag = _code(tag_keys, tag_slots, n_tag, key)
         if tcode < 0:
-            if n_tag >= tag_keys.shape[0]:
-                continue
-            tag_keys[n_tag] = key
-            tcode = n_tag
-            n_tag += 1
+            continue
         p += 1
         # seq
         sq = 0
@@ -107,18 +104,10 @@ def _kernel(buf, starts, ends, pow10, tag_keys, n_tag, node_keys, n_node,
                 good = False
                 break
             x ^= xi ^ 61
-            code = -1
-            for k in range(n_node):
-                if node_keys[k] == key:
-                    code = k
-                    break
+            code, n_node = _code(node_keys, node_slots, n_node, key)
             if code < 0:
-                if n_node >= node_keys.shape[0]:
-                    good = False
-                    break
-                node_keys[n_node] = key
-                code = n_node
-                n_node += 1
+                good = False
+                break
             for k in range(r0, rows):          # a node twice in one set: exact path
                 if node_out[k] == code:
                     good = False
@@ -162,6 +151,24 @@ def _kernel(buf, starts, ends, pow10, tag_keys, n_tag, node_keys, n_node,
     return rows, n_tag, n_node
 
 
+def _code(keys, slots, n, key):
+    """The code of ``key`` in a table of ``n`` keys (``keys``, in first-seen order; ``slots``:
+    code + 1 per hash slot, 0 empty), added when new: (code or -1 when the table is full, n)."""
+    mask = slots.shape[0] - 1
+    h = np.int64((key * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(64 - _SLOT_BITS))
+    while True:
+        c = slots[h]
+        if c == 0:
+            if n >= keys.shape[0]:
+                return -1, n
+            keys[n] = key
+            slots[h] = n + 1
+            return n, n + 1
+        if keys[c - 1] == key:
+            return c - 1, n
+        h = (h + 1) & mask
+
+
 def _hexval(c):
     if 48 <= c <= 57:
         return c - 48
@@ -203,7 +210,7 @@ def get_kernel():
     Compiled on first use, so that importing this module (all format modules are imported
     to register readers) does not import numba.
     """
-    global _KERNEL, _hexval, _ident
+    global _KERNEL, _hexval, _ident, _code
     if _KERNEL is None:
         try:
             from numba import njit  # lazy: numba (~0.35 s) and the kernel load, only for big files
@@ -213,6 +220,7 @@ def get_kernel():
         # the kernel's callees must be compiled functions when it is compiled
         _hexval = njit(cache=True, nogil=True)(_hexval)
         _ident = njit(cache=True, nogil=True)(_ident)
+        _code = njit(cache=True, nogil=True)(_code)
         _KERNEL = njit(cache=True, nogil=True)(_kernel)
     return _KERNEL or None
 
@@ -239,6 +247,7 @@ def scan(buf: np.ndarray, starts: np.ndarray, ends: np.ndarray):
     mm = np.empty(cap, np.int32)
     tag_keys = np.zeros(MAX_KEYS, np.uint64)
     node_keys = np.zeros(MAX_KEYS, np.uint64)
-    rows, nt, nn = get_kernel()(buf, starts, ends, _POW10, tag_keys, 0, node_keys, 0,
-                          ok, t, seq, tag, nrows, node, mm)
+    rows, nt, nn = get_kernel()(buf, starts, ends, _POW10, tag_keys, np.zeros(1 << _SLOT_BITS, np.int32), 0,
+                                node_keys, np.zeros(1 << _SLOT_BITS, np.int32), 0,
+                                ok, t, seq, tag, nrows, node, mm)
     return ok, t, seq, tag, nrows, node[:rows], mm[:rows], tag_keys[:nt], node_keys[:nn]
