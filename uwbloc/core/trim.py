@@ -45,16 +45,33 @@ def running_median_outliers(d: np.ndarray, window: int, k_mad: float, min_deviat
     if n == 0:
         return np.zeros(0, dtype=bool)
     w = max(1, min(int(window), n))
-    half = w // 2
-    pad = np.concatenate([np.full(half, np.nan), d, np.full(w - 1 - half, np.nan)])
-    med = np.nanmedian(sliding_window_view(pad, w), axis=1)  # row i of the view is centred on d[i]
+    med = _centred_median(d, w)
     # scale from the residuals about the running median, not from the raw window: a moving
     # tag's trend inside the window would otherwise inflate the MAD (0.3 m at 0.8 m/s, 10 Hz)
     r = np.abs(d - med)
-    rpad = np.concatenate([np.full(half, np.nan), r, np.full(w - 1 - half, np.nan)])
-    mad = np.nanmedian(sliding_window_view(rpad, w), axis=1)
+    mad = _centred_median(r, w)
     thr = np.maximum(k_mad * 1.4826 * mad, min_deviation_m)
     return r > thr
+
+
+def _centred_median(x: np.ndarray, w: int) -> np.ndarray:
+    """Median of the centred window of ``w`` samples around each one (fewer at the ends).
+
+    Windows at the ends are NaN-padded and take ``nanmedian`` (numpy's masked-array path,
+    slow per row); the full windows inside take ``median``, which for an odd ``w`` selects
+    the same middle element (the same float), at a fraction of the cost."""
+    half = w // 2
+    pad = np.concatenate([np.full(half, np.nan), x, np.full(w - 1 - half, np.nan)])
+    view = sliding_window_view(pad, w)          # row i of the view is centred on x[i]
+    n = len(x)
+    lo, hi = half, n - (w - 1 - half)           # rows whose window has no padding
+    if w % 2 == 0 or hi - lo < 1:
+        return np.nanmedian(view, axis=1)
+    out = np.empty(n)
+    out[lo:hi] = np.median(view[lo:hi], axis=1)
+    out[:lo] = np.nanmedian(view[:lo], axis=1)
+    out[hi:] = np.nanmedian(view[hi:], axis=1)
+    return out
 
 
 def trim(series_key: np.ndarray, t: np.ndarray, d: np.ndarray, valid: np.ndarray,
