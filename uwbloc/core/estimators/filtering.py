@@ -37,7 +37,7 @@ import numpy as np
 
 from uwbloc.core.estimators import api, losses
 from uwbloc.core.estimators.api import EstimatorInput, EstimatorResult
-from uwbloc.core.estimators.kernels import run_filter, rts_nb
+from uwbloc.core.estimators.kernels import predict_rows_nb, run_filter, rts_nb
 from uwbloc.core.estimators.losses import LOG2PI
 from uwbloc.core.estimators.motion import MODELS, process_noise, transition
 from uwbloc.core.estimators.params import FilterParams, variant
@@ -611,14 +611,9 @@ class EkfChunks:
         rows = np.nonzero(e_k >= 0)[0]
         X = xs[e_k[rows]].copy()
         P = Ps[e_k[rows]].copy()
-        # predict each reported state over its (small) dt to the set time (dt of the reported rows
-        # taken once: indexing dt[rows] inside the loop made it quadratic in the sets, 11 s for one
-        # tag's 10^5 sets)
-        dt_r = dt[rows]
-        for i in np.nonzero(dt_r > 0)[0]:
-            F = transition(dt_r[i], D)
-            X[i] = F @ X[i]
-            P[i] = F @ P[i] @ F.T + process_noise(dt_r[i], D, fp.sigma_a, fp.model)
+        # predict each reported state over its (small) dt to the set time: the filter's own
+        # prediction step, compiled (a Python loop of matrix products was ~16 us a set)
+        predict_rows_nb(X, P, np.ascontiguousarray(dt[rows], dtype=np.float64), D, float(fp.sigma_a), int(fp.model))
         m = len(rows)
         pos = np.zeros((m, 3))
         vel = np.zeros((m, 3))

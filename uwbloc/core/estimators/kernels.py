@@ -60,6 +60,15 @@ def predict_nb(x, P, dt, dim, sigma_a, model):
 
 
 @nb.njit(cache=True)
+def predict_rows_nb(X, P, dt, dim, sigma_a, model):
+    """In place, row by row: (X[i], P[i]) predicted over dt[i] where dt[i] > 0 (the reported
+    states to their set times; a Python loop of matrix products cost ~16 us a set)."""
+    for i in range(X.shape[0]):
+        if dt[i] > 0:
+            predict_nb(X[i], P[i], dt[i], dim, sigma_a, model)
+
+
+@nb.njit(cache=True)
 def range_and_jacobian_nb(x, anchors, dz, j, dim, Hrow):
     """Return h_j(x); write dh_j/dx into Hrow (length 2*dim, velocity part zero)."""
     r2 = 0.0
