@@ -34,6 +34,7 @@ from uwbloc.config import Experiment, RawLog, check_input_file
 from uwbloc.io import mcap_encode as menc
 from uwbloc.io import parquet
 from uwbloc.io.formats import _rules, get_range_reader
+from uwbloc.io.formats._rangelog import Interner
 from uwbloc.io.mcap_io import to_ns
 from uwbloc.io.parquet import TableWriter, to_table
 from uwbloc.options.ingest import ingest_options
@@ -300,11 +301,8 @@ class _McapSets:
 
     def __init__(self, ctx: StageContext, rec):
         self.ctx, self.rec = ctx, rec
-        self.topic_names: list[str] = []            # /ranges/<tag>, in first-seen order
-        self.tag_json: list[str] = []               # each topic's tag as JSON
-        self.topic_ix: dict[str, int] = {}
-        self.node_ix: dict[str | None, int] = {}
-        self.node_json: list[str] = []
+        self.tags = Interner()                      # tag -> its topic's number, in first-seen order
+        self.nodes = Interner()                     # node -> number, across parts and files
         self.node_lists: dict[tuple, str] = {}      # node numbers -> the node list as JSON
 
     def write_sets(self, ranges: pa.Table) -> None:
@@ -323,12 +321,13 @@ class _McapSets:
         si_l = si[starts].tolist()
         line_l = ranges.column("line").to_numpy()[starts].tolist()
         tc, tv = parquet.dictionary_codes(ranges, "tag")
-        topic = [self._topic(t) for t in tv[:-1]]
-        tag_json = [self.tag_json[k] for k in topic]
+        topic = [self.tags.code(t) for t in tv[:-1]]
+        topic_names = [f"/ranges/{t}" for t in self.tags.values]
+        tag_json = [menc.jstr(t) for t in tv[:-1]]
         set_tag = tc[starts].tolist()
         nc, nv = parquet.dictionary_codes(ranges, "node")   # this part's codes -> the file's
-        nc = np.array([self._node(x) for x in nv], np.int64)[nc].tolist()
-        node_json = self.node_json
+        nc = np.array([self.nodes.code(x) for x in nv], np.int64)[nc].tolist()
+        node_json = ["null" if x is None else menc.jstr(x) for x in self.nodes.values]
         dist_col = ranges.column("distance_m").to_numpy(zero_copy_only=False)
         valid_col = ranges.column("valid").to_numpy(zero_copy_only=False)
         node_lists, starts_l, ends_l = self.node_lists, starts.tolist(), ends.tolist()
@@ -347,22 +346,7 @@ class _McapSets:
                     nl = node_lists[key] = ",".join(node_json[x] for x in key)
                 s, e = s - r0, e - r0
                 msgs.append(menc.range_set(ts[j], si_l[j], tag_json[set_tag[j]], nl, dist[s:e], valid[s:e], line_l[j]))
-            self.rec.write_rows("uwbloc.RangeSet", self.topic_names, [topic[k] for k in set_tag[lo:hi]], t_l[lo:hi], msgs)
-
-    def _node(self, node: str | None) -> int:
-        k = self.node_ix.get(node)
-        if k is None:
-            k = self.node_ix[node] = len(self.node_json)
-            self.node_json.append("null" if node is None else menc.jstr(node))
-        return k
-
-    def _topic(self, tag: str) -> int:
-        k = self.topic_ix.get(tag)
-        if k is None:
-            k = self.topic_ix[tag] = len(self.topic_names)
-            self.topic_names.append(f"/ranges/{tag}")
-            self.tag_json.append(menc.jstr(tag))
-        return k
+            self.rec.write_rows("uwbloc.RangeSet", topic_names, [topic[k] for k in set_tag[lo:hi]], t_l[lo:hi], msgs)
 
     def write_quarantine(self, qrows: list, qtimes: list[float]) -> None:
         for (sname, ln, rawb, reason, detail), qt in zip(qrows, qtimes):

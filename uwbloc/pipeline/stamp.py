@@ -18,6 +18,7 @@ from uwbloc.config import Experiment
 from uwbloc.core.stamping import node_times
 from uwbloc.io import mcap_encode as menc
 from uwbloc.io import parquet
+from uwbloc.io.formats._rangelog import Interner
 from uwbloc.io.formats._rules import MAX_ABS_TIME_S
 from uwbloc.pipeline.base import Output, Stage, StageContext, register
 from uwbloc.schemas.ranges import STAMPED
@@ -63,8 +64,7 @@ class _McapRanges:
 
     def __init__(self, rec):
         self.rec = rec
-        self.topics: list[str] = []
-        self.topic_ix: dict[str, int] = {}
+        self.topics = Interner()     # topic -> number, in first-seen order
 
     def add(self, r: pa.Table, t_node: np.ndarray) -> None:
         if not r.num_rows:
@@ -75,7 +75,7 @@ class _McapRanges:
         nc, nv = parquet.dictionary_codes(r, "node")
         rc, rv = parquet.dictionary_codes(r, "reason")
         enc = menc.jstr
-        topic = np.array([self._topic(f"/ranges/{t}/node") for t in tv[:-1]] + [-1], np.int64)
+        topic = np.array([self.topics.code(f"/ranges/{t}/node") for t in tv[:-1]] + [-1], np.int64)
         key = tc * len(nv) + nc
         uniq, inv = np.unique(key, return_inverse=True)
         tag_node = np.array([f'"tag":{enc(tv[u // len(nv)])},"node":{enc(nv[u % len(nv)])}' for u in uniq.tolist()],
@@ -84,14 +84,7 @@ class _McapRanges:
         valid = np.where(r.column("valid").to_numpy(zero_copy_only=False), "true", "false")
         msgs = menc.range_msgs(menc.times(t_ns), r.column("set_index").to_numpy().tolist(), tag_node.tolist(),
                                r.column("distance_m").to_numpy(zero_copy_only=False), valid.tolist(), reason.tolist())
-        self.rec.write_rows("uwbloc.Range", self.topics, topic[tc].tolist(), t_ns.tolist(), msgs)
-
-    def _topic(self, name: str) -> int:
-        k = self.topic_ix.get(name)
-        if k is None:
-            k = self.topic_ix[name] = len(self.topics)
-            self.topics.append(name)
-        return k
+        self.rec.write_rows("uwbloc.Range", self.topics.values, topic[tc].tolist(), t_ns.tolist(), msgs)
 
 
 register(Stage(
