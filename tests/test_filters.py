@@ -304,3 +304,26 @@ def test_rts_kernel_equals_filterpy_rts_smoother(dim):
     # e_first: epochs before it are left as filtered
     xs2, _ = rts_nb(t, xf, Pf, xp, Pp, 50, dim, 0.7, 0)
     assert np.array_equal(xs2[:50], xf[:50]) and np.allclose(xs2[50:], xs[50:])
+
+
+def test_the_set_weights_cholesky_solves_like_lapack():
+    """The robust set weights' written-out Cholesky (kernels._cholesky / _cholesky_solve, in
+    place of numba's np.linalg calls) solves SPD systems of the filters' sizes to rounding, and
+    reports a matrix that is not positive definite (the caller then takes np.linalg)."""
+    from uwbloc.core.estimators import kernels
+
+    rng = np.random.default_rng(12)
+    for n in (2, 4, 6):
+        for _ in range(50):
+            M = rng.normal(size=(n, n))
+            A = M @ M.T + 1e-3 * np.eye(n)
+            b = rng.normal(size=n)
+            C = np.empty((n, n))
+            out = np.empty(n)
+            assert kernels._cholesky(A, C)
+            kernels._cholesky_solve(C, b, out)
+            want = np.linalg.solve(A, b)
+            assert np.allclose(out, want, rtol=1e-9, atol=1e-12 * np.abs(want).max())
+        bad = np.diag(np.r_[1.0, -1.0, np.ones(n - 2)])
+        assert not kernels._cholesky(bad, np.empty((n, n)))
+        assert not kernels._cholesky(np.zeros((n, n)), np.empty((n, n)))

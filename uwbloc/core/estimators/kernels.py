@@ -276,17 +276,37 @@ def set_weights_nb(x, P, t_now, t_ep, ep_ptr, e_lo, e_hi, r_anchor, r_d, r_var, 
                 Ht[kk, i] = hrow[i]
                 Ht[kk, dim + i] = dt * hrow[i]
     w = np.ones(m)
-    Pinv = np.linalg.inv(P)
+    C = np.empty((S_, S_))
+    Pinv = np.empty((S_, S_))
+    if _cholesky(P, C):
+        e_i = np.empty(S_)
+        col = np.empty(S_)
+        for j in range(S_):
+            for i in range(S_):
+                e_i[i] = 1.0 if i == j else 0.0
+            _cholesky_solve(C, e_i, col)
+            for i in range(S_):
+                Pinv[i, j] = col[i]
+    else:
+        Pinv = np.linalg.inv(P)
+    L = np.empty((S_, S_))
+    g = np.empty(S_)
+    dx = np.empty(S_)
     for it in range(n_iter):
-        L = Pinv.copy()
-        g = np.zeros(S_)
+        for i in range(S_):
+            g[i] = 0.0
+            for j in range(S_):
+                L[i, j] = Pinv[i, j]
         for kk in range(m):
             c = w[kk] / V[kk]
             for i in range(S_):
                 g[i] += c * Ht[kk, i] * y[kk]
                 for j in range(S_):
                     L[i, j] += c * Ht[kk, i] * Ht[kk, j]
-        dx = np.linalg.solve(L, g)
+        if _cholesky(L, C):
+            _cholesky_solve(C, g, dx)
+        else:
+            dx = np.linalg.solve(L, g)
         for kk in range(m):
             e = y[kk]
             for i in range(S_):
@@ -295,6 +315,45 @@ def set_weights_nb(x, P, t_now, t_ep, ep_ptr, e_lo, e_hi, r_anchor, r_d, r_var, 
             w[kk] = wa if wa > 1e-12 else 1e-12
     for kk in range(m):
         w_out[a0 + kk] = w[kk]
+
+
+@nb.njit(cache=True)
+def _cholesky(A, C):
+    """Lower Cholesky factor of the symmetric ``A`` into ``C``; False when ``A`` is not
+    numerically positive definite. Written out because numba's ``np.linalg`` calls (LAPACK
+    through copies and checks) cost more than the 4x4 / 6x6 algebra itself: they were about
+    half of the robust separated filter's time per set."""
+    n = A.shape[0]
+    for j in range(n):
+        s = A[j, j]
+        for k in range(j):
+            s -= C[j, k] * C[j, k]
+        if not s > 0.0:
+            return False
+        d = np.sqrt(s)
+        C[j, j] = d
+        for i in range(j + 1, n):
+            s = A[i, j]
+            for k in range(j):
+                s -= C[i, k] * C[j, k]
+            C[i, j] = s / d
+    return True
+
+
+@nb.njit(cache=True)
+def _cholesky_solve(C, b, out):
+    """``out`` = A^-1 b for A = C C^T (``C`` from :func:`_cholesky`)."""
+    n = C.shape[0]
+    for i in range(n):
+        s = b[i]
+        for k in range(i):
+            s -= C[i, k] * out[k]
+        out[i] = s / C[i, i]
+    for i in range(n - 1, -1, -1):
+        s = out[i]
+        for k in range(i + 1, n):
+            s -= C[k, i] * out[k]
+        out[i] = s / C[i, i]
 
 
 @nb.njit(cache=True)
