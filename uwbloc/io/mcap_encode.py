@@ -39,11 +39,6 @@ def jstr(s: str) -> str:
     return json.dumps(s)
 
 
-def num(v: float) -> str:
-    """One float as JSON: repr (round-trips float64), NaN and inf as null."""
-    return repr(v) if v == v and v not in (float("inf"), float("-inf")) else _NULL
-
-
 def nums(a) -> list[str]:
     """A float column as JSON texts (NaN and inf as null).
 

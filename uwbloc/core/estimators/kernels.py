@@ -321,8 +321,8 @@ def set_weights_nb(x, P, t_now, t_ep, ep_ptr, e_lo, e_hi, r_anchor, r_d, r_var, 
 def _cholesky(A, C):
     """Lower Cholesky factor of the symmetric ``A`` into ``C``; False when ``A`` is not
     numerically positive definite. Written out because numba's ``np.linalg`` calls (LAPACK
-    through copies and checks) cost more than the 4x4 / 6x6 algebra itself: they were about
-    half of the robust separated filter's time per set."""
+    through copies and checks) cost more than the 4x4 / 6x6 algebra itself: without them the
+    robust separated filter takes about a third less time per set (6.6 -> 4.1 us)."""
     n = A.shape[0]
     for j in range(n):
         s = A[j, j]
