@@ -5,6 +5,7 @@ experiment on its calibration experiment is found and honoured; clear errors."""
 from __future__ import annotations
 
 import shutil
+import sys
 from pathlib import Path
 
 import pytest
@@ -51,6 +52,9 @@ def test_engine_errors_are_clear(tmp_path):
     folders = make_recordings(tmp_path / "x", 1, minutes=0.1, calibration=False)
     r = run(pkg, "run", folders[0], "--engine", "dask", cwd=tmp_path, check=False)
     assert r.returncode == 2 and "--engine dask needs --address" in r.stderr
+    # the cluster starts while the run is planned; a plan that fails closes it and says why
+    r = run(pkg, "run", tmp_path / "missing", "--engine", "local", cwd=tmp_path, check=False)
+    assert r.returncode == 2 and "missing: no such folder" in r.stderr and "Traceback" not in r.stderr
     # the other two in this process (run_cli_inprocess: the same main(), exit code and message)
     r = run_cli_inprocess("run", folders[0], "--engine", "serial", "--address", "tcp://127.0.0.1:1", cwd=tmp_path,
                           check=False)
@@ -91,6 +95,9 @@ def test_a_folders_tags_run_as_tasks_of_their_own(tmp_path):
     run_cli_inprocess("run", a, "--until", "localize", "-q")
     client, cluster = client_for("local", workers=2)   # the cluster `uwbloc run --engine local` starts
     with cluster, client, get_task_stream(client) as ts:
+        # the workers' preload (uwbloc.scale.warm) imported the stages and the kernels as they started
+        warm = client.run(lambda: [m in sys.modules for m in ("uwbloc.pipeline.localize", "uwbloc.core.estimators.kernels")])
+        assert len(warm) == 2 and all(v == [True, True] for v in warm.values()), warm
         done = list(execute_on(client, plan_run([b], until="localize")))
     assert [s for _, s, _ in done] == ["ingest", "stamp", "trim", "apply", "localize"]
     units = [t for t in ts.data if str(t["key"]).startswith("checked_unit")]

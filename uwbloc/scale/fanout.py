@@ -33,6 +33,7 @@ import socket
 import uuid
 from collections import deque
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
 
@@ -162,6 +163,7 @@ def check_engine(engine: str, address: str | None) -> None:
 # thread limits (one BLAS/OpenMP thread per worker) stay.
 LOCAL_WORKER_CONFIG = {
     "distributed.worker.profile.enabled": False,
+    "distributed.worker.preload": ["uwbloc.scale.warm"],
     "distributed.nanny.pre-spawn-environ": {"OMP_NUM_THREADS": 1, "MKL_NUM_THREADS": 1, "OPENBLAS_NUM_THREADS": 1},
 }
 
@@ -211,14 +213,33 @@ def execute_on(client, steps: list[Step], force: bool = False, quiet: bool = Tru
 
 
 def executor(engine: str, address: str | None = None, workers: int = 2):
-    """A drop-in for :func:`uwbloc.pipeline.plan.execute` running on ``engine``; the cluster (and the
-    client) close when the returned generator finishes or is closed."""
-    def run_steps(steps, force=False, quiet=True, overrides=None):
-        client, cluster = client_for(engine, address, workers)
+    """A drop-in for :func:`uwbloc.pipeline.plan.execute` running on ``engine``, as a context
+    manager: the client (and for ``local`` the cluster, its workers importing the pipeline as
+    they start, :mod:`uwbloc.scale.warm`) is started in a background thread at once, so it
+    comes up while the caller plans the run; both close when the ``with`` block ends."""
+    return _Executor(engine, address, workers)
+
+
+class _Executor:
+    def __init__(self, engine: str, address: str | None, workers: int):
+        check_engine(engine, address)
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="uwbloc-cluster-start")
+        self._started = self._pool.submit(client_for, engine, address, workers)
+
+    def __enter__(self):
+        return self
+
+    def __call__(self, steps, force=False, quiet=True, overrides=None):
+        client, _ = self._started.result()
+        yield from execute_on(client, steps, force=force, quiet=quiet, overrides=overrides)
+
+    def __exit__(self, *exc) -> None:
         try:
-            yield from execute_on(client, steps, force=force, quiet=quiet, overrides=overrides)
+            client, cluster = self._started.result()
+        except Exception:   # it failed to start: that error was (or will be) raised by __call__
+            return
         finally:
-            client.close()
-            if cluster is not None:
-                cluster.close()
-    return run_steps
+            self._pool.shutdown()
+        client.close()
+        if cluster is not None:
+            cluster.close()

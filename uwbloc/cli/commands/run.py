@@ -24,16 +24,24 @@ def run(experiments: ExperimentsArg, force: ForceOpt = False, quiet: QuietOpt = 
     """Run every stage that applies, in order, on each experiment; the experiments they read
     (a referenced calibration) are brought up to date first. The whole config is checked
     before any stage runs."""
-    from uwbloc.pipeline.plan import execute, parse_run_overrides, plan_run  # lazy: pyarrow (the pipeline), not for --help
+    from uwbloc.pipeline.plan import execute, parse_run_overrides  # lazy: pyarrow (the pipeline), not for --help
 
     overrides = parse_run_overrides(parse_overrides(set_))
-    if engine != "serial":  # issue 13: one Dask task per experiment, the same bytes
-        from uwbloc.scale.fanout import check_engine, executor  # lazy: pyarrow (the pipeline), not for --help
+    if engine == "serial":
+        if address:
+            raise UwblocError("--address needs --engine dask")
+        _run(execute, experiments, force, quiet, until, overrides)
+        return
+    # issue 13: one Dask task per experiment, the same bytes; the cluster starts while the run is planned
+    from uwbloc.scale.fanout import executor  # lazy: pyarrow (the pipeline), not for --help
 
-        check_engine(engine, address)
-        execute = executor(engine, address, workers)  # noqa: F811 - same signature as plan.execute
-    elif address:
-        raise UwblocError("--address needs --engine dask")
+    with executor(engine, address, workers) as on_cluster:
+        _run(on_cluster, experiments, force, quiet, until, overrides)
+
+
+def _run(execute, experiments, force: bool, quiet: bool, until: str | None, overrides) -> None:
+    from uwbloc.pipeline.plan import plan_run  # lazy: pyarrow (the pipeline), not for --help
+
     steps = plan_run(expand_experiments(experiments), until=until, overrides=overrides)
     show = not quiet and sys.stdout.isatty()  # progress only on a terminal
     total = sum(len(s.stages) for s in steps)
