@@ -394,7 +394,11 @@ class _Units:
 
 
 PIECE_ROWS = 1 << 18   # rows per piece of apply's table while it is grouped by tag
-CHUNK_SETS = 1 << 15   # sets per time chunk of a tag's filters and bound (about 55 min at 10 Hz)
+CHUNK_SETS = 1 << 13   # sets per time chunk of a tag's filters and bound (about 14 min at 10 Hz). The outputs
+                       # are the same bytes for any size (tests/test_chunked_filter.py); a chunk's working arrays are
+                       # what bounds a tag's peak: the bound's backward pass holds ~9 steps a set of two 6x6 moments
+                       # plus copies, ~400 MB live at 2^15 sets. One tag of 10^5 sets: peak RSS 874-910 MB at 2^15,
+                       # 716-740 MB at 2^13 (721 MB at 2^12), time 9.5-9.7 s -> 7.3-8.3 s
 _OUTPUT_COLUMNS = ("set_index", "t_package", "slot", "n_slots", "t_node", "node", "distance_m", "valid", "reason",
                    "sigma_m")   # what _Outputs reads of apply's table (range_times: t_node, else the slots)
 
