@@ -170,3 +170,23 @@ def test_the_localize_stage_in_time_chunks_writes_the_same_bytes(tmp_path, monke
     assert got.keys() == want.keys()
     assert [k for k in want if got[k] != want[k]] == []
     assert not (e / "artifacts/localize/.parts").exists()
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_set_rows_one_key_equals_the_pairs(seed):
+    """localize._set_rows numbers a tag's sets by (source, set_index) through one int64 key when
+    the pair fits in it: the same set numbers as np.unique over the pairs (the fallback), also
+    for set indices too large for the key."""
+    from uwbloc.pipeline.localize import _set_rows
+
+    rng = np.random.default_rng(seed)
+    for n, top in ((0, 5), (1, 5), (5000, 1500), (5000, 1 << 61)):
+        src, idx, t = rng.integers(0, 3, n), rng.integers(0, top, n, dtype=np.int64), rng.random(n)
+        t[rng.integers(0, max(n, 1), n // 10)] = 0.5           # ties in package time: first appearance decides
+        rows = np.arange(n)
+        _, first, inv = np.unique(np.stack([src, idx], axis=1), axis=0, return_index=True, return_inverse=True)
+        order = np.lexsort((rows[first], t[rows[first]]))
+        rank = np.empty(len(first), np.int64)
+        rank[order] = np.arange(len(first))
+        k, m = _set_rows(rows, src, idx, t)
+        assert m == len(first) and np.array_equal(k, rank[inv.reshape(-1)])

@@ -60,3 +60,52 @@ def test_residuals_see_an_injected_bias(cli, tmp_path):
         m = (node == k) & np.isfinite(r)
         expect = (td[m] - cfg["a2_m"][k]) / cfg["a1"][k] - td[m]
         assert abs(np.median(r[m] - expect)) < 3 * cfg["sigma_m"][k] / np.sqrt(m.sum()) + 0.005, k
+
+
+def test_residuals_of_a_tag_in_slices_are_the_same_bytes(tmp_path, monkeypatch):
+    """A long tag's ranges go through the truth association a slice at a time
+    (score.RESIDUAL_ROWS): slices of 37 ranges write the same range_residuals.parquet and
+    summary figures as one slice per tag."""
+    from uwbloc.pipeline import score
+    from uwbloc.pipeline.base import load_stages, run_stage
+
+    exp = tmp_path / "sim"
+    run_cli_inprocess("simulate", exp, "--seed", "13", "--points", "150")
+    run_cli_inprocess("run", exp, "--until", "score", "-q")
+    out = exp / "artifacts" / "score"
+    want = (out / "range_residuals.parquet").read_bytes()
+    figures = json.loads((out / "summary.json").read_text())["range_residuals"]
+    n = pq.read_metadata(out / "range_residuals.parquet").num_rows
+    assert n > 3 * 37
+    load_stages()
+    monkeypatch.setattr(score, "RESIDUAL_ROWS", 37)
+    run_stage(exp, "score", force=True, quiet=True)
+    assert (out / "range_residuals.parquet").read_bytes() == want
+    assert json.loads((out / "summary.json").read_text())["range_residuals"] == figures
+
+
+def test_true_distances_slice_by_slice_and_the_flat_truth_check(monkeypatch):
+    """score._true_distances: any slice size gives the same status and true distances; a truth
+    whose z is 0 throughout with anchors above the floor is flagged, unless the tag's height
+    replaces the truth's z (then the distance uses that height)."""
+    from types import SimpleNamespace
+
+    from uwbloc.core.association import TruthSeries
+    from uwbloc.pipeline import score
+
+    tt = np.linspace(0.0, 10.0, 101)
+    truth = SimpleNamespace(series=TruthSeries(t=tt, pos=np.c_[tt, 0.5 * tt, np.zeros_like(tt)]), gap=1.0)
+    rng = np.random.default_rng(3)
+    t = np.sort(rng.uniform(-1.0, 11.0, 200))                        # some outside the truth's span
+    A_u = np.array([[0.0, 0.0, 2.0], [5.0, 5.0, 2.5], [9.0, 0.0, np.nan]])
+    node_k = rng.integers(0, 3, len(t))
+    whole = score._true_distances(truth, t, node_k, A_u, 0.0, np.zeros(3), None)
+    assert whole[2] and set(whole[0].tolist()) == {0, 1}           # flagged; ok and outside_truth
+    monkeypatch.setattr(score, "RESIDUAL_ROWS", 7)
+    sliced = score._true_distances(truth, t, node_k, A_u, 0.0, np.zeros(3), None)
+    assert np.array_equal(sliced[0], whole[0]) and np.array_equal(sliced[1], whole[1], equal_nan=True) and sliced[2]
+    ok = whole[0] == 0
+    i = np.flatnonzero(ok & (node_k == 0))[0]
+    assert np.isclose(whole[1][i], np.sqrt(t[i] ** 2 + (0.5 * t[i]) ** 2 + 2.0 ** 2), rtol=1e-12)
+    high = score._true_distances(truth, t, node_k, A_u, 0.0, np.zeros(3), 2.0)
+    assert not high[2] and np.isclose(high[1][i], np.sqrt(t[i] ** 2 + (0.5 * t[i]) ** 2), rtol=1e-12)

@@ -55,6 +55,9 @@ def test_groups_come_back_whole_and_in_input_order(tmp_path, monkeypatch, max_op
         assert g.column("node").to_pylist() == [t.column("node")[int(r)].as_py() for r in rows]
         assert g.column("tag").type == pa.string()
     assert sp.read(0, columns=["x"]).column_names == ["x", ROW]
+    # only the columns asked for are read; each comes back in one chunk
+    part = sp.read(1, columns=["node"])
+    assert part.equals(sp.read(1).select(["node", ROW])) and all(c.num_chunks == 1 for c in part.columns)
 
 
 def test_results_go_back_in_row_order_piece_by_piece(tmp_path):

@@ -120,19 +120,27 @@ class Spill:
     def read(self, i: int, columns: list[str] | None = None) -> pa.Table:
         """Group i's rows in input order, with ``_row``; only ``columns`` (and ``_row``) when given."""
         files = sorted(self.folder.glob(f"{i}.*.arrow"), key=lambda p: int(p.name.split(".")[1]))
-        cols = None if columns is None else [c for c in self.schema.names if c in columns or c == ROW]
+        names = self.schema.names if columns is None else [c for c in self.schema.names if c in columns or c == ROW]
+        # only the columns asked for are decompressed (a long tag's group is most of a GB)
+        options = pa.ipc.IpcReadOptions(included_fields=[self.schema.names.index(c) for c in names])
         tabs = []
         for f in files:
             with pa.OSFile(str(f)) as src:
-                t = pa.ipc.open_file(src).read_all()
-            tabs.append(t if cols is None else t.select(cols))
-        t = pa.concat_tables(tabs) if tabs else self.schema.empty_table()
+                tabs.append(pa.ipc.open_file(src, options=options).read_all())
+        t = pa.concat_tables(tabs) if tabs else self.schema.empty_table().select(names)
+        del tabs
         row = t.column(ROW).to_numpy()
         if len(row) > 1 and np.any(np.diff(row) < 0):   # written in input order, segment by segment: a check
             t = t.take(pa.array(np.argsort(row, kind="stable")))
         if t.num_rows != self.counts[i]:
             raise ValueError(f"{self.folder}: group {i} has {t.num_rows} rows on disk, {self.counts[i]} written")
-        return t.combine_chunks()
+        # t.combine_chunks() a column at a time, each column's chunks released once combined:
+        # the peak is the table plus one column, not twice the table
+        schema, arrays = t.schema, []
+        for name in schema.names:
+            arrays.append(t.column(name).combine_chunks())
+            t = t.drop_columns([name])
+        return pa.Table.from_arrays(arrays, schema=schema)
 
     def remove(self) -> None:
         shutil.rmtree(self.folder, ignore_errors=True)

@@ -225,7 +225,7 @@ class TagInputs:
     def build(self, i: int) -> tuple:
         """Tag i's (EstimatorInput, its rows of the table (the columns _Outputs reads), their set
         row k, node column j, later duplicates)."""
-        tab = self.spill.read(self.groups[i])
+        tab = self.spill.read(self.groups[i], _BUILD_COLUMNS)   # not tag, method, line, distance_raw_m
         tag = self.tags[i]
         node_c, node_v = dictionary_codes(tab, "node")
         source_c = dictionary_codes(tab, "source")[0] if "source" in tab.column_names else np.zeros(tab.num_rows, np.int64)
@@ -260,8 +260,14 @@ def _set_rows(rows: np.ndarray, source: np.ndarray, set_index: np.ndarray, t_pkg
     """Each row's set number k among one tag's sets (a set = one (source, set_index); source as
     integer codes), the sets ordered by package time, then by first appearance (stable);
     -> (k per row, number of sets)."""
-    pairs = np.stack([source[rows], set_index[rows]], axis=1)
-    _, first, inv = np.unique(pairs, axis=0, return_index=True, return_inverse=True)
+    src, idx = source[rows], set_index[rows]
+    bits = max(int(src.max()), 0).bit_length() if len(src) else 0
+    if len(idx) and idx.min() >= 0 and int(idx.max()) < 1 << (62 - bits) and src.min() >= 0:
+        # one int64 key, source-major: the pairs' lexicographic order, the same first rows and
+        # inverse, without np.unique(axis=0)'s row view and sort (~2x the memory of the pairs)
+        _, first, inv = np.unique((src.astype(np.int64) << (62 - bits)) | idx, return_index=True, return_inverse=True)
+    else:
+        _, first, inv = np.unique(np.stack([src, idx], axis=1), axis=0, return_index=True, return_inverse=True)
     inv = inv.reshape(-1)
     order = np.lexsort((rows[first], t_pkg[rows[first]]))
     rank = np.empty(len(first), np.int64)
@@ -401,6 +407,7 @@ CHUNK_SETS = 1 << 13   # sets per time chunk of a tag's filters and bound (about
                        # 716-740 MB at 2^13 (721 MB at 2^12), time 9.5-9.7 s -> 7.3-8.3 s
 _OUTPUT_COLUMNS = ("set_index", "t_package", "slot", "n_slots", "t_node", "node", "distance_m", "valid", "reason",
                    "sigma_m")   # what _Outputs reads of apply's table (range_times: t_node, else the slots)
+_BUILD_COLUMNS = [*_OUTPUT_COLUMNS, "source"]   # what TagInputs.build reads of a tag's group
 
 
 def _setup(exp: Experiment, p: dict, inp) -> tuple:

@@ -722,7 +722,7 @@ def _range_residuals(ctx: StageContext, applied: _AppliedRanges | None, truths: 
     figures: dict[str, dict] = {}
     with ctx.table_writer("range_residuals", schema) as w:
         for g, i in sorted((v, i) for i, v in enumerate(sp.values) if v is not None and v in truths):
-            tab = sp.read(i)
+            tab = sp.read(i, [applied.tcol, "distance_m", "distance_raw_m", "valid", "node"])
             n = tab.num_rows
             t, d = _col(tab, applied.tcol, n), _col(tab, "distance_m", n)
             raw = _col(tab, "distance_raw_m", n)
@@ -735,21 +735,12 @@ def _range_residuals(ctx: StageContext, applied: _AppliedRanges | None, truths: 
             node_u, node_k = factorize_coded(node_c[keep], node_v)
             o = np.lexsort((node_k, t[keep]))
             keep, node_k = keep[o], node_k[o]
-            a = asc.associate(truths[g].series, t[keep], offset_s=offset, max_gap_s=truths[g].gap,
-                              lever=levers.get(g, np.zeros(3)))
-            status = np.select([a.status == _STATUS[0], a.status == _STATUS[1]], [0, 1], 2)
-            A = np.array([anchors[k].position for k in node_u.tolist()], float).reshape(len(node_u), 3)[node_k]
-            pos = a.pos.copy()
-            if g in tag_h:
-                pos[:, 2] = tag_h[g]
-            elif (exp.dimension == 2 and np.any(np.nan_to_num(A[:, 2]) != 0) and a.ok.any()
-                  and np.all(pos[a.ok, 2] == 0)):
+            A_u = np.array([anchors[k].position for k in node_u.tolist()], float).reshape(len(node_u), 3)
+            status, true_d, z0 = _true_distances(truths[g], t[keep], node_k, A_u, offset, levers.get(g, np.zeros(3)),
+                                                 tag_h.get(g))
+            if exp.dimension == 2 and z0:
                 ctx.warn(f"range residuals of {g}: the truth's z is 0 throughout and the tag has no height, while "
                          "anchors have heights: the true distances take the tag at z = 0 (give [[tags]] height)")
-            diff = pos - np.nan_to_num(A)
-            has_z = np.isfinite(A[:, 2]) & np.isfinite(pos[:, 2])
-            diff[:, 2] = np.where(has_z, diff[:, 2], 0.0)
-            true_d = np.where(a.ok, np.sqrt(np.sum(diff * diff, axis=1)), np.nan)
             res = d[keep] - true_d
             w.add(_residual_piece(g, node_k, node_u, t[keep], valid[keep], d[keep], raw[keep], status, true_d, res))
             figures.update(_link_figures(node_k, np.isfinite(res) & valid[keep], res, np.array([g], object), node_u))
@@ -758,6 +749,35 @@ def _range_residuals(ctx: StageContext, applied: _AppliedRanges | None, truths: 
             w.add(_residual_piece("", np.zeros(0, np.int64), np.zeros(0, object), e, np.zeros(0, bool), e, e,
                                   np.zeros(0, np.int64), e, e))
     return figures
+
+
+def _true_distances(truth, t: np.ndarray, node_k: np.ndarray, A_u: np.ndarray, offset: float, lever,
+                    height: float | None) -> tuple[np.ndarray, np.ndarray, bool]:
+    """One tag's ranges (times ``t``, anchors ``A_u[node_k]``) against its truth, a slice of
+    ``RESIDUAL_ROWS`` ranges at a time (associate's per-range temporaries stay a slice's; each
+    range's figures are its own) -> (status codes, true distances (NaN unless associated),
+    whether the truth's z is 0 throughout while anchors have heights; only without a tag
+    ``height``, which replaces the truth's z)."""
+    status, true_d = np.empty(len(t), np.int64), np.empty(len(t))
+    any_az = any_ok = False
+    all_z0 = True
+    for lo in range(0, len(t), RESIDUAL_ROWS):
+        hi = lo + RESIDUAL_ROWS
+        a = asc.associate(truth.series, t[lo:hi], offset_s=offset, max_gap_s=truth.gap, lever=lever)
+        status[lo:hi] = np.select([a.status == _STATUS[0], a.status == _STATUS[1]], [0, 1], 2)
+        A = A_u[node_k[lo:hi]]
+        pos = a.pos.copy()
+        if height is not None:
+            pos[:, 2] = height
+        else:
+            any_az = any_az or bool(np.any(np.nan_to_num(A[:, 2]) != 0))
+            any_ok = any_ok or bool(a.ok.any())
+            all_z0 = all_z0 and bool(np.all(pos[a.ok, 2] == 0))
+        diff = pos - np.nan_to_num(A)
+        has_z = np.isfinite(A[:, 2]) & np.isfinite(pos[:, 2])
+        diff[:, 2] = np.where(has_z, diff[:, 2], 0.0)
+        true_d[lo:hi] = np.where(a.ok, np.sqrt(np.sum(diff * diff, axis=1)), np.nan)
+    return status, true_d, height is None and any_az and any_ok and all_z0
 
 
 def _link_figures(link: np.ndarray, ok: np.ndarray, res: np.ndarray, tag_u, node_u) -> dict[str, dict]:
@@ -782,6 +802,7 @@ def _link_figures(link: np.ndarray, ok: np.ndarray, res: np.ndarray, tag_u, node
 
 
 _STATUS = np.array(asc.STATUSES, dtype=object)   # ok, outside_truth, truth_gap
+RESIDUAL_ROWS = 1 << 20   # ranges per slice of a tag in range_residuals (the outputs do not depend on it)
 
 
 def _residual_piece(tag: str, node_k, node_u, t, valid, d, raw, status, true_d, res) -> pa.Table:
