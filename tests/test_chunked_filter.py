@@ -188,5 +188,5 @@ def test_set_rows_one_key_equals_the_pairs(seed):
         order = np.lexsort((rows[first], t[rows[first]]))
         rank = np.empty(len(first), np.int64)
         rank[order] = np.arange(len(first))
-        k, m = _set_rows(rows, src, idx, t)
+        k, m = _set_rows(src, idx, t)
         assert m == len(first) and np.array_equal(k, rank[inv.reshape(-1)])

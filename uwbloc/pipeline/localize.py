@@ -231,8 +231,7 @@ class TagInputs:
         source_c = dictionary_codes(tab, "source")[0] if "source" in tab.column_names else np.zeros(tab.num_rows, np.int64)
         set_index = _col(tab, "set_index").astype(np.int64)
         t_pkg = _col(tab, "t_package").astype(float)
-        rows = np.arange(tab.num_rows)
-        k, n = _set_rows(rows, source_c, set_index, t_pkg)
+        k, n = _set_rows(source_c, set_index, t_pkg)
         j = np.array([self.col_of.get(v, -1) for v in node_v], dtype=np.int64)[node_c]
         N = len(self.anchor_ids)
         D, T, SG = (np.full((n, N), np.nan) for _ in range(3))
@@ -256,11 +255,10 @@ class TagInputs:
         return inp, tab.select(out_cols), k, j, dup
 
 
-def _set_rows(rows: np.ndarray, source: np.ndarray, set_index: np.ndarray, t_pkg: np.ndarray) -> tuple[np.ndarray, int]:
-    """Each row's set number k among one tag's sets (a set = one (source, set_index); source as
-    integer codes), the sets ordered by package time, then by first appearance (stable);
-    -> (k per row, number of sets)."""
-    src, idx = source[rows], set_index[rows]
+def _set_rows(src: np.ndarray, idx: np.ndarray, t_pkg: np.ndarray) -> tuple[np.ndarray, int]:
+    """Each row's set number k among one tag's sets (a set = one (source, set index); ``src``:
+    the source as integer codes), the sets ordered by package time, then by first appearance
+    (stable); -> (k per row, number of sets)."""
     bits = max(int(src.max()), 0).bit_length() if len(src) else 0
     if len(idx) and idx.min() >= 0 and int(idx.max()) < 1 << (62 - bits) and src.min() >= 0:
         # one int64 key, source-major: the pairs' lexicographic order, the same first rows and
@@ -269,7 +267,7 @@ def _set_rows(rows: np.ndarray, source: np.ndarray, set_index: np.ndarray, t_pkg
     else:
         _, first, inv = np.unique(np.stack([src, idx], axis=1), axis=0, return_index=True, return_inverse=True)
     inv = inv.reshape(-1)
-    order = np.lexsort((rows[first], t_pkg[rows[first]]))
+    order = np.lexsort((first, t_pkg[first]))
     rank = np.empty(len(first), np.int64)
     rank[order] = np.arange(len(first))
     return rank[inv], len(first)
