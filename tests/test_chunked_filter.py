@@ -190,3 +190,66 @@ def test_set_rows_one_key_equals_the_pairs(seed):
         rank[order] = np.arange(len(first))
         k, m = _set_rows(src, idx, t)
         assert m == len(first) and np.array_equal(k, rank[inv.reshape(-1)])
+
+
+def test_a_tag_built_piece_by_piece_writes_the_same_bytes(tmp_path, monkeypatch):
+    """localize builds a tag's input and its rows' output columns from its group a piece of
+    apply's table at a time (TagInputs.build, TagRows). With pieces of 7 rows, and duplicated
+    ranges whose first copy is in an earlier piece, it writes the bytes of a run with one piece
+    per tag, and flags exactly the later copies of valid ranges as duplicate_range."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from uwbloc.io.building_experiment import BuildingOptions, write_building
+    from uwbloc.pipeline import localize
+    from uwbloc.pipeline.base import load_stages, run_stage
+
+    load_stages()
+    e = tmp_path / "bd"
+    write_building(e, BuildingOptions(seed=6, tags=2, hours=60 / 3600))
+    for stage in ("ingest", "stamp", "trim", "apply"):
+        run_stage(e, stage, quiet=True)
+    f = e / "artifacts/apply/ranges.parquet"
+    tab = pq.read_table(f)
+    n = tab.num_rows
+    # every 13th row again right after itself, every 29th again 5 rows later (mostly in its set)
+    order = []
+    again: dict[int, list[int]] = {}
+    for r in range(n):
+        if r % 29 == 0 and r + 5 < n:
+            again.setdefault(r + 5, []).append(r)
+        order.append(r)
+        if r % 13 == 0:
+            order.append(r)
+        order += again.pop(r, [])
+    tab = tab.take(pa.array(order))
+    pq.write_table(tab, f)
+    valid = np.asarray(tab.column("valid").to_numpy(zero_copy_only=False), bool)
+    d = np.asarray(tab.column("distance_m").to_numpy(zero_copy_only=False), float)
+    cells = list(zip(tab.column("tag").to_pylist(), tab.column("set_index").to_pylist(), tab.column("node").to_pylist()))
+    first: set = set()
+    later = 0
+    for c, ok in zip(cells, valid & np.isfinite(d)):
+        if ok:
+            later += c in first
+            first.add(c)
+    assert later > 50
+    run_stage(e, "localize", force=True, quiet=True)
+    want = _localize_bytes(e)
+    used = pq.read_table(e / "artifacts/localize/ranges_used.parquet")
+    assert used.num_rows == len(order)
+    assert used.column("reason").to_pylist().count("duplicate_range") == later
+    monkeypatch.setattr(localize, "PIECE_ROWS", 7)
+    batches = []
+    read = localize.Spill.batches
+
+    def counted(self, i, columns=None):
+        for b in read(self, i, columns):
+            batches.append(b.num_rows)
+            yield b
+    monkeypatch.setattr(localize.Spill, "batches", counted)
+    run_stage(e, "localize", force=True, quiet=True)
+    assert len(batches) > 100 and max(batches) <= 7
+    got = _localize_bytes(e)
+    assert [k for k in want if got[k] != want[k]] == [] and got.keys() == want.keys()
+    assert not (e / "artifacts/localize/.parts").exists()

@@ -87,6 +87,19 @@ def write_table(path: str | Path, table: pa.Table, schema: pa.Schema, schema_nam
     return path
 
 
+def combine_by_column(t: pa.Table, names: list[str] | None = None) -> pa.Table:
+    """``t.select(names).combine_chunks()`` a column at a time, each column's chunks let go once
+    it is combined: the peak is the table plus one column, not twice the table (a long tag's
+    rows are most of a GB). The caller must hold no other reference to ``t``'s chunks."""
+    names = t.column_names if names is None else list(names)
+    t = t.select(names)
+    schema, arrays = t.schema, []
+    for name in names:
+        arrays.append(t.column(name).combine_chunks())
+        t = t.drop_columns([name])
+    return pa.Table.from_arrays(arrays, schema=schema)
+
+
 class TableWriter:
     """A table written as it comes, atomically, with :func:`write_table`'s metadata: pieces
     are buffered up to ``row_group`` rows and flushed as one row group, so a long recording
@@ -130,9 +143,9 @@ class TableWriter:
         if self.buf:
             # one dictionary per column chunk (first-seen order, as one pa.array of the whole would
             # have): pieces with their own dictionaries would make the writer fall back to PLAIN
-            t = pa.concat_tables(self.buf).unify_dictionaries().combine_chunks()
-            t = t.select(self.schema.names).cast(self.schema)
+            t = pa.concat_tables(self.buf).unify_dictionaries()
             self.buf, self.rows = [], 0
+            t = combine_by_column(t, self.schema.names).cast(self.schema)
             self.writer.write_table(t)
 
     def __exit__(self, et, ev, tb) -> None:

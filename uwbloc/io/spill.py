@@ -31,7 +31,7 @@ import numpy as np
 import pyarrow as pa
 
 from uwbloc.core.groups import first_seen
-from uwbloc.io.parquet import dictionary_codes
+from uwbloc.io.parquet import combine_by_column, dictionary_codes
 
 ROW = "_row"       # each row's number in the input table
 
@@ -134,13 +134,29 @@ class Spill:
             t = t.take(pa.array(np.argsort(row, kind="stable")))
         if t.num_rows != self.counts[i]:
             raise ValueError(f"{self.folder}: group {i} has {t.num_rows} rows on disk, {self.counts[i]} written")
-        # t.combine_chunks() a column at a time, each column's chunks released once combined:
-        # the peak is the table plus one column, not twice the table
-        schema, arrays = t.schema, []
-        for name in schema.names:
-            arrays.append(t.column(name).combine_chunks())
-            t = t.drop_columns([name])
-        return pa.Table.from_arrays(arrays, schema=schema)
+        return combine_by_column(t)
+
+    def batches(self, i: int, columns: list[str] | None = None) -> Iterator[pa.Table]:
+        """Group i's rows in input order as the pieces they were written in (one input piece's
+        rows each), only ``columns`` (and ``_row``) when given: a long group read without
+        holding it (:meth:`read` gives it whole)."""
+        files = sorted(self.folder.glob(f"{i}.*.arrow"), key=lambda p: int(p.name.split(".")[1]))
+        names = self.schema.names if columns is None else [c for c in self.schema.names if c in columns or c == ROW]
+        options = pa.ipc.IpcReadOptions(included_fields=[self.schema.names.index(c) for c in names])
+        last, n = -1, 0
+        for f in files:
+            with pa.OSFile(str(f)) as src:
+                reader = pa.ipc.open_file(src, options=options)
+                for b in range(reader.num_record_batches):
+                    t = pa.Table.from_batches([reader.get_batch(b)])
+                    row = t.column(ROW).to_numpy()
+                    if len(row) and (row[0] <= last or (len(row) > 1 and np.any(np.diff(row) <= 0))):
+                        raise ValueError(f"{self.folder}: group {i}'s rows on disk are not in input order")
+                    last = int(row[-1]) if len(row) else last
+                    n += t.num_rows
+                    yield t
+        if n != self.counts[i]:
+            raise ValueError(f"{self.folder}: group {i} has {n} rows on disk, {self.counts[i]} written")
 
     def remove(self) -> None:
         shutil.rmtree(self.folder, ignore_errors=True)
@@ -214,6 +230,11 @@ class GroupArrays:
 
     def save(self, i: int | str, a: np.ndarray) -> None:
         np.ascontiguousarray(a, self.dtype).tofile(self.folder / f"{i}.{self.name}")
+
+    def append(self, i: int | str, a: np.ndarray) -> None:
+        """``a`` after what group i's file holds (a new file for its first piece)."""
+        with open(self.folder / f"{i}.{self.name}", "ab") as f:
+            np.ascontiguousarray(a, self.dtype).tofile(f)
 
     def __call__(self, i: int | str, lo: int, hi: int) -> np.ndarray:
         a = np.fromfile(self.folder / f"{i}.{self.name}", self.dtype, count=hi - lo, offset=lo * self.dtype.itemsize)

@@ -47,7 +47,7 @@ from uwbloc.errors import ConfigError, StageInputError
 from uwbloc.io import parquet
 from uwbloc.io.parquet import dictionary_codes
 from uwbloc.io.partitions import PartitionStore
-from uwbloc.io.spill import ArrayShelf, Spill
+from uwbloc.io.spill import ArrayShelf, GroupArrays, Spill
 from uwbloc.io import mcap_encode as menc
 from uwbloc.io.formats import get_truth_reader
 from uwbloc.io.mcap_io import to_ns
@@ -223,36 +223,123 @@ class TagInputs:
         self.anchor_rows = sum(c for t, c in zip(spill.values, spill.counts) if t in anchor_set)
 
     def build(self, i: int) -> tuple:
-        """Tag i's (EstimatorInput, its rows of the table (the columns _Outputs reads), their set
-        row k, node column j, later duplicates)."""
-        tab = self.spill.read(self.groups[i], _BUILD_COLUMNS)   # not tag, method, line, distance_raw_m
+        """Tag i's (EstimatorInput, its rows' output columns (:class:`TagRows`, on disk), their
+        set row k, node column j, later duplicates), read from its group a piece at a time: a
+        long tag's rows of apply's table are never held whole (a building-day tag's 6.9 M ranges
+        are about 0.5 GB as Arrow), only its (set, anchor) arrays and three numbers a range."""
         tag = self.tags[i]
-        node_c, node_v = dictionary_codes(tab, "node")
-        source_c = dictionary_codes(tab, "source")[0] if "source" in tab.column_names else np.zeros(tab.num_rows, np.int64)
-        set_index = _col(tab, "set_index").astype(np.int64)
-        t_pkg = _col(tab, "t_package").astype(float)
+        g = self.groups[i]
+        # its sets, numbered over the whole tag (sets ordered by package time): three numbers a
+        # row, filled a piece at a time (the source as Arrow strings would be ~24 bytes a row)
+        m = self.spill.counts[g]
+        source_c, set_index, t_pkg = np.zeros(m, np.int64), np.empty(m, np.int64), np.empty(m)
+        sources: dict = {}
+        lo = 0
+        for tab in self.spill.batches(g, ["source", "set_index", "t_package"]):
+            hi = lo + tab.num_rows
+            if "source" in tab.column_names:
+                source_c[lo:hi] = _codes_in(*dictionary_codes(tab, "source"), sources)
+            set_index[lo:hi] = _col(tab, "set_index")
+            t_pkg[lo:hi] = _col(tab, "t_package")
+            lo = hi
         k, n = _set_rows(source_c, set_index, t_pkg)
-        j = np.array([self.col_of.get(v, -1) for v in node_v], dtype=np.int64)[node_c]
-        N = len(self.anchor_ids)
-        D, T, SG = (np.full((n, N), np.nan) for _ in range(3))
-        d = np.asarray(tab.column("distance_m").to_numpy(zero_copy_only=False), dtype=float)
-        ok = _col(tab, "valid").astype(bool) & np.isfinite(d)
-        dup = _later_duplicates(ok, k * N + j)
-        use = ok & ~dup
-        D[k[use], j[use]] = d[use]
-        T[k[use], j[use]] = range_times(tab, self.exp.slot_s)[use]
-        SG[k[use], j[use]] = np.asarray(tab.column("sigma_m").to_numpy(zero_copy_only=False), dtype=float)[use]
+        del source_c
         t_set = np.full(n, np.nan)
         t_set[k] = t_pkg
         set_idx = np.zeros(n, np.int64)
         set_idx[k] = set_index
+        del t_pkg, set_index
+        N = len(self.anchor_ids)
+        D, T, SG = (np.full((n, N), np.nan) for _ in range(3))
+        j = np.empty(len(k), np.int64)
+        dup = np.zeros(len(k), bool)
+        seen = np.zeros(n * N, bool)   # (set, node) cells that have a valid row (the first one is kept)
+        rows = TagRows(self.spill.folder / "rows", g)
+        lo = 0
+        for tab in self.spill.batches(g, _OUTPUT_COLUMNS):
+            hi = lo + tab.num_rows
+            node_c, node_v = dictionary_codes(tab, "node")
+            jb = j[lo:hi]
+            jb[:] = np.array([self.col_of.get(v, -1) for v in node_v], dtype=np.int64)[node_c]
+            kb = k[lo:hi]
+            d = np.asarray(tab.column("distance_m").to_numpy(zero_copy_only=False), dtype=float)
+            ok = _col(tab, "valid").astype(bool) & np.isfinite(d)
+            dup[lo:hi] = _later_duplicates(ok, kb * N + jb, seen)
+            use = ok & ~dup[lo:hi]
+            t_node = range_times(tab, self.exp.slot_s)
+            sig = np.asarray(tab.column("sigma_m").to_numpy(zero_copy_only=False), dtype=float)
+            D[kb[use], jb[use]] = d[use]
+            T[kb[use], jb[use]] = t_node[use]
+            SG[kb[use], jb[use]] = sig[use]
+            rows.append(tab, node_c, node_v, d, sig, t_node)
+            lo = hi
+        rows.close()
         exp = self.exp
         tc = {t.id: t for t in exp.tags}.get(tag)
         inp = EstimatorInput(tag=str(tag), t_set=t_set, t_node=T, d=D, sigma=SG, anchors=self.anchors,
                              anchor_known=self.anchor_known, anchor_ids=self.anchor_ids, dimension=exp.dimension,
                              tag_height=tc.height if tc else None, slot_s=exp.slot_s, set_index=set_idx)
-        out_cols = [c for c in _OUTPUT_COLUMNS if c in tab.column_names]
-        return inp, tab.select(out_cols), k, j, dup
+        return inp, rows, k, j, dup
+
+
+class TagRows:
+    """What the outputs need of each of a tag's rows of apply's table (ranges_used: validity,
+    distance, sigma, range time, node, set index, upstream reason), in raw files of the
+    stage's scratch folder (:class:`uwbloc.io.spill.GroupArrays`), written a piece at a time by
+    :meth:`TagInputs.build` and read back a time chunk's rows at a time (:meth:`slice`), so a
+    long tag's rows are not held. Node and reason are integer codes into ``node_v`` and
+    ``reason_v`` (``None`` last: a null's code is -1). Small when pickled (paths and the values):
+    a cluster worker reads the files from the shared storage the partitions are on."""
+
+    _COLUMNS = (("valid", np.bool_), ("d", np.float64), ("sigma", np.float64), ("t_node", np.float64),
+                ("node", np.int64), ("set_index", np.int64), ("reason", np.int64))
+
+    def __init__(self, folder: Path, group: int):
+        self.folder, self.group = Path(folder), group
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.remove(self.folder, group)
+        self._files = {c: GroupArrays(self.folder, c, dt) for c, dt in self._COLUMNS}
+        self._node: dict = {}
+        self._reason: dict = {}
+        self.node_v = self.reason_v = np.array([None], dtype=object)
+
+    def append(self, tab: pa.Table, node_c, node_v, d, sigma, t_node) -> None:
+        """One piece of the tag's rows (in input order), with the arrays build() made of it."""
+        if "reason" in tab.column_names:
+            reason = _codes_in(*dictionary_codes(tab, "reason"), self._reason)
+        else:
+            reason = np.full(tab.num_rows, -1, np.int64)
+        cols = {"valid": _col(tab, "valid").astype(bool), "d": d, "sigma": sigma, "t_node": t_node,
+                "node": _codes_in(node_c, node_v, self._node), "set_index": _col(tab, "set_index"),
+                "reason": reason}
+        for c, a in cols.items():
+            self._files[c].append(self.group, a)
+
+    def close(self) -> None:
+        for name, index in (("node_v", self._node), ("reason_v", self._reason)):
+            v = np.empty(len(index) + 1, dtype=object)
+            v[:-1] = list(index)
+            setattr(self, name, v)
+        self._node = self._reason = {}
+
+    def slice(self, lo: int, hi: int) -> dict[str, np.ndarray]:
+        """Rows lo..hi-1, each column as an array."""
+        return {c: f(self.group, lo, hi) for c, f in self._files.items()}
+
+    @classmethod
+    def remove(cls, folder: Path, group: int) -> None:
+        """Group ``group``'s files in ``folder`` (its tag's partition is complete)."""
+        for c, _ in cls._COLUMNS:
+            (Path(folder) / f"{group}.{c}").unlink(missing_ok=True)
+
+
+def _codes_in(codes: np.ndarray, values: np.ndarray, index: dict) -> np.ndarray:
+    """A piece's string codes (``values[codes]``, -1 null: :func:`dictionary_codes`) as codes
+    into ``index`` (value -> code, the values of every piece so far, first seen; updated)."""
+    lut = np.full(len(values), -1, np.int64)
+    for c, v in enumerate(values[:-1].tolist()):
+        lut[c] = index.setdefault(v, len(index))
+    return lut[codes]
 
 
 def _set_rows(src: np.ndarray, idx: np.ndarray, t_pkg: np.ndarray) -> tuple[np.ndarray, int]:
@@ -273,13 +360,17 @@ def _set_rows(src: np.ndarray, idx: np.ndarray, t_pkg: np.ndarray) -> tuple[np.n
     return rank[inv], len(first)
 
 
-def _later_duplicates(ok: np.ndarray, cell: np.ndarray) -> np.ndarray:
-    """A duplicated (set, node) cell keeps its first valid row; the later ones are flagged."""
+def _later_duplicates(ok: np.ndarray, cell: np.ndarray, seen: np.ndarray) -> np.ndarray:
+    """A duplicated (set, node) cell keeps its first valid row; the later ones are flagged.
+    ``seen``: the cells that had a valid row in the tag's earlier pieces (updated here), so
+    that piece by piece this flags what one call over the whole tag would."""
     dup = np.zeros(len(ok), bool)
     idx = np.flatnonzero(ok)
     _, first = np.unique(cell[idx], return_index=True)
     dup[idx] = True
-    dup[idx[first]] = False
+    keep = idx[first]
+    dup[keep] = seen[cell[keep]]
+    seen[cell[keep]] = True
     return dup
 
 
@@ -342,8 +433,9 @@ def _run(ctx: StageContext) -> dict:
     else:                   # one tag's input at a time
         jobs = (units.job(key, per_tag.build(i)) for key, i in todo)
     done = map_units(_unit, jobs, len(todo), local=units.has_joint(), here=units.here)
-    for (key, _), doc in zip(todo, ctx.progress(done, total=len(todo), description="localize per tag")):
+    for (key, i), doc in zip(todo, ctx.progress(done, total=len(todo), description="localize per tag")):
         docs[key] = doc
+        TagRows.remove(spill.folder / "rows", per_tag.groups[i])   # its scratch rows: the partition has its results
     del units
     spill.remove()
     _assemble(ctx, exp, p, store, [(key, docs[key]) for key in keys], per_tag, summary)
@@ -394,7 +486,7 @@ class _Units:
 
     def here(self, job: dict) -> dict:
         """:func:`_unit` in this process, with its truth cache (a worker builds its own)."""
-        return _unit(job, self.truths)
+        return _unit(job, self.truths, own=True)
 
 
 PIECE_ROWS = 1 << 18   # rows per piece of apply's table while it is grouped by tag
@@ -404,8 +496,8 @@ CHUNK_SETS = 1 << 13   # sets per time chunk of a tag's filters and bound (about
                        # plus copies, ~400 MB live at 2^15 sets. One tag of 10^5 sets: peak RSS 874-910 MB at 2^15,
                        # 716-740 MB at 2^13 (721 MB at 2^12), time 9.5-9.7 s -> 7.3-8.3 s
 _OUTPUT_COLUMNS = ("set_index", "t_package", "slot", "n_slots", "t_node", "node", "distance_m", "valid", "reason",
-                   "sigma_m")   # what _Outputs reads of apply's table (range_times: t_node, else the slots)
-_BUILD_COLUMNS = [*_OUTPUT_COLUMNS, "source"]   # what TagInputs.build reads of a tag's group
+                   "sigma_m")   # what TagInputs.build reads of a tag's group, a piece at a time (range_times: t_node,
+                                # else the slots); its set numbering reads source, set_index and t_package first
 
 
 def _setup(exp: Experiment, p: dict, inp) -> tuple:
@@ -414,16 +506,19 @@ def _setup(exp: Experiment, p: dict, inp) -> tuple:
     return _tag_setup(w, exp, p, inp, part, tune_rows), w, part, tune_rows
 
 
-def _unit(job: dict, truths: dict | None = None) -> dict:
+def _unit(job: dict, truths: dict | None = None, own: bool = False) -> dict:
     """One tag's partition: noise set-up, every estimator, the bound -> tables, arrays and
     ``part.json`` in the stage's partition store; -> the ``part.json`` document. Runs in the
-    stage's process or on a cluster worker (the store is on storage both see)."""
+    stage's process or on a cluster worker (the store is on storage both see). ``own``: the
+    job is this call's, so its input is let go once set up (the identified noise's copy of
+    the sigma array replaces it: 80 MB for a building-day tag)."""
     exp, p, key = job["exp"], job["p"], job["key"]
     st = PartitionStore.attach(Path(job["stage_dir"]), job["store"])
-    (inp, fprm, noise), w_setup, part, tune_rows = job.get("pre") or _setup(exp, p, job["inp"])
+    (inp, fprm, noise), w_setup, part, tune_rows = job.get("pre") or _setup(
+        exp, p, job.pop("inp") if own else job["inp"])
     joint = job.get("joint", {})
     w_result, w_bound = _Collect(), _Collect()
-    out = _Outputs(job["rows"], exp.slot_s, st, key)
+    out = _Outputs(job["rows"], st, key)
     k, j, dup = job["k"], job["j"], job["dup"]
     in_set_order = bool(np.all(np.diff(k) >= 0))   # then a chunk's rows of the table are one slice
     for m, alg in enumerate(p["algorithms"]):
@@ -432,7 +527,7 @@ def _unit(job: dict, truths: dict | None = None) -> dict:
             res = joint.get(alg) or _estimate(exp, p, alg, inp, fprm, noise)
             res.validate(inp)
             _check_result(w_result, alg, inp, len(res.t), res.extras, res.smoothed, part, noise)
-            out.add(alg, inp, res, np.arange(len(k)), k, j, dup)
+            out.add(alg, inp, res, (0, len(k)), k, j, dup)
             out.flush(m, 0)
             continue
         cuts = ch.cuts(CHUNK_SETS) if in_set_order else [(0, inp.n_sets)]
@@ -442,7 +537,7 @@ def _unit(job: dict, truths: dict | None = None) -> dict:
                 inp_c = inp if len(cuts) == 1 else inp.rows(lo, hi)
                 res.validate(inp_c)
                 a, b = np.searchsorted(k, [lo, hi]) if len(cuts) > 1 else (0, len(k))
-                out.add(alg, inp_c, res, np.arange(a, b), k[a:b] - lo, j[a:b], dup[a:b])
+                out.add(alg, inp_c, res, (int(a), int(b)), k[a:b] - lo, j[a:b], dup[a:b])
                 out.flush(m, c)
                 n_est += len(res.t)
         _check_result(w_result, alg, inp, n_est, ch.extras(), ch.smooth, part, noise)
@@ -661,22 +756,12 @@ class _Outputs:
                  ("cov_yy", "cov_pos", 1, 1), ("cov_yz", "cov_pos", 1, 2), ("cov_zz", "cov_pos", 2, 2),
                  ("cov_vxvx", "cov_vel", 0, 0), ("cov_vyvy", "cov_vel", 1, 1), ("cov_vzvz", "cov_vel", 2, 2))
 
-    def __init__(self, tab: pa.Table | None, slot_s: float, store=None, key: str = ""):
-        self.store, self.key = store, key
+    def __init__(self, rows: TagRows | None, store=None, key: str = ""):
+        self.store, self.key, self.rows = store, key, rows
         self.anchor_est: dict[str, np.ndarray] = {}
         self._tracks: dict[int, list] = {}    # algorithm number -> [algorithm, estimates, first time, {chunk: piece}]
         self._counts: dict[tuple[int, int], tuple[str, Counter]] = {}   # (algorithm, chunk) -> its ranges' statuses
         self.new_piece()
-        if tab is None:   # external trajectories only
-            return
-        self.reason_c, self.reason_v = (dictionary_codes(tab, "reason") if "reason" in tab.column_names
-                                        else (np.full(tab.num_rows, -1, np.int64), np.array([None], object)))
-        self.valid_in = _col(tab, "valid").astype(bool)
-        self.d_in = _col(tab, "distance_m").astype(float)
-        self.sig_in = _col(tab, "sigma_m").astype(float)
-        self.tnode_in = range_times(tab, slot_s)
-        self.node_c, self.node_v = dictionary_codes(tab, "node")
-        self.setidx_in = _col(tab, "set_index").astype(np.int64)
 
     def new_piece(self) -> None:
         """Start a piece: the rows of its tables, its results' arrays."""
@@ -719,12 +804,13 @@ class _Outputs:
 
     @classmethod
     def external_piece(cls) -> "_Outputs":
-        return cls(None, 0.0)
+        return cls(None)
 
-    def add(self, alg: str, inp, res, rows, k, j, dup) -> None:
+    def add(self, alg: str, inp, res, rows: tuple[int, int], k, j, dup) -> None:
+        """One result; ``rows``: the tag's rows (lo, hi) it covers, ``k``, ``j``, ``dup`` theirs."""
         self.results.append((alg, inp, res))
         self._add_track(alg, inp.tag, inp.set_index[res.set_row].tolist(), res.t, res.pos, res)
-        self._add_ranges(alg, inp, res, rows, k, j, dup)
+        self._add_ranges(alg, inp, res, self.rows.slice(*rows), k, j, dup)
         if res.anchors_est is not None:
             self.anchor_est[alg] = np.asarray(res.anchors_est, float)
 
@@ -750,25 +836,26 @@ class _Outputs:
             T[c].append(np.zeros(m, np.int64) if res is None else np.asarray(getattr(res, c), np.int64))
         T["smoothed"] += [bool(res.smoothed) if res is not None else False] * m
 
-    def _add_ranges(self, alg, inp, res, rows, k, j, dup) -> None:
-        """Per input row: the status of (k, j); rows invalid upstream keep their reason."""
+    def _add_ranges(self, alg, inp, res, rows: dict, k, j, dup) -> None:
+        """Per input row (``rows``: their columns, :meth:`TagRows.slice`): the status of (k, j);
+        rows invalid upstream keep their reason."""
         U = self.used
         st = res.status[k, j]
         reason_codes = res.reasons()[k, j]
         names = _STATUS_BY_CODE[st]
-        bad = ~self.valid_in[rows] | ~np.isfinite(self.d_in[rows])
+        bad = ~rows["valid"] | ~np.isfinite(rows["d"])
         names[bad] = "missing"
-        rin = self.reason_v[self.reason_c[rows]]
+        rin = self.rows.reason_v[rows["reason"]]
         rs = np.where(bad, np.where(rin != None, rin, "missing_or_invalid"), reason_codes)  # noqa: E711
         names[dup & ~bad] = "not_processed"
         rs[dup & ~bad] = "duplicate_range"
-        n = len(rows)
+        n = len(k)
         U["algorithm"] += [alg] * n
         U["tag"] += [inp.tag] * n
-        U["set_index"].append(self.setidx_in[rows])
-        U["node"] += self.node_v[self.node_c[rows]].tolist()
-        for c, a in (("t_node", self.tnode_in), ("distance_m", self.d_in), ("sigma_m", self.sig_in)):
-            U[c].append(a[rows])
+        U["set_index"].append(rows["set_index"])
+        U["node"] += self.rows.node_v[rows["node"]].tolist()
+        for c, a in (("t_node", "t_node"), ("distance_m", "d"), ("sigma_m", "sigma")):
+            U[c].append(rows[a])
         status_list = names.tolist()
         U["status"] += status_list
         self.piece_counts.update(status_list)   # in first-seen order, as the table has them
