@@ -201,7 +201,8 @@ def range_times(tab: pa.Table, slot_s: float) -> np.ndarray:
 class TagInputs:
     """The tags of apply's table (anchors' own ranges aside), grouped by tag on disk
     (:class:`uwbloc.io.spill.Spill`), each one's estimator input built when asked
-    (:meth:`build`), so the stage holds one tag's rows at a time however long the recording.
+    (:meth:`build`, from the tag's rows a piece at a time), so the stage holds one tag's
+    (set, anchor) arrays at a time however long the recording, never its rows whole.
     ``anchor_ids``, ``anchors``, ``anchor_known``: the input's anchor columns, shared by all."""
 
     def __init__(self, exp: Experiment, spill):

@@ -72,8 +72,10 @@ def _run(ctx: StageContext) -> dict:
     rules = _rules(p)
     rejected: Counter = Counter()
     per_node: dict[str, Counter] = {}
+    # what the rules read of a group (its tag is the group's; one time column)
+    cols = ["node", "distance_m", "valid", "t_node" if "t_node" in schema.names else "t_package"]
     for i in ctx.progress(range(len(spill)), total=len(spill), description="trim per tag"):
-        code, node_c, node_names = _trim_group(spill.read(i), p["max_distance_m"], rules)
+        code, node_c, node_names = _trim_group(spill.read(i, cols), p["max_distance_m"], rules)
         verdicts.save(i, code)
         hit = code >= 0
         for (nc, r), k in Counter(zip(node_c[hit].tolist(), code[hit].tolist())).items():
