@@ -802,7 +802,8 @@ def _link_figures(link: np.ndarray, ok: np.ndarray, res: np.ndarray, tag_u, node
 
 
 _STATUS = np.array(asc.STATUSES, dtype=object)   # ok, outside_truth, truth_gap
-RESIDUAL_ROWS = 1 << 20   # ranges per slice of a tag in range_residuals (the outputs do not depend on it)
+RESIDUAL_ROWS = 1 << 18   # ranges per slice of a tag in range_residuals (the outputs do not depend on it); a building-day
+                          # tag (6.9 M ranges), score alone: 1.665 / 1.677 GB at 2^20, 1.584 / 1.581 GB at 2^18, the same time
 
 
 def _residual_piece(tag: str, node_k, node_u, t, valid, d, raw, status, true_d, res) -> pa.Table:
