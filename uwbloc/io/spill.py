@@ -119,42 +119,45 @@ class Spill:
 
     def read(self, i: int, columns: list[str] | None = None) -> pa.Table:
         """Group i's rows in input order, with ``_row``; only ``columns`` (and ``_row``) when given."""
-        files = sorted(self.folder.glob(f"{i}.*.arrow"), key=lambda p: int(p.name.split(".")[1]))
-        names = self.schema.names if columns is None else [c for c in self.schema.names if c in columns or c == ROW]
-        # only the columns asked for are decompressed (a long tag's group is most of a GB)
-        options = pa.ipc.IpcReadOptions(included_fields=[self.schema.names.index(c) for c in names])
-        tabs = []
-        for f in files:
-            with pa.OSFile(str(f)) as src:
-                tabs.append(pa.ipc.open_file(src, options=options).read_all())
+        names = self._names(columns)
+        tabs = [reader.read_all() for reader in self._segments(i, names)]
         t = pa.concat_tables(tabs) if tabs else self.schema.empty_table().select(names)
         del tabs
         row = t.column(ROW).to_numpy()
         if len(row) > 1 and np.any(np.diff(row) < 0):   # written in input order, segment by segment: a check
             t = t.take(pa.array(np.argsort(row, kind="stable")))
-        if t.num_rows != self.counts[i]:
-            raise ValueError(f"{self.folder}: group {i} has {t.num_rows} rows on disk, {self.counts[i]} written")
+        self._check_count(i, t.num_rows)
         return combine_by_column(t)
 
     def batches(self, i: int, columns: list[str] | None = None) -> Iterator[pa.Table]:
         """Group i's rows in input order as the pieces they were written in (one input piece's
         rows each), only ``columns`` (and ``_row``) when given: a long group read without
         holding it (:meth:`read` gives it whole)."""
-        files = sorted(self.folder.glob(f"{i}.*.arrow"), key=lambda p: int(p.name.split(".")[1]))
-        names = self.schema.names if columns is None else [c for c in self.schema.names if c in columns or c == ROW]
-        options = pa.ipc.IpcReadOptions(included_fields=[self.schema.names.index(c) for c in names])
         last, n = -1, 0
-        for f in files:
+        for reader in self._segments(i, self._names(columns)):
+            for b in range(reader.num_record_batches):
+                t = pa.Table.from_batches([reader.get_batch(b)])
+                row = t.column(ROW).to_numpy()
+                if len(row) and (row[0] <= last or (len(row) > 1 and np.any(np.diff(row) <= 0))):
+                    raise ValueError(f"{self.folder}: group {i}'s rows on disk are not in input order")
+                last = int(row[-1]) if len(row) else last
+                n += t.num_rows
+                yield t
+        self._check_count(i, n)
+
+    def _names(self, columns: list[str] | None) -> list[str]:
+        """The schema's columns among ``columns`` (all when None), with ``_row``, in file order."""
+        return self.schema.names if columns is None else [c for c in self.schema.names if c in columns or c == ROW]
+
+    def _segments(self, i: int, names: list[str]) -> Iterator[pa.ipc.RecordBatchFileReader]:
+        """Group i's segment files in order, each open while the caller reads it; only the
+        columns ``names`` are decompressed (a long tag's group is most of a GB)."""
+        options = pa.ipc.IpcReadOptions(included_fields=[self.schema.names.index(c) for c in names])
+        for f in sorted(self.folder.glob(f"{i}.*.arrow"), key=lambda p: int(p.name.split(".")[1])):
             with pa.OSFile(str(f)) as src:
-                reader = pa.ipc.open_file(src, options=options)
-                for b in range(reader.num_record_batches):
-                    t = pa.Table.from_batches([reader.get_batch(b)])
-                    row = t.column(ROW).to_numpy()
-                    if len(row) and (row[0] <= last or (len(row) > 1 and np.any(np.diff(row) <= 0))):
-                        raise ValueError(f"{self.folder}: group {i}'s rows on disk are not in input order")
-                    last = int(row[-1]) if len(row) else last
-                    n += t.num_rows
-                    yield t
+                yield pa.ipc.open_file(src, options=options)
+
+    def _check_count(self, i: int, n: int) -> None:
         if n != self.counts[i]:
             raise ValueError(f"{self.folder}: group {i} has {n} rows on disk, {self.counts[i]} written")
 

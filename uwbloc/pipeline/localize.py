@@ -50,6 +50,7 @@ from uwbloc.io.partitions import PartitionStore
 from uwbloc.io.spill import ArrayShelf, GroupArrays, Spill
 from uwbloc.io import mcap_encode as menc
 from uwbloc.io.formats import get_truth_reader
+from uwbloc.io.formats._rangelog import Interner
 from uwbloc.io.mcap_io import to_ns
 from uwbloc.pipeline.base import Output, Stage, StageContext, map_units, register
 from uwbloc.schemas.foxglove import anchor_scene
@@ -234,7 +235,7 @@ class TagInputs:
         # row, filled a piece at a time (the source as Arrow strings would be ~24 bytes a row)
         m = self.spill.counts[g]
         source_c, set_index, t_pkg = np.zeros(m, np.int64), np.empty(m, np.int64), np.empty(m)
-        sources: dict = {}
+        sources = Interner()
         lo = 0
         for tab in self.spill.batches(g, ["source", "set_index", "t_package"]):
             hi = lo + tab.num_rows
@@ -264,7 +265,8 @@ class TagInputs:
             jb[:] = np.array([self.col_of.get(v, -1) for v in node_v], dtype=np.int64)[node_c]
             kb = k[lo:hi]
             d = np.asarray(tab.column("distance_m").to_numpy(zero_copy_only=False), dtype=float)
-            ok = _col(tab, "valid").astype(bool) & np.isfinite(d)
+            valid = _col(tab, "valid").astype(bool)
+            ok = valid & np.isfinite(d)
             dup[lo:hi] = _later_duplicates(ok, kb * N + jb, seen)
             use = ok & ~dup[lo:hi]
             t_node = range_times(tab, self.exp.slot_s)
@@ -272,7 +274,7 @@ class TagInputs:
             D[kb[use], jb[use]] = d[use]
             T[kb[use], jb[use]] = t_node[use]
             SG[kb[use], jb[use]] = sig[use]
-            rows.append(tab, node_c, node_v, d, sig, t_node)
+            rows.append(tab, node_c, node_v, valid, d, sig, t_node)
             lo = hi
         rows.close()
         exp = self.exp
@@ -300,28 +302,26 @@ class TagRows:
         self.folder.mkdir(parents=True, exist_ok=True)
         self.remove(self.folder, group)
         self._files = {c: GroupArrays(self.folder, c, dt) for c, dt in self._COLUMNS}
-        self._node: dict = {}
-        self._reason: dict = {}
+        self._node, self._reason = Interner(), Interner()
         self.node_v = self.reason_v = np.array([None], dtype=object)
 
-    def append(self, tab: pa.Table, node_c, node_v, d, sigma, t_node) -> None:
+    def append(self, tab: pa.Table, node_c, node_v, valid, d, sigma, t_node) -> None:
         """One piece of the tag's rows (in input order), with the arrays build() made of it."""
         if "reason" in tab.column_names:
             reason = _codes_in(*dictionary_codes(tab, "reason"), self._reason)
         else:
             reason = np.full(tab.num_rows, -1, np.int64)
-        cols = {"valid": _col(tab, "valid").astype(bool), "d": d, "sigma": sigma, "t_node": t_node,
+        cols = {"valid": valid, "d": d, "sigma": sigma, "t_node": t_node,
                 "node": _codes_in(node_c, node_v, self._node), "set_index": _col(tab, "set_index"),
                 "reason": reason}
         for c, a in cols.items():
             self._files[c].append(self.group, a)
 
     def close(self) -> None:
-        for name, index in (("node_v", self._node), ("reason_v", self._reason)):
-            v = np.empty(len(index) + 1, dtype=object)
-            v[:-1] = list(index)
+        for name, seen in (("node_v", self._node), ("reason_v", self._reason)):
+            v = np.empty(len(seen.values) + 1, dtype=object)
+            v[:-1] = seen.values
             setattr(self, name, v)
-        self._node = self._reason = {}
 
     def slice(self, lo: int, hi: int) -> dict[str, np.ndarray]:
         """Rows lo..hi-1, each column as an array."""
@@ -334,13 +334,10 @@ class TagRows:
             (Path(folder) / f"{group}.{c}").unlink(missing_ok=True)
 
 
-def _codes_in(codes: np.ndarray, values: np.ndarray, index: dict) -> np.ndarray:
+def _codes_in(codes: np.ndarray, values: np.ndarray, seen: Interner) -> np.ndarray:
     """A piece's string codes (``values[codes]``, -1 null: :func:`dictionary_codes`) as codes
-    into ``index`` (value -> code, the values of every piece so far, first seen; updated)."""
-    lut = np.full(len(values), -1, np.int64)
-    for c, v in enumerate(values[:-1].tolist()):
-        lut[c] = index.setdefault(v, len(index))
-    return lut[codes]
+    of ``seen`` (the values of every piece so far, first seen; updated); a null stays -1."""
+    return np.append(seen.remap(values[:-1].tolist()).astype(np.int64), -1)[codes]
 
 
 def _set_rows(src: np.ndarray, idx: np.ndarray, t_pkg: np.ndarray) -> tuple[np.ndarray, int]:
