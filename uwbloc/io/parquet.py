@@ -116,10 +116,10 @@ class TableWriter:
     ROW_GROUP = 1 << 20
 
     def __init__(self, path: str | Path, schema: pa.Schema, schema_name: str,
-                 provenance: dict[str, Any] | None = None, row_group: int = ROW_GROUP):
+                 provenance: dict[str, Any] | None = None, row_group: int | None = None):
         self.path = Path(path)
         self.schema = _file_schema(schema, schema_name, provenance)
-        self.row_group = row_group
+        self.row_group = self.ROW_GROUP if row_group is None else row_group
         self.buf: list[pa.Table] = []
         self.rows = 0
         self.writer: pq.ParquetWriter | None = None

@@ -736,14 +736,20 @@ def _range_residuals(ctx: StageContext, applied: _AppliedRanges | None, truths: 
             o = np.lexsort((node_k, t[keep]))
             keep, node_k = keep[o], node_k[o]
             A_u = np.array([anchors[k].position for k in node_u.tolist()], float).reshape(len(node_u), 3)
-            status, true_d, z0 = _true_distances(truths[g], t[keep], node_k, A_u, offset, levers.get(g, np.zeros(3)),
-                                                 tag_h.get(g))
-            if exp.dimension == 2 and z0:
+            truth, lever, height = truths[g], levers.get(g, np.zeros(3)), tag_h.get(g)
+            # the tag's rows a slice at a time, in their order (row groups may end inside a tag): a
+            # building-day tag's 6.9 M residual rows are not built and held as one table
+            flat, res, ok = _FlatZ(), np.empty(len(keep)), np.empty(len(keep), bool)
+            for lo in range(0, len(keep), RESIDUAL_ROWS):
+                k, nk = keep[lo:lo + RESIDUAL_ROWS], node_k[lo:lo + RESIDUAL_ROWS]
+                status, true_d, _ = _true_distances(truth, t[k], nk, A_u, offset, lever, height, flat)
+                r = d[k] - true_d
+                res[lo:lo + len(k)], ok[lo:lo + len(k)] = r, np.isfinite(r) & valid[k]
+                w.add(_residual_piece(g, nk, node_u, t[k], valid[k], d[k], raw[k], status, true_d, r))
+            if exp.dimension == 2 and height is None and flat.flagged():
                 ctx.warn(f"range residuals of {g}: the truth's z is 0 throughout and the tag has no height, while "
                          "anchors have heights: the true distances take the tag at z = 0 (give [[tags]] height)")
-            res = d[keep] - true_d
-            w.add(_residual_piece(g, node_k, node_u, t[keep], valid[keep], d[keep], raw[keep], status, true_d, res))
-            figures.update(_link_figures(node_k, np.isfinite(res) & valid[keep], res, np.array([g], object), node_u))
+            figures.update(_link_figures(node_k, ok, res, np.array([g], object), node_u))
         if not figures:
             e = np.zeros(0)
             w.add(_residual_piece("", np.zeros(0, np.int64), np.zeros(0, object), e, np.zeros(0, bool), e, e,
@@ -751,16 +757,33 @@ def _range_residuals(ctx: StageContext, applied: _AppliedRanges | None, truths: 
     return figures
 
 
+class _FlatZ:
+    """Whether a tag's truth has z = 0 throughout while anchors have heights (its z is likely
+    missing), gathered over the slices of its ranges."""
+
+    def __init__(self):
+        self.any_az = self.any_ok = False
+        self.all_z0 = True
+
+    def add(self, A: np.ndarray, pos: np.ndarray, ok: np.ndarray) -> None:
+        self.any_az = self.any_az or bool(np.any(np.nan_to_num(A[:, 2]) != 0))
+        self.any_ok = self.any_ok or bool(ok.any())
+        self.all_z0 = self.all_z0 and bool(np.all(pos[ok, 2] == 0))
+
+    def flagged(self) -> bool:
+        return self.any_az and self.any_ok and self.all_z0
+
+
 def _true_distances(truth, t: np.ndarray, node_k: np.ndarray, A_u: np.ndarray, offset: float, lever,
-                    height: float | None) -> tuple[np.ndarray, np.ndarray, bool]:
+                    height: float | None, flat: _FlatZ | None = None) -> tuple[np.ndarray, np.ndarray, bool]:
     """One tag's ranges (times ``t``, anchors ``A_u[node_k]``) against its truth, a slice of
     ``RESIDUAL_ROWS`` ranges at a time (associate's per-range temporaries stay a slice's; each
     range's figures are its own) -> (status codes, true distances (NaN unless associated),
     whether the truth's z is 0 throughout while anchors have heights; only without a tag
-    ``height``, which replaces the truth's z)."""
+    ``height``, which replaces the truth's z). ``flat``: the z check of earlier slices of the
+    tag, updated with these ranges."""
     status, true_d = np.empty(len(t), np.int64), np.empty(len(t))
-    any_az = any_ok = False
-    all_z0 = True
+    flat = _FlatZ() if flat is None else flat
     for lo in range(0, len(t), RESIDUAL_ROWS):
         hi = lo + RESIDUAL_ROWS
         a = asc.associate(truth.series, t[lo:hi], offset_s=offset, max_gap_s=truth.gap, lever=lever)
@@ -770,14 +793,12 @@ def _true_distances(truth, t: np.ndarray, node_k: np.ndarray, A_u: np.ndarray, o
         if height is not None:
             pos[:, 2] = height
         else:
-            any_az = any_az or bool(np.any(np.nan_to_num(A[:, 2]) != 0))
-            any_ok = any_ok or bool(a.ok.any())
-            all_z0 = all_z0 and bool(np.all(pos[a.ok, 2] == 0))
+            flat.add(A, pos, a.ok)
         diff = pos - np.nan_to_num(A)
         has_z = np.isfinite(A[:, 2]) & np.isfinite(pos[:, 2])
         diff[:, 2] = np.where(has_z, diff[:, 2], 0.0)
         true_d[lo:hi] = np.where(a.ok, np.sqrt(np.sum(diff * diff, axis=1)), np.nan)
-    return status, true_d, height is None and any_az and any_ok and all_z0
+    return status, true_d, height is None and flat.flagged()
 
 
 def _link_figures(link: np.ndarray, ok: np.ndarray, res: np.ndarray, tag_u, node_u) -> dict[str, dict]:
@@ -802,7 +823,7 @@ def _link_figures(link: np.ndarray, ok: np.ndarray, res: np.ndarray, tag_u, node
 
 
 _STATUS = np.array(asc.STATUSES, dtype=object)   # ok, outside_truth, truth_gap
-RESIDUAL_ROWS = 1 << 18   # ranges per slice of a tag in range_residuals (the outputs do not depend on it); a building-day
+RESIDUAL_ROWS = 1 << 18   # ranges per slice of a tag in range_residuals (the values do not depend on it); a building-day
                           # tag (6.9 M ranges), score alone: 1.665 / 1.677 GB at 2^20, 1.584 / 1.581 GB at 2^18, the same time
 
 
