@@ -344,14 +344,23 @@ def _set_rows(src: np.ndarray, idx: np.ndarray, t_pkg: np.ndarray) -> tuple[np.n
     """Each row's set number k among one tag's sets (a set = one (source, set index); ``src``:
     the source as integer codes), the sets ordered by package time, then by first appearance
     (stable); -> (k per row, number of sets)."""
-    bits = max(int(src.max()), 0).bit_length() if len(src) else 0
-    if len(idx) and idx.min() >= 0 and int(idx.max()) < 1 << (62 - bits) and src.min() >= 0:
+    # a set's rows are nearly always consecutive: number the runs of equal (source, set index),
+    # then the distinct runs (a building-day tag: 864 000 runs, not 6.9 M rows, through np.unique)
+    change = np.ones(len(idx), bool)
+    change[1:] = (src[1:] != src[:-1]) | (idx[1:] != idx[:-1])
+    starts = np.flatnonzero(change)
+    del change
+    r_src, r_idx = src[starts], idx[starts]
+    bits = max(int(r_src.max()), 0).bit_length() if len(r_src) else 0
+    if len(r_idx) and r_idx.min() >= 0 and int(r_idx.max()) < 1 << (62 - bits) and r_src.min() >= 0:
         # one int64 key, source-major: the pairs' lexicographic order, the same first rows and
         # inverse, without np.unique(axis=0)'s row view and sort (~2x the memory of the pairs)
-        _, first, inv = np.unique((src.astype(np.int64) << (62 - bits)) | idx, return_index=True, return_inverse=True)
+        _, first, inv = np.unique((r_src.astype(np.int64) << (62 - bits)) | r_idx, return_index=True, return_inverse=True)
     else:
-        _, first, inv = np.unique(np.stack([src, idx], axis=1), axis=0, return_index=True, return_inverse=True)
-    inv = inv.reshape(-1)
+        _, first, inv = np.unique(np.stack([r_src, r_idx], axis=1), axis=0, return_index=True, return_inverse=True)
+    # a key's first run starts at its first row; each row takes its run's number
+    first = starts[first]
+    inv = np.repeat(inv.reshape(-1), np.diff(np.append(starts, len(idx))))
     order = np.lexsort((first, t_pkg[first]))
     rank = np.empty(len(first), np.int64)
     rank[order] = np.arange(len(first))
@@ -570,10 +579,11 @@ def _assemble(ctx: StageContext, exp: Experiment, p: dict, store, parts: list[tu
     summary["external"] = [e["name"] for e in p["external"]]
     for name, schema in (("trajectory", TRAJECTORY), ("ranges_used", RANGES_USED), ("tuning", TUNING)):
         with ctx.table_writer(name, schema, name) as w:
-            for key, d in parts:   # a tag's pieces, then a row group may end (as with one table per tag)
+            for key, d in parts:   # row groups of about TableWriter.ROW_GROUP rows, ending inside a tag if
+                # it is longer: a building-day tag's 6.9 M rows of ranges_used are not held as one row group
                 pieces = [name] if name == "tuning" else [f"{name}.{pc}" for tr in d["tracks"] for pc in tr[3]]
-                for i, piece in enumerate(pieces):
-                    w.add(store.read_table(key, piece), flush=i == len(pieces) - 1)
+                for piece in pieces:
+                    w.add(store.read_table(key, piece))
             if name == "trajectory" and ext_tracks:
                 w.add(ext.trajectory_table())
     anchor_est = {alg: store.load_array(key, f"anchor_est.{alg}") for key, d in parts for alg in d["anchor_est"]}
