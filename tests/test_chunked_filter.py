@@ -103,6 +103,21 @@ def test_cuts_keep_earlier_times_before_later_ones():
     assert 199 in chunk_cuts(late, 1) and 201 in chunk_cuts(late, 1)
 
 
+def test_cuts_found_a_block_of_sets_at_a_time_are_the_same(monkeypatch):
+    """chunk_cuts reads a tag's range times a block of sets at a time (filtering._CUT_ROWS):
+    blocks of 7 sets (the last one short) give the cuts of one block."""
+    from uwbloc.core.estimators import filtering
+
+    run = generate(seed=8, n_sets=400, dt=0.1, slot_s=0.02, p_missing=0.3)
+    late = run.inp.rows(0, run.inp.n_sets)
+    late.t_node = run.inp.t_node.copy()
+    late.t_node[200, :] = run.inp.t_set[199] - 0.01
+    want = [chunk_cuts(late, s, first=f) for s, f in ((1, 0), (50, 120), (13, 3))]
+    assert all(want) and 200 not in want[0]
+    monkeypatch.setattr(filtering, "_CUT_ROWS", 7)
+    assert [chunk_cuts(late, s, first=f) for s, f in ((1, 0), (50, 120), (13, 3))] == want
+
+
 def test_an_uninitialisable_recording_gives_no_estimate_in_chunks_too():
     run = generate(seed=2, n_sets=50, dt=0.1)
     inp = run.inp.rows(0, 50)
@@ -175,13 +190,22 @@ def test_the_localize_stage_in_time_chunks_writes_the_same_bytes(tmp_path, monke
 @pytest.mark.parametrize("seed", [1, 2])
 def test_set_rows_one_key_equals_the_pairs(seed):
     """localize._set_rows numbers a tag's sets by (source, set_index) through one int64 key when
-    the pair fits in it: the same set numbers as np.unique over the pairs (the fallback), also
-    for set indices too large for the key."""
+    the pair fits in it, over the runs of rows of one set: the same set numbers as np.unique
+    over every row's pair, also for set indices too large for the key and for a set's rows
+    that come back after other sets."""
     from uwbloc.pipeline.localize import _set_rows
 
     rng = np.random.default_rng(seed)
-    for n, top in ((0, 5), (1, 5), (5000, 1500), (5000, 1 << 61)):
-        src, idx, t = rng.integers(0, 3, n), rng.integers(0, top, n, dtype=np.int64), rng.random(n)
+    cases = [(rng.integers(0, 3, n), rng.integers(0, top, n, dtype=np.int64))
+             for n, top in ((0, 5), (1, 5), (5000, 1500), (5000, 1 << 61))]
+    # as in a log: a set's rows one after the other (runs of 1-8), two sources, a few sets again later
+    runs = rng.integers(1, 9, 700)
+    src, idx = np.repeat(rng.integers(0, 2, 700), runs), np.repeat(np.arange(700) // 2, runs)
+    back = rng.integers(0, len(idx), 40)
+    cases += [(src, idx), (np.append(src, src[back]), np.append(idx, idx[back]))]
+    for src, idx in cases:
+        n = len(idx)
+        t = rng.random(n)
         t[rng.integers(0, max(n, 1), n // 10)] = 0.5           # ties in package time: first appearance decides
         rows = np.arange(n)
         _, first, inv = np.unique(np.stack([src, idx], axis=1), axis=0, return_index=True, return_inverse=True)

@@ -454,6 +454,9 @@ def run_ekf(inp: EstimatorInput, params: dict, form: str, algorithm: str, smooth
     return res
 
 
+_CUT_ROWS = 1 << 15   # sets per block in chunk_cuts (a building-day tag's (sets x anchors) floats are 83 MB each)
+
+
 def chunk_cuts(inp: EstimatorInput, size: int, first: int = 0) -> list[int]:
     """Set rows where a tag's sets can be cut into time chunks of about ``size`` sets for a
     filter that carries its state from one chunk to the next (:class:`EkfChunks`), with the
@@ -465,12 +468,16 @@ def chunk_cuts(inp: EstimatorInput, size: int, first: int = 0) -> list[int]:
     n = inp.n_sets
     if size <= 0 or n <= size:
         return []
-    has_t = np.isfinite(inp.t_node) & inp.valid()
-    t_r = np.where(has_t, inp.t_node, -np.inf)
-    lo_t = np.where(has_t, inp.t_node, np.inf)
+    valid = inp.valid()
+    row_hi, row_lo = np.empty(n), np.empty(n)   # each set's latest and earliest range time
+    for a in range(0, n, _CUT_ROWS):   # a block of sets at a time: no float (sets x anchors) temporaries
+        tn = inp.t_node[a:a + _CUT_ROWS]
+        has_t = np.isfinite(tn) & valid[a:a + _CUT_ROWS]
+        row_hi[a:a + len(tn)] = np.where(has_t, tn, -np.inf).max(axis=1)
+        row_lo[a:a + len(tn)] = np.where(has_t, tn, np.inf).min(axis=1)
     t_set = inp.t_set.astype(float)
-    before = np.maximum.accumulate(np.maximum(t_r.max(axis=1), t_set))            # max time of sets <= k
-    after = np.minimum.accumulate(np.minimum(lo_t.min(axis=1), t_set)[::-1])[::-1]  # min time of sets >= k
+    before = np.maximum.accumulate(np.maximum(row_hi, t_set))            # max time of sets <= k
+    after = np.minimum.accumulate(np.minimum(row_lo, t_set)[::-1])[::-1]  # min time of sets >= k
     ok = np.zeros(n, bool)
     ok[1:] = before[:-1] < after[1:]
     ok[: first + 1] = False
