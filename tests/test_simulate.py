@@ -86,7 +86,8 @@ def test_truth_round_trip_and_errors(tmp_path):
 
 def test_truth_fast_reader_gives_the_line_parsers_floats(tmp_path, monkeypatch):
     """The C reader a well-formed file goes through gives bit for bit the floats the line-by-line
-    parser (``float()``) gives: 6-decimal and 17-digit values, comments and blank lines."""
+    parser (``float()``) gives: 6-decimal and 17-digit values, comments and blank lines, CRLF
+    line ends, the text handed to numpy in one block or in blocks of a few lines."""
     from uwbloc.io.formats import uwbloc_truth
 
     rng = np.random.default_rng(5)
@@ -94,11 +95,18 @@ def test_truth_fast_reader_gives_the_line_parsers_floats(tmp_path, monkeypatch):
     rows = [",".join(repr(float(v)) if i % 2 else f"{v:.6f}" for v in r) for i, r in enumerate(a)]
     p = tmp_path / "t.csv"
     p.write_text("# made here\nt,x,y,z,vx,vy,vz\n" + "\n".join(rows[:1500]) + "\n\n# half way\n" + "\n".join(rows[1500:]) + "\n")
+    crlf = tmp_path / "crlf.csv"
+    crlf.write_bytes(p.read_bytes().replace(b"\n", b"\r\n"))
     fast = read_truth_csv(p)
+    monkeypatch.setattr(uwbloc_truth, "TEXT_BLOCK", 500)   # numpy's reader a few lines at a time
+    blocks = [read_truth_csv(p), read_truth_csv(crlf)]
+    assert len(list(uwbloc_truth._line_blocks(p.read_text()))) > 100
+    assert all(uwbloc_truth._parse_fast(f.read_bytes().decode()) is not None for f in (p, crlf))   # not the line parser's
     monkeypatch.setattr(uwbloc_truth, "_parse_fast", lambda text: None)
     slow = read_truth_csv(p)
     for f in ("t", "pos", "vel"):
-        assert getattr(fast, f).tobytes() == getattr(slow, f).tobytes(), f
+        for got in [fast] + blocks:
+            assert getattr(got, f).tobytes() == getattr(slow, f).tobytes(), f
     assert fast.t.shape == (3000,)
 
 

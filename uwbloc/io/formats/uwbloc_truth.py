@@ -20,6 +20,7 @@ from __future__ import annotations
 import io
 import re
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -118,29 +119,55 @@ def _parse_fast(text: str) -> tuple[list[str], np.ndarray] | None:
     """(header, rows) of a well-formed file through numpy's C reader (``np.loadtxt``: the same
     correctly rounded floats as ``float()``), or None for anything else: the line-by-line
     parser then reads it and names the file and line of what is wrong. A day's truth is
-    ~10^6 lines per tag, 0.6 s a tag line by line."""
-    lines = text.splitlines()
-    for i, raw in enumerate(lines):
-        line = raw.strip()
-        if line and not line.startswith("#"):
-            break
-    else:
+    ~10^6 lines per tag, 0.6 s a tag line by line. The text goes to numpy a block of lines at
+    a time: a day's 864 000 lines as one list of lines, one joined string and the reader's
+    buffer took about 400 MB at once."""
+    header: list[str] | None = None
+    parts = []
+    for block in _line_blocks(text):
+        lines = block.splitlines()
+        if header is None:
+            for i, raw in enumerate(lines):
+                line = raw.strip()
+                if line and not line.startswith("#"):
+                    break
+            else:
+                continue
+            header = [f.strip() for f in line.split(",")]
+            if _header_problem(header):
+                return None
+            lines = lines[i + 1:]
+        body = "\n".join(lines)
+        if _COMMENT_INSIDE.search(body):   # np.loadtxt would cut "1,2 # x" at the '#'; the rules refuse it
+            return None
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")   # "input contained no data": a block of comments or blank lines
+                a = np.loadtxt(io.StringIO(body), delimiter=",", comments="#", ndmin=2, dtype=float)
+        except ValueError:
+            return None
+        if a.shape[0]:
+            if a.shape[1] != len(header) or not np.isfinite(a).all():
+                return None
+            parts.append(a)
+    if header is None or not parts:
         return None
-    header = [f.strip() for f in line.split(",")]
-    if _header_problem(header):
-        return None
-    body = "\n".join(lines[i + 1:])
-    if _COMMENT_INSIDE.search(body):   # np.loadtxt would cut "1,2 # x" at the '#'; the rules refuse it
-        return None
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")   # "input contained no data": None below, then the line parser's error
-            a = np.loadtxt(io.StringIO(body), delimiter=",", comments="#", ndmin=2, dtype=float)
-    except ValueError:
-        return None
-    if not a.shape[0] or a.shape[1] != len(header) or not np.isfinite(a).all():
-        return None
-    return header, a
+    return header, parts[0] if len(parts) == 1 else np.concatenate(parts)
+
+
+TEXT_BLOCK = 1 << 22   # characters per block of a truth file handed to np.loadtxt (about 50 000 lines)
+
+
+def _line_blocks(text: str) -> Iterator[str]:
+    """``text`` in blocks of about ``TEXT_BLOCK`` characters, each ending just after a ``\\n`` (or
+    at the end): no line spans two blocks, so splitting each into lines gives the whole's lines."""
+    chars = TEXT_BLOCK
+    lo = 0
+    while lo < len(text):
+        nl = text.find("\n", lo + chars)
+        hi = len(text) if nl < 0 else nl + 1
+        yield text[lo:hi]
+        lo = hi
 
 
 _COMMENT_INSIDE = re.compile(r"^[ \t]*[^#\s][^\n]*#", re.M)
