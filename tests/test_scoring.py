@@ -131,6 +131,29 @@ def test_tum_reader_counts_bad_lines(tmp_path):
     assert tr.extras["lines_total"] == 9
 
 
+def test_tum_written_a_block_at_a_time_round_trips_exactly(tmp_path):
+    """score's TUM files are written a block of rows at a time (tum._tum_blocks): blocks of 7
+    rows give the text of one line per row with 17 significant digits, which the TUM reader
+    reads back to the same floats."""
+    from uwbloc.config import GroundTruth
+    from uwbloc.io.formats import get_truth_reader
+    from uwbloc.io.formats.tum import _tum_blocks, format_tum, write_tum
+
+    rng = np.random.default_rng(4)
+    t = np.cumsum(rng.uniform(0.01, 0.2, 50)) + 1.7e9
+    pos, q = rng.normal(size=(50, 3)) * 30, rng.normal(size=(50, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    for quat, tail in ((None, lambda r: " 0 0 0 1"), (q, lambda r: " " + " ".join("%.17g" % v for v in q[r]))):
+        want = "# timestamp tx ty tz qx qy qz qw\n" + "".join(
+            " ".join("%.17g" % v for v in (t[r], *pos[r])) + tail(r) + "\n" for r in range(50))
+        assert "".join(_tum_blocks(t, pos, quat, rows=7)) == format_tum(t, pos, quat) == want
+    write_tum(tmp_path / "a.tum", t, pos, q)
+    assert (tmp_path / "a.tum").read_text() == format_tum(t, pos, q)
+    tr = get_truth_reader("tum")(GroundTruth(tmp_path / "a.tum", "tum", 0.0, {}), None)
+    assert tr.t.tobytes() == t.tobytes() and tr.pos.tobytes() == pos.tobytes()
+    assert format_tum(t[:0], pos[:0]) == "# timestamp tx ty tz qx qy qz qw\n"
+
+
 def test_csv_truth_reader_units_yaw_and_errors(tmp_path, cli):
     write_experiment(tmp_path / "e", truth_format="csv")
     from uwbloc.config import load_experiment

@@ -12,6 +12,7 @@ than two good samples is an error. :func:`write_tum` writes the same format (use
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -101,16 +102,25 @@ def format_tum(t: np.ndarray, pos: np.ndarray, quat: np.ndarray | None = None) -
     """TUM text; numbers with 17 significant digits (round-trips float64 exactly). Without
     ``quat`` every row ends in the identity quaternion, written once as text ("0 0 0 1", what
     %.17g gives for 0.0 and 1.0)."""
+    return "".join(_tum_blocks(t, pos, quat))
+
+
+def _tum_blocks(t: np.ndarray, pos: np.ndarray, quat: np.ndarray | None, rows: int = 1 << 16) -> Iterator[str]:
+    """:func:`format_tum`'s text a block of ``rows`` lines at a time: a building-day track's
+    864 000 rows as Python lists and strings at once were about 300 MB."""
     t = np.asarray(t, float)
     pos = np.asarray(pos, float).reshape(-1, 3)
     if quat is None:
-        rows = np.column_stack([t, pos]).tolist()
-        fmt = " ".join(["%.17g"] * 4) + " 0 0 0 1"
+        cols, fmt = [t, pos], " ".join(["%.17g"] * 4) + " 0 0 0 1\n"
     else:
-        rows = np.column_stack([t, pos, np.asarray(quat, float)]).tolist()
-        fmt = " ".join(["%.17g"] * 8)  # 17 significant digits round-trip float64 exactly
-    return "\n".join(["# timestamp tx ty tz qx qy qz qw"] + [fmt % tuple(r) for r in rows]) + "\n"
+        cols, fmt = [t, pos, np.asarray(quat, float)], " ".join(["%.17g"] * 8) + "\n"
+    yield "# timestamp tx ty tz qx qy qz qw\n"
+    for lo in range(0, len(t), rows):
+        yield "".join([fmt % tuple(r) for r in np.column_stack([c[lo:lo + rows] for c in cols]).tolist()])
 
 
 def write_tum(path: str | Path, t: np.ndarray, pos: np.ndarray, quat: np.ndarray | None = None) -> None:
-    atomic.write_text(path, format_tum(t, pos, quat))
+    """:func:`format_tum`'s text, written atomically a block at a time."""
+    with atomic.atomic_path(path) as tmp, open(tmp, "w", encoding="utf-8", newline="") as f:
+        for text in _tum_blocks(t, pos, quat):
+            f.write(text)
