@@ -168,12 +168,16 @@ def test_running_median_floor_protects_quantised_series():
     assert running_median_outliers(d, 15, 5.0, 0.0).sum() > 0
 
 
-def test_centred_median_is_the_nan_padded_median():
-    """The running median takes np.median on full windows and nanmedian at the ends: the same
-    floats as nanmedian over the NaN-padded windows, for odd and even windows and short series."""
+@pytest.mark.parametrize("block", [None, 5])
+def test_centred_median_is_the_nan_padded_median(block, monkeypatch):
+    """The running median takes np.median on full windows (a block of rows at a time) and
+    nanmedian at the ends: the same floats as nanmedian over the NaN-padded windows, for odd and
+    even windows and short series, in one block or in blocks of 5 windows."""
     from numpy.lib.stride_tricks import sliding_window_view
 
-    from uwbloc.core.trim import _centred_median
+    from uwbloc.core import trim as trim_mod
+    if block:
+        monkeypatch.setattr(trim_mod, "_MEDIAN_ROWS", block)
     rng = np.random.default_rng(4)
     for n in (1, 2, 3, 7, 14, 15, 16, 17, 200):
         for w in (1, 2, 3, 5, 14, 15, 16):
@@ -182,7 +186,7 @@ def test_centred_median_is_the_nan_padded_median():
             half = w // 2
             pad = np.concatenate([np.full(half, np.nan), x, np.full(w - 1 - half, np.nan)])
             want = np.nanmedian(sliding_window_view(pad, w), axis=1)
-            assert np.array_equal(_centred_median(x, w), want), (n, w)
+            assert np.array_equal(trim_mod._centred_median(x, w), want), (n, w)
 
 
 # --- stages through the CLI --------------------------------------------------------

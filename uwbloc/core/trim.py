@@ -54,6 +54,9 @@ def running_median_outliers(d: np.ndarray, window: int, k_mad: float, min_deviat
     return r > thr
 
 
+_MEDIAN_ROWS = 1 << 16   # windows per np.median call (a building-day series of 576 000 ranges: 69 MB of windows at once)
+
+
 def _centred_median(x: np.ndarray, w: int) -> np.ndarray:
     """Median of the centred window of ``w`` samples around each one (fewer at the ends).
 
@@ -68,7 +71,9 @@ def _centred_median(x: np.ndarray, w: int) -> np.ndarray:
     if w % 2 == 0 or hi - lo < 1:
         return np.nanmedian(view, axis=1)
     out = np.empty(n)
-    out[lo:hi] = np.median(view[lo:hi], axis=1)
+    for a in range(lo, hi, _MEDIAN_ROWS):   # np.median copies its rows' windows: a block of them at a time
+        b = min(a + _MEDIAN_ROWS, hi)
+        out[a:b] = np.median(view[a:b], axis=1)
     out[:lo] = np.nanmedian(view[:lo], axis=1)
     out[hi:] = np.nanmedian(view[hi:], axis=1)
     return out
