@@ -272,12 +272,52 @@ def test_stream_columns_on_disk_encode_what_they_encode_in_memory(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["s1.pos", "s1.q", "s1.t"]
 
 
+@pytest.mark.parametrize("window,block", [(16, 5), (64, 1000), (1 << 16, 3)])
+def test_message_buffer_reads_times_on_disk_as_it_merges(tmp_path, monkeypatch, window, block):
+    """Streams whose log times wait on disk (StreamColumns.times: DiskTimes, read back ``block``
+    at a time while the windows are merged) write the MCAP of the same streams with their times
+    in memory, byte for byte; a stream out of time order stays in memory (it needs sorting)."""
+    from uwbloc.io.mcap_io import MessageBuffer, Recording
+    from uwbloc.io.spill import DiskTimes, StreamColumns
+
+    monkeypatch.setattr(MessageBuffer, "WINDOW", window)
+    monkeypatch.setattr(DiskTimes, "BLOCK", block)
+    rng = np.random.default_rng(7)
+    streams = []
+    for si in range(7):
+        t = np.sort(rng.integers(0, 60, int(rng.integers(1, 150)))) * 1000
+        if si == 4:
+            t = t[::-1].copy()
+        streams.append((si % 3, f"/s/{'qp'[si % 2]}{si}", t))
+
+    def enc(c):
+        return [f"{x}".encode() for x in c["t"].tolist()]
+
+    kinds = []
+    for name in ("mem", "disk"):
+        buf = MessageBuffer()
+        for si, (g, topic, t) in enumerate(streams):
+            sc = StreamColumns(enc, {"t": t}, tmp_path if name == "disk" else None, f"{si}")
+            times = sc.times()
+            kinds.append((name, type(times).__name__))
+            buf.add(g, topic, "uwbloc.Range", times, sc)
+        with Recording(tmp_path / f"{name}.mcap", stage="test") as rec:
+            buf.write(rec)
+    assert (tmp_path / "mem.mcap").read_bytes() == (tmp_path / "disk.mcap").read_bytes()
+    assert kinds.count(("disk", "DiskTimes")) == 6 and kinds.count(("mem", "ndarray")) == 7
+    with open(tmp_path / "disk.mcap", "rb") as f:
+        times = [m.log_time for _, _, m in make_reader(f).iter_messages(log_time_order=False)]
+    assert len(times) == sum(len(t) for *_, t in streams) and times == sorted(times)
+
+
 def test_score_in_small_pieces_writes_the_same_bytes(tmp_path, monkeypatch):
     """score on a 3-tag building-day with three algorithms, its inputs (trajectory, pcrlb, apply's
-    ranges) read in pieces of 997 rows and its MCAP merged in windows of 500 messages, writes
+    ranges) read in pieces of 997 rows and its MCAP merged in windows of 500 messages (the
+    streams' times read back from disk 37 at a time), writes
     byte for byte what it writes with the default sizes: the tracks found in pieces keep their
     order, each tag's bound and truth are read when its tracks are scored."""
     from uwbloc.io.mcap_io import MessageBuffer
+    from uwbloc.io.spill import DiskTimes
     from uwbloc.pipeline import score as score_stage
 
     load_stages()
@@ -293,6 +333,7 @@ def test_score_in_small_pieces_writes_the_same_bytes(tmp_path, monkeypatch):
     assert pq.read_metadata(e / "artifacts/localize/trajectory.parquet").num_rows > 3 * 997
     monkeypatch.setattr(score_stage, "PIECE_ROWS", 997)
     monkeypatch.setattr(MessageBuffer, "WINDOW", 500)
+    monkeypatch.setattr(DiskTimes, "BLOCK", 37)   # the streams' times read back 37 at a time
     run_stage(e, "score", force=True, quiet=True)
     got = {f.relative_to(d): f.read_bytes() for f in sorted(d.rglob("*")) if f.is_file()}
     assert got.keys() == want.keys()

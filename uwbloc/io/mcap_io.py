@@ -182,7 +182,7 @@ class MessageBuffer:
             k = self._topics[topic] = len(self._names)
             self._names.append(topic)
             self._schemas.append(schema_name)
-        t = np.asarray(log_times_ns, np.int64)
+        t = log_times_ns if _on_disk(log_times_ns) else np.asarray(log_times_ns, np.int64)
         if not callable(msgs) and len(t) != len(msgs):
             raise ValueError(f"{topic}: {len(t)} times for {len(msgs)} messages")
         self._t.append(t)
@@ -206,30 +206,31 @@ class MessageBuffer:
         rank = np.empty(len(self._names), np.int64)
         rank[sorted(range(len(self._names)), key=self._names.__getitem__)] = np.arange(len(self._names))
         # each stream in time order (stable; a permutation only for a stream that is not)
-        perm = [None if len(t) < 2 or bool(np.all(t[1:] >= t[:-1])) else np.argsort(t, kind="stable")
+        # each stream in time order (stable; a permutation only for a stream that is not; times
+        # on disk are in order)
+        perm = [None if _on_disk(t) or len(t) < 2 or bool(np.all(t[1:] >= t[:-1])) else np.argsort(t, kind="stable")
                 for t in self._t]
         ts = [t if q is None else t[q] for t, q in zip(self._t, perm)]
         logs = [rec.channel(n, s) for n, s in zip(self._names, self._schemas)]
         sizes = [len(t) for t in ts]
         group_of, topic_of = np.asarray(self._g, np.int64), np.asarray(self._k, np.int64)
-        cursor = [0] * len(ts)
+        cursors = [_TimeCursor(t) for t in ts]
         blocks: dict[int, tuple[int, list]] = {}
         # every stream holds one encoded block while the file is written: with many streams
         # (a building-day's score: 3 per tag) smaller blocks keep the sum near a window
         enc, block = self._enc, min(self.BLOCK, max(64, 2 * self.WINDOW // max(len(ts), 1)))
         for end in self._window_ends(ts):
             parts = []
-            for si, t in enumerate(ts):
-                lo = cursor[si]
-                hi = len(t) if end is None else int(np.searchsorted(t, end, "left"))
-                if hi > lo:
-                    parts.append((si, lo, hi))
-                    cursor[si] = hi
+            for si, c in enumerate(cursors):
+                lo = c.pos
+                tt = c.take(end)
+                if len(tt):
+                    parts.append((si, lo, lo + len(tt), tt))
             if not parts:
                 continue
-            t = np.concatenate([ts[si][lo:hi] for si, lo, hi in parts])
-            stream = np.concatenate([np.full(hi - lo, si, np.int64) for si, lo, hi in parts])
-            local = np.concatenate([np.arange(lo, hi) if perm[si] is None else perm[si][lo:hi] for si, lo, hi in parts])
+            t = np.concatenate([tt for *_, tt in parts])
+            stream = np.concatenate([np.full(hi - lo, si, np.int64) for si, lo, hi, _ in parts])
+            local = np.concatenate([np.arange(lo, hi) if perm[si] is None else perm[si][lo:hi] for si, lo, hi, _ in parts])
             g, k = group_of[stream], topic_of[stream]
             order = np.lexsort((rank[k], g, t))   # last key first; lexsort is stable
             for i, si, li, ki in zip(t[order].tolist(), stream[order].tolist(), local[order].tolist(),
@@ -253,9 +254,43 @@ class MessageBuffer:
         # stride of WINDOW / 16 per stream made a building-day's 300 streams, each sampled 3
         # times, end in windows of a million messages)
         stride = max(1, self.WINDOW // (16 * max(len(ts), 1)))
-        sample = np.sort(np.concatenate([t[::stride] for t in ts]))   # with repeats: they count
+        sample = np.sort(np.concatenate([t.sample(stride) if _on_disk(t) else t[::stride] for t in ts]))   # with repeats: they count
         step = max(1, self.WINDOW // stride)
         return [*np.unique(sample[step::step]).tolist(), None]
+
+
+def _on_disk(t) -> bool:
+    """Log times given as a reader (``uwbloc.io.spill.DiskTimes``: ``read(lo, hi)``,
+    ``sample(stride)``, in time order), not an array."""
+    return hasattr(t, "read") and hasattr(t, "sample")
+
+
+class _TimeCursor:
+    """One stream's times (in order), taken window by window: :meth:`take` gives those before
+    ``end`` (None: the rest) from where the last call stopped. Times on disk are read a block
+    at a time, holding the current window's and one block."""
+
+    def __init__(self, t):
+        self.t, self.pos, self.disk = t, 0, _on_disk(t)
+        self.buf, self.b0 = np.zeros(0, np.int64), 0   # on disk: the times b0 : b0 + len(buf)
+
+    def take(self, end) -> np.ndarray:
+        if not self.disk:
+            hi = len(self.t) if end is None else int(np.searchsorted(self.t, end, "left"))
+            out = self.t[self.pos:hi] if hi > self.pos else self.t[:0]
+            self.pos += len(out)
+            return out
+        n = len(self.t)
+        while True:
+            avail = self.buf[self.pos - self.b0:]
+            loaded = self.b0 + len(self.buf) >= n
+            k = len(avail) if end is None else int(np.searchsorted(avail, end, "left"))
+            if loaded or k < len(avail):
+                break
+            top = self.b0 + len(self.buf)
+            self.buf, self.b0 = np.concatenate([avail, self.t.read(top, top + self.t.BLOCK)]), self.pos
+        self.pos += k
+        return avail[:k]
 
 
 def read_messages(path: str | Path, topics: list[str] | None = None):

@@ -246,6 +246,29 @@ class GroupArrays:
         return a
 
 
+class DiskTimes:
+    """A stream's log times (int64 ns, in time order) in a raw file of :class:`GroupArrays`, for
+    :class:`uwbloc.io.mcap_io.MessageBuffer`: read a block at a time as the merge goes, so a
+    building-day's score (3 streams a tag, 86.4 M estimates: 2 GB of times) holds none of them
+    whole. ``sample(stride)``: every stride-th time; ``read(lo, hi)``: times lo:hi."""
+
+    BLOCK = 1 << 16   # times per read
+
+    def __init__(self, raw: GroupArrays, key: str, n: int):
+        self.raw, self.key, self.n = raw, key, int(n)
+
+    def __len__(self) -> int:
+        return self.n
+
+    def read(self, lo: int, hi: int) -> np.ndarray:
+        return self.raw(self.key, lo, min(hi, self.n))
+
+    def sample(self, stride: int) -> np.ndarray:
+        step = max(self.BLOCK // stride, 1) * stride   # blocks that start on the stride
+        return np.concatenate([self.read(lo, lo + step)[::stride] for lo in range(0, self.n, step)] or
+                              [np.zeros(0, np.int64)])
+
+
 class StreamColumns:
     """A message stream's columns (numpy arrays of equal length) for
     :class:`uwbloc.io.mcap_io.MessageBuffer`, encoded a block of entries at a time while it
@@ -257,6 +280,7 @@ class StreamColumns:
     def __init__(self, encode, cols: dict[str, np.ndarray], folder: str | Path | None = None, name: str = ""):
         self.encode, self.name = encode, name
         self.cols: dict[str, np.ndarray | tuple[GroupArrays, tuple]] = {}
+        self._sorted: dict[str, tuple[bool, int]] = {}   # 1-D integer columns: (in order, length)
         for c, a in cols.items():
             if folder is None:
                 self.cols[c] = a
@@ -264,6 +288,20 @@ class StreamColumns:
             raw = GroupArrays(folder, c, a.dtype)
             raw.save(name, a)   # row-major: a row is prod(shape[1:]) entries
             self.cols[c] = (raw, a.shape[1:])
+            if a.ndim == 1 and a.dtype.kind == "i":
+                self._sorted[c] = (len(a) < 2 or bool(np.all(a[1:] >= a[:-1])), len(a))
+
+    def times(self, name: str = "t"):
+        """Column ``name`` as a stream's log times for :class:`uwbloc.io.mcap_io.MessageBuffer`:
+        its raw file (:class:`DiskTimes`, read a block at a time while the file is written) when
+        the column waits on disk and is in time order, else the array."""
+        a = self.cols[name]
+        if not isinstance(a, tuple):
+            return a
+        raw, _ = a
+        if self._sorted.get(name) is None:
+            raise ValueError(f"column {name!r} was not checked for time order")
+        return DiskTimes(raw, self.name, self._sorted[name][1]) if self._sorted[name][0] else raw(self.name, 0, self._sorted[name][1])
 
     def __call__(self, lo: int, hi: int) -> list[bytes]:
         out = {}

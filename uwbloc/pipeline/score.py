@@ -553,10 +553,11 @@ class _Scoring:
             return menc.position_errors(menc.times(c["t"]), alg, tag, c["e"], c["ex"], c["ey"], c["ez"], c["v"])
 
         ex, ey, ez = ev[idx].T[:3]
-        self.msgs.add(ti, f"{topic}/error", "uwbloc.PositionError", t_ns,
-                      self._stream(errs, {"t": t_ns, "e": en[idx], "ex": ex, "ey": ey, "ez": ez, "v": vn[idx]}))
-        self.msgs.add(ti, f"{topic}/pose", "foxglove.PoseInFrame", t_ns,
-                      self._stream(_encode_poses, {"t": t_ns, "pos": tr["pos"][idx]}))
+        # the times wait on disk with the other columns (StreamColumns.times): not held per message
+        s = self._stream(errs, {"t": t_ns, "e": en[idx], "ex": ex, "ey": ey, "ez": ez, "v": vn[idx]})
+        self.msgs.add(ti, f"{topic}/error", "uwbloc.PositionError", s.times(), s)
+        s = self._stream(_encode_poses, {"t": t_ns, "pos": tr["pos"][idx]})
+        self.msgs.add(ti, f"{topic}/pose", "foxglove.PoseInFrame", s.times(), s)
 
     def truth_tracks(self, truths: "_Truths", tags: list[str], channel: int) -> None:
         """truth_track.parquet: each tag's truth at the truth's own rate, on the UWB clock (written
@@ -582,8 +583,8 @@ class _Scoring:
         idx = np.nonzero(m)[0]
         q = a.quat[idx] if a.quat is not None else None
         t_ns = menc.ns(t_uwb[idx])
-        self.msgs.add(channel, f"/score/truth/{g}/pose", "foxglove.PoseInFrame", t_ns,
-                      self._stream(_encode_poses, {"t": t_ns, "pos": a.pos[idx], **({} if q is None else {"q": q})}))
+        s = self._stream(_encode_poses, {"t": t_ns, "pos": a.pos[idx], **({} if q is None else {"q": q})})
+        self.msgs.add(channel, f"/score/truth/{g}/pose", "foxglove.PoseInFrame", s.times(), s)
         w.add(_masked(T, ("vx", "vy", "vz")))
 
     def write_recording(self) -> None:
