@@ -196,12 +196,12 @@ class BoundChunks:
         self.keep = {} if keep is None else keep
         D = self.D = inp.dimension
         valid = inp.valid()
-        self.sigma = _true_sigma(inp, sim)
+        self.sim = sim   # the true sigmas and a range's time are taken a chunk's sets at a time (_sigma,
+        # _tn): (sets x anchors) copies of a building-day tag were 83 MB each
         self.dz = vertical_offsets(inp.anchors, D, inp.tag_height)
         self.A = np.nan_to_num(inp.anchors)
         self.model = CONTINUOUS if sim.get("motion_model") == "cwna" else PIECEWISE
         self.acc = float(sim.get("accel_sigma_mps2", fparams.get("accel_sigma", 0.5)))
-        self.tn = np.where(np.isfinite(inp.t_node), inp.t_node, inp.t_set[:, None])
         self.k0 = None
         cand = np.nonzero(valid.sum(axis=1) >= D + 1)[0]
         if len(cand):   # J_0 from the first set that fixes a position alone
@@ -211,18 +211,28 @@ class BoundChunks:
             ks_all, js_all = np.nonzero(valid)
             if not len(ks_all):
                 return
-            t_all = self.tn[ks_all, js_all]
+            t_all = self._tn(ks_all, js_all)
             first = t_all <= t_all.min() + float(fparams.get("init_window_s", 1.0))
             if len(np.unique(js_all[first])) < D + 1:
                 return
             ks0, js0 = ks_all[first], js_all[first]
             k0 = int(ks0.max())
         self.k0 = k0
-        self.t_init = float(np.mean(self.tn[ks0, js0]))
-        self.P = _initial_covariance(truth_at, self.t_init, ks0, js0, self.sigma, self.A, self.dz, D, fparams)
+        self.t_init = float(np.mean(self._tn(ks0, js0)))
+        self.P = _initial_covariance(truth_at, self.t_init, ks0, js0, self._sigma(0, k0 + 1), self.A, self.dz, D,
+                                     fparams)
         self.t = self.t_init
         self.pres = valid
         self.chunks: list[tuple[int, int]] = []
+
+    def _tn(self, ks: np.ndarray, js: np.ndarray) -> np.ndarray:
+        """Range (ks, js)'s time, its set's time where the range has none."""
+        t = self.inp.t_node[ks, js]
+        return np.where(np.isfinite(t), t, self.inp.t_set[ks])
+
+    def _sigma(self, lo: int, hi: int) -> np.ndarray:
+        """Sets lo..hi-1's true sigmas (:func:`_true_sigma`)."""
+        return _true_sigma(self.inp.rows(lo, hi), self.sim)
 
     def cuts(self, size: int) -> list[tuple[int, int]]:
         """Chunks (set rows lo, hi) of about ``size`` sets; the first holds the start (k0)."""
@@ -243,7 +253,7 @@ class BoundChunks:
         # before the set's step (lexsort's last key is the first: time, then ranges first), so the
         # bound at a set time holds the ranges taken at that time (simultaneous ranges, slot_s = 0)
         s0 = max(k0, lo)
-        st = np.concatenate([self.tn[ks, js], self.inp.t_set[s0:hi]])
+        st = np.concatenate([self._tn(ks, js), self.inp.t_set[s0:hi]])
         sk = np.concatenate([ks, np.arange(s0, hi)])
         sj = np.concatenate([js, np.full(max(hi - s0, 0), -1)])
         order = np.lexsort((sj, sk, sj < 0, st))
@@ -254,10 +264,10 @@ class BoundChunks:
         # the recursions compiled (kernels.py): a building-day has ~10^6 steps per 100 tags, which
         # cost ~30 us each as numpy matrix products in a Python loop
         f64 = lambda a: np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
-        Pp, Pf = bound_forward_nb(f64(st), np.ascontiguousarray(sk, dtype=np.int64),
+        Pp, Pf = bound_forward_nb(f64(st), np.ascontiguousarray(sk - lo, dtype=np.int64),   # rows of the chunk's sigmas
                                   np.ascontiguousarray(sj, dtype=np.int64), f64(np.asarray(pos).reshape(len(st), D)),
-                                  f64(self.A), f64(self.dz), f64(self.sigma), f64(self.P), float(self.t), D, self.acc,
-                                  self.model)
+                                  f64(self.A), f64(self.dz), f64(self._sigma(lo, hi)), f64(self.P), float(self.t), D,
+                                  self.acc, self.model)
         at_set = np.nonzero(sj < 0)[0]
         B[sk[at_set] - lo] = Pf[at_set][:, :D, :D]
         if len(st):
