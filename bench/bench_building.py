@@ -46,19 +46,28 @@ def _env(pkg: Path) -> dict:
     return dict(os.environ, MPLBACKEND="Agg", PYTHONPATH=str(pkg))
 
 
+# A child's ru_maxrss (wait4) counts the address space it was spawned from: Linux carries the
+# parent's resident size over the fork/exec into the child's high-water mark (a 1.5 GB parent
+# gives `python -c pass` a peak of 1514 MB). This harness grows (it reads artifacts), and a
+# stop-28 run reported 2769 MiB for a one-tag localize of 0.6 GB. So each uwbloc process is
+# started by a small launcher process (~10 MB) and its peak is the launcher's wait4 of it.
+_LAUNCH = ("import os, subprocess, sys\n"
+           "p = subprocess.Popen(sys.argv[1:], stdout=subprocess.DEVNULL)\n"
+           "_, status, ru = os.wait4(p.pid, 0)\n"
+           "print(ru.ru_maxrss * 1024)\n"
+           "sys.exit(os.waitstatus_to_exitcode(status))\n")
+
+
 def _timed(pkg: Path, folder: Path, *args: str) -> tuple[float, int]:
-    """(wall seconds, peak RSS bytes) of one ``uwbloc`` process."""
+    """(wall seconds, peak RSS bytes) of one ``uwbloc`` process (through ``_LAUNCH``)."""
     t0 = time.perf_counter()
-    p = subprocess.Popen([sys.executable, "-m", "uwbloc", *args], cwd=folder.parent, env=_env(pkg),
-                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    _, status, ru = os.wait4(p.pid, 0)
+    p = subprocess.Popen([sys.executable, "-c", _LAUNCH, sys.executable, "-m", "uwbloc", *args], cwd=folder.parent,
+                         env=_env(pkg), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    out, err = p.communicate()
     dt = time.perf_counter() - t0
-    err = p.stderr.read().decode()
-    p.stderr.close()
-    p.returncode = os.waitstatus_to_exitcode(status)
     if p.returncode != 0:
-        raise RuntimeError(f"uwbloc {' '.join(args)} exited {p.returncode}: {err[-2000:]}")
-    return dt, ru.ru_maxrss * 1024
+        raise RuntimeError(f"uwbloc {' '.join(args)} exited {p.returncode}: {err.decode()[-2000:]}")
+    return dt, int(out.decode().split()[-1])
 
 
 def _fresh(src: Path, dst: Path) -> Path:

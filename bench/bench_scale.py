@@ -22,6 +22,7 @@ flat as the day gets longer.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -61,9 +62,18 @@ def _frozen(d: Path) -> Path:
     return pkg
 
 
-def _artifacts(folder: Path) -> dict[str, bytes]:
-    return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*"))
-            if p.is_file() and "artifacts" in p.parts and p.name != ".lock"}
+def _artifacts(folder: Path) -> dict[str, str]:
+    """Every artifact's SHA-256 by path (read in blocks: a 10^6-set slice's artifacts held as bytes
+    made this process, and the peaks of the processes it then started, gigabytes larger)."""
+    out = {}
+    for p in sorted(folder.rglob("*")):
+        if p.is_file() and "artifacts" in p.parts and p.name != ".lock":
+            h = hashlib.sha256()
+            with open(p, "rb") as f:
+                while b := f.read(1 << 20):
+                    h.update(b)
+            out[p.relative_to(folder).as_posix()] = h.hexdigest()
+    return out
 
 
 _GEN_CHILD = r"""
