@@ -205,7 +205,6 @@ class MessageBuffer:
             return
         rank = np.empty(len(self._names), np.int64)
         rank[sorted(range(len(self._names)), key=self._names.__getitem__)] = np.arange(len(self._names))
-        # each stream in time order (stable; a permutation only for a stream that is not)
         # each stream in time order (stable; a permutation only for a stream that is not; times
         # on disk are in order)
         perm = [None if _on_disk(t) or len(t) < 2 or bool(np.all(t[1:] >= t[:-1])) else np.argsort(t, kind="stable")
@@ -254,7 +253,8 @@ class MessageBuffer:
         # stride of WINDOW / 16 per stream made a building-day's 300 streams, each sampled 3
         # times, end in windows of a million messages)
         stride = max(1, self.WINDOW // (16 * max(len(ts), 1)))
-        sample = np.sort(np.concatenate([t.sample(stride) if _on_disk(t) else t[::stride] for t in ts]))   # with repeats: they count
+        # with repeats: they count
+        sample = np.sort(np.concatenate([t.sample(stride) if _on_disk(t) else t[::stride] for t in ts]))
         step = max(1, self.WINDOW // stride)
         return [*np.unique(sample[step::step]).tolist(), None]
 

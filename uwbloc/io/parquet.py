@@ -129,12 +129,12 @@ class TableWriter:
         self.tmp = self._ctx.__enter__()
         return self
 
-    def add(self, t: pa.Table, flush: bool = True) -> None:
-        """Buffer ``t``; ``flush=False``: no row group ends after it (the caller's unit, e.g. one
-        tag's rows in pieces, stays in the row group it would fill as one table)."""
+    def add(self, t: pa.Table) -> None:
+        """Buffer ``t``; a row group ends once the buffer holds ``row_group`` rows (inside a caller's
+        unit, e.g. a long tag, when that is longer)."""
         self.buf.append(t)
         self.rows += t.num_rows
-        if flush and self.rows >= self.row_group:
+        if self.rows >= self.row_group:
             self._flush()
 
     def _flush(self) -> None:

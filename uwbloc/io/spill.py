@@ -298,10 +298,10 @@ class StreamColumns:
         a = self.cols[name]
         if not isinstance(a, tuple):
             return a
-        raw, _ = a
-        if self._sorted.get(name) is None:
-            raise ValueError(f"column {name!r} was not checked for time order")
-        return DiskTimes(raw, self.name, self._sorted[name][1]) if self._sorted[name][0] else raw(self.name, 0, self._sorted[name][1])
+        if name not in self._sorted:
+            raise ValueError(f"column {name!r} is not a 1-D integer column (log times)")
+        in_order, n = self._sorted[name]
+        return DiskTimes(a[0], self.name, n) if in_order else a[0](self.name, 0, n)
 
     def __call__(self, lo: int, hi: int) -> list[bytes]:
         out = {}
