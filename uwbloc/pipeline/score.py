@@ -739,7 +739,7 @@ def _range_residuals(ctx: StageContext, applied: _AppliedRanges | None, truths: 
             A_u = np.array([anchors[k].position for k in node_u.tolist()], float).reshape(len(node_u), 3)
             truth, lever, height = truths[g], levers.get(g, np.zeros(3)), tag_h.get(g)
             # the tag's rows a slice at a time, in their order (row groups may end inside a tag): a
-            # building-day tag's 6.9 M residual rows are not built and held as one table
+            # building-day tag's 5.8 M residual rows are not built and held as one table
             flat, res, ok = _FlatZ(), np.empty(len(keep)), np.empty(len(keep), bool)
             for lo in range(0, len(keep), RESIDUAL_ROWS):
                 k, nk = keep[lo:lo + RESIDUAL_ROWS], node_k[lo:lo + RESIDUAL_ROWS]
