@@ -183,6 +183,13 @@ def read_table(path: str | Path, columns: list[str] | None = None) -> pa.Table:
         return f.read(columns=columns)
 
 
+def codes_in(codes: np.ndarray, values: np.ndarray, seen) -> np.ndarray:
+    """A piece's string codes (``values[codes]``, -1 null: :func:`dictionary_codes`) as codes
+    of ``seen`` (an ``Interner`` of the values of every piece so far, first seen; updated): a
+    long group read piece by piece gets one numbering; a null stays -1."""
+    return np.append(seen.remap(values[:-1].tolist()).astype(np.int64), -1)[codes]
+
+
 def dictionary_codes(tab: pa.Table, name: str) -> tuple[np.ndarray, np.ndarray]:
     """A string column as (int64 code per row, object array of the values with ``None`` last):
     ``values[codes]`` is the column (a null's code is -1). One Python string per distinct

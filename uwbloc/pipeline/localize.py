@@ -45,7 +45,7 @@ from uwbloc.core.estimators.params import DEFAULT_ALGORITHMS as _DEFAULT_ALGORIT
 from uwbloc.core.estimators.params import DEFAULTS
 from uwbloc.errors import ConfigError, StageInputError
 from uwbloc.io import parquet
-from uwbloc.io.parquet import dictionary_codes
+from uwbloc.io.parquet import codes_in, dictionary_codes
 from uwbloc.io.partitions import PartitionStore
 from uwbloc.io.spill import ArrayShelf, GroupArrays, Spill
 from uwbloc.io import mcap_encode as menc
@@ -240,7 +240,7 @@ class TagInputs:
         for tab in self.spill.batches(g, ["source", "set_index", "t_package"]):
             hi = lo + tab.num_rows
             if "source" in tab.column_names:
-                source_c[lo:hi] = _codes_in(*dictionary_codes(tab, "source"), sources)
+                source_c[lo:hi] = codes_in(*dictionary_codes(tab, "source"), sources)
             set_index[lo:hi] = _col(tab, "set_index")
             t_pkg[lo:hi] = _col(tab, "t_package")
             lo = hi
@@ -308,11 +308,11 @@ class TagRows:
     def append(self, tab: pa.Table, node_c, node_v, valid, d, sigma, t_node) -> None:
         """One piece of the tag's rows (in input order), with the arrays build() made of it."""
         if "reason" in tab.column_names:
-            reason = _codes_in(*dictionary_codes(tab, "reason"), self._reason)
+            reason = codes_in(*dictionary_codes(tab, "reason"), self._reason)
         else:
             reason = np.full(tab.num_rows, -1, np.int64)
         cols = {"valid": valid, "d": d, "sigma": sigma, "t_node": t_node,
-                "node": _codes_in(node_c, node_v, self._node), "set_index": _col(tab, "set_index"),
+                "node": codes_in(node_c, node_v, self._node), "set_index": _col(tab, "set_index"),
                 "reason": reason}
         for c, a in cols.items():
             self._files[c].append(self.group, a)
@@ -332,12 +332,6 @@ class TagRows:
         """Group ``group``'s files in ``folder`` (its tag's partition is complete)."""
         for c, _ in cls._COLUMNS:
             (Path(folder) / f"{group}.{c}").unlink(missing_ok=True)
-
-
-def _codes_in(codes: np.ndarray, values: np.ndarray, seen: Interner) -> np.ndarray:
-    """A piece's string codes (``values[codes]``, -1 null: :func:`dictionary_codes`) as codes
-    of ``seen`` (the values of every piece so far, first seen; updated); a null stays -1."""
-    return np.append(seen.remap(values[:-1].tolist()).astype(np.int64), -1)[codes]
 
 
 def _set_rows(src: np.ndarray, idx: np.ndarray, t_pkg: np.ndarray) -> tuple[np.ndarray, int]:

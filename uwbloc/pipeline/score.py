@@ -46,8 +46,9 @@ from uwbloc.core.groups import factorize_coded, group_rows
 from uwbloc.errors import ConfigError, StageInputError, UwblocError
 from uwbloc.io import mcap_encode as menc
 from uwbloc.io import parquet
-from uwbloc.io.parquet import dictionary_array, dictionary_codes
 from uwbloc.io.formats import get_truth_reader
+from uwbloc.io.formats._rangelog import Interner
+from uwbloc.io.parquet import codes_in, dictionary_array, dictionary_codes
 from uwbloc.io.formats.tum import write_tum
 from uwbloc.io.mcap_io import MessageBuffer
 from uwbloc.io.safe_names import safe_name
@@ -723,17 +724,13 @@ def _range_residuals(ctx: StageContext, applied: _AppliedRanges | None, truths: 
     figures: dict[str, dict] = {}
     with ctx.table_writer("range_residuals", schema) as w:
         for g, i in sorted((v, i) for i, v in enumerate(sp.values) if v is not None and v in truths):
-            tab = sp.read(i, [applied.tcol, "distance_m", "distance_raw_m", "valid", "node"])
-            n = tab.num_rows
-            t, d = _col(tab, applied.tcol, n), _col(tab, "distance_m", n)
-            raw = _col(tab, "distance_raw_m", n)
-            valid = np.asarray(tab.column("valid").to_numpy(zero_copy_only=False), bool)
-            node_c, node_v = dictionary_codes(tab, "node")
+            t, d, raw, valid, node_c, node_v = _tag_ranges(sp, i, applied.tcol)
             keep = np.flatnonzero(np.isin(node_v, list(anchors))[node_c] & np.isfinite(t) & np.isfinite(d))
             if not len(keep):
                 continue
             # node ids as order-preserving integer codes (factorize_coded): no Python string per range compared
             node_u, node_k = factorize_coded(node_c[keep], node_v)
+            del node_c
             o = np.lexsort((node_k, t[keep]))
             keep, node_k = keep[o], node_k[o]
             A_u = np.array([anchors[k].position for k in node_u.tolist()], float).reshape(len(node_u), 3)
@@ -756,6 +753,25 @@ def _range_residuals(ctx: StageContext, applied: _AppliedRanges | None, truths: 
             w.add(_residual_piece("", np.zeros(0, np.int64), np.zeros(0, object), e, np.zeros(0, bool), e, e,
                                   np.zeros(0, np.int64), e, e))
     return figures
+
+
+def _tag_ranges(sp: Spill, i: int, tcol: str) -> tuple:
+    """Group i's ranges of apply's table as (t, distance, raw distance, valid, node code, node
+    values with None last), filled a piece at a time (``Spill.batches``): a building-day tag's
+    6.9 M rows are never one Arrow table beside their numpy copies."""
+    m = sp.counts[i]
+    t, d, raw, valid, node_c = np.empty(m), np.empty(m), np.empty(m), np.empty(m, bool), np.empty(m, np.int64)
+    nodes = Interner()
+    lo = 0
+    for tab in sp.batches(i, [tcol, "distance_m", "distance_raw_m", "valid", "node"]):
+        hi, n = lo + tab.num_rows, tab.num_rows
+        t[lo:hi], d[lo:hi], raw[lo:hi] = _col(tab, tcol, n), _col(tab, "distance_m", n), _col(tab, "distance_raw_m", n)
+        valid[lo:hi] = np.asarray(tab.column("valid").to_numpy(zero_copy_only=False), bool)
+        node_c[lo:hi] = codes_in(*dictionary_codes(tab, "node"), nodes)
+        lo = hi
+    node_v = np.empty(len(nodes.values) + 1, dtype=object)
+    node_v[:-1] = nodes.values
+    return t, d, raw, valid, node_c, node_v
 
 
 class _FlatZ:
