@@ -68,11 +68,8 @@ def _artifacts(folder: Path) -> dict[str, str]:
     out = {}
     for p in sorted(folder.rglob("*")):
         if p.is_file() and "artifacts" in p.parts and p.name != ".lock":
-            h = hashlib.sha256()
             with open(p, "rb") as f:
-                while b := f.read(1 << 20):
-                    h.update(b)
-            out[p.relative_to(folder).as_posix()] = h.hexdigest()
+                out[p.relative_to(folder).as_posix()] = hashlib.file_digest(f, "sha256").hexdigest()
     return out
 
 

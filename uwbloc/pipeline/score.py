@@ -46,9 +46,9 @@ from uwbloc.core.groups import factorize_coded, group_rows
 from uwbloc.errors import ConfigError, StageInputError, UwblocError
 from uwbloc.io import mcap_encode as menc
 from uwbloc.io import parquet
+from uwbloc.io.parquet import codes_in, dictionary_array, dictionary_codes
 from uwbloc.io.formats import get_truth_reader
 from uwbloc.io.formats._rangelog import Interner
-from uwbloc.io.parquet import codes_in, dictionary_array, dictionary_codes
 from uwbloc.io.formats.tum import write_tum
 from uwbloc.io.mcap_io import MessageBuffer
 from uwbloc.io.safe_names import safe_name
