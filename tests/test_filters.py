@@ -327,3 +327,42 @@ def test_the_set_weights_cholesky_solves_like_lapack():
         bad = np.diag(np.r_[1.0, -1.0, np.ones(n - 2)])
         assert not kernels._cholesky(bad, np.empty((n, n)))
         assert not kernels._cholesky(np.zeros((n, n)), np.empty((n, n)))
+
+
+@pytest.mark.parametrize("loss,gate", [(0, np.inf), (1, 9.0), (2, 4.0)])
+def test_update_on_a_span_with_reused_buffers_equals_the_one_set_update(loss, gate):
+    """The filter loops' update (kernels.update_span_nb: ranges a0:b0 of whole arrays, work
+    arrays reused from set to set) gives exactly the bits of the one-set update_nb on sliced
+    copies, whatever an earlier, larger set left in the buffers."""
+    from uwbloc.core.estimators import kernels
+
+    rng = np.random.default_rng(5)
+    dim, S_ = 2, 4
+    anchors = np.array([[0.0, 0.0], [8.0, 0.0], [8.0, 6.0], [0.0, 6.0], [4.0, 9.0]])
+    dz = np.full(5, 1.2)
+    M = 40
+    r_anchor = rng.integers(0, 5, M).astype(np.int64)
+    pos = np.array([3.3, 2.2])
+    r_d = np.hypot(np.linalg.norm(anchors[r_anchor] - pos, axis=1), dz[r_anchor]) + rng.normal(0.0, 0.1, M)
+    r_d[[3, 10, 16]] += 2.5              # outliers, in the sets that have company
+    r_var = rng.uniform(0.01, 0.09, M)
+    bufs = kernels.update_scratch(8, S_)
+    for b in bufs:                       # garbage left by an earlier set
+        b[...] = rng.normal(size=b.shape) if b.dtype != np.bool_ else True
+    outs = [np.full(M, 7, np.int8)] + [np.full(M, np.nan) for _ in range(4)]
+    x0 = np.array([3.0, 2.5, 0.1, -0.2])
+    P0 = np.diag([0.5, 0.4, 0.1, 0.1])
+    for a0, b0 in [(0, 8), (8, 9), (9, 14), (14, 14), (14, 20)]:   # 8 ranges first: the buffers' size
+        x1, P1 = x0.copy(), P0.copy()
+        want = [o[a0:b0].copy() for o in outs]
+        r1 = kernels.update_nb(x1, P1, r_anchor[a0:b0].copy(), r_d[a0:b0].copy(), r_var[a0:b0].copy(), anchors, dz,
+                               dim, gate, loss, 1.5, 3, True, *want)
+        x2, P2 = x0.copy(), P0.copy()
+        r2 = kernels.update_span_nb(x2, P2, a0, b0, r_anchor, r_d, r_var, a0, anchors, dz, dim, gate, loss, 1.5, 3,
+                                    True, *outs, *bufs)
+        assert r1 == r2
+        assert np.array_equal(x1, x2) and np.array_equal(P1, P2)
+        for w, o in zip(want, outs):
+            assert np.array_equal(w, o[a0:b0], equal_nan=True)
+        if b0 > a0:
+            assert not np.array_equal(x2, x0)   # it updated

@@ -110,7 +110,7 @@ def weight_nb(r, loss, c):
 
 
 @nb.njit(cache=True)
-def _scalar_pass(x0, P0, H, y, var, w, keep, S_, xo, Po, PHt):
+def _scalar_pass(x0, P0, H, y, var, v0, m, w, keep, S_, xo, Po, PHt):
     """Kalman update of (x0, P0) with the kept ranges, processed one scalar at a time.
 
     With R diagonal and every H_j, y_j taken at the prior x^- (no re-linearisation), the
@@ -119,7 +119,8 @@ def _scalar_pass(x0, P0, H, y, var, w, keep, S_, xo, Po, PHt):
     matrix inverse; the innovation y_j is corrected for the earlier steps,
     y_j' = y_j - H_j (x - x^-), and yields the batch NIS and log det S as
     sum y_j'^2 / s_j' and sum log s_j' (innovations decomposition). Writes (xo, Po);
-    returns (nis, logdet).
+    returns (nis, logdet). The first ``m`` rows of ``H``, ``y``, ``w``, ``keep`` are the set's
+    (scratch buffers may be longer); its variances are ``var[v0:v0 + m]``.
     """
     for a in range(S_):
         xo[a] = x0[a]
@@ -127,11 +128,10 @@ def _scalar_pass(x0, P0, H, y, var, w, keep, S_, xo, Po, PHt):
             Po[a, b] = P0[a, b]
     nis = 0.0
     logdet = 0.0
-    m = H.shape[0]
     for k in range(m):
         if not keep[k]:
             continue
-        r = var[k] / w[k]
+        r = var[v0 + k] / w[k]
         yy = y[k]
         for a in range(S_):
             yy -= H[k, a] * (xo[a] - x0[a])
@@ -165,30 +165,52 @@ def update_nb(x, P, idx, d, var, anchors, dz, dim, gate, loss, loss_c, n_iter, u
     Returns (nis, dof, logdet S, n_full) of the update (zeros when nothing was used);
     n_full = ranges used with weight >= FULL_WEIGHT (0.5). The maths: ekf_normal.py (batch form, computed
     as sequential scalar updates: :func:`_scalar_pass`) and robust.py (gate, IRLS).
+
+    This is the one-set entry point (the online filter's): it allocates the work arrays and
+    calls :func:`update_span_nb`, which the filter loops call with buffers they reuse.
     """
     S_ = 2 * dim
     m = idx.shape[0]
-    H = np.zeros((m, S_))
-    y = np.zeros(m)
-    w = np.ones(m)
-    keep = np.zeros(m, dtype=np.bool_)
-    hrow = np.zeros(S_)
+    return update_span_nb(x, P, 0, m, idx, d, var, 0, anchors, dz, dim, gate, loss, loss_c, n_iter, use_gate,
+                          out_status, out_innov, out_weight, out_rnis, out_s, *update_scratch(m, S_))
+
+
+@nb.njit(cache=True)
+def update_scratch(m, S_):
+    """Work arrays of :func:`update_span_nb` for sets of up to ``m`` ranges."""
+    return (np.zeros((max(m, 1), S_)), np.zeros(max(m, 1)), np.ones(max(m, 1)), np.zeros(max(m, 1), dtype=np.bool_),
+            np.zeros(S_), np.empty(S_), np.empty((S_, S_)), np.empty(S_))
+
+
+@nb.njit(cache=True)
+def update_span_nb(x, P, a0, b0, r_anchor, r_d, var, v0, anchors, dz, dim, gate, loss, loss_c, n_iter, use_gate,
+                   out_status, out_innov, out_weight, out_rnis, out_s, H, y, w, keep, hrow, xo, Po, PHt):
+    """:func:`update_nb` on the ranges ``a0:b0`` of whole arrays (``r_anchor``, ``r_d`` and the
+    outputs; their variances ``var[v0:v0 + b0 - a0]``), with work arrays from
+    :func:`update_scratch`. The same arithmetic in the same order: a filter pass calls it once
+    per epoch without slicing its arrays or allocating (allocation cost about a third of the
+    separated filter's time per range)."""
+    S_ = 2 * dim
+    m = b0 - a0
+    for k in range(m):
+        w[k] = 1.0
+        keep[k] = False
     nk = 0
     for k in range(m):
-        h = range_and_jacobian_nb(x, anchors, dz, idx[k], dim, hrow)
-        y[k] = d[k] - h
-        s = var[k]
+        h = range_and_jacobian_nb(x, anchors, dz, r_anchor[a0 + k], dim, hrow)
+        y[k] = r_d[a0 + k] - h
+        s = var[v0 + k]
         for a in range(S_):
             H[k, a] = hrow[a]
         for a in range(dim):
             for b in range(dim):
                 s += hrow[a] * P[a, b] * hrow[b]
-        out_innov[k] = y[k]
-        out_rnis[k] = y[k] * y[k] / s
-        out_s[k] = s
-        if use_gate and out_rnis[k] > gate:
-            out_status[k] = 2
-            out_weight[k] = 0.0
+        out_innov[a0 + k] = y[k]
+        out_rnis[a0 + k] = y[k] * y[k] / s
+        out_s[a0 + k] = s
+        if use_gate and out_rnis[a0 + k] > gate:
+            out_status[a0 + k] = 2
+            out_weight[a0 + k] = 0.0
         else:
             keep[k] = True
             nk += 1
@@ -203,20 +225,17 @@ def update_nb(x, P, idx, d, var, anchors, dz, dim, gate, loss, loss_c, n_iter, u
         for k in range(m):
             w[k] = 1.0
     iters = n_iter if (loss > 0 and nk > 1) else 1
-    xo = np.empty(S_)
-    Po = np.empty((S_, S_))
-    PHt = np.empty(S_)
     nis = 0.0
     logdet = 0.0
     for it in range(iters):
-        nis, logdet = _scalar_pass(x, P, H, y, var, w, keep, S_, xo, Po, PHt)
+        nis, logdet = _scalar_pass(x, P, H, y, var, v0, m, w, keep, S_, xo, Po, PHt)
         if it < iters - 1:
             for k in range(m):
                 if keep[k]:
                     e = y[k]
                     for a in range(S_):
                         e -= H[k, a] * (xo[a] - x[a])
-                    wa = weight_nb(e / np.sqrt(var[k]), loss, loss_c)
+                    wa = weight_nb(e / np.sqrt(var[v0 + k]), loss, loss_c)
                     w[k] = wa if wa > 1e-12 else 1e-12
     for a in range(S_):
         x[a] = xo[a]
@@ -225,8 +244,8 @@ def update_nb(x, P, idx, d, var, anchors, dz, dim, gate, loss, loss_c, n_iter, u
     n_full = 0
     for k in range(m):
         if keep[k]:
-            out_weight[k] = w[k]
-            out_status[k] = 0 if w[k] >= FULL_WEIGHT else 3
+            out_weight[a0 + k] = w[k]
+            out_status[a0 + k] = 0 if w[k] >= FULL_WEIGHT else 3
             if w[k] >= FULL_WEIGHT:
                 n_full += 1
     return nis, nk, logdet, n_full
@@ -393,6 +412,11 @@ def filter_epochs(t_ep, ep_ptr, r_anchor, r_d, r_var, anchors, dz, dim, x0, P0, 
     run = run0
     resets = 0
     wset = np.ones(M)
+    m_max = 1
+    for e in range(e0, E):
+        m_max = max(m_max, ep_ptr[e + 1] - ep_ptr[e])
+    H, y, w, keep, hrow, xo, Po, PHt = update_scratch(m_max, S_)
+    vw = np.empty(m_max)
     set_end = e0          # by_set: epochs e < set_end belong to the set whose weights are in wset
     set_multi = False     # ... and that set has more than one range (else: per-range weights)
     for e in range(e0, E):
@@ -427,10 +451,11 @@ def filter_epochs(t_ep, ep_ptr, r_anchor, r_d, r_var, anchors, dz, dim, x0, P0, 
                     P[dim + i, dim + i] += reset_vvar
             if set_multi:
                 # weights from the set (set_weights_nb): the update takes R / w, no per-range loss
-                vw = r_var[a:b] / wset[a:b]
-                nv, nd, ld, nf = update_nb(x, P, r_anchor[a:b], r_d[a:b], vw, anchors, dz, dim, gate, 0,
-                                           loss_c, 1, use_gate, status[a:b], innov[a:b], weight[a:b], rnis[a:b],
-                                           rs[a:b])
+                for k in range(a, b):
+                    vw[k - a] = r_var[k] / wset[k]
+                nv, nd, ld, nf = update_span_nb(x, P, a, b, r_anchor, r_d, vw, 0, anchors, dz, dim, gate, 0,
+                                                loss_c, 1, use_gate, status, innov, weight, rnis, rs,
+                                                H, y, w, keep, hrow, xo, Po, PHt)
                 nf = 0
                 for k in range(a, b):
                     if status[k] == 0:
@@ -441,9 +466,9 @@ def filter_epochs(t_ep, ep_ptr, r_anchor, r_d, r_var, anchors, dz, dim, x0, P0, 
                         else:
                             nf += 1
             else:
-                nv, nd, ld, nf = update_nb(x, P, r_anchor[a:b], r_d[a:b], r_var[a:b], anchors, dz, dim, gate, loss,
-                                           loss_c, n_iter, use_gate, status[a:b], innov[a:b], weight[a:b], rnis[a:b],
-                                           rs[a:b])
+                nv, nd, ld, nf = update_span_nb(x, P, a, b, r_anchor, r_d, r_var, a, anchors, dz, dim, gate, loss,
+                                                loss_c, n_iter, use_gate, status, innov, weight, rnis, rs,
+                                                H, y, w, keep, hrow, xo, Po, PHt)
             # lost = some ranges rejected and fewer than min_full (or all present) fully used
             if nf < b - a and nf < min_full:
                 run += 1
@@ -648,6 +673,10 @@ def grid_kernel(t_ep, ep_ptr, ep_set, r_anchor, r_d, r_var0, anchors, dz, dim, x
     wt = np.zeros(M)
     rn = np.zeros(M)
     rsv = np.zeros(M)
+    m_max = 1
+    for e in range(e0, E):
+        m_max = max(m_max, ep_ptr[e + 1] - ep_ptr[e])
+    H, y, w, keep, hrow, xo, Po, PHt = update_scratch(m_max, S_)
     for g in range(G):
         x = x0.copy()
         P = P0.copy()
@@ -675,8 +704,8 @@ def grid_kernel(t_ep, ep_ptr, ep_set, r_anchor, r_d, r_var0, anchors, dz, dim, x
                     for i in range(dim):
                         P[i, i] += reset_var
                         P[dim + i, dim + i] += reset_vvar
-                nv, nd, ld, nf = update_nb(x, P, r_anchor[a:b], r_d[a:b], rv[a:b], anchors, dz, dim, gate, loss, loss_c,
-                                       n_iter, use_gate, st[a:b], inn[a:b], wt[a:b], rn[a:b], rsv[a:b])
+                nv, nd, ld, nf = update_span_nb(x, P, a, b, r_anchor, r_d, rv, a, anchors, dz, dim, gate, loss, loss_c,
+                                                n_iter, use_gate, st, inn, wt, rn, rsv, H, y, w, keep, hrow, xo, Po, PHt)
                 if nf < b - a and nf < dim:
                     run += 1
                 else:
