@@ -514,6 +514,12 @@ def unit_map(fn: Callable[[Callable, list], Iterator] | None) -> Iterator[None]:
         _UNIT_MAP.reset(token)
 
 
+def units_run_here(n: int, local: bool = False) -> bool:
+    """True when :func:`map_units` with these ``n`` and ``local`` runs the units in this
+    process (no cluster's unit map is set, or it would not be used)."""
+    return _UNIT_MAP.get() is None or local or n < 2
+
+
 def map_units(unit: Callable[[Any], Any], jobs: Iterable, n: int, local: bool = False,
               here: Callable[[Any], Any] | None = None) -> Iterator:
     """``unit(job)`` for every job, results in job order: through the context's unit map (a
@@ -521,10 +527,9 @@ def map_units(unit: Callable[[Any], Any], jobs: Iterable, n: int, local: bool = 
     else here, one job at a time, through ``here`` when given (the same unit with this
     process's caches). ``jobs`` may be a generator: the map takes jobs as it has room for them
     (here one at a time; a cluster a few per worker), so they need not all be in memory."""
-    m = _UNIT_MAP.get()
-    if m is None or local or n < 2:
+    if units_run_here(n, local):
         return map(here or unit, jobs)
-    return m(unit, iter(jobs))
+    return _UNIT_MAP.get()(unit, iter(jobs))
 
 
 def load_stages() -> None:

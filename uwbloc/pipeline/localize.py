@@ -29,8 +29,12 @@ experiments: the bound per set along the true path), ``localize.mcap``:
 
 from __future__ import annotations
 
+import os
 import sys
 from collections import Counter
+from collections.abc import Iterator
+from contextlib import nullcontext
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -52,7 +56,7 @@ from uwbloc.io import mcap_encode as menc
 from uwbloc.io.formats import get_truth_reader
 from uwbloc.io.formats._rangelog import Interner
 from uwbloc.io.mcap_io import to_ns
-from uwbloc.pipeline.base import Output, Stage, StageContext, map_units, register
+from uwbloc.pipeline.base import Output, Stage, StageContext, map_units, register, units_run_here
 from uwbloc.schemas.foxglove import anchor_scene
 from uwbloc.schemas.trajectory import ANCHORS, PCRLB, RANGES_USED, TRAJECTORY, TUNING
 
@@ -433,10 +437,14 @@ def _run(ctx: StageContext) -> dict:
         jobs = (units.job(key, items.pop(key)) for key, _ in todo)
     else:                   # one tag's input at a time
         jobs = (units.job(key, per_tag.build(i)) for key, i in todo)
-    done = map_units(_unit, jobs, len(todo), local=units.has_joint(), here=units.here)
-    for (key, i), doc in zip(todo, ctx.progress(done, total=len(todo), description="localize per tag")):
-        docs[key] = doc
-        TagRows.remove(spill.folder / "rows", per_tag.groups[i])   # its scratch rows: the partition has its results
+    ahead = not units.has_joint() and units_run_here(len(todo)) and len(todo) > 1 and _cores() > 1
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="uwbloc-setup") if ahead else nullcontext() as pool:
+        if pool is not None:
+            jobs = _set_up_ahead(exp, p, jobs, pool)
+        done = map_units(_unit, jobs, len(todo), local=units.has_joint(), here=units.here)
+        for (key, i), doc in zip(todo, ctx.progress(done, total=len(todo), description="localize per tag")):
+            docs[key] = doc
+            TagRows.remove(spill.folder / "rows", per_tag.groups[i])   # its scratch rows: the partition has its results
     del units
     spill.remove()
     _assemble(ctx, exp, p, store, [(key, docs[key]) for key in keys], per_tag, summary)
@@ -499,6 +507,45 @@ CHUNK_SETS = 1 << 13   # sets per time chunk of a tag's filters and bound (about
 _OUTPUT_COLUMNS = ("set_index", "t_package", "slot", "n_slots", "t_node", "node", "distance_m", "valid", "reason",
                    "sigma_m")   # what TagInputs.build reads of a tag's group, a piece at a time (range_times: t_node,
                                 # else the slots); its set numbering reads source, set_index and t_package first
+
+
+SETUP_AHEAD_CELLS = 1 << 22   # (sets x anchors) up to which a tag's set-up runs ahead in a thread: its
+                              # input (about 40 bytes a cell, ~170 MB here) is then held beside the
+                              # current tag's. A longer tag's set-up is a small part of its own time
+                              # (the identification reads at most its first 20 000 ranges).
+
+
+def _cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:   # not on Linux
+        return os.cpu_count() or 1
+
+
+def _set_up_ahead(exp: Experiment, p: dict, jobs: Iterator[dict], pool: ThreadPoolExecutor) -> Iterator[dict]:
+    """The jobs, each with its tag's set-up (:func:`_setup`: the noise identification, the
+    tuning grid) as ``pre``, computed in ``pool``'s thread one tag ahead: while this process
+    runs one tag's estimators, bound and writes, the thread identifies the next tag's noise
+    (the numba kernels release the GIL), so the stage uses two cores. A set-up is a pure
+    function of its tag's input and the stage's parameters, with its own warnings, so the
+    results and their order are those of one tag after the other. Tags of more than
+    ``SETUP_AHEAD_CELLS`` are set up in their turn, as before (only one input in memory)."""
+    prev: tuple[dict, Future | None] | None = None
+    for job in jobs:
+        inp = job["inp"]
+        fut = pool.submit(_setup, exp, p, inp) if inp.n_sets * inp.n_anchors <= SETUP_AHEAD_CELLS else None
+        if prev is not None:
+            yield _with_setup(*prev)
+        prev = (job, fut)
+    if prev is not None:
+        yield _with_setup(*prev)
+
+
+def _with_setup(job: dict, fut: Future | None) -> dict:
+    if fut is not None:
+        job["pre"] = fut.result()
+        del job["inp"]   # the set-up's copy (with the identified sigma) replaces it
+    return job
 
 
 def _setup(exp: Experiment, p: dict, inp) -> tuple:

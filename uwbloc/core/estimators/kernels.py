@@ -17,6 +17,9 @@ them. The maths of each kernel is documented in the module that uses it:
 Why numba: the filters are sequential recursions (each step needs the previous posterior),
 so numpy cannot vectorise them over time; a plain-Python loop with small numpy matrices
 costs tens of microseconds per step (as filterpy does), the compiled loop about one.
+Every kernel is compiled ``nogil``: it touches no Python object, so a thread can run one
+while the interpreter goes on (the localize stage sets the next tag's noise up in a thread
+while it estimates the current one: ``uwbloc.pipeline.localize._set_up_ahead``).
 """
 
 from __future__ import annotations
@@ -33,7 +36,7 @@ import numpy as np
 # the cache is invalidated by this file's changes, not by another module's.
 FULL_WEIGHT = 0.5
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def predict_nb(x, P, dt, dim, sigma_a, model):
     """In place: x <- F x, P <- F P F^T + Q (explicit loops: F is identity plus a dt block)."""
     S = 2 * dim
@@ -59,7 +62,7 @@ def predict_nb(x, P, dt, dim, sigma_a, model):
         P[dim + i, dim + i] += qc
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def predict_rows_nb(X, P, dt, dim, sigma_a, model):
     """In place, row by row: (X[i], P[i]) predicted over dt[i] where dt[i] > 0 (the reported
     states to their set times; a Python loop of matrix products cost ~16 us a set)."""
@@ -68,7 +71,7 @@ def predict_rows_nb(X, P, dt, dim, sigma_a, model):
             predict_nb(X[i], P[i], dt[i], dim, sigma_a, model)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def range_and_jacobian_nb(x, anchors, dz, j, dim, Hrow):
     """Return h_j(x); write dh_j/dx into Hrow (length 2*dim, velocity part zero)."""
     r2 = 0.0
@@ -86,7 +89,7 @@ def range_and_jacobian_nb(x, anchors, dz, j, dim, Hrow):
     return r
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def weight_nb(r, loss, c):
     """IRLS weight psi(r)/r for a standardised residual r: losses.py's ``weight`` with its
     integer codes (0 none, 1 Huber, 2 Geman-McClure, 3 Hampel (c, 2c, 4c))."""
@@ -109,7 +112,7 @@ def weight_nb(r, loss, c):
     return 1.0
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _scalar_pass(x0, P0, H, y, var, v0, m, w, keep, S_, xo, Po, PHt):
     """Kalman update of (x0, P0) with the kept ranges, processed one scalar at a time.
 
@@ -152,7 +155,7 @@ def _scalar_pass(x0, P0, H, y, var, v0, m, w, keep, S_, xo, Po, PHt):
     return nis, logdet
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def update_nb(x, P, idx, d, var, anchors, dz, dim, gate, loss, loss_c, n_iter, use_gate,
               out_status, out_innov, out_weight, out_rnis, out_s):
     """EKF update of (x, P) in place with the ranges d[k] to anchors idx[k] (one set).
@@ -175,14 +178,14 @@ def update_nb(x, P, idx, d, var, anchors, dz, dim, gate, loss, loss_c, n_iter, u
                           out_status, out_innov, out_weight, out_rnis, out_s, *update_scratch(m, S_))
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def update_scratch(m, S_):
     """Work arrays of :func:`update_span_nb` for sets of up to ``m`` ranges."""
     return (np.zeros((max(m, 1), S_)), np.zeros(max(m, 1)), np.ones(max(m, 1)), np.zeros(max(m, 1), dtype=np.bool_),
             np.zeros(S_), np.empty(S_), np.empty((S_, S_)), np.empty(S_))
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def update_span_nb(x, P, a0, b0, r_anchor, r_d, var, v0, anchors, dz, dim, gate, loss, loss_c, n_iter, use_gate,
                    out_status, out_innov, out_weight, out_rnis, out_s, H, y, w, keep, hrow, xo, Po, PHt):
     """:func:`update_nb` on the ranges ``a0:b0`` of whole arrays (``r_anchor``, ``r_d`` and the
@@ -251,7 +254,7 @@ def update_span_nb(x, P, a0, b0, r_anchor, r_d, var, v0, anchors, dz, dim, gate,
     return nis, nk, logdet, n_full
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def set_weights_nb(x, P, t_now, t_ep, ep_ptr, e_lo, e_hi, r_anchor, r_d, r_var, anchors, dz, dim, sigma_a, model,
                    loss, loss_c, n_iter, w_out):
     """Robust weights of one set's ranges (epochs e_lo..e_hi-1, each at its own time) from a
@@ -336,7 +339,7 @@ def set_weights_nb(x, P, t_now, t_ep, ep_ptr, e_lo, e_hi, r_anchor, r_d, r_var, 
         w_out[a0 + kk] = w[kk]
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _cholesky(A, C):
     """Lower Cholesky factor of the symmetric ``A`` into ``C``; False when ``A`` is not
     numerically positive definite. Written out because numba's ``np.linalg`` calls (LAPACK
@@ -359,7 +362,7 @@ def _cholesky(A, C):
     return True
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _cholesky_solve(C, b, out):
     """``out`` = A^-1 b for A = C C^T (``C`` from :func:`_cholesky`)."""
     n = C.shape[0]
@@ -375,7 +378,7 @@ def _cholesky_solve(C, b, out):
         out[i] = s / C[i, i]
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def filter_epochs(t_ep, ep_ptr, r_anchor, r_d, r_var, anchors, dz, dim, x0, P0, e0, t0,
                   sigma_a, model, gate, loss, loss_c, n_iter, gate_reset, reset_var, reset_vvar, min_full, store_pred,
                   ep_set, by_set, run0):
@@ -514,7 +517,7 @@ def run_filter(*, t_ep, ep_ptr, r_anchor, r_d, r_var, anchors, dz, dim, x0, P0, 
                                        ep_set is not None, int(run0)))
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def rts_nb(t_ep, xf, Pf, xp, Pp, e_first, dim, sigma_a, model):
     """Rauch-Tung-Striebel backward pass over the filter's stored epochs:
 
@@ -604,7 +607,7 @@ def rts_nb(t_ep, xf, Pf, xp, Pp, e_first, dim, sigma_a, model):
     return xs, Ps
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def bound_forward_nb(st, sk, sj, pos, anchors, dz, sigma, P0, t_init, dim, sigma_a, model):
     """The forward recursion of :func:`uwbloc.core.estimators.pcrlb.kind_bounds`: the PCRLB's
     information recursion in covariance form along the true trajectory, one step per time
@@ -659,7 +662,7 @@ def bound_forward_nb(st, sk, sj, pos, anchors, dz, sigma, P0, t_init, dim, sigma
     return Pp, Pf
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def grid_kernel(t_ep, ep_ptr, ep_set, r_anchor, r_d, r_var0, anchors, dz, dim, x0, P0, e0, t0, sigma_a0, model,
                 gate, loss, loss_c, n_iter, gate_reset, reset_var, reset_vvar, qf, rf, truth_set, has_truth):
     """For each grid point g: (sum squared position error, n scored, loglik, sum NIS, dof)."""
@@ -731,7 +734,7 @@ def grid_kernel(t_ep, ep_ptr, ep_set, r_anchor, r_d, r_var0, anchors, dz, dim, x
     return out
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def grid_plain_kernel(t_ep, ep_ptr, ep_set, r_anchor, r_d, r_var0, anchors, dz, dim, x0, P0, e0, t0, sigma_a0, model,
                       qf, rf, truth_set, has_truth):
     """The plain normal-form EKF (no gate, no robust loss) for G grid points at once.
