@@ -29,6 +29,7 @@ experiments: the bound per set along the true path), ``localize.mcap``:
 
 from __future__ import annotations
 
+import ctypes
 import os
 import sys
 from collections import Counter
@@ -445,6 +446,8 @@ def _run(ctx: StageContext) -> dict:
         for (key, i), doc in zip(todo, ctx.progress(done, total=len(todo), description="localize per tag")):
             docs[key] = doc
             TagRows.remove(spill.folder / "rows", per_tag.groups[i])   # its scratch rows: the partition has its results
+    if ahead:
+        _release_free_heap()
     del units
     spill.remove()
     _assemble(ctx, exp, p, store, [(key, docs[key]) for key in keys], per_tag, summary)
@@ -539,6 +542,17 @@ def _set_up_ahead(exp: Experiment, p: dict, jobs: Iterator[dict], pool: ThreadPo
         prev = (job, fut)
     if prev is not None:
         yield _with_setup(*prev)
+
+
+def _release_free_heap() -> None:
+    """Give the C heap's free pages back to the system (glibc's ``malloc_trim``) once the set-up
+    thread is done: its own malloc arena keeps what it freed, which added ~45 MB to the 10^6-set
+    slice's peak in the assembly that follows (816 560 -> 771 368 kB). Nothing where the C
+    library has no such call."""
+    try:
+        ctypes.CDLL(None).malloc_trim(0)
+    except (OSError, AttributeError):   # not glibc
+        pass
 
 
 def _with_setup(job: dict, fut: Future | None) -> dict:
