@@ -279,12 +279,13 @@ def test_a_tag_built_piece_by_piece_writes_the_same_bytes(tmp_path, monkeypatch)
     assert not (e / "artifacts/localize/.parts").exists()
 
 
-def test_the_next_tags_set_up_runs_ahead_in_a_thread_with_the_same_bytes(tmp_path, monkeypatch):
-    """localize sets the next tag's noise up in a thread while it estimates the current tag
+def test_the_next_tags_set_up_runs_ahead_in_threads_with_the_same_bytes(tmp_path, monkeypatch):
+    """localize sets the next tags' noise up in threads while it estimates the current tag
     (localize._set_up_ahead, the numba kernels releasing the GIL). Every tag's set-up then runs
-    in that thread, the artifacts are byte-identical to the one-tag-after-the-other run's
-    (tags too long to run ahead: SETUP_AHEAD_CELLS = 0), and a set-up that fails in the thread
-    fails the stage with its own error."""
+    in those threads, within the budget of (sets x anchors) waiting, a tag over it in the
+    stage's own thread; the artifacts are byte-identical to the one-tag-after-the-other run's
+    (SETUP_AHEAD_CELLS = 0: no tag ahead), and a set-up that fails in a thread fails the stage
+    with its own error."""
     import threading
 
     from uwbloc.io.building_experiment import BuildingOptions, write_building
@@ -296,32 +297,39 @@ def test_the_next_tags_set_up_runs_ahead_in_a_thread_with_the_same_bytes(tmp_pat
     write_building(e, BuildingOptions(seed=6, tags=4, hours=40 / 3600))
     for stage in ("ingest", "stamp", "trim", "apply"):
         run_stage(e, stage, quiet=True)
-    where: list[tuple[str, str]] = []
+    where: dict[str, tuple[str, int]] = {}
     setup = localize._setup
 
     def recorded(exp, p, inp):
-        where.append((inp.tag, threading.current_thread().name))
+        where[inp.tag] = (threading.current_thread().name, inp.n_sets * inp.n_anchors)
         return setup(exp, p, inp)
 
     monkeypatch.setattr(localize, "_setup", recorded)
     monkeypatch.setattr(localize, "_cores", lambda: 2)
     monkeypatch.setattr(localize, "SETUP_AHEAD_CELLS", 0)
     run_stage(e, "localize", force=True, quiet=True)
-    assert len(where) == 4 and all(name == threading.main_thread().name for _, name in where)
-    want, order = _localize_bytes(e), [t for t, _ in where]
-    where.clear()
-    monkeypatch.setattr(localize, "SETUP_AHEAD_CELLS", 1 << 22)
-    run_stage(e, "localize", force=True, quiet=True)
-    assert [t for t, _ in where] == order           # submitted in the stage's tag order
-    assert all(name.startswith("uwbloc-setup") for _, name in where), where
-    got = _localize_bytes(e)
-    assert got.keys() == want.keys() and [k for k in want if got[k] != want[k]] == []
+    assert len(where) == 4 and all(name == threading.main_thread().name for name, _ in where.values())
+    want, cells = _localize_bytes(e), {t: c for t, (_, c) in where.items()}
+    one = max(cells.values())
+    # the budget: every tag ahead; room for one tag at a time; no room (each tag in its turn)
+    for budget, ahead in ((1 << 22, set(cells)), (one, {t for t, c in cells.items() if c <= one}),
+                          (one - 1, {t for t, c in cells.items() if c < one})):
+        where.clear()
+        monkeypatch.setattr(localize, "SETUP_AHEAD_CELLS", budget)
+        run_stage(e, "localize", force=True, quiet=True)
+        assert {t for t, (name, _) in where.items() if name.startswith("uwbloc-setup")} == ahead, where
+        assert set(where) == set(cells)
+        got = _localize_bytes(e)
+        assert got.keys() == want.keys() and [k for k in want if got[k] != want[k]] == []
+
+    failing = sorted(cells)[2]
 
     def broken(exp, p, inp):
-        if inp.tag == order[2]:
+        if inp.tag == failing:
             raise RuntimeError(f"set-up of {inp.tag} failed")
         return setup(exp, p, inp)
 
     monkeypatch.setattr(localize, "_setup", broken)
-    with pytest.raises(RuntimeError, match="set-up of .* failed"):
+    monkeypatch.setattr(localize, "SETUP_AHEAD_CELLS", 1 << 22)
+    with pytest.raises(RuntimeError, match=f"set-up of {failing} failed"):
         run_stage(e, "localize", force=True, quiet=True)

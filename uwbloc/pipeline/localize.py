@@ -32,7 +32,7 @@ from __future__ import annotations
 import ctypes
 import os
 import sys
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Iterator
 from contextlib import nullcontext
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -439,9 +439,10 @@ def _run(ctx: StageContext) -> dict:
     else:                   # one tag's input at a time
         jobs = (units.job(key, per_tag.build(i)) for key, i in todo)
     ahead = not units.has_joint() and units_run_here(len(todo)) and len(todo) > 1 and _cores() > 1
-    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="uwbloc-setup") if ahead else nullcontext() as pool:
+    threads = min(_cores(), SETUP_THREADS)
+    with ThreadPoolExecutor(max_workers=threads, thread_name_prefix="uwbloc-setup") if ahead else nullcontext() as pool:
         if pool is not None:
-            jobs = _set_up_ahead(exp, p, jobs, pool)
+            jobs = _set_up_ahead(exp, p, jobs, pool, threads)
         done = map_units(_unit, jobs, len(todo), local=units.has_joint(), here=units.here)
         for (key, i), doc in zip(todo, ctx.progress(done, total=len(todo), description="localize per tag")):
             docs[key] = doc
@@ -512,10 +513,12 @@ _OUTPUT_COLUMNS = ("set_index", "t_package", "slot", "n_slots", "t_node", "node"
                                 # else the slots); its set numbering reads source, set_index and t_package first
 
 
-SETUP_AHEAD_CELLS = 1 << 22   # (sets x anchors) up to which a tag's set-up runs ahead in a thread: its
-                              # input (about 40 bytes a cell, ~170 MB here) is then held beside the
-                              # current tag's. A longer tag's set-up is a small part of its own time
-                              # (the identification reads at most its first 20 000 ranges).
+SETUP_THREADS = 4             # set-up threads at most (one per core up to that; 2 measured, on 2 cores)
+SETUP_AHEAD_CELLS = 1 << 22   # (sets x anchors) of the tags set up ahead at once, and of any one: their
+                              # inputs (about 40 bytes a cell, ~170 MB in all) are held beside the
+                              # current tag's. A longer tag is set up in its turn: its set-up is a small
+                              # part of its own time (the identification reads at most its first
+                              # 20 000 ranges).
 
 
 def _cores() -> int:
@@ -525,28 +528,41 @@ def _cores() -> int:
         return os.cpu_count() or 1
 
 
-def _set_up_ahead(exp: Experiment, p: dict, jobs: Iterator[dict], pool: ThreadPoolExecutor) -> Iterator[dict]:
+def _set_up_ahead(exp: Experiment, p: dict, jobs: Iterator[dict], pool: ThreadPoolExecutor,
+                  depth: int) -> Iterator[dict]:
     """The jobs, each with its tag's set-up (:func:`_setup`: the noise identification, the
-    tuning grid) as ``pre``, computed in ``pool``'s thread one tag ahead: while this process
-    runs one tag's estimators, bound and writes, the thread identifies the next tag's noise
-    (the numba kernels release the GIL), so the stage uses two cores. A set-up is a pure
-    function of its tag's input and the stage's parameters, with its own warnings, so the
-    results and their order are those of one tag after the other. Tags of more than
-    ``SETUP_AHEAD_CELLS`` are set up in their turn, as before (only one input in memory)."""
-    prev: tuple[dict, Future | None] | None = None
+    tuning grid) as ``pre``, computed in ``pool``'s threads up to ``depth`` tags ahead: while
+    this process runs one tag's estimators, bound and writes, the threads identify the next
+    tags' noise (the numba kernels release the GIL), so the stage uses every core. On the
+    100-tag 10^6-set slice, one thread on 2 cores left the stage waiting 32-33 s for set-ups
+    (localize 101-102 s), two threads 2-6 s (82.5-83.4 s), at the same peak memory. A set-up is
+    a pure function of its tag's input and the stage's parameters, with its own warnings, so
+    the results and their order are those of one tag after the other. Tags are set up ahead
+    while their (sets x anchors) add up to at most ``SETUP_AHEAD_CELLS``; a longer tag is set
+    up in its turn, as before (only its input in memory)."""
+    waiting: deque[tuple[dict, Future, int]] = deque()
+    cells = 0
     for job in jobs:
         inp = job["inp"]
-        fut = pool.submit(_setup, exp, p, inp) if inp.n_sets * inp.n_anchors <= SETUP_AHEAD_CELLS else None
-        if prev is not None:
-            yield _with_setup(*prev)
-        prev = (job, fut)
-    if prev is not None:
-        yield _with_setup(*prev)
+        c = inp.n_sets * inp.n_anchors
+        if c > SETUP_AHEAD_CELLS:   # too long to wait ahead: set up in its turn
+            while waiting:
+                yield _with_setup(*waiting.popleft()[:2])
+            yield job
+            continue
+        waiting.append((job, pool.submit(_setup, exp, p, inp), c))
+        cells += c
+        while len(waiting) > depth or cells > SETUP_AHEAD_CELLS:
+            j, fut, c0 = waiting.popleft()
+            cells -= c0
+            yield _with_setup(j, fut)
+    while waiting:
+        yield _with_setup(*waiting.popleft()[:2])
 
 
 def _release_free_heap() -> None:
     """Give the C heap's free pages back to the system (glibc's ``malloc_trim``) once the set-up
-    thread is done: its own malloc arena keeps what it freed, which added ~45 MB to the 10^6-set
+    threads are done: their malloc arenas keep what they freed, which added ~45 MB to the 10^6-set
     slice's peak in the assembly that follows (816 560 -> 771 368 kB). Nothing where the C
     library has no such call."""
     try:
@@ -555,10 +571,9 @@ def _release_free_heap() -> None:
         pass
 
 
-def _with_setup(job: dict, fut: Future | None) -> dict:
-    if fut is not None:
-        job["pre"] = fut.result()
-        del job["inp"]   # the set-up's copy (with the identified sigma) replaces it
+def _with_setup(job: dict, fut: Future) -> dict:
+    job["pre"] = fut.result()
+    del job["inp"]   # the set-up's copy (with the identified sigma) replaces it
     return job
 
 

@@ -18,7 +18,7 @@ Why numba: the filters are sequential recursions (each step needs the previous p
 so numpy cannot vectorise them over time; a plain-Python loop with small numpy matrices
 costs tens of microseconds per step (as filterpy does), the compiled loop about one.
 Every kernel is compiled ``nogil``: it touches no Python object, so a thread can run one
-while the interpreter goes on (the localize stage sets the next tag's noise up in a thread
+while the interpreter goes on (the localize stage sets the next tags' noise up in threads
 while it estimates the current one: ``uwbloc.pipeline.localize._set_up_ahead``).
 """
 
