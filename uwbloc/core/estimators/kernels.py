@@ -191,8 +191,9 @@ def update_span_nb(x, P, a0, b0, r_anchor, r_d, var, v0, anchors, dz, dim, gate,
     """:func:`update_nb` on the ranges ``a0:b0`` of whole arrays (``r_anchor``, ``r_d`` and the
     outputs; their variances ``var[v0:v0 + b0 - a0]``), with work arrays from
     :func:`update_scratch`. The same arithmetic in the same order: a filter pass calls it once
-    per epoch without slicing its arrays or allocating (allocation cost about a third of the
-    separated filter's time per range)."""
+    per epoch without slicing its arrays or allocating (the noise identification's passes,
+    separated form, took about a quarter less time without them: 0.18-0.21 -> 0.13-0.15 s a
+    tag of 1000 simulated sets)."""
     S_ = 2 * dim
     m = b0 - a0
     for k in range(m):
