@@ -186,6 +186,15 @@ def update_scratch(m, S_):
 
 
 @nb.njit(cache=True, nogil=True)
+def epoch_scratch(ep_ptr, e0, S_):
+    """:func:`update_scratch` for the largest of epochs e0.. (ranges ``ep_ptr[e]:ep_ptr[e + 1]``)."""
+    m = 1
+    for e in range(e0, ep_ptr.shape[0] - 1):
+        m = max(m, ep_ptr[e + 1] - ep_ptr[e])
+    return update_scratch(m, S_)
+
+
+@nb.njit(cache=True, nogil=True)
 def update_span_nb(x, P, a0, b0, r_anchor, r_d, var, v0, anchors, dz, dim, gate, loss, loss_c, n_iter, use_gate,
                    out_status, out_innov, out_weight, out_rnis, out_s, H, y, w, keep, hrow, xo, Po, PHt):
     """:func:`update_nb` on the ranges ``a0:b0`` of whole arrays (``r_anchor``, ``r_d`` and the
@@ -416,11 +425,8 @@ def filter_epochs(t_ep, ep_ptr, r_anchor, r_d, r_var, anchors, dz, dim, x0, P0, 
     run = run0
     resets = 0
     wset = np.ones(M)
-    m_max = 1
-    for e in range(e0, E):
-        m_max = max(m_max, ep_ptr[e + 1] - ep_ptr[e])
-    H, y, w, keep, hrow, xo, Po, PHt = update_scratch(m_max, S_)
-    vw = np.empty(m_max)
+    H, y, w, keep, hrow, xo, Po, PHt = epoch_scratch(ep_ptr, e0, S_)
+    vw = np.empty(H.shape[0])
     set_end = e0          # by_set: epochs e < set_end belong to the set whose weights are in wset
     set_multi = False     # ... and that set has more than one range (else: per-range weights)
     for e in range(e0, E):
@@ -677,10 +683,7 @@ def grid_kernel(t_ep, ep_ptr, ep_set, r_anchor, r_d, r_var0, anchors, dz, dim, x
     wt = np.zeros(M)
     rn = np.zeros(M)
     rsv = np.zeros(M)
-    m_max = 1
-    for e in range(e0, E):
-        m_max = max(m_max, ep_ptr[e + 1] - ep_ptr[e])
-    H, y, w, keep, hrow, xo, Po, PHt = update_scratch(m_max, S_)
+    H, y, w, keep, hrow, xo, Po, PHt = epoch_scratch(ep_ptr, e0, S_)
     for g in range(G):
         x = x0.copy()
         P = P0.copy()
