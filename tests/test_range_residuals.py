@@ -84,10 +84,11 @@ def test_residuals_of_a_tag_in_slices_are_the_same_bytes(tmp_path, monkeypatch):
     assert json.loads((out / "summary.json").read_text())["range_residuals"] == figures
 
 
-def test_true_distances_slice_by_slice_and_the_flat_truth_check(monkeypatch):
-    """score._true_distances: any slice size gives the same status and true distances; a truth
-    whose z is 0 throughout with anchors above the floor is flagged, unless the tag's height
-    replaces the truth's z (then the distance uses that height)."""
+def test_true_distances_slice_by_slice_and_the_flat_truth_check():
+    """score._true_distances: a tag's ranges given slice by slice (as _range_residuals does,
+    the z check carried in one _FlatZ) give the same status and true distances as all at once;
+    a truth whose z is 0 throughout with anchors above the floor is flagged, unless the tag's
+    height replaces the truth's z (then the distance uses that height)."""
     from types import SimpleNamespace
 
     from uwbloc.core.association import TruthSeries
@@ -101,8 +102,10 @@ def test_true_distances_slice_by_slice_and_the_flat_truth_check(monkeypatch):
     node_k = rng.integers(0, 3, len(t))
     whole = score._true_distances(truth, t, node_k, A_u, 0.0, np.zeros(3), None)
     assert whole[2] and set(whole[0].tolist()) == {0, 1}           # flagged; ok and outside_truth
-    monkeypatch.setattr(score, "RESIDUAL_ROWS", 7)
-    sliced = score._true_distances(truth, t, node_k, A_u, 0.0, np.zeros(3), None)
+    flat = score._FlatZ()
+    parts = [score._true_distances(truth, t[lo:lo + 7], node_k[lo:lo + 7], A_u, 0.0, np.zeros(3), None, flat)
+             for lo in range(0, len(t), 7)]
+    sliced = (np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]), parts[-1][2])
     assert np.array_equal(sliced[0], whole[0]) and np.array_equal(sliced[1], whole[1], equal_nan=True) and sliced[2]
     ok = whole[0] == 0
     i = np.flatnonzero(ok & (node_k == 0))[0]

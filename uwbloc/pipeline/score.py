@@ -793,28 +793,25 @@ class _FlatZ:
 
 def _true_distances(truth, t: np.ndarray, node_k: np.ndarray, A_u: np.ndarray, offset: float, lever,
                     height: float | None, flat: _FlatZ | None = None) -> tuple[np.ndarray, np.ndarray, bool]:
-    """One tag's ranges (times ``t``, anchors ``A_u[node_k]``) against its truth, a slice of
-    ``RESIDUAL_ROWS`` ranges at a time (associate's per-range temporaries stay a slice's; each
-    range's figures are its own) -> (status codes, true distances (NaN unless associated),
-    whether the truth's z is 0 throughout while anchors have heights; only without a tag
-    ``height``, which replaces the truth's z). ``flat``: the z check of earlier slices of the
-    tag, updated with these ranges."""
-    status, true_d = np.empty(len(t), np.int64), np.empty(len(t))
+    """Ranges of one tag (times ``t``, anchors ``A_u[node_k]``) against its truth -> (status
+    codes, true distances (NaN unless associated), whether the truth's z is 0 throughout while
+    anchors have heights; only without a tag ``height``, which replaces the truth's z). Each
+    range's figures are its own, so a long tag is given a slice at a time
+    (:func:`_range_residuals`, ``RESIDUAL_ROWS``: associate's per-range temporaries stay a
+    slice's), with ``flat`` carrying the z check over its slices."""
     flat = _FlatZ() if flat is None else flat
-    for lo in range(0, len(t), RESIDUAL_ROWS):
-        hi = lo + RESIDUAL_ROWS
-        a = asc.associate(truth.series, t[lo:hi], offset_s=offset, max_gap_s=truth.gap, lever=lever)
-        status[lo:hi] = np.select([a.status == _STATUS[0], a.status == _STATUS[1]], [0, 1], 2)
-        A = A_u[node_k[lo:hi]]
-        pos = a.pos.copy()
-        if height is not None:
-            pos[:, 2] = height
-        else:
-            flat.add(A, pos, a.ok)
-        diff = pos - np.nan_to_num(A)
-        has_z = np.isfinite(A[:, 2]) & np.isfinite(pos[:, 2])
-        diff[:, 2] = np.where(has_z, diff[:, 2], 0.0)
-        true_d[lo:hi] = np.where(a.ok, np.sqrt(np.sum(diff * diff, axis=1)), np.nan)
+    a = asc.associate(truth.series, t, offset_s=offset, max_gap_s=truth.gap, lever=lever)
+    status = np.select([a.status == _STATUS[0], a.status == _STATUS[1]], [0, 1], 2).astype(np.int64, copy=False)
+    A = A_u[node_k]
+    pos = a.pos.copy()
+    if height is not None:
+        pos[:, 2] = height
+    else:
+        flat.add(A, pos, a.ok)
+    diff = pos - np.nan_to_num(A)
+    has_z = np.isfinite(A[:, 2]) & np.isfinite(pos[:, 2])
+    diff[:, 2] = np.where(has_z, diff[:, 2], 0.0)
+    true_d = np.where(a.ok, np.sqrt(np.sum(diff * diff, axis=1)), np.nan)
     return status, true_d, height is None and flat.flagged()
 
 
