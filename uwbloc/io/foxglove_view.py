@@ -33,6 +33,7 @@ import pyarrow.parquet as pq
 from uwbloc.config import load_experiment
 from uwbloc.errors import StageInputError
 from uwbloc.io import ros2
+from uwbloc.io.mcap_encode import decimate
 from uwbloc.io.mcap_io import Recording, encode, to_ns
 from uwbloc.schemas.foxglove import anchor_scene, color, pose, time_msg
 
@@ -61,13 +62,6 @@ def _line_update(ns: int, ent_id: str, pts: np.ndarray, rgb, frame_id: str, labe
         "lines": [{"type": 0, "pose": pose(0, 0, 0), "thickness": 2.0, "scale_invariant": True,
                    "points": [{"x": float(x), "y": float(y), "z": float(z)} for x, y, z in pts],
                    "color": color(*rgb, 1.0), "colors": [], "indices": []}]}]}
-
-
-def decimate(n: int, max_points: int) -> np.ndarray:
-    """At most ``max_points`` indices of 0..n-1, evenly spaced, first and last included."""
-    if n <= max_points:
-        return np.arange(n)
-    return np.unique(np.linspace(0, n - 1, max_points).round().astype(int))
 
 
 class _Sorted:

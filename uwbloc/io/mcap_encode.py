@@ -96,6 +96,13 @@ def poses(pos: np.ndarray, quat: np.ndarray | None = None) -> list[str]:
             for a, b, c, d, e, f, g in zip(x, y, z, *q)]
 
 
+def decimate(n: int, max_points: int) -> np.ndarray:
+    """At most ``max_points`` indices of 0..n-1, evenly spaced, first and last included."""
+    if n <= max_points:
+        return np.arange(n)
+    return np.unique(np.linspace(0, n - 1, max_points).round().astype(int))
+
+
 def pose_in_frame(ts: Sequence[str], pose_texts: Sequence[str], frame_id: str = "world") -> list[bytes]:
     """foxglove.PoseInFrame messages from time and Pose texts."""
     fid = jstr(frame_id)

@@ -62,6 +62,11 @@ from uwbloc.schemas.foxglove import anchor_scene
 from uwbloc.schemas.trajectory import ANCHORS, PCRLB, RANGES_USED, TRAJECTORY, TUNING
 
 DEFAULT_ALGORITHMS = list(_DEFAULT_ALGORITHMS)   # the list lives with the estimators' defaults (params.py)
+# poses in a track's path message at most (``[localize] path_max_poses``), evenly decimated beyond,
+# first and last kept: 2^15 is 55 minutes at 10 Hz whole; a building-day tag's 864 000 poses would
+# be one message of ~100 MB (116 bytes a pose, and its texts held until written), more than a viewer loads as one
+# message, while every estimate stays on the pose topic.
+PATH_MAX_POSES = 1 << 15
 
 
 # status code -> name, as an array that a code array indexes (ranges_used's status column)
@@ -118,6 +123,7 @@ def _params(exp: Experiment) -> dict:
         if s.has(a):
             per[a] = dict(s.sub(a).data)
     external = _external(exp, algs)
+    path_max = s.int("path_max_poses", PATH_MAX_POSES, min=2)
     # a table of a registered algorithm that this run does not use (e.g. --set algorithms=[...]
     # narrowed the list) is kept for later runs, not an error; a misspelt name still is
     s.check_unknown(allowed_extra=tuple(per) + tuple(a for a in api.ALGORITHMS if s.has(a)) + ("external",))
@@ -125,7 +131,8 @@ def _params(exp: Experiment) -> dict:
             "noise": noise, "identify_sigma": noise == "auto" and not sigma_written and "r_factor" not in common,
             "identify_accel": noise == "auto" and "accel_sigma" not in common,
             "q_factors": [float(v) for v in qf], "r_factors": [float(v) for v in rf],
-            "external": [{k: (str(v) if isinstance(v, Path) else v) for k, v in e.items()} for e in external]}
+            "external": [{k: (str(v) if isinstance(v, Path) else v) for k, v in e.items()} for e in external],
+            "path_max_poses": path_max}
 
 
 def _external(exp: Experiment, algs: list[str]) -> list[dict]:
@@ -668,7 +675,7 @@ def _assemble(ctx: StageContext, exp: Experiment, p: dict, store, parts: list[tu
                 if d["bound"]:
                     w.add(store.read_table(key, "pcrlb"))
         summary["pcrlb_rmse_m"] = bound
-    _write_mcap(ctx, store, parts, inputs.anchor_ids, inputs.anchors, anchor_est, ext_tracks)
+    _write_mcap(ctx, store, parts, inputs.anchor_ids, inputs.anchors, anchor_est, ext_tracks, p["path_max_poses"])
     summary["range_status"] = counts
 
 
@@ -1037,8 +1044,10 @@ def _sim_truth(w, exp: Experiment, sim: dict, tag: str):
         return None
 
 
-def _write_mcap(ctx: StageContext, store, parts: list[tuple[str, dict]], ids, A, anchor_est, ext_tracks=()) -> None:
-    """localize.mcap from the partitions' arrays, one tag at a time, in tag then algorithm order."""
+def _write_mcap(ctx: StageContext, store, parts: list[tuple[str, dict]], ids, A, anchor_est, ext_tracks=(),
+                path_max: int = PATH_MAX_POSES) -> None:
+    """localize.mcap from the partitions' arrays, one tag at a time, in tag then algorithm order
+    (each track's path message: at most ``path_max`` poses, evenly decimated)."""
     t_all = [t0 for _, d in parts for _, n, t0, _ in d["tracks"] if n]
     t0 = min(t_all) if t_all else 0.0
     names = sorted({tr[0] for _, d in parts for tr in d["tracks"]} | {x[0] for x in ext_tracks})
@@ -1055,7 +1064,7 @@ def _write_mcap(ctx: StageContext, store, parts: list[tuple[str, dict]], ids, A,
                 if n:
                     _track_messages(rec, alg, d["tag"], ids, (
                         {x: store.load_array(key, f"{pc}.{x}") for x in _TRACK_ARRAYS}
-                        for pc in pieces if store.has_array(key, f"{pc}.t")))
+                        for pc in pieces if store.has_array(key, f"{pc}.t")), menc.decimate(n, path_max))
         for name, tag, t_e, pos_e in ext_tracks:  # [[localize.external]]: poses and path, no innovations
             if not len(t_e):
                 continue
@@ -1064,18 +1073,21 @@ def _write_mcap(ctx: StageContext, store, parts: list[tuple[str, dict]], ids, A,
             ts = menc.times(t_ns)
             pose_texts = menc.poses(pos_e)
             rec.write_many(t_ns.tolist(), (f"{base}/pose", "foxglove.PoseInFrame", menc.pose_in_frame(ts, pose_texts)))
-            rec.write(f"{base}/path", "foxglove.PosesInFrame", int(t_ns[-1]), menc.poses_in_frame(ts[-1], pose_texts))
+            path = [pose_texts[i] for i in menc.decimate(len(pose_texts), path_max).tolist()]
+            rec.write(f"{base}/path", "foxglove.PosesInFrame", int(t_ns[-1]), menc.poses_in_frame(ts[-1], path))
 
 
 _TRACK_ARRAYS = ("t", "pos", "set_index", "nis", "nis_dof", "n_used", "n_rejected", "innovation", "status", "sigma")
 
 
-def _track_messages(rec, alg: str, tag: str, ids, pieces) -> None:
+def _track_messages(rec, alg: str, tag: str, ids, pieces, path_keep: np.ndarray) -> None:
     """One estimator's track: pose and innovation per estimate, a time chunk's arrays (``pieces``:
     dicts of arrays, in time order) at a time, then the path at its end (pre-encoded,
-    uwbloc.io.mcap_encode): the same messages as from the whole track's arrays."""
+    uwbloc.io.mcap_encode) with the poses ``path_keep`` (sorted indices into the track) only:
+    the same messages as from the whole track's arrays."""
     base = f"/localize/{alg}/{tag}"
     pose_texts: list[str] = []
+    off = 0   # the piece's first estimate in the track
     for a in pieces:
         t_ns = menc.ns(a["t"])
         ts = menc.times(t_ns)
@@ -1084,7 +1096,9 @@ def _track_messages(rec, alg: str, tag: str, ids, pieces) -> None:
                                 ids, a["innovation"], a["status"], _STATUS_NAMES, a["sigma"])
         rec.write_many(t_ns.tolist(), (f"{base}/pose", "foxglove.PoseInFrame", menc.pose_in_frame(ts, texts)),
                        (f"{base}/innovation", "uwbloc.Innovation", inno))
-        pose_texts += texts
+        lo, hi = np.searchsorted(path_keep, [off, off + len(texts)])
+        pose_texts += texts if hi - lo == len(texts) else [texts[i] for i in (path_keep[lo:hi] - off).tolist()]
+        off += len(texts)
         t_last, ts_last = int(t_ns[-1]), ts[-1]
     rec.write(f"{base}/path", "foxglove.PosesInFrame", t_last, menc.poses_in_frame(ts_last, pose_texts))
 
