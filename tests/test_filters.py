@@ -366,3 +366,24 @@ def test_update_on_a_span_with_reused_buffers_equals_the_one_set_update(loss, ga
             assert np.array_equal(w, o[a0:b0], equal_nan=True)
         if b0 > a0:
             assert not np.array_equal(x2, x0)   # it updated
+
+
+@pytest.mark.parametrize("name", ["ekf-separated", "ekf-separated-robust", "ekf-robust"])
+def test_a_pass_without_the_filtered_moments_gives_the_same_ranges_figures(name):
+    """filter_pass(store_filt=False), what the noise identification's likelihood passes run:
+    the filtered states and covariances are not kept, and every per-range and per-epoch figure
+    (innovations, variances, statuses, weights, NIS) is the bits of the pass that keeps them."""
+    from uwbloc.core.estimators.filtering import filter_pass
+    from uwbloc.core.estimators.params import variant
+
+    inp, _ = sim_input(4, nlos_rate=0.1)
+    p = variant(name, {})
+    form = "normal" if name == "ekf-robust" else "separated"
+    full = filter_pass(inp, p, form)
+    lean = filter_pass(inp, p, form, store_filt=False)
+    assert full.out.Pf.shape[0] == len(full.t_ep) > 100 and lean.out.Pf.shape[0] == lean.out.xf.shape[0] == 1
+    assert np.isfinite(full.out.Pf[-1]).all()
+    for f in ("status", "innovation", "weight", "rnis", "s", "nis", "dof", "logdet"):
+        assert np.array_equal(getattr(full.out, f), getattr(lean.out, f), equal_nan=True), f
+    assert (full.out.resets, full.out.run, full.e_first) == (lean.out.resets, lean.out.run, lean.e_first)
+    assert np.isfinite(lean.out.innovation).sum() > 0.8 * len(lean.r_d)

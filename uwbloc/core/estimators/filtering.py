@@ -369,7 +369,7 @@ class Carry:
 
 def filter_pass(inp: EstimatorInput, p: FilterParams, form: str, smooth: bool = False,
                 init: Init | None = None, epochs: tuple | None = None, carry: Carry | None = None,
-                store_pred: bool = False) -> Pass | None:
+                store_pred: bool = False, store_filt: bool = True) -> Pass | None:
     """The epochs, the initial state and the filter (+ RTS) over them; None when the filter
     cannot be initialised. ``init`` and ``epochs`` (:func:`build_epochs`' tuple, e.g. with
     rescaled sigmas) reuse what an earlier pass computed (the noise identification).
@@ -377,7 +377,9 @@ def filter_pass(inp: EstimatorInput, p: FilterParams, form: str, smooth: bool = 
     ``carry``: the input is a later time chunk of a tag's sets (:class:`EkfChunks`); the pass
     starts from the carried state at an extra first epoch (its time, no ranges), which
     reports it to the chunk's sets that come before their first range. ``store_pred``: keep
-    the predicted moments without smoothing (a chunked smoother's forward pass)."""
+    the predicted moments without smoothing (a chunked smoother's forward pass). ``store_filt``
+    false (no smoothing): the filtered moments are not kept (``xs`` and ``Ps`` are 1-row
+    dummies), for a pass that reads only the ranges' innovations (a likelihood)."""
     D = inp.dimension
     dz = vertical_offsets(inp.anchors, D, inp.tag_height)
     t_ep, ep_ptr, ep_set, r_set, r_anchor, r_d, r_sigma = epochs if epochs is not None else build_epochs(inp, form)
@@ -417,16 +419,19 @@ def filter_pass(inp: EstimatorInput, p: FilterParams, form: str, smooth: bool = 
                      gate_reset=p.gate_reset, reset_var=p.reset_sigma ** 2, reset_vvar=p.init_vel_sigma ** 2,
                      min_full=D if form == "normal" else 1, store_pred=smooth or store_pred,
                      ep_set=ep_set if (form == "separated" and p.robust_set) else None,
-                     run0=carry.run if carry is not None else 0, **kw)
+                     run0=carry.run if carry is not None else 0, store_filt=store_filt or smooth, **kw)
     xf, Pf, xp, Pp = out.xf, out.Pf, out.xp, out.Pp
+    kept = store_filt or smooth
     if carry is not None:    # the extra epoch reports the carried state
         e_first = 0
-        xf[0], Pf[0] = x0, P0
+        if kept:
+            xf[0], Pf[0] = x0, P0
     elif used_by_init:
         out.status[in_init] = api.USED
         # the initial set reports the initial state itself
         e_first = k_init if form == "normal" else e0 - 1
-        xf[e_first], Pf[e_first] = x0, P0
+        if kept:
+            xf[e_first], Pf[e_first] = x0, P0
         if smooth or store_pred:
             xp[e_first], Pp[e_first] = x0, P0
         if form == "separated":

@@ -391,7 +391,7 @@ def _cholesky_solve(C, b, out):
 @nb.njit(cache=True, nogil=True)
 def filter_epochs(t_ep, ep_ptr, r_anchor, r_d, r_var, anchors, dz, dim, x0, P0, e0, t0,
                   sigma_a, model, gate, loss, loss_c, n_iter, gate_reset, reset_var, reset_vvar, min_full, store_pred,
-                  ep_set, by_set, run0):
+                  ep_set, by_set, run0, store_filt):
     """Predict/update over epochs e0..E-1 starting from (x0, P0) at time t0, with ``run0``
     updates already lost in a row (the re-acquisition counter a chunk carries to the next).
 
@@ -401,13 +401,16 @@ def filter_epochs(t_ep, ep_ptr, r_anchor, r_d, r_var, anchors, dz, dim, x0, P0, 
         x, P = update_nb(x^-, P^-, ranges of e)                                  (Eqs. 6.5-6.8)
 
     with the re-acquisition rule of robust.py (``gate_reset``). Call it through
-    :func:`run_filter` (keywords in, :class:`FilterOutput` out).
+    :func:`run_filter` (keywords in, :class:`FilterOutput` out). ``store_filt`` false: the
+    filtered moments are not kept (1-row dummies; a likelihood pass reads only the ranges'
+    innovations and variances).
     """
     E = t_ep.shape[0]
     M = r_d.shape[0]
     S_ = 2 * dim
-    xf = np.full((E, S_), np.nan)
-    Pf = np.full((E, S_, S_), np.nan)
+    Ef = E if store_filt else 1
+    xf = np.full((Ef, S_), np.nan)
+    Pf = np.full((Ef, S_, S_), np.nan)
     Ep = E if store_pred else 1
     xp = np.full((Ep, S_), np.nan)
     Pp = np.full((Ep, S_, S_), np.nan)
@@ -488,15 +491,16 @@ def filter_epochs(t_ep, ep_ptr, r_anchor, r_d, r_var, anchors, dz, dim, x0, P0, 
                 nis[e] = nv
                 dof[e] = nd
                 logdet[e] = ld
-        xf[e, :] = x
-        Pf[e, :, :] = P
+        if store_filt:
+            xf[e, :] = x
+            Pf[e, :, :] = P
     return xf, Pf, xp, Pp, status, innov, weight, rnis, rs, nis, dof, logdet, resets, run
 
 
 class FilterOutput(NamedTuple):
     """What :func:`run_filter` returns (E epochs, M ranges)."""
 
-    xf: np.ndarray        # (E, 2D) filtered states (NaN before e0)
+    xf: np.ndarray        # (E, 2D) filtered states (NaN before e0; store_filt only, else a 1-row dummy)
     Pf: np.ndarray        # (E, 2D, 2D)
     xp: np.ndarray        # (E, 2D) predicted states (store_pred only; else a 1-row dummy)
     Pp: np.ndarray
@@ -514,14 +518,14 @@ class FilterOutput(NamedTuple):
 
 def run_filter(*, t_ep, ep_ptr, r_anchor, r_d, r_var, anchors, dz, dim, x0, P0, e0, t0, sigma_a, model,
                gate=np.inf, loss=0, loss_c=0.0, n_iter=1, gate_reset=0, reset_var=0.0, reset_vvar=0.0,
-               min_full=1, store_pred=False, ep_set=None, run0=0) -> FilterOutput:
+               min_full=1, store_pred=False, ep_set=None, run0=0, store_filt=True) -> FilterOutput:
     """Keyword front of :func:`filter_epochs` (numba dispatches on positions)."""
     return FilterOutput(*filter_epochs(t_ep, ep_ptr, r_anchor, r_d, r_var, anchors, dz, int(dim), x0, P0, int(e0),
                                        float(t0), float(sigma_a), int(model), float(gate), int(loss), float(loss_c),
                                        int(n_iter), int(gate_reset), float(reset_var), float(reset_vvar),
                                        int(min_full), bool(store_pred),
                                        np.zeros(len(t_ep), np.int64) if ep_set is None else np.asarray(ep_set, np.int64),
-                                       ep_set is not None, int(run0)))
+                                       ep_set is not None, int(run0), bool(store_filt)))
 
 
 @nb.njit(cache=True, nogil=True)

@@ -172,7 +172,8 @@ class _Problem:
 
     def loglik(self, s: np.ndarray, accel: float, model: str | None = None) -> float:
         p = self.p.replace(accel_sigma=float(accel), **({"motion_model": model} if model else {}))
-        fp = filter_pass(self.inp, p, "separated", smooth=False, init=self.init, epochs=self._epochs(s))
+        fp = filter_pass(self.inp, p, "separated", smooth=False, init=self.init, epochs=self._epochs(s),
+                         store_filt=False)   # the ranges' innovations only
         o = fp.out
         ok = np.isfinite(o.s) & (o.s > 0) & np.isfinite(o.innovation)
         if fp.in_init is not None:
@@ -202,7 +203,7 @@ class _Problem:
         """Lag-one autocorrelation of each anchor's normalised innovations (consecutive ranges
         of the same anchor, clipped at 3) and their count: ~N(0, 1/n) when the model holds."""
         fp = filter_pass(self.inp, self.p.replace(accel_sigma=float(accel)), "separated", smooth=False,
-                         init=self.init, epochs=self._epochs(s))
+                         init=self.init, epochs=self._epochs(s), store_filt=False)
         o = fp.out
         ok = np.isfinite(o.s) & (o.s > 0) & np.isfinite(o.innovation)
         if fp.in_init is not None:
