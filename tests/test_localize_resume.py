@@ -85,3 +85,34 @@ def test_a_forced_run_and_other_fingerprints_start_from_nothing(tmp_path):
     assert forced.done("000001") is None
     with pytest.raises(ValueError):
         forced.folder("../x")
+
+
+def test_a_unit_whose_files_a_crash_left_short_is_not_complete(tmp_path, monkeypatch):
+    """Partition files are renamed into place without fsync (a killed process leaves them
+    whole); part.json lists each with its size, so a unit with a file a power cut left short,
+    empty or missing counts as not done and is computed again."""
+    import os
+
+    import pyarrow as pa
+
+    from uwbloc.io.partitions import PartitionStore
+
+    synced = []
+    real = os.fsync
+    monkeypatch.setattr(os, "fsync", lambda fd: (synced.append(fd), real(fd)))
+    st = PartitionStore(tmp_path, "c" * 64)
+    for key in ("000000", "000001", "000002", "000003"):
+        st.save_arrays(key, {"x": np.arange(1000.0), "y": np.ones(3)})
+        st.write_table(key, "rows", pa.table({"a": np.arange(50)}))
+        st.commit(key, {"tag": key})
+    assert synced == []                                            # no fsync for the scratch
+    assert all(st.done(k) == {"tag": k} for k in ("000000", "000001", "000002", "000003"))
+    d = st.folder("000001") / "x.npy"
+    d.write_bytes(d.read_bytes()[:100])                            # short
+    (st.folder("000002") / "rows.parquet").write_bytes(b"")       # empty
+    (st.folder("000003") / "y.npy").unlink()                       # missing
+    again = PartitionStore(tmp_path, "c" * 64)
+    assert again.done("000000") == {"tag": "000000"}
+    assert [again.done(k) for k in ("000001", "000002", "000003")] == [None, None, None]
+    with pytest.raises(ValueError):
+        again.commit("000004", {"_files": {}})

@@ -21,18 +21,23 @@ def temp_path_for(path: Path) -> Path:
 
 
 @contextlib.contextmanager
-def atomic_path(path: str | Path) -> Iterator[Path]:
-    """Yield a temporary path; on success it is fsynced and renamed onto ``path``."""
+def atomic_path(path: str | Path, fsync: bool = True) -> Iterator[Path]:
+    """Yield a temporary path; on success it is fsynced and renamed onto ``path``.
+
+    ``fsync=False`` (a run's own scratch that it can tell is whole, ``uwbloc.io.partitions``):
+    renamed without the fsync. A killed process still leaves the old file or the whole new one
+    (the kernel holds what was written); only a power cut or an OS crash can leave a short one."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = temp_path_for(path)
     try:
         yield tmp
-        fd = os.open(tmp, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
+        if fsync:
+            fd = os.open(tmp, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):

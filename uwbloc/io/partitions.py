@@ -11,12 +11,18 @@ units, and the runner removes ``.parts`` once the stage's summary is written, so
 stage folder holds only what its summary lists.
 
 These are intermediate files of one machine's run, not artifacts: written without
-compression for speed, read back only by the same code (the fingerprint includes it).
+compression for speed, read back only by the same code (the fingerprint includes it), and
+**without fsync**: a process killed at any moment leaves every renamed file whole (the kernel
+holds what was written), and ``part.json`` lists each file of its unit with its size, so a
+unit whose files a power cut or an OS crash left short (or missing) is not taken as complete
+and is computed again. An fsync per file cost 4 ms on this machine's ext4: 5.9 s of a 35 s
+localize run on the 100-tag 10^5-set slice (1507 of them, 15 files a tag).
 """
 
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from pathlib import Path
 from typing import Any
@@ -25,10 +31,11 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from uwbloc.io.atomic import atomic_path, write_text
+from uwbloc.io.atomic import atomic_path
 
 PARTS_DIR = ".parts"
 MARK = "part.json"
+_FILES = "_files"   # the key of part.json that lists the unit's files and sizes
 
 
 class PartitionStore:
@@ -64,19 +71,31 @@ class PartitionStore:
         return self.dir / f".{name}"
 
     def done(self, key: str) -> dict[str, Any] | None:
-        """The unit's ``part.json`` document when it is complete, else None."""
+        """The unit's ``part.json`` document when it is complete (every file it lists there,
+        at its size), else None."""
+        d = self.folder(key)
         try:
-            doc = json.loads((self.folder(key) / MARK).read_text())
-        except (OSError, ValueError):
+            doc = json.loads((d / MARK).read_text())
+            files = doc.pop(_FILES)
+            if any((d / name).stat().st_size != size for name, size in files.items()):
+                return None
+        except (OSError, ValueError, KeyError, AttributeError, TypeError):
             return None
         return doc
 
     def commit(self, key: str, doc: dict[str, Any]) -> None:
-        """Mark the unit complete (after every other file of it is written)."""
-        write_text(self.folder(key) / MARK, json.dumps(doc, sort_keys=True, default=_plain))
+        """Mark the unit complete (after every other file of it is written): ``part.json``
+        with the unit's files and their sizes."""
+        d = self.folder(key)
+        files = {e.name: e.stat().st_size for e in os.scandir(d) if e.is_file() and not e.name.startswith(".")
+                 and e.name != MARK} if d.is_dir() else {}
+        if _FILES in doc:
+            raise ValueError(f"a partition document may not use the key {_FILES!r}")
+        with atomic_path(d / MARK, fsync=False) as tmp:
+            tmp.write_text(json.dumps({**doc, _FILES: files}, sort_keys=True, default=_plain))
 
     def write_table(self, key: str, name: str, table: pa.Table) -> None:
-        with atomic_path(self.folder(key) / f"{name}.parquet") as tmp:
+        with atomic_path(self.folder(key) / f"{name}.parquet", fsync=False) as tmp:
             pq.write_table(table, tmp, compression="none")
 
     def read_table(self, key: str, name: str) -> pa.Table:
@@ -86,7 +105,7 @@ class PartitionStore:
     def save_arrays(self, key: str, arrays: dict[str, np.ndarray]) -> None:
         """Numeric arrays by name (``name.npy`` each; names as the caller makes them, no ``/``)."""
         for name, a in arrays.items():
-            with atomic_path(self.folder(key) / f"{name}.npy") as tmp, open(tmp, "wb") as f:
+            with atomic_path(self.folder(key) / f"{name}.npy", fsync=False) as tmp, open(tmp, "wb") as f:
                 np.save(f, np.asarray(a), allow_pickle=False)
 
     def has_array(self, key: str, name: str) -> bool:
