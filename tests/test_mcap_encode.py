@@ -94,12 +94,28 @@ def test_range_messages_equal_json_dumps():
                          ["true" if v else "false" for v in valid], 42)
     assert got == encode({"timestamp": time_msg(123_456_789_012), "set_index": 7, "tag": "T\"1", "nodes": nodes,
                           "distance_m": d, "valid": valid, "line": 42})
-    reasons = ["late", None, "x\ty", None, "a", "b"]
-    tag_node = '"tag":' + menc.jstr("T1") + ',"node":' + menc.jstr("A\u00e9")
-    got = menc.range_msgs([ts] * 6, [3] * 6, [tag_node] * 6, d,
-                          ["true" if v else "false" for v in valid], ["null" if r is None else menc.jstr(r) for r in reasons])
-    assert got == [encode({"timestamp": time_msg(123_456_789_012), "set_index": 3, "tag": "T1", "node": "A\u00e9",
-                           "distance_m": x, "valid": v, "reason": r}) for x, v, r in zip(d, valid, reasons)]
+
+@pytest.mark.parametrize("n", [0, 1, 6, 5000])
+def test_range_messages_from_columns_equal_json_dumps(n):
+    """stamp's uwbloc.Range messages, built column-wise (polars), for awkward floats, times,
+    set indices, escaped and non-ASCII ids and reasons, code -1 (the last text)."""
+    rng = np.random.default_rng(n)
+    d = _floats(rng, n)
+    t_ns = rng.integers(0, 2 ** 62, n)
+    t_ns[: min(n, 2)] = [0, 999_999_999][: min(n, 2)]
+    k = rng.integers(-3, 2 ** 62, n)
+    valid = rng.random(n) < 0.7
+    pairs = [("T1", "A\u00e9"), ('T"2', "0x\\2"), ("\u00fc", "n\t")]
+    tag_node = ['"tag":' + menc.jstr(a) + ',"node":' + menc.jstr(b) for a, b in pairs]
+    tn_code = rng.integers(-1, len(pairs), n)
+    reasons = ["late", "x\ty", None]
+    r_code = rng.integers(-1, 2, n)
+    got = menc.range_msgs(t_ns, k, tag_node, tn_code, d, valid, ["null" if r is None else menc.jstr(r) for r in reasons],
+                          r_code)
+    want = [encode({"timestamp": time_msg(int(t)), "set_index": int(i), "tag": pairs[c][0], "node": pairs[c][1],
+                    "distance_m": float(x), "valid": bool(v), "reason": reasons[rc]})
+            for t, i, c, x, v, rc in zip(t_ns, k, tn_code, d, valid, r_code)]
+    assert len(got) == n and got == want
 
 
 @pytest.mark.parametrize("threshold", [1000, 10 ** 9])   # polars, repr (unless polars is loaded)

@@ -52,20 +52,27 @@ def nums(a) -> list[str]:
     global _repr_count
     a = np.asarray(a, dtype=float).ravel()
     if len(a) >= 256 and (_repr_count >= _POLARS_MIN or len(a) >= _POLARS_MIN or "polars" in sys.modules):
-        import polars as pl   # lazy: only for bulk columns (see above)
-
-        out = pl.Series(a).cast(pl.Utf8).to_list()
-        with np.errstate(invalid="ignore"):
-            m = np.abs(a)
-            other = ~((m >= 1e-4) & (m < 1e16) | (a == 0.0))
-        for i in np.flatnonzero(other).tolist():
-            v = float(a[i])
-            out[i] = repr(v) if v - v == 0.0 else _NULL
-        return out
+        return _num_series(a).to_list()
     _repr_count += len(a)
     out = list(map(repr, a.tolist()))
     for i in np.flatnonzero(~np.isfinite(a)).tolist():
         out[i] = _NULL
+    return out
+
+
+def _num_series(a: np.ndarray):
+    """A float column as a polars Series of the JSON texts :func:`nums` gives: polars' text in
+    the range where it is ``repr``'s, ``repr`` outside it, ``null`` for NaN and inf."""
+    import polars as pl   # lazy: only for bulk columns (see nums)
+
+    a = np.asarray(a, dtype=float).ravel()
+    out = pl.Series(a).cast(pl.Utf8)
+    with np.errstate(invalid="ignore"):
+        m = np.abs(a)
+        other = np.flatnonzero(~((m >= 1e-4) & (m < 1e16) | (a == 0.0)))
+    if len(other):
+        out = out.scatter(other, pl.Series([repr(v) if v - v == 0.0 else _NULL for v in a[other].tolist()],
+                                           dtype=pl.Utf8))
     return out
 
 
@@ -156,13 +163,36 @@ def range_set(ts: str, set_index: int, tag_json: str, nodes_json: str, distances
             f'"distance_m":[{d}],"valid":[{v}],"line":{line}}}').encode()
 
 
-def range_msgs(ts: Sequence[str], set_index: Sequence[int], tag_node: Sequence[str], distance,
-               valid: Sequence[str], reason_json: Sequence[str]) -> list[bytes]:
-    """uwbloc.Range messages (stamp), one per range: ``tag_node`` is each range's
-    ``"tag":<json>,"node":<json>``, ``valid`` ``"true"`` / ``"false"`` and ``reason_json`` its reason
-    as JSON (``null`` for none), encoded once per distinct value by the caller."""
-    return [f'{{"timestamp":{t},"set_index":{k},{tn},"distance_m":{d},"valid":{v},"reason":{r}}}'.encode()
-            for t, k, tn, d, v, r in zip(ts, set_index, tag_node, nums(distance), valid, reason_json)]
+def range_msgs(t_ns: np.ndarray, set_index: np.ndarray, tag_node: Sequence[str], tag_node_code: np.ndarray,
+               distance: np.ndarray, valid: np.ndarray, reason: Sequence[str], reason_code: np.ndarray) -> list[bytes]:
+    """uwbloc.Range messages (stamp), one per range at ``t_ns`` (>= 0): range i's
+    ``"tag":<json>,"node":<json>`` text is ``tag_node[tag_node_code[i]]`` and its reason as JSON
+    (``null`` for none) ``reason[reason_code[i]]``, texts encoded once per distinct value by the
+    caller (a code -1: the last text); ``valid`` booleans.
+
+    Built column-wise by polars (``concat_str``, then one ``bytes`` per message out of its
+    binary column): at a message per range the Python f-string per message was the stage's
+    largest cost after the writer's own ``log`` call. The text is the f-string's, byte for
+    byte (tests/test_mcap_encode.py)."""
+    import polars as pl   # lazy: a stage's bulk encoder (stamp has polars loaded already)
+
+    t = pl.Series("t", np.asarray(t_ns, np.int64))
+
+    def texts(values: Sequence[str], code: np.ndarray):
+        v = pl.Series(list(values), dtype=pl.Utf8)
+        return v.gather(np.asarray(code, np.int64) % max(len(v), 1))
+
+    df = pl.DataFrame([t, pl.Series("k", np.asarray(set_index, np.int64)), texts(tag_node, tag_node_code).alias("tn"),
+                       _num_series(np.asarray(distance, float)).alias("d"),
+                       pl.Series("v", np.asarray(valid, bool)), texts(reason, reason_code).alias("r")])
+    col = pl.col
+    msg = df.select(pl.concat_str([
+        pl.lit('{"timestamp":{"sec":'), (col("t") // 1_000_000_000).cast(pl.Utf8), pl.lit(',"nsec":'),
+        (col("t") % 1_000_000_000).cast(pl.Utf8), pl.lit('},"set_index":'), col("k").cast(pl.Utf8), pl.lit(","),
+        col("tn"), pl.lit(',"distance_m":'), col("d"), pl.lit(',"valid":'),
+        pl.when(col("v")).then(pl.lit("true")).otherwise(pl.lit("false")), pl.lit(',"reason":'), col("r"),
+        pl.lit("}")]).alias("m"))
+    return msg.get_column("m").cast(pl.Binary).to_list()
 
 
 def _joined_rows(flat: list[str], width: int, n: int) -> list[str]:

@@ -78,12 +78,11 @@ class _McapRanges:
         topic = np.array([self.topics.code(f"/ranges/{t}/node") for t in tv[:-1]] + [-1], np.int64)
         key = tc * len(nv) + nc
         uniq, inv = np.unique(key, return_inverse=True)
-        tag_node = np.array([f'"tag":{enc(tv[u // len(nv)])},"node":{enc(nv[u % len(nv)])}' for u in uniq.tolist()],
-                            object)[inv]
-        reason = np.array([enc(v) if v is not None else "null" for v in rv], object)[rc]
-        valid = np.where(r.column("valid").to_numpy(zero_copy_only=False), "true", "false")
-        msgs = menc.range_msgs(menc.times(t_ns), r.column("set_index").to_numpy().tolist(), tag_node.tolist(),
-                               r.column("distance_m").to_numpy(zero_copy_only=False), valid.tolist(), reason.tolist())
+        tag_node = [f'"tag":{enc(tv[u // len(nv)])},"node":{enc(nv[u % len(nv)])}' for u in uniq.tolist()]
+        reason = [enc(v) if v is not None else "null" for v in rv]
+        msgs = menc.range_msgs(t_ns, r.column("set_index").to_numpy(), tag_node, inv.reshape(-1),
+                               r.column("distance_m").to_numpy(zero_copy_only=False),
+                               r.column("valid").to_numpy(zero_copy_only=False), reason, rc)
         self.rec.write_rows("uwbloc.Range", self.topics.values, topic[tc].tolist(), t_ns.tolist(), msgs)
 
 
