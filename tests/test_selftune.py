@@ -111,6 +111,28 @@ def test_noise_identified_from_the_data_within_10_percent():
         summ = ne.summary()
         json.dumps(summ)
         assert summ["identified"] == ["sigma", "accel"] and summ["method"].startswith("ML")
+        assert not ne.capped.any() and not any(v["sigma_capped"] for v in summ["anchors"].values())
+
+
+def test_an_anchors_sigma_is_held_within_the_ratio_bound_of_the_least_noisy():
+    """noise._bounded: each anchor's sigma (its base sigma times its scale) at most
+    SIGMA_RATIO_MAX times the least noisy anchor's; anchors without ranges neither bound nor
+    get bounded; one anchor alone is left as it is."""
+    from uwbloc.core.estimators.noise import SIGMA_RATIO_MAX, _bounded
+
+    base = np.array([0.02, 0.04, 0.03, 0.05, np.nan])      # per-anchor sigmas of the input (a calibration)
+    s = np.array([1.0, 0.6, 40.0, 3.0, 1.0])                # sigmas 0.02, 0.024, 1.2, 0.15
+    n = np.array([500, 400, 450, 300, 0])
+    got, held = _bounded(s, n, base)
+    assert held.tolist() == [False, False, True, False, False]
+    assert np.isclose(base[2] * got[2], SIGMA_RATIO_MAX * 0.02) and np.array_equal(got[[0, 1, 3, 4]], s[[0, 1, 3, 4]])
+    n0 = n.copy()
+    n0[0] = 0                                               # without ranges: the next least noisy bounds
+    got, held = _bounded(s, n0, base)
+    assert held.tolist() == [False, False, True, False, False] and np.isclose(base[2] * got[2], SIGMA_RATIO_MAX * 0.024)
+    one = np.array([5, 0, 0, 0, 0])
+    got, held = _bounded(s, one, base)
+    assert not held.any() and np.array_equal(got, s)
 
 
 def test_identification_keeps_a_calibration_shape_and_fixes_its_level():
@@ -313,3 +335,26 @@ def test_a_low_nis_after_the_colored_inflation_is_explained_not_blamed_on_the_us
     white = SimpleNamespace(anchor_ids=["3"], inflation=np.array([1.0]), rho=np.array([0.01]))
     for n in (white, None, SimpleNamespace(anchor_ids=["3"], inflation=None, rho=None)):
         assert "over-stated" in _low_nis_cause(n)
+
+
+def test_an_uncalibrated_bias_does_not_run_an_anchors_sigma_away(cli, tmp_path):
+    """`uwbloc simulate` with its Table 5.3 bias (up to 5 % of the range) and no calibration: the
+    ranges disagree by metres in a 150 m square, which no filter removes. Without the ratio
+    bound the identification ran two anchors' sigma up to ~18 m (100 iterations, no
+    convergence), the filters rested on the other two, on one line, and ekf-normal took the
+    mirror solution: 182 m RMSE. Bounded, every anchor is used: the error is the bias's, a few
+    metres, and the run says which sigmas were held and why."""
+    exp = tmp_path / "biased"
+    cli("simulate", exp, "--seed", "202")
+    cfg = exp / "experiment.toml"
+    cfg.write_text(cfg.read_text().replace(
+        'algorithms = ["ekf-normal", "ekf-separated", "ekf-robust", "ekf-separated-robust", "rts", "batch", '
+        '"batch-selfcal", "selfloc"]', 'algorithms = ["ekf-normal", "ekf-separated", "ekf-robust"]'))
+    run_cli_inprocess("run", exp, "--until", "score", "-q")
+    loc = json.loads((exp / "artifacts/localize/summary.json").read_text())
+    held = [a for a, v in loc["noise"]["T1"]["anchors"].items() if v["sigma_capped"]]
+    assert held and any("was held at 10 times the least noisy" in w for w in loc["warnings"])
+    sc = json.loads((exp / "artifacts/score/scores.json").read_text())
+    for k in ("ekf-normal/T1", "ekf-separated/T1", "ekf-robust/T1"):
+        print(k, round(sc[k]["rmse_m"], 3), held)
+        assert sc[k]["rmse_m"] < 15.0, (k, sc[k]["rmse_m"])

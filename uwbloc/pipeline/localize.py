@@ -706,6 +706,13 @@ def _noise_warnings(ctx: StageContext, exp: Experiment, p: dict, tag: str, noise
     """The calibration cross-check and what the identification could not settle."""
     if not noise.converged:
         ctx.warn(f"{tag}: noise identification stopped after {noise.iterations} iterations without converging")
+    if noise.capped is not None and noise.capped.any():
+        from uwbloc.core.estimators.noise import SIGMA_RATIO_MAX   # lazy, as identify_noise
+
+        held = ", ".join(a for a, c in zip(noise.anchor_ids, noise.capped) if c)
+        ctx.warn(f"{tag}: the range sigma of {held} was held at {SIGMA_RATIO_MAX:g} times the least noisy "
+                 "anchor's: their ranges disagree with the others' by more than noise (an uncalibrated bias, a "
+                 "wrong anchor position?); a calibration ([apply] calibration) or checked anchors remove the cause")
     cal = isinstance(exp.data.get("apply"), dict) and exp.data["apply"].get("calibration")
     for j, a in enumerate(noise.anchor_ids):
         sc = noise.scale[j]

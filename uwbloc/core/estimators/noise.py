@@ -78,6 +78,16 @@ TRIM_K = 3.0
 METHOD = ("ML: Brent/Newton on the contaminated-Gaussian innovation log-likelihood (Q), robust EM on the RTS "
           "residuals (R), alternated; R inflated by (1 + rho) / (1 - rho) where the innovations are not white")
 OUTLIER_K = 3.0   # the outlier density of the Q likelihood: the range noise's at this many sigma
+# An anchor's identified range sigma at most this many times the least noisy anchor's. The
+# anchors of one system share their radios, so their Gaussian range noise differs by far less
+# (Table 5.4: 24-30 mm; NLOS is the outlier part, not this sigma). Without the bound the EM has a
+# runaway the data cannot stop: an anchor whose ranges disagree with the others (an
+# uncalibrated bias) gets a larger sigma, the filter follows it less, its residuals grow, and its
+# sigma grows again, to metres, until the filter rests on one or two anchors (two on a line:
+# the mirror solution, hundreds of metres off; seen on `uwbloc simulate` runs without their
+# calibration). It only acts there: on recordings whose noise the model describes the ratio
+# stays near 1 (1.1-1.3 on the simulations).
+SIGMA_RATIO_MAX = 10.0
 
 
 def _truncated_factor(k: float) -> float:
@@ -109,6 +119,7 @@ class NoiseEstimate:
     history: list[dict[str, Any]] = field(default_factory=list)
     rho: np.ndarray | None = None        # (N,) lag-one autocorrelation of the innovations at the white fit
     inflation: np.ndarray | None = None  # (N,) the variance inflation applied for colored errors (1 = none)
+    capped: np.ndarray | None = None     # (N,) the EM's sigma was held at SIGMA_RATIO_MAX x the least noisy's
 
     def apply(self, inp: EstimatorInput) -> EstimatorInput:
         """A copy of ``inp`` with each anchor's sigma scaled by its identified ``s_j``."""
@@ -130,7 +141,8 @@ class NoiseEstimate:
                                 "scale": f(self.scale[j]), "n_ranges": int(self.n_ranges[j]),
                                 "outlier_fraction": f(self.outlier_fraction[j]),
                                 "innovation_autocorrelation": None if self.rho is None else f(self.rho[j]),
-                                "colored_inflation": None if self.inflation is None else f(self.inflation[j])}
+                                "colored_inflation": None if self.inflation is None else f(self.inflation[j]),
+                                "sigma_capped": None if self.capped is None else bool(self.capped[j])}
                             for j, a in enumerate(self.anchor_ids) if self.n_ranges[j] > 0}}
 
 
@@ -248,6 +260,17 @@ class _Problem:
         return self._scales(s, j, (e ** 2 / _truncated_factor(TRIM_K) + c) / sig0 ** 2, inlier)
 
 
+def _bounded(s: np.ndarray, n: np.ndarray, base_sig: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The scales ``s`` with each anchor's sigma (``base_sig * s``) at most SIGMA_RATIO_MAX times
+    the least noisy anchor's (anchors with ranges, ``n > 0``); -> (scales, which were held)."""
+    ok = (n > 0) & np.isfinite(base_sig) & (base_sig > 0) & np.isfinite(s)
+    if ok.sum() < 2:
+        return s, np.zeros(len(s), bool)
+    top = SIGMA_RATIO_MAX * float(np.min(base_sig[ok] * s[ok]))
+    held = ok & (base_sig * s > top)
+    return np.where(held, top / np.where(ok, base_sig, 1.0), s), held
+
+
 def _colored(inp: EstimatorInput, s: np.ndarray, rho: np.ndarray, cnt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The scales for colored range errors: -> (new scales, variance inflation per anchor).
 
@@ -319,8 +342,17 @@ def identify_noise(inp: EstimatorInput, params: dict[str, Any] | FilterParams | 
                                          "init_lookahead_s": base.init_lookahead_s})
     work = _first_ranges(inp, int(max_ranges))
     prob = _Problem(work, p)
-    step = prob.em_sigma
     N = work.n_anchors
+    valid = work.valid()
+    base_sig = np.array([float(np.median(work.sigma[valid[:, j], j])) if valid[:, j].any() else np.nan
+                         for j in range(N)])
+    capped = np.zeros(N, bool)
+
+    def step(s, a):   # the EM step, its sigmas held within SIGMA_RATIO_MAX of the least noisy anchor's
+        s_new, n_, frac = prob.em_sigma(s, a)
+        s_new, capped[:] = _bounded(s_new, n_, base_sig)
+        return s_new, n_, frac
+
     s = np.ones(N)
     a = float(base.accel_sigma)
     if not prob.start(s, a):
@@ -371,11 +403,7 @@ def identify_noise(inp: EstimatorInput, params: dict[str, Any] | FilterParams | 
     else:
         ll = prob.loglik(s, a)
         a_se, a_cont = float("nan"), a
-    sig_med = np.full(N, np.nan)
-    valid = work.valid()
-    for j in range(N):
-        if valid[:, j].any():
-            sig_med[j] = float(np.median(work.sigma[valid[:, j], j])) * s[j]
+    sig_med = base_sig * s
     scale = np.where(n > 0, s, np.nan)
     se = sig_med / np.sqrt(2.0 * np.maximum(n, 1))
     return NoiseEstimate(anchor_ids=list(work.anchor_ids), scale=scale, sigma_m=np.where(n > 0, sig_med, np.nan),
@@ -383,4 +411,4 @@ def identify_noise(inp: EstimatorInput, params: dict[str, Any] | FilterParams | 
                          accel_sigma=a, accel_se=a_se, accel_sigma_continuous=a_cont, motion_model=base.motion_model,
                          iterations=it, converged=converged, loglik=ll,
                          identified=tuple(k for k, on in (("sigma", sigma), ("accel", accel)) if on), history=hist,
-                         method=METHOD, rho=rho, inflation=vif)
+                         method=METHOD, rho=rho, inflation=vif, capped=capped.copy() if sigma else None)
