@@ -707,7 +707,7 @@ def _noise_warnings(ctx: StageContext, exp: Experiment, p: dict, tag: str, noise
     if not noise.converged:
         ctx.warn(f"{tag}: noise identification stopped after {noise.iterations} iterations without converging")
     if noise.capped is not None and noise.capped.any():
-        from uwbloc.core.estimators.noise import SIGMA_RATIO_MAX   # lazy, as identify_noise
+        from uwbloc.core.estimators.noise import SIGMA_RATIO_MAX  # lazy: the numba kernels, as identify_noise above
 
         held = ", ".join(a for a, c in zip(noise.anchor_ids, noise.capped) if c)
         ctx.warn(f"{tag}: the range sigma of {held} was held at {SIGMA_RATIO_MAX:g} times the least noisy "
