@@ -183,7 +183,7 @@ def range_msgs(t_ns: np.ndarray, set_index: np.ndarray, tag_node: Sequence[str],
         return v.gather(np.asarray(code, np.int64) % max(len(v), 1))
 
     df = pl.DataFrame([t, pl.Series("k", np.asarray(set_index, np.int64)), texts(tag_node, tag_node_code).alias("tn"),
-                       _num_series(np.asarray(distance, float)).alias("d"),
+                       _num_series(distance).alias("d"),
                        pl.Series("v", np.asarray(valid, bool)), texts(reason, reason_code).alias("r")])
     col = pl.col
     msg = df.select(pl.concat_str([

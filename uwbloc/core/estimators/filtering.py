@@ -414,14 +414,14 @@ def filter_pass(inp: EstimatorInput, p: FilterParams, form: str, smooth: bool = 
             t0 = float(init.t)
     else:
         e0, t0 = 0, float(t_ep[0]) if form == "separated" else float(inp.t_set[0])
+    kept = store_filt or smooth   # the smoother reads the filtered moments
     out = run_filter(t_ep=t_ep, ep_ptr=ep_ptr, r_anchor=r_anchor, r_d=r_d, r_var=r_var, x0=x0, P0=P0, e0=e0, t0=t0,
                      gate=gate_threshold(p.gate_prob), loss=losses.code(p.loss), loss_c=p.c, n_iter=p.irls_iters,
                      gate_reset=p.gate_reset, reset_var=p.reset_sigma ** 2, reset_vvar=p.init_vel_sigma ** 2,
                      min_full=D if form == "normal" else 1, store_pred=smooth or store_pred,
                      ep_set=ep_set if (form == "separated" and p.robust_set) else None,
-                     run0=carry.run if carry is not None else 0, store_filt=store_filt or smooth, **kw)
+                     run0=carry.run if carry is not None else 0, store_filt=kept, **kw)
     xf, Pf, xp, Pp = out.xf, out.Pf, out.xp, out.Pp
-    kept = store_filt or smooth
     if carry is not None:    # the extra epoch reports the carried state
         e_first = 0
         if kept:
