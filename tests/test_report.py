@@ -191,6 +191,8 @@ def test_experiment_pages_show_every_estimator_with_figures(runs):
                 for anc, b in e["anchor_bias_m"].items():
                     row = next(line for line in sc_rows if line.startswith(f"| {key} | {anc} |"))
                     assert f"{1e3 * b:.1f}" in row
+                    if "noise_sigma_m" in e:   # the sigma it used: the noise identified again under them
+                        assert row.rstrip().endswith(f"| {e['noise_sigma_m'][anc]:.4f} |"), row
                 row = next(line for line in pr_rows if line.startswith(f"| {key} |"))
                 assert e["nuisance_prior"]["identified"] in row
                 assert f"{1e3 * e['nuisance_prior']['anchor_bias_sigma']:.2f}" in row

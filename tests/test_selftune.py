@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -358,3 +359,65 @@ def test_an_uncalibrated_bias_does_not_run_an_anchors_sigma_away(cli, tmp_path):
     for k in ("ekf-normal/T1", "ekf-separated/T1", "ekf-robust/T1"):
         print(k, round(sc[k]["rmse_m"], 3), held)
         assert sc[k]["rmse_m"] < 15.0, (k, sc[k]["rmse_m"])
+
+
+def _selfcal_only(exp, extra: str = "") -> None:
+    cfg = exp / "experiment.toml"
+    txt = cfg.read_text()
+    i = txt.index("algorithms = [")
+    j = txt.index("]", i)
+    cfg.write_text(txt[:i] + 'algorithms = ["batch-selfcal"]' + txt[j + 1:] + extra)
+
+
+def test_batch_selfcal_identifies_the_noise_again_under_its_offsets_and_scales(cli, tmp_path):
+    """A fresh 3-8 m calibration used in a 150 m square: its scale errors (a few 1e-4, 2-3
+    standard errors on some anchors) leave several centimetres of range error at 100 m, which
+    the stage's noise identification reads as noise (sigma several times the calibration's,
+    correlated over time). batch-selfcal estimates those offsets and scales; identified again on
+    the corrected ranges, the noise is the simulated one and the smoother gets near its bound.
+    A noise the user writes for it ([localize.batch-selfcal] identify_sigma/identify_accel =
+    false) is left alone."""
+    cli("simulate", tmp_path / "cal", "--calibration", "--seed", "3001")
+    runs = {}
+    for name, extra in (("default", ""),
+                        ("off", "\n[localize.batch-selfcal]\nidentify_sigma = false\nidentify_accel = false\n")):
+        exp = tmp_path / name
+        cli("simulate", exp, "--seed", "3101", "--calibration-ref", "../cal")
+        _selfcal_only(exp, extra)
+        run_cli_inprocess("run", exp, "--until", "score", "-q")
+        loc = json.loads((exp / "artifacts/localize/summary.json").read_text())
+        sc = json.loads((exp / "artifacts/score/scores.json").read_text())
+        runs[name] = (loc, sc["batch-selfcal/T1"])
+        print(name, round(sc["batch-selfcal/T1"]["rmse_m"], 4), round(sc["batch-selfcal/T1"]["ratio"], 3))
+    loc, sc = runs["default"]
+    est = loc["estimates"]["batch-selfcal/T1"]
+    nr = est["noise_reidentified"]
+    assert nr["identified"] == "sigma, accel" and nr["solves"] >= 1 and nr["last_change"] <= 0.05
+    sim = __import__("tomllib").loads((tmp_path / "default/experiment.toml").read_text())["simulation"]
+    for a, s in est["noise_sigma_m"].items():
+        stage = loc["noise"]["T1"]["anchors"][a]["sigma_m"]
+        print(a, round(stage, 4), "->", round(s, 4), "simulated", sim["sigma_m"][a])
+        assert abs(s / sim["sigma_m"][a] - 1) < 0.25 < stage / sim["sigma_m"][a] - 1
+    assert sc["ratio"] < 1.2 < runs["off"][1]["ratio"]
+    assert "noise_reidentified" not in runs["off"][0]["estimates"]["batch-selfcal/T1"]
+
+
+def test_without_offsets_the_identification_again_changes_nothing():
+    """No bias in the data: the corrected ranges are the ranges to within the estimated
+    (near-zero) offsets, the noise identified again is the stage's, and batch-selfcal's
+    estimate is the one it gives without the second identification, to the bit."""
+    from uwbloc.core.estimators.batch import corrected_ranges
+
+    inp, s, sim, truth_at = _sim(73, n_points=300)
+    ne, inp = _default_path(inp)
+    prm = {"accel_sigma": ne.accel_sigma_continuous}
+    on = api.get_algorithm("batch-selfcal")(inp, {**prm, "identify_sigma": True, "identify_accel": True})
+    off = api.get_algorithm("batch-selfcal")(inp, prm)
+    nr = on.extras["noise_reidentified"]
+    assert nr["rounds"] == 1 and nr["solves"] == 0 and nr["last_change"] <= 0.05
+    assert np.array_equal(on.pos, off.pos) and "noise_reidentified" not in off.extras
+    # the correction inverts the model d = (1 + s) r + b
+    b, sc = np.array([0.1, -0.2, 0.0, 0.3]), np.array([1e-3, 0.0, -2e-3, 5e-4])
+    r = inp.d
+    back = corrected_ranges(replace(inp, d=(1.0 + sc) * r + b), b, sc)
+    assert np.allclose(back.d, r, equal_nan=True, rtol=0, atol=1e-12)

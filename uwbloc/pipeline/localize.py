@@ -750,7 +750,13 @@ def _algorithm_params(p: dict, alg: str, fprm: dict, noise) -> dict:
         prm = {k: fprm[k] for k in inf.params if k in fprm}
         if noise is not None and p["identify_accel"] and "accel_sigma" in inf.params:
             prm["accel_sigma"] = noise.accel_sigma_continuous   # a continuous-WNA prior (batch)
-    prm.update(p["per_algorithm"].get(alg, {}))
+    own = p["per_algorithm"].get(alg, {})
+    # whether the noise handed in was identified (batch-selfcal identifies it again under its
+    # offsets and scales), unless the algorithm's own table writes that noise
+    for k, part, written in (("identify_sigma", "sigma", "r_factor"), ("identify_accel", "accel", "accel_sigma")):
+        if inf.params != "filter" and k in inf.params:
+            prm[k] = bool(noise is not None and p[k] and part in noise.identified and written not in own)
+    prm.update(own)
     return prm
 
 
@@ -1120,6 +1126,11 @@ def _table(s: dict) -> list[tuple[str, Any]]:
             rows.append((f"prior {key}", f"{pr['identified']} from the run ({pr.get('rounds')} rounds): offset "
                          f"{1e3 * pr.get('anchor_bias_sigma', float('nan')):.2f} mm, scale "
                          f"{1e6 * pr.get('anchor_scale_sigma', float('nan')):.1f} ppm (differential stds)"))
+        nr, ns = e.get("noise_reidentified"), e.get("noise_sigma_m")
+        if isinstance(nr, dict) and isinstance(ns, dict):   # batch-selfcal: the noise under its offsets and scales
+            rows.append((f"noise {key}", f"{nr.get('identified')} identified again on the corrected ranges "
+                         f"(solved again {nr.get('solves')}x): accel_sigma {nr.get('accel_sigma', float('nan')):.4f} "
+                         "m/s^2, range sigma (m) " + ", ".join(f"{a} {v:.4f}" for a, v in ns.items())))
     for tag, nz in s.get("noise", {}).items():
         sig = ", ".join(f"{a} {v['sigma_m']:.4f}+-{v['sigma_se_m']:.4f}" for a, v in nz.get("anchors", {}).items()
                         if v.get("sigma_m") is not None)

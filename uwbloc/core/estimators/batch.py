@@ -84,6 +84,8 @@ knots; without one (no initialisation possible) the result is empty like the fil
 
 from __future__ import annotations
 
+import math
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -93,6 +95,7 @@ from scipy.sparse.linalg import splu
 from uwbloc.core.estimators import api, kernels, losses
 from uwbloc.core.estimators.api import EstimatorInput, EstimatorResult, register_algorithm
 from uwbloc.core.estimators.filtering import run_ekf
+from uwbloc.core.estimators.noise import identify_noise
 from uwbloc.core.estimators.params import COMMON, DEFAULTS as FILTER_DEFAULTS
 from uwbloc.core.estimators.ranging import vertical_offsets
 
@@ -103,11 +106,18 @@ BATCH_DEFAULTS: dict[str, Any] = {
     "anchor_bias_sigma": 0.0, "anchor_bias_common_sigma": 0.05,
     "anchor_scale_sigma": 0.0, "anchor_scale_common_sigma": None,
     "init_vel_sigma": 10.0, "nuisance_prior": "evidence",
+    "identify_sigma": False, "identify_accel": False,
 }
 SELFCAL_DEFAULTS = {"anchor_bias_sigma": 0.1, "anchor_bias_common_sigma": 0.05, "anchor_scale_sigma": 0.001}
 # the common filter parameters of [localize] this estimator takes (the localize stage
 # passes exactly these; filter-only keys such as gate_prob do not apply to a batch solve)
 COMMON_PARAMS = COMMON
+# ... and batch-selfcal also whether the stage identified the noise it hands in (it identifies
+# it again once its offsets and scales are known: see _noise_rounds)
+SELFCAL_PARAMS = COMMON + ("identify_sigma", "identify_accel")
+# at most this many re-identifications of the noise under the estimated offsets and scales
+# (each: one identify_noise and one solve); it stops earlier when the noise moves < 5 %
+NOISE_ROUNDS = 3
 
 
 def resolve_params(params: dict[str, Any], defaults: dict[str, Any] | None = None) -> dict[str, Any]:
@@ -402,16 +412,93 @@ def run_batch(inp: EstimatorInput, params: dict, algorithm: str, defaults: dict 
         res.extras = {"initialised": False}
         return res
     x = np.concatenate([X0.reshape(-1), np.zeros(prob.nth)])
+    x, hist, converged, it, evidence = _solve(prob, x, p, params)
+    noise = None
+    if prob.nth and (p["identify_sigma"] or p["identify_accel"]):
+        inp, p, prob, x, hist, converged, it, evidence, noise = _noise_rounds(
+            inp, p, params, prob, x, (hist, converged, it, evidence))
+        res.params = p
+    res = _result(inp, p, prob, x, hist, converged, it, algorithm, res)
+    if evidence is not None:
+        res.extras["nuisance_prior"] = evidence
+    if noise is not None:
+        res.extras.update(noise)
+    return res
+
+
+def _solve(prob: _Problem, x: np.ndarray, p: dict, params: dict):
+    """Gauss-Newton from ``x``, then the nuisance prior's evidence rounds where they apply
+    -> (x, cost history, converged, iterations, the evidence's record or None)."""
     x, hist, converged, it = _gauss_newton(prob, x, p)
     evidence = None
     if prob.nth and p["nuisance_prior"] == "evidence":
         free = _free_hyper(prob, params)
         if free:
             x, hist, converged, it, evidence = _evidence_rounds(prob, x, p, free, hist, converged, it)
-    res = _result(inp, p, prob, x, hist, converged, it, algorithm, res)
-    if evidence is not None:
-        res.extras["nuisance_prior"] = evidence
-    return res
+    return x, hist, converged, it, evidence
+
+
+def corrected_ranges(inp: EstimatorInput, bias: np.ndarray | None, scale: np.ndarray | None) -> EstimatorInput:
+    """``inp`` with each anchor's ranges freed of an estimated offset ``b_j`` and scale error
+    ``s_j`` (the model's ``d = (1 + s_j) r + b_j``, inverted: ``r = (d - b_j) / (1 + s_j)``)."""
+    N = inp.n_anchors
+    b = np.zeros(N) if bias is None else np.asarray(bias, float)
+    s = np.zeros(N) if scale is None else np.asarray(scale, float)
+    return replace(inp, d=(inp.d - b[None, :]) / (1.0 + s[None, :]))
+
+
+def _noise_rounds(inp: EstimatorInput, p: dict, params: dict, prob: _Problem, x: np.ndarray, solved: tuple):
+    """The noise identified again once the offsets and scales are estimated (coordinate ascent
+    on the joint likelihood of the noise and the nuisance parameters).
+
+    The stage identifies each anchor's range sigma and the process noise from the ranges as
+    they come (:mod:`~uwbloc.core.estimators.noise`). Where a calibration is missing or
+    extrapolated (a 3-8 m calibration used at 150 m leaves a scale error of a few 1e-4, i.e.
+    several centimetres), the part of the range error that is an offset or a scale is still
+    in them: the identification reads it as noise (several times the calibration's sigma, and
+    correlated over time, so its colored-error inflation adds to it), and a smoother that
+    does estimate the offset and scale then weighs its ranges by a sigma that includes what it
+    has removed. So: the ranges corrected by the current estimate (:func:`corrected_ranges`)
+    go through the same identification (with the same trimming, colored-error test and bounds),
+    the problem is solved again from the current solution with the noise it gives, and this
+    repeats until the sigmas and the process noise move by less than 5 % (at most
+    ``NOISE_ROUNDS``). Without offsets and scales in the data the corrected ranges are the
+    ranges and the first round changes nothing. Only what the stage identified
+    (``identify_sigma``, ``identify_accel``) is identified again: a noise the user wrote stays.
+
+    -> (input with the sigmas in use, params, problem, x, cost history, converged, iterations,
+    evidence record, the extras that record the rounds: ``noise_reidentified``, and the median
+    sigma in use per anchor, ``noise_sigma_m``)."""
+    hist, converged, it, evidence = solved
+    ids = list(inp.anchor_ids)
+    do_s, do_a = bool(p["identify_sigma"]), bool(p["identify_accel"])
+    moves: list[float] = []
+    for _ in range(NOISE_ROUNDS):
+        th = x[prob.nt:]
+        corr = corrected_ranges(inp, th[:prob.nb] if prob.nb else None, th[prob.nb:] if prob.ns else None)
+        nz = identify_noise(corr, {"accel_sigma": float(p["accel_sigma"]), "q_factor": float(p["q_factor"])},
+                            sigma=do_s, accel=do_a)
+        if nz is None:
+            break
+        s = np.where(np.isfinite(nz.scale), nz.scale, 1.0) if do_s else np.ones(inp.n_anchors)
+        a = float(nz.accel_sigma) if do_a else float(p["accel_sigma"])
+        moves.append(max(float(np.max(np.abs(np.log(s)))), abs(math.log(a / float(p["accel_sigma"])))))
+        if moves[-1] <= 0.05:
+            break
+        inp = replace(inp, sigma=inp.sigma * s[None, :])
+        p = {**p, "accel_sigma": a}
+        prob = _Problem(inp, p)
+        x, hist, converged, it2, evidence = _solve(prob, x, p, params)
+        it += it2
+    valid = inp.valid()
+    rec = {"noise_reidentified": {
+               "method": "identify_noise on the ranges corrected by the estimated offsets and scales",
+               "identified": ", ".join(k for k, on in (("sigma", do_s), ("accel", do_a)) if on),
+               "rounds": len(moves), "solves": sum(m > 0.05 for m in moves),
+               "last_change": moves[-1] if moves else None, "accel_sigma": float(p["accel_sigma"])},
+           "noise_sigma_m": {ids[j]: float(np.median(inp.sigma[valid[:, j], j]))
+                             for j in range(len(ids)) if valid[:, j].any()}}
+    return inp, p, prob, x, hist, converged, it, evidence, rec
 
 
 def _gauss_newton(prob: _Problem, x: np.ndarray, p: dict):
@@ -645,7 +732,7 @@ def batch(inp: EstimatorInput, params: dict) -> EstimatorResult:
 
 
 @register_algorithm("batch-selfcal", "batch smoother that also estimates a range bias and scale per anchor",
-                    params=COMMON_PARAMS, bound="smoother")
+                    params=SELFCAL_PARAMS, bound="smoother")
 def batch_selfcal(inp: EstimatorInput, params: dict) -> EstimatorResult:
     return run_batch(inp, params, "batch-selfcal", SELFCAL_DEFAULTS)
 

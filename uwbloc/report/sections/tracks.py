@@ -175,7 +175,8 @@ def _noise_tables(rc, summary: dict) -> None:
     """What the localize stage identified from the run (no ground truth): each tag's range
     sigma per anchor and acceleration sigma with their standard errors (``summary["noise"]``),
     and each self-calibrating estimator's offsets and scales with the prior the evidence chose
-    (``estimates[...]["anchor_bias_m"]``, ``["nuisance_prior"]``)."""
+    (``estimates[...]["anchor_bias_m"]``, ``["nuisance_prior"]``) with the range sigma it used
+    (``["noise_sigma_m"]``: the noise identified again under those offsets and scales)."""
     noise = summary.get("noise") or {}
     rows, methods = [], set()
     for tag, n in noise.items():
@@ -200,9 +201,10 @@ def _noise_tables(rc, summary: dict) -> None:
             continue
         bias, scale = bias or {}, scale or {}
         bs, ss = e.get("anchor_bias_std_m") or {}, e.get("anchor_scale_std") or {}
+        sig = e.get("noise_sigma_m") or {}
         for a in dict.fromkeys([*bias, *scale]):
             rows.append([key, a, _times(bias.get(a), 1e3), _times(bs.get(a), 1e3), _times(scale.get(a), 1e6),
-                         _times(ss.get(a), 1e6)])
+                         _times(ss.get(a), 1e6), sig.get(a)])
         pr = e.get("nuisance_prior")
         if isinstance(pr, dict):
             priors.append([key, pr.get("method"), pr.get("rounds"), pr.get("identified"),
@@ -211,9 +213,10 @@ def _noise_tables(rc, summary: dict) -> None:
                                                                ("anchor_scale_common_sigma", 1e6)))])
     if rows:
         rc.table("self_calibration", "Per-anchor range offset and scale estimated with the trajectory "
-                 "(batch-selfcal; posterior mean and std given the prior below)",
-                 ["Estimator", "Anchor", "offset (mm)", "std (mm)", "scale (ppm)", "std (ppm)"], rows,
-                 [None, None, ".1f", ".1f", ".0f", ".0f"])
+                 "(batch-selfcal; posterior mean and std given the prior below), and the range sigma it used: "
+                 "the noise identified again on the ranges corrected by them (empty: the noise was written)",
+                 ["Estimator", "Anchor", "offset (mm)", "std (mm)", "scale (ppm)", "std (ppm)", "range sigma (m)"],
+                 rows, [None, None, ".1f", ".1f", ".0f", ".0f", ".4f"])
     if priors:
         rc.table("self_calibration_prior", "The offset/scale prior's stds: those not written in the experiment "
                  "file chosen from the run by the evidence (docs/batch.md)",
