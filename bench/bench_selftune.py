@@ -9,7 +9,12 @@ run X --until score``, over 10 seeds no test or default was tuned on (1000-1009)
 - 10 % heavy-tailed NLOS (``--nlos-rate 0.1``, 5 seeds): the best robust filter and the
   best smoother against the *clean* run's bounds of the same seed;
 - the Table 5.3 bias with the shipped 3-8 m calibration (``--calibration-ref`` to a copy of
-  data/sim-calibration, 5 seeds): batch-selfcal against the smoothing bound.
+  data/sim-calibration, 5 seeds): batch-selfcal against the smoothing bound;
+- the same with a fresh calibration per seed (``uwbloc simulate C --calibration --seed S+500``,
+  what a new user records): its own scale errors, extrapolated to the 150 m square, differ
+  from the shipped one's, so one calibration's figure says little about the next;
+- the Table 5.3 bias with no calibration at all (5 seeds, reported): batch-selfcal is the
+  estimator that can remove it.
 
 Two runs go at a time (the machine has 2 cores). Targets: the issue's "Done when".
 """
@@ -53,6 +58,12 @@ def _one(work: Path, seed: int, extra: tuple[str, ...] = (), tag: str = "", add:
     return {"scores": sc, "noise": loc.get("noise", {}), "sim": sim}
 
 
+def _fresh(work: Path, seed: int) -> dict:
+    """A calibration of its own (seed + 500), then the biased experiment calibrated by it."""
+    _cli("simulate", work / f"cal{seed}", "--calibration", "--seed", seed + 500)
+    return _one(work, seed, ("--calibration-ref", f"../cal{seed}"), "f")
+
+
 def _pool(runs: list[dict], key: str) -> float | None:
     """sqrt(sum n rmse^2 / sum n bound^2) of ``key`` over the runs (the bound-set figures)."""
     num = den = 0.0
@@ -86,6 +97,8 @@ def run() -> list[dict]:
             nlos = list(ex.map(lambda s: _one(work, s, ("--no-bias", "--nlos-rate", "0.1"), "n"), SEEDS[:5]))
             biased = list(ex.map(lambda s: _one(work, s, ("--calibration-ref", "../sim-calibration"), "b"),
                                  SEEDS[:5]))
+            fresh = list(ex.map(lambda s: _fresh(work, s), SEEDS[:5]))
+            uncal = list(ex.map(lambda s: _one(work, s, (), "u"), SEEDS[:5]))
     finally:
         shutil.rmtree(work, ignore_errors=True)
     out = []
@@ -118,4 +131,12 @@ def run() -> list[dict]:
     v = _pool(biased, "batch-selfcal/T1")
     out.append({"name": "Table 5.3 bias + 3-8 m calibration: batch-selfcal / smoothing bound", "value": v, "unit": "x",
                 "target": "<= 1.10", "met": v is not None and v <= 1.10})
+    v = _pool(fresh, "batch-selfcal/T1")
+    out.append({"name": "Table 5.3 bias + a fresh 3-8 m calibration per seed: batch-selfcal / smoothing bound",
+                "value": v, "unit": "x", "target": "<= 1.10", "met": v is not None and v <= 1.10})
+    for key in ("rts/T1", "ekf-separated/T1"):
+        out.append({"name": f"Table 5.3 bias + a fresh calibration: {key[:-3]} / its bound", "value": _pool(fresh, key),
+                    "unit": "x", "target": "(reported)", "met": None})
+    out.append({"name": "Table 5.3 bias, no calibration: batch-selfcal / smoothing bound",
+                "value": _pool(uncal, "batch-selfcal/T1"), "unit": "x", "target": "(reported)", "met": None})
     return out
