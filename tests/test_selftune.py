@@ -26,8 +26,8 @@ from uwbloc.core.estimators.params import COMMON, DEFAULTS, OVERRIDES, FilterPar
 FALLBACK_SIGMA = 0.10
 
 
-def _sim(seed: int, **kw):
-    p = simulate.SimParams(seed=seed, bias=False, **kw)
+def _sim(seed: int, bias: bool = False, **kw):
+    p = simulate.SimParams(seed=seed, bias=bias, **kw)
     s = simulate.simulate_localization(p)
     nodes = list(p.nodes)
     A = np.array([(list(s.anchors[n]) + [0.0, 0.0])[:3] for n in nodes])   # (x, y) or (x, y, z)
@@ -338,19 +338,22 @@ def test_a_low_nis_after_the_colored_inflation_is_explained_not_blamed_on_the_us
         assert "over-stated" in _low_nis_cause(n)
 
 
-def test_an_uncalibrated_bias_does_not_run_an_anchors_sigma_away(cli, tmp_path):
+@pytest.mark.parametrize("seed", [202, 1004])
+def test_an_uncalibrated_bias_does_not_run_an_anchors_sigma_away(cli, tmp_path, seed):
     """`uwbloc simulate` with its Table 5.3 bias (up to 5 % of the range) and no calibration: the
     ranges disagree by metres in a 150 m square, which no filter removes. Without the ratio
     bound the identification ran two anchors' sigma up to ~18 m (100 iterations, no
     convergence), the filters rested on the other two, on one line, and ekf-normal took the
     mirror solution: 182 m RMSE. Bounded, every anchor is used: the error is the bias's, a few
-    metres, and the run says which sigmas were held and why."""
+    metres, and the run says which sigmas were held and why. Seed 1004: every filter started
+    from a relaxed initial fit 9.6 m off with a 0.14 m std and ended 230 m off; with the
+    relaxed start's covariance scaled by its residuals (filtering._relaxed_cov), 3-4 m."""
     exp = tmp_path / "biased"
-    cli("simulate", exp, "--seed", "202")
+    cli("simulate", exp, "--seed", str(seed))
     cfg = exp / "experiment.toml"
     cfg.write_text(cfg.read_text().replace(
         'algorithms = ["ekf-normal", "ekf-separated", "ekf-robust", "ekf-separated-robust", "rts", "batch", '
-        '"batch-selfcal", "selfloc"]', 'algorithms = ["ekf-normal", "ekf-separated", "ekf-robust"]'))
+        '"batch-selfcal", "selfloc"]', 'algorithms = ["ekf-normal", "ekf-separated", "ekf-robust", "batch-selfcal"]'))
     run_cli_inprocess("run", exp, "--until", "score", "-q")
     loc = json.loads((exp / "artifacts/localize/summary.json").read_text())
     held = [a for a, v in loc["noise"]["T1"]["anchors"].items() if v["sigma_capped"]]
@@ -359,6 +362,9 @@ def test_an_uncalibrated_bias_does_not_run_an_anchors_sigma_away(cli, tmp_path):
     for k in ("ekf-normal/T1", "ekf-separated/T1", "ekf-robust/T1"):
         print(k, round(sc[k]["rmse_m"], 3), held)
         assert sc[k]["rmse_m"] < 15.0, (k, sc[k]["rmse_m"])
+    # batch-selfcal estimates the bias (at c0496d1 + this: 0.041 m for seed 202, 0.075 m for 1004)
+    print("batch-selfcal/T1", round(sc["batch-selfcal/T1"]["rmse_m"], 3))
+    assert sc["batch-selfcal/T1"]["rmse_m"] < 0.5
 
 
 def _selfcal_only(exp, extra: str = "") -> None:
@@ -402,10 +408,11 @@ def test_batch_selfcal_identifies_the_noise_again_under_its_offsets_and_scales(c
     assert "noise_reidentified" not in runs["off"][0]["estimates"]["batch-selfcal/T1"]
 
 
-def test_without_offsets_the_identification_again_changes_nothing():
-    """No bias in the data: the corrected ranges are the ranges to within the estimated
-    (near-zero) offsets, the noise identified again is the stage's, and batch-selfcal's
-    estimate is the one it gives without the second identification, to the bit."""
+def test_without_offsets_the_noise_rounds_end_at_the_stages_noise():
+    """No bias in the data: batch-selfcal starts from a common sigma level (pooled_sigma), the
+    ranges corrected by its (near-zero) offsets give back the stage's per-anchor sigmas, and
+    the estimate is the one it gives with the stage's noise and no rounds, to well within
+    its own error."""
     from uwbloc.core.estimators.batch import corrected_ranges
 
     inp, s, sim, truth_at = _sim(73, n_points=300)
@@ -414,10 +421,42 @@ def test_without_offsets_the_identification_again_changes_nothing():
     on = api.get_algorithm("batch-selfcal")(inp, {**prm, "identify_sigma": True, "identify_accel": True})
     off = api.get_algorithm("batch-selfcal")(inp, prm)
     nr = on.extras["noise_reidentified"]
-    assert nr["rounds"] == 1 and nr["solves"] == 0 and nr["last_change"] <= 0.05
-    assert np.array_equal(on.pos, off.pos) and "noise_reidentified" not in off.extras
+    assert nr["last_change"] <= 0.05 and nr["rounds"] <= 3 and "noise_reidentified" not in off.extras
+    valid = inp.valid()
+    for j, a in enumerate(inp.anchor_ids):
+        stage = float(np.median(inp.sigma[valid[:, j], j]))
+        print(a, round(stage, 4), round(on.extras["noise_sigma_m"][a], 4))
+        assert abs(on.extras["noise_sigma_m"][a] / stage - 1) < 0.05
+    dp = np.linalg.norm(on.pos[:, :2] - off.pos[:, :2], axis=1)
+    err = np.linalg.norm(off.pos[:, :2] - truth_at(off.t), axis=1)
+    print("largest move", round(float(dp.max()), 5), "m; rmse", round(float(np.sqrt(np.mean(err ** 2))), 4))
+    assert float(np.sqrt(np.mean(dp ** 2))) < 0.1 * float(np.sqrt(np.mean(err ** 2)))
     # the correction inverts the model d = (1 + s) r + b
     b, sc = np.array([0.1, -0.2, 0.0, 0.3]), np.array([1e-3, 0.0, -2e-3, 5e-4])
     r = inp.d
     back = corrected_ranges(replace(inp, d=(1.0 + sc) * r + b), b, sc)
     assert np.allclose(back.d, r, equal_nan=True, rtol=0, atol=1e-12)
+
+
+def test_a_relaxed_start_carries_the_scatter_its_residuals_show():
+    """No calibration (the Table 5.3 bias: metres at 100 m) and the apply stage's fallback
+    sigma (0.1 m): no initial fit passes its residual test, and the best one starts the filter
+    (relaxed) metres off. Its position covariance is the fit's scaled by its residual per
+    degree of freedom (the a-posteriori variance of unit weight), the velocity's is left.
+    Before, seed 1004 started 9.6 m off with a 0.14 m std, and every filter ended 230 m off
+    (the CLI test above)."""
+    from uwbloc.core.estimators.filtering import _relaxed_cov, initial_state
+    from uwbloc.core.estimators.ranging import vertical_offsets
+
+    inp, s, sim, truth_at = _sim(1004, bias=True)
+    ini = initial_state(inp, variant("ekf-separated-robust", {"robust_set": False}),
+                        vertical_offsets(inp.anchors, 2, None))
+    assert ini is not None and ini.relaxed
+    err = ini.x0[:2] - truth_at(np.array([ini.t]))[0]
+    print(np.round(err, 2), np.round(np.sqrt(np.diag(ini.P0[:2, :2])), 2))
+    assert np.all(np.sqrt(np.diag(ini.P0[:2, :2])) > 0.25)    # unscaled: 0.14 and 0.07 m
+    P = np.array([[0.04, 0.01, 0.002, 0.0], [0.01, 0.02, 0.0, 0.001], [0.002, 0.0, 1.0, 0.0], [0.0, 0.001, 0.0, 1.0]])
+    Q = _relaxed_cov(P, 25.0, 2)
+    assert np.allclose(Q[:2, :2], 25 * P[:2, :2]) and np.allclose(Q[2:, 2:], P[2:, 2:])
+    assert np.allclose(Q[:2, 2:], 5 * P[:2, 2:]) and np.all(np.linalg.eigvalsh(Q) > 0)
+    assert np.array_equal(_relaxed_cov(P, 0.3, 2), P)    # a residual below its sigmas: as fitted

@@ -412,9 +412,13 @@ def run_batch(inp: EstimatorInput, params: dict, algorithm: str, defaults: dict 
         res.extras = {"initialised": False}
         return res
     x = np.concatenate([X0.reshape(-1), np.zeros(prob.nth)])
+    reid = bool(prob.nth and (p["identify_sigma"] or p["identify_accel"]))
+    if reid and p["identify_sigma"]:
+        inp = pooled_sigma(inp)
+        prob = _Problem(inp, p)
     x, hist, converged, it, evidence = _solve(prob, x, p, params)
     noise = None
-    if prob.nth and (p["identify_sigma"] or p["identify_accel"]):
+    if reid:
         inp, p, prob, x, hist, converged, it, evidence, noise = _noise_rounds(
             inp, p, params, prob, x, (hist, converged, it, evidence))
         res.params = p
@@ -436,6 +440,25 @@ def _solve(prob: _Problem, x: np.ndarray, p: dict, params: dict):
         if free:
             x, hist, converged, it, evidence = _evidence_rounds(prob, x, p, free, hist, converged, it)
     return x, hist, converged, it, evidence
+
+
+def pooled_sigma(inp: EstimatorInput) -> EstimatorInput:
+    """``inp`` with every anchor's sigma moved to a common level: each anchor's ranges keep
+    their shape (a calibration's sigma model) and its median becomes the geometric mean of the
+    anchors' medians. The start of batch-selfcal's noise rounds (:func:`_noise_rounds`): the
+    stage's per-anchor sigmas were identified without offsets and scales, and where the ranges
+    carry them the identification gives the anchors that disagree most a large sigma (up to
+    the ratio bound, noise.SIGMA_RATIO_MAX), which would hide from the self-calibration
+    exactly the anchors it has to correct."""
+    valid = inp.valid()
+    N = inp.n_anchors
+    med = np.array([float(np.median(inp.sigma[valid[:, j], j])) if valid[:, j].any() else np.nan for j in range(N)])
+    ok = np.isfinite(med) & (med > 0)
+    if not ok.any():
+        return inp
+    g = float(np.exp(np.mean(np.log(med[ok]))))
+    f = np.where(ok, g / np.where(ok, med, 1.0), 1.0)
+    return replace(inp, sigma=inp.sigma * f[None, :])
 
 
 def corrected_ranges(inp: EstimatorInput, bias: np.ndarray | None, scale: np.ndarray | None) -> EstimatorInput:
@@ -462,8 +485,9 @@ def _noise_rounds(inp: EstimatorInput, p: dict, params: dict, prob: _Problem, x:
     go through the same identification (with the same trimming, colored-error test and bounds),
     the problem is solved again from the current solution with the noise it gives, and this
     repeats until the sigmas and the process noise move by less than 5 % (at most
-    ``NOISE_ROUNDS``). Without offsets and scales in the data the corrected ranges are the
-    ranges and the first round changes nothing. Only what the stage identified
+    ``NOISE_ROUNDS``). The first solve (run_batch) has every anchor at one sigma level
+    (:func:`pooled_sigma`); the rounds give each its own back. Without offsets and scales in
+    the data they end at the stage's sigmas. Only what the stage identified
     (``identify_sigma``, ``identify_accel``) is identified again: a noise the user wrote stays.
 
     -> (input with the sigmas in use, params, problem, x, cost history, converged, iterations,

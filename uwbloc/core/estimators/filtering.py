@@ -30,6 +30,8 @@ resolved by a plain-EKF look-ahead of ``init_lookahead_s`` (:func:`_pick_hypothe
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -281,9 +283,26 @@ def initial_state(inp: EstimatorInput, p: FilterParams | dict, dz: np.ndarray) -
         i = max(i + 1, int(np.searchsorted(inp.t_set[rows], t_next, side="left")))
     if best is None:
         return None
-    _, cands, mask, t, kk, kind = best
+    score, cands, mask, t, kk, kind = best
     x0, P0, *_ = _pick_hypothesis(inp, p, dz, cands, kk, float(inp.t_set[kk]))
-    return Init(x0, P0, kk, mask, t, kind, tries, relaxed=True)
+    return Init(x0, _relaxed_cov(P0, score, D), kk, mask, t, kind, tries, relaxed=True)
+
+
+def _relaxed_cov(P0: np.ndarray, score: float, D: int) -> np.ndarray:
+    """The covariance of a fit that failed its residual test (a relaxed start): its residuals
+    are ``score`` = ssr / dof times what the ranges' sigmas say, so the sigmas understate its
+    error by sqrt(score) and so does the position's covariance computed from them. It is
+    rescaled by that factor (the a-posteriori variance of unit weight, the standard estimate
+    of a least-squares fit's error when the weights' scale is wrong). The congruence
+    T P0 T, T = diag(sqrt(f) for the position, 1 for the velocity), keeps it positive
+    definite and leaves the velocity's prior-bounded part. A start from biased ranges (no
+    calibration: metres of error, a 0.1 m sigma) otherwise began metres off with a
+    centimetre-sized covariance, and the filter never recovered (seed 1004 of `uwbloc
+    simulate`: 230 m)."""
+    f = max(float(score), 1.0)
+    T = np.ones(len(P0))
+    T[:D] = math.sqrt(f)
+    return P0 * T[:, None] * T[None, :]
 
 
 def _sets_from_epochs(inp, t_ep, ep_set, e_first, form, lead: int = 0):
