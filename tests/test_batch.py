@@ -628,3 +628,21 @@ def test_bad_parameters_raise_naming_the_key(params, key):
     if params.get("loss") == "foo":
         with pytest.raises(ValueError, match="foo"):
             BATCH(run.inp, params)
+
+
+def test_the_evidence_takes_a_rounded_information_as_positive_semidefinite():
+    """The data's information on the offsets and scales (a Schur complement) is positive
+    semidefinite, but rounding can leave it slightly indefinite on very little data (the
+    15-set table43 log through `uwbloc run`: batch-selfcal failed with 'Matrix is not positive
+    definite'). batch._psd projects it; the evidence is then defined for the weakest prior."""
+    rng = np.random.default_rng(5)
+    V = np.linalg.qr(rng.normal(size=(4, 4)))[0]
+    H = (V * np.array([3.0, 1.0, 1e-3, -1e-9])) @ V.T        # one eigenvalue rounded below 0
+    Lam = np.eye(4) * 1e-10                                   # the weakest prior the search tries
+    with pytest.raises(np.linalg.LinAlgError):
+        batch.log_evidence(H, np.ones(4), Lam)
+    Hp = batch._psd(H)
+    assert np.linalg.eigvalsh(Hp).min() >= -1e-15 and np.allclose(Hp, H, atol=1e-8)
+    assert np.isfinite(batch.log_evidence(Hp, np.ones(4), Lam))
+    P = (V * np.array([3.0, 1.0, 1e-3, 1e-6])) @ V.T
+    assert batch._psd(P) is P                                  # already positive: unchanged

@@ -48,7 +48,7 @@ from uwbloc.core.estimators.api import STATUS as _STATUS_NAMES
 from uwbloc.core.estimators.api import EstimatorInput
 from uwbloc.core.estimators.params import DEFAULT_ALGORITHMS as _DEFAULT_ALGORITHMS
 from uwbloc.core.estimators.params import DEFAULTS
-from uwbloc.errors import ConfigError, StageInputError
+from uwbloc.errors import ConfigError, StageInputError, UwblocError
 from uwbloc.io import parquet
 from uwbloc.io.parquet import codes_in, dictionary_codes
 from uwbloc.io.partitions import PartitionStore
@@ -763,6 +763,9 @@ def _algorithm_params(p: dict, alg: str, fprm: dict, noise) -> dict:
 def _estimate(exp: Experiment, p: dict, alg: str, inp, fprm: dict, noise):
     try:
         return api.get_algorithm(alg)(inp, _algorithm_params(p, alg, fprm, noise))
+    except np.linalg.LinAlgError as e:   # a ValueError too, but not the user's parameters
+        raise UwblocError(f"{exp.root}: localize: {alg} failed numerically on tag {inp.tag} ({e}): "
+                          "leave it out with --algorithm / [localize] algorithms, and please report it") from e
     except ValueError as e:
         raise ConfigError(exp.config_path, f"localize.{alg}", "valid parameters", str(e)) from None
 

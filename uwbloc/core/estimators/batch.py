@@ -602,6 +602,18 @@ def log_evidence(H: np.ndarray, g: np.ndarray, Lam: np.ndarray) -> float:
     return float(0.5 * l_lam - np.sum(np.log(np.diag(c))) + 0.5 * y @ y)
 
 
+def _psd(H: np.ndarray) -> np.ndarray:
+    """``H`` projected onto the positive semidefinite matrices (negative eigenvalues set to 0).
+    The data's information on the nuisance parameters is a Schur complement of a positive
+    semidefinite matrix, so it is one too in exact arithmetic. On very little data (a 15-set
+    log) rounding leaves eigenvalues slightly below zero, and ``H + Lam`` then failed its
+    Cholesky factorisation for the weakest priors the evidence search tries."""
+    w, V = np.linalg.eigh(H)
+    if w.min() >= 0.0:
+        return H
+    return (V * np.maximum(w, 0.0)) @ V.T
+
+
 def _evidence_rounds(prob: _Problem, x, p, free, hist, converged, it, rounds: int = 4):
     """Type-II maximum likelihood of the nuisance prior's free stds (empirical Bayes): at the
     solution, the data's information on theta is the Schur complement of the trajectory block,
@@ -621,7 +633,7 @@ def _evidence_rounds(prob: _Problem, x, p, free, hist, converged, it, rounds: in
         A, B, C, g, _ = prob.normal_equations(x)
         lu = splu((A + sp.diags(np.full(A.shape[0], 1e-12))).tocsc())
         H = C - prob.Lam - B.T @ lu.solve(B)
-        H = 0.5 * (H + H.T)
+        H = _psd(0.5 * (H + H.T))
         gd = (H + prob.Lam) @ x[prob.nt:]
 
         def with_(z):

@@ -31,7 +31,6 @@ resolved by a plain-EKF look-ahead of ``init_lookahead_s`` (:func:`_pick_hypothe
 from __future__ import annotations
 
 import math
-
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
