@@ -339,3 +339,35 @@ def test_report_writes_tables_5_1_to_5_4_and_figures(simulated, cli):
         assert (rep / "figures" / f"{f}.png").read_bytes()[:4] == b"\x89PNG"
         assert (rep / "figures" / f"{f}.pdf").read_bytes()[:4] == b"%PDF"
     assert "Range calibration" in (rep / "index.md").read_text()
+
+
+def test_a1_standard_error_is_never_below_what_the_samples_imply():
+    """Five points on a line leave the residuals' standard error at ~0, which says nothing
+    about the samples behind each mean: with each mean's standard error given, a1_se and
+    a2_se are at least that error propagated through the line (and the residuals' value
+    where it is larger)."""
+    x = np.array([3.0, 4.0, 5.0, 6.0, 8.0])
+    y = 1.05 * x - 0.7
+    se = np.full(5, 1e-3)
+    assert cal.fit_linear(x, y).a1_se < 1e-12                 # the residuals alone
+    f = cal.fit_linear(x, y, se)
+    sxx = float(np.sum((x - x.mean()) ** 2))
+    assert f.a1_se == pytest.approx(1.05 * 1e-3 / math.sqrt(sxx))
+    assert f.a2_se == pytest.approx(1.05 * 1e-3 * math.sqrt(1 / 5 + x.mean() ** 2 / sxx))
+    noisy = y + np.array([0.02, -0.03, 0.01, 0.03, -0.02])    # residuals far above 1 mm: theirs
+    assert cal.fit_linear(x, noisy, se).a1_se == pytest.approx(cal.fit_linear(x, noisy).a1_se)
+
+
+def test_simulated_calibration_errors_are_within_their_standard_errors(cli, tmp_path):
+    """`uwbloc simulate --calibration --seed 1500`: the fitted a1 of 0x1 is 7.7e-4 off the
+    simulated Table 5.3 value, and the 5-point residuals had reported a1_se 6e-5 (13 standard
+    errors); the samples' own error gives 3.5e-4. Every link is within 3 standard errors."""
+    exp = tmp_path / "cal"
+    cli("simulate", exp, "--calibration", "--seed", "1500")
+    run_cli_inprocess("run", exp, "-q")
+    sim = tomllib.loads((exp / "experiment.toml").read_text())["simulation"]
+    links = json.loads((exp / "artifacts/calibrate/summary.json").read_text())["links"]
+    for lk in (lk for lk in links if lk["tag"] == "*"):
+        z = (lk["a1"] - sim["a1"][lk["node"]]) / lk["a1_se"]
+        print(lk["node"], f"{lk['a1_se']:.2e}", round(z, 2))
+        assert abs(z) < 3.0 and lk["a1_se"] > 1e-4

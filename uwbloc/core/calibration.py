@@ -133,16 +133,25 @@ class LinearFit:
         return self.a1 * np.asarray(x, dtype=float) + self.a2
 
 
-def fit_linear(x: np.ndarray, y: np.ndarray) -> LinearFit:
+def fit_linear(x: np.ndarray, y: np.ndarray, x_se: np.ndarray | None = None) -> LinearFit:
     """Ordinary least squares line with standard errors, residuals (y - fit), R^2.
 
     Fewer than 2 distinct x: invalid (a1, a2 NaN) with a reason. Exactly 2 points: a1, a2
     valid, standard errors NaN (no degrees of freedom), reason says so.
+
+    ``x_se``: the standard error of each x (a calibration point's mean: its samples' sigma /
+    sqrt(n)). The standard errors are then the larger of the residuals' (the scatter the fit
+    shows, n - 2 degrees of freedom) and the one those errors imply (each propagated to y
+    through the slope). With five points the residuals' estimate has three degrees of
+    freedom, and a line that happens to pass close to the five means reports far less than
+    the samples allow: `uwbloc simulate --calibration --seed 1500` gave 0x1 a1_se 6e-5 for an
+    error of 7.7e-4 (2.6 of the samples' 2.9e-4).
     """
     x = np.asarray(x, dtype=float)
     y = np.asarray(y, dtype=float)
+    xs = np.full(x.shape, np.nan) if x_se is None else np.asarray(x_se, dtype=float)
     ok = np.isfinite(x) & np.isfinite(y)
-    x, y = x[ok], y[ok]
+    x, y, xs = x[ok], y[ok], xs[ok]
     n = int(x.size)
     nan = math.nan
     if n == 0:
@@ -161,8 +170,13 @@ def fit_linear(x: np.ndarray, y: np.ndarray) -> LinearFit:
     rmse = math.sqrt(rss / n)
     if n >= 3:
         s2 = rss / (n - 2)
-        a1_se = math.sqrt(s2 / sxx)
-        a2_se = math.sqrt(s2 * (1.0 / n + xm ** 2 / sxx))
+        v1, v2 = s2 / sxx, s2 * (1.0 / n + xm ** 2 / sxx)
+        if np.all(np.isfinite(xs)):   # the samples' own error, through the slope into y
+            w = (x - xm) / sxx
+            sd2 = (a1 * xs) ** 2
+            v1 = max(v1, float(np.sum(w * w * sd2)))
+            v2 = max(v2, float(np.sum((1.0 / n - xm * w) ** 2 * sd2)))
+        a1_se, a2_se = math.sqrt(v1), math.sqrt(v2)
         reason = None
     else:
         a1_se = a2_se = nan
@@ -335,7 +349,10 @@ def calibrate(tag: np.ndarray, node: np.ndarray, point: np.ndarray, d_true: np.n
         ok = sel & pts["valid"].astype(bool) if sel.size else sel
         x = pts["trimmed_mean_m"][ok].astype(float) if ok.any() else np.empty(0)
         y = pts["d_true_m"][ok].astype(float) if ok.any() else np.empty(0)
-        lf = fit_linear(x, y)
+        # each point's mean has the standard error of its samples: sigma / sqrt(samples used)
+        x_se = (pts["sigma_normal_m"][ok].astype(float) / np.sqrt(np.maximum(pts["n_used"][ok].astype(float), 1.0))
+                if ok.any() else np.empty(0))
+        lf = fit_linear(x, y, x_se)
         reason = lf.reason
         if lf.valid and lf.n < min_points:
             lf = LinearFit(math.nan, math.nan, math.nan, math.nan, math.nan, math.nan, lf.residuals, lf.n, False,
