@@ -744,18 +744,18 @@ def _algorithm_params(p: dict, alg: str, fprm: dict, noise) -> dict:
     """The parameters of one algorithm: the common ones it declares (api registry), the
     identified process noise in its own motion model, then its ``[localize.<alg>]`` table."""
     inf = api.info(alg)
+    own = p["per_algorithm"].get(alg, {})
     if inf.params == "filter":
         prm = dict(fprm)
     else:
         prm = {k: fprm[k] for k in inf.params if k in fprm}
         if noise is not None and p["identify_accel"] and "accel_sigma" in inf.params:
             prm["accel_sigma"] = noise.accel_sigma_continuous   # a continuous-WNA prior (batch)
-    own = p["per_algorithm"].get(alg, {})
-    # whether the noise handed in was identified (batch-selfcal identifies it again under its
-    # offsets and scales), unless the algorithm's own table writes that noise
-    for k, part, written in (("identify_sigma", "sigma", "r_factor"), ("identify_accel", "accel", "accel_sigma")):
-        if inf.params != "filter" and k in inf.params:
-            prm[k] = bool(noise is not None and p[k] and part in noise.identified and written not in own)
+        # whether the noise handed in was identified (batch-selfcal identifies it again under its
+        # offsets and scales), unless the algorithm's own table writes that noise
+        for k, part, written in (("identify_sigma", "sigma", "r_factor"), ("identify_accel", "accel", "accel_sigma")):
+            if k in inf.params:
+                prm[k] = bool(noise is not None and p[k] and part in noise.identified and written not in own)
     prm.update(own)
     return prm
 

@@ -94,6 +94,12 @@ class EstimatorInput:
         ok = np.isfinite(self.d) & (self.d > 0) & np.isfinite(self.sigma) & (self.sigma > 0)
         return ok & self.anchor_usable()[None, :]
 
+    def median_sigma(self) -> np.ndarray:
+        """(N,) the median sigma of each anchor's valid ranges (NaN for an anchor without any)."""
+        valid = self.valid()
+        return np.array([float(np.median(self.sigma[valid[:, j], j])) if valid[:, j].any() else np.nan
+                         for j in range(self.n_anchors)])
+
     def anchor_usable(self) -> np.ndarray:
         return self.anchor_known & np.all(np.isfinite(self.anchors[:, :2]), axis=1)
 

@@ -450,10 +450,8 @@ def pooled_sigma(inp: EstimatorInput) -> EstimatorInput:
     carry them the identification gives the anchors that disagree most a large sigma (up to
     the ratio bound, noise.SIGMA_RATIO_MAX), which would hide from the self-calibration
     exactly the anchors it has to correct."""
-    valid = inp.valid()
-    N = inp.n_anchors
-    med = np.array([float(np.median(inp.sigma[valid[:, j], j])) if valid[:, j].any() else np.nan for j in range(N)])
-    ok = np.isfinite(med) & (med > 0)
+    med = inp.median_sigma()
+    ok = np.isfinite(med)   # a valid range's sigma is > 0
     if not ok.any():
         return inp
     g = float(np.exp(np.mean(np.log(med[ok]))))
@@ -514,14 +512,13 @@ def _noise_rounds(inp: EstimatorInput, p: dict, params: dict, prob: _Problem, x:
         prob = _Problem(inp, p)
         x, hist, converged, it2, evidence = _solve(prob, x, p, params)
         it += it2
-    valid = inp.valid()
+    med = inp.median_sigma()
     rec = {"noise_reidentified": {
                "method": "identify_noise on the ranges corrected by the estimated offsets and scales",
                "identified": ", ".join(k for k, on in (("sigma", do_s), ("accel", do_a)) if on),
                "rounds": len(moves), "solves": sum(m > 0.05 for m in moves),
                "last_change": moves[-1] if moves else None, "accel_sigma": float(p["accel_sigma"])},
-           "noise_sigma_m": {ids[j]: float(np.median(inp.sigma[valid[:, j], j]))
-                             for j in range(len(ids)) if valid[:, j].any()}}
+           "noise_sigma_m": {ids[j]: float(med[j]) for j in range(len(ids)) if np.isfinite(med[j])}}
     return inp, p, prob, x, hist, converged, it, evidence, rec
 
 

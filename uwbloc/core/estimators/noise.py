@@ -343,9 +343,7 @@ def identify_noise(inp: EstimatorInput, params: dict[str, Any] | FilterParams | 
     work = _first_ranges(inp, int(max_ranges))
     prob = _Problem(work, p)
     N = work.n_anchors
-    valid = work.valid()
-    base_sig = np.array([float(np.median(work.sigma[valid[:, j], j])) if valid[:, j].any() else np.nan
-                         for j in range(N)])
+    base_sig = work.median_sigma()
     capped = np.zeros(N, bool)
 
     def step(s, a):   # the EM step, its sigmas held within SIGMA_RATIO_MAX of the least noisy anchor's
