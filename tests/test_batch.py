@@ -604,7 +604,7 @@ def test_registry_and_no_usable_range():
     assert api.info("batch").params == ("accel_sigma", "q_factor", "r_factor")
     # batch-selfcal is also told whether the stage identified the noise (it identifies it again)
     assert api.info("batch-selfcal").params == ("accel_sigma", "q_factor", "r_factor", "identify_sigma",
-                                                "identify_accel")
+                                                "identify_accel", "calibrated")
     assert api.info("batch").bound == "smoother"
     run, inp = contract_input()
     inp.d[:] = np.nan

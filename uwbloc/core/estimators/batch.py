@@ -106,15 +106,16 @@ BATCH_DEFAULTS: dict[str, Any] = {
     "anchor_bias_sigma": 0.0, "anchor_bias_common_sigma": 0.05,
     "anchor_scale_sigma": 0.0, "anchor_scale_common_sigma": None,
     "init_vel_sigma": 10.0, "nuisance_prior": "evidence",
-    "identify_sigma": False, "identify_accel": False,
+    "identify_sigma": False, "identify_accel": False, "calibrated": True,
 }
 SELFCAL_DEFAULTS = {"anchor_bias_sigma": 0.1, "anchor_bias_common_sigma": 0.05, "anchor_scale_sigma": 0.001}
 # the common filter parameters of [localize] this estimator takes (the localize stage
 # passes exactly these; filter-only keys such as gate_prob do not apply to a batch solve)
 COMMON_PARAMS = COMMON
 # ... and batch-selfcal also whether the stage identified the noise it hands in (it identifies
-# it again once its offsets and scales are known: see _noise_rounds)
-SELFCAL_PARAMS = COMMON + ("identify_sigma", "identify_accel")
+# it again once its offsets and scales are known: see _noise_rounds), and whether the ranges
+# were calibrated upstream (if not, the common offset and scale are identified too: _free_hyper)
+SELFCAL_PARAMS = COMMON + ("identify_sigma", "identify_accel", "calibrated")
 # at most this many re-identifications of the noise under the estimated offsets and scales
 # (each: one identify_noise and one solve); it stops earlier when the noise moves < 5 %
 NOISE_ROUNDS = 3
@@ -558,18 +559,37 @@ HYPER = ("anchor_bias_sigma", "anchor_bias_common_sigma", "anchor_scale_sigma", 
 # a-priori size, not a value fitted to any recording): 1e-3 of it is zero in practice (0.1 mm,
 # 1 ppm) and keeps the prior's information finite; 100x is far beyond any UWB link's error
 HYPER_RANGE = (1e-3, 1e2)
+# ... except the common stds (identified only without a calibration, _free_hyper): at most 10x their
+# defaults, 0.5 m and 1 %. The common offset and the common scale trade against each other wherever the
+# ranges span a narrow band (a tag inside a room, far from every anchor): with 100x, uwbloc simulate
+# --seed 12020 --anchors 6 --tag-height 1.2 --area 40 --boundary reflect ran off along that direction to
+# scales of +280 % and offsets of -76 m (11.8 m RMSE); with 10x, 0.157 m. A Gaussian prior of that size
+# still lets the data show more (the 6-anchor seed 12006's common scale, -2.4 %, is estimated)
+HYPER_RANGE_COMMON = 1e1
 
 
 def _free_hyper(prob: _Problem, params: dict) -> tuple[int, ...]:
     """Indices (into HYPER) the evidence identifies: the *differential* stds of the parameters
-    the problem has, where the caller did not write them. The common parts stay as written or
-    defaulted: each is one number seen once, whose evidence is a single-sample variance estimate
-    (and with clustered anchors nearly confounded with the tag's range), so its type-II ML is no
-    better than the a-priori size (docs/batch.md). A common scale std left unset is the
-    differential one's starting value, as resolve_params sets it, and stays there: tying it to
-    the identified differential std lets a large differential scale (LIAS: ~1 %, the link
-    errors are not linear in range) rescale the whole geometry (0.038 -> 0.056 m there)."""
-    have = (prob.nb > 0, False, prob.ns > 0, False)
+    the problem has, where the caller did not write them, and the *common* ones too when the
+    ranges were not calibrated upstream (``calibrated`` False).
+
+    With a calibration, the common parts stay as written or defaulted: the calibration fitted
+    them against measured distances, while the evidence of a common part is one number seen
+    once, a single-sample variance estimate (and with clustered anchors nearly confounded with
+    the tag's range), so its type-II ML is no better than the a-priori size (docs/batch.md). A
+    common scale std left unset is then the differential one's starting value, as
+    resolve_params sets it, and stays there: tying it to the identified differential std lets a
+    large differential scale (LIAS: ~1 %, the link errors are not linear in range) rescale the
+    whole geometry (0.038 -> 0.056 m there).
+
+    Without a calibration nothing upstream fixed them, and the defaults (0.05 m, 1e-3) are
+    then a strong prior at zero against offsets and scales of the thesis' nodes' size (their
+    means -0.35 m and -0.7 % for the four of Table 5.3): uwbloc simulate --seed 12006 --anchors 6,
+    whose nodes' mean scale is -2.4 %, ended 1.50 m off (94x its bound) in a wrong minimum,
+    0.018 m with the common stds identified as well. The evidence then sizes them from the
+    run (from HYPER_RANGE[0] to HYPER_RANGE_COMMON times the defaults: up to 0.5 m and 1 %)."""
+    common = not bool(params.get("calibrated", True))
+    have = (prob.nb > 0, common and prob.nb > 0, prob.ns > 0, common and prob.ns > 0)
     return tuple(i for i, k in enumerate(HYPER) if have[i] and params.get(k) is None)
 
 
@@ -624,7 +644,8 @@ def _evidence_rounds(prob: _Problem, x, p, free, hist, converged, it, rounds: in
     sig0 = np.array([float(p[k]) for k in HYPER])
     sig = sig0.copy()
     free = np.asarray(free)
-    lo, hi = np.log(sig0[free] * HYPER_RANGE[0]), np.log(sig0[free] * HYPER_RANGE[1])
+    top = np.array([HYPER_RANGE[1], HYPER_RANGE_COMMON, HYPER_RANGE[1], HYPER_RANGE_COMMON])
+    lo, hi = np.log(sig0[free] * HYPER_RANGE[0]), np.log(sig0[free] * top[free])
     n_rounds, moved = 0, np.inf
     while n_rounds < rounds and moved > 0.05:
         A, B, C, g, _ = prob.normal_equations(x)
