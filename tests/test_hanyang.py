@@ -128,7 +128,10 @@ def test_import_calibrate_and_apply_real_hanyang(datasets, tmp_path, cli):
         scores = json.loads((sd / "score" / "scores.json").read_text())
         windows = json.loads((sd / "score" / "windows.json").read_text())
         best = "batch-selfcal/T1"
-        assert windows[best][0]["rmse_m"] == min(w[0]["rmse_m"] for w in windows.values())
+        # the best, or within 1.5 cm of it: since the stage self-calibrates every estimator's ranges
+        # (with batch-selfcal's estimate), rts and batch are on par (make all: LOS window rts 0.355,
+        # batch-selfcal 0.365 m; NLOS 0.371 / 0.374 m)
+        assert windows[best][0]["rmse_m"] <= min(w[0]["rmse_m"] for w in windows.values()) + 0.015
         assert windows[best][0]["rmse_m"] <= bounds[c][0] <= 0.45 < published[c], (c, windows[best])
         assert scores[best]["rmse_m"] <= bounds[c][1] <= 0.55, (c, scores[best])
         # the self-calibration stays physical: centimetre offsets, scale errors below 0.3 %

@@ -299,12 +299,14 @@ def test_cli_default_path_identifies_checks_and_scores_against_own_bound(cli, tm
         print(k, round(sc[k]["ratio"], 3))
         assert 0.85 < sc[k]["ratio"] < 1.15    # one seed of 500 sets: the bench pools 10
     assert loc["tuning"] == {}                 # tuning is off: the grid does not run
-    # batch-selfcal's offset/scale prior came from the run, and the printed table says so
+    # batch-selfcal's offset/scale prior came from the run (no calibration: the common parts too),
+    # and the printed table says so
     pr = loc["estimates"]["batch-selfcal/T1"]["nuisance_prior"]
-    assert pr["identified"] == "anchor_bias_sigma, anchor_scale_sigma" and pr["rounds"] >= 1
+    both = "anchor_bias_sigma, anchor_bias_common_sigma, anchor_scale_sigma, anchor_scale_common_sigma"
+    assert pr["identified"] == both and pr["rounds"] >= 1
     from uwbloc.pipeline.localize import _table
     rows = dict(_table(loc))
-    assert "anchor_bias_sigma, anchor_scale_sigma from the run" in rows["prior batch-selfcal/T1"]
+    assert f"{both} from the run" in rows["prior batch-selfcal/T1"]
     assert f"{1e3 * pr['anchor_bias_sigma']:.2f} mm" in rows["prior batch-selfcal/T1"]
 
 
@@ -340,22 +342,25 @@ def test_a_low_nis_after_the_colored_inflation_is_explained_not_blamed_on_the_us
 
 @pytest.mark.parametrize("seed", [202, 1004])
 def test_an_uncalibrated_bias_does_not_run_an_anchors_sigma_away(cli, tmp_path, seed):
-    """`uwbloc simulate` with its Table 5.3 bias (up to 5 % of the range) and no calibration: the
-    ranges disagree by metres in a 150 m square, which no filter removes. Without the ratio
-    bound the identification ran two anchors' sigma up to ~18 m (100 iterations, no
-    convergence), the filters rested on the other two, on one line, and ekf-normal took the
-    mirror solution: 182 m RMSE. Bounded, every anchor is used: the error is the bias's, a few
-    metres, and the run says which sigmas were held and why. Seed 1004: every filter started
-    from a relaxed initial fit 9.6 m off with a 0.14 m std and ended 230 m off; with the
-    relaxed start's covariance scaled by its residuals (filtering._relaxed_cov), 3-4 m."""
+    """`uwbloc simulate` with its Table 5.3 bias (up to 5 % of the range) and no calibration,
+    the self-calibration switched off (``[localize] self_calibrate = "off"``): the ranges
+    disagree by metres in a 150 m square, which no filter removes. Without the ratio bound the
+    identification ran two anchors' sigma up to ~18 m (100 iterations, no convergence), the
+    filters rested on the other two, on one line, and ekf-normal took the mirror solution: 182 m
+    RMSE. Bounded, every anchor is used: the error is the bias's, a few metres, and the run says
+    which sigmas were held and why. Seed 1004: every filter started from a relaxed initial fit
+    9.6 m off with a 0.14 m std and ended 230 m off; with the relaxed start's covariance scaled by
+    its residuals (filtering._relaxed_cov), 3-4 m."""
     exp = tmp_path / "biased"
     cli("simulate", exp, "--seed", str(seed))
     cfg = exp / "experiment.toml"
     cfg.write_text(cfg.read_text().replace(
         'algorithms = ["ekf-normal", "ekf-separated", "ekf-robust", "ekf-separated-robust", "rts", "batch", '
-        '"batch-selfcal", "selfloc"]', 'algorithms = ["ekf-normal", "ekf-separated", "ekf-robust", "batch-selfcal"]'))
+        '"batch-selfcal", "selfloc"]', 'algorithms = ["ekf-normal", "ekf-separated", "ekf-robust", "batch-selfcal"]\n'
+        'self_calibrate = "off"'))
     run_cli_inprocess("run", exp, "--until", "score", "-q")
     loc = json.loads((exp / "artifacts/localize/summary.json").read_text())
+    assert loc["self_calibration"] == {}
     held = [a for a, v in loc["noise"]["T1"]["anchors"].items() if v["sigma_capped"]]
     assert held and any("was held at 10 times the least noisy" in w for w in loc["warnings"])
     sc = json.loads((exp / "artifacts/score/scores.json").read_text())
@@ -365,6 +370,76 @@ def test_an_uncalibrated_bias_does_not_run_an_anchors_sigma_away(cli, tmp_path, 
     # batch-selfcal estimates the bias (at c0496d1 + this: 0.041 m for seed 202, 0.075 m for 1004)
     print("batch-selfcal/T1", round(sc["batch-selfcal/T1"]["rmse_m"], 3))
     assert sc["batch-selfcal/T1"]["rmse_m"] < 0.5
+
+
+@pytest.mark.parametrize("anchors", [4, 6])
+def test_uncalibrated_runs_self_calibrate_every_estimator(cli, tmp_path, anchors):
+    """The defaults on an uncalibrated recording (`uwbloc simulate` with its Table 5.3 bias: per-
+    anchor offsets up to 0.7 m and scales up to 7 %, no calibration): the stage self-calibrates
+    each tag (batch-selfcal, its common offset and scale identified too since nothing upstream
+    fixed them) and every estimator runs on the corrected ranges. Before, in the 150 m square,
+    the filters, rts and batch ended 5-8 m off (100-400x their bounds); with 6 anchors batch-
+    selfcal itself stalled in a wrong minimum 1.5 m off (the common scale, -2.4 % there, held
+    by a 1e-3 prior). The self-calibration is batch-selfcal's own solve, reported once, and with
+    ``self_calibrate = "off"`` the filters are bias-limited again."""
+    runs = {}
+    for mode in ("auto", "off"):
+        exp = tmp_path / mode
+        cli("simulate", exp, "--seed", str(4200 + anchors), "--anchors", str(anchors), "--points", "600")
+        cfg = exp / "experiment.toml"
+        txt = cfg.read_text()
+        i = txt.index("algorithms = [")
+        cfg.write_text(txt[:i] + 'algorithms = ["ekf-separated", "rts", "batch-selfcal"]\n'
+                       f'self_calibrate = "{mode}"' + txt[txt.index("]", i) + 1:])
+        run_cli_inprocess("run", exp, "--until", "score", "-q")
+        runs[mode] = (json.loads((exp / "artifacts/localize/summary.json").read_text()),
+                      json.loads((exp / "artifacts/score/scores.json").read_text()))
+    loc, sc = runs["auto"]
+    rec = loc["self_calibration"]["T1"]
+    assert rec["method"] == "batch-selfcal" and rec["whole_tag"] and rec["sets"] == 600
+    est = loc["estimates"]["batch-selfcal/T1"]
+    assert rec["anchor_bias_m"] == est["anchor_bias_m"] and rec["anchor_scale"] == est["anchor_scale"]
+    pr = est["nuisance_prior"]["identified"]
+    assert "anchor_bias_common_sigma" in pr and "anchor_scale_common_sigma" in pr
+    assert not any(v["sigma_capped"] for v in loc["noise"]["T1"]["anchors"].values())
+    from uwbloc.pipeline.localize import _table
+    assert "batch-selfcal on 600 sets (the whole tag)" in dict(_table(loc))["self-calibration T1"]
+    for k in ("ekf-separated/T1", "rts/T1", "batch-selfcal/T1"):
+        print(anchors, k, round(sc[k]["rmse_m"], 4), round(sc[k]["ratio"], 3), "off:",
+              round(runs["off"][1][k]["rmse_m"], 4), round(runs["off"][1][k]["ratio"], 3))
+        assert sc[k]["ratio"] < 3.0, k
+    assert runs["off"][1]["ekf-separated/T1"]["ratio"] > 20.0
+
+
+def test_the_common_offset_and_scale_are_identified_only_without_a_calibration():
+    from types import SimpleNamespace
+
+    from uwbloc.core.estimators.batch import HYPER, _free_hyper
+
+    prob = SimpleNamespace(nb=4, ns=4)
+    assert [HYPER[i] for i in _free_hyper(prob, {})] == ["anchor_bias_sigma", "anchor_scale_sigma"]
+    assert [HYPER[i] for i in _free_hyper(prob, {"calibrated": True})] == ["anchor_bias_sigma", "anchor_scale_sigma"]
+    assert [HYPER[i] for i in _free_hyper(prob, {"calibrated": False})] == list(HYPER)
+    written = {"calibrated": False, "anchor_scale_common_sigma": 0.01}
+    assert [HYPER[i] for i in _free_hyper(prob, written)] == list(HYPER[:3])
+    assert _free_hyper(SimpleNamespace(nb=0, ns=4), {"calibrated": False}) == (2, 3)
+
+
+def test_a_self_calibrated_range_stays_a_range():
+    """A range the correction would take to zero or below (the tag at the anchor) is kept at
+    SELFCAL_MIN_RANGE_M: the estimators and the bound see the ranges they saw uncorrected."""
+    from uwbloc.pipeline.localize import SELFCAL_MIN_RANGE_M, self_corrected
+
+    inp, *_ = _sim(5, n_points=50)
+    inp.d[3, 1] = 0.2
+    bias, scale = np.array([0.1, 0.5, -0.2, 0.0]), np.array([0.01, 0.0, -0.02, 0.0])
+    out = self_corrected(inp, bias, scale)
+    assert np.array_equal(out.valid(), inp.valid())
+    assert out.d[3, 1] == SELFCAL_MIN_RANGE_M
+    ok = inp.valid()
+    ok[3, 1] = False
+    want = (inp.d - bias) / (1 + scale)
+    assert np.allclose(out.d[ok], want[ok])
 
 
 def _selfcal_only(exp, extra: str = "") -> None:

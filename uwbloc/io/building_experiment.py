@@ -15,7 +15,8 @@ Files (docs/scale.md):
 - ``truth/<tag>.csv``: per tag ``t,x,y,z,vx,vy,vz`` at its package times.
 - ``experiment.toml`` (written last: a folder whose generation was killed has none, so it
   is not an experiment): anchors, tags, one ``[[raw]]`` per file, ``[timing]``,
-  ``[localize] algorithms = ["ekf-separated"]``, ``[ground_truth]`` (``truth/{tag}.csv``
+  ``[localize] algorithms = ["ekf-separated"]`` (and ``self_calibrate = "off"`` unless
+  ``--bias``: the ranges are bias-free by construction), ``[ground_truth]`` (``truth/{tag}.csv``
   with several tags: the score stage reads each tag's file), and ``[simulation]`` with every
   parameter, the counts and the arguments that regenerate the folder byte for byte.
 
@@ -305,8 +306,14 @@ def _config(name: str, opts: BuildingOptions, p: bs.BuildingParams, tags: list[s
     parts.append(toml_writer.table("ground_truth", {"file": f"truth/{tags[0]}.csv" if len(tags) == 1 else
                                                     "truth/{tag}.csv", "format": "uwbloc-truth",
                                                     "clock_offset_s": 0.0}))
-    # the noise is identified per tag from the ranges (the stage's default, noise = "auto")
-    parts.append(toml_writer.table("localize", {"algorithms": ["ekf-separated"]}))
+    # the noise is identified per tag from the ranges (the stage's default, noise = "auto"). Without
+    # --bias the ranges have no offsets or scale errors by construction, so the per-tag self-calibration
+    # (a batch-selfcal solve of each tag's first 200 000 ranges, seconds to minutes a tag) is switched off; with
+    # --bias the stage's default (auto) applies, as for a real building
+    loc: dict = {"algorithms": ["ekf-separated"]}
+    if not opts.bias:
+        loc["self_calibrate"] = "off"
+    parts.append(toml_writer.table("localize", loc))
     simtab = bs.describe(p)
     simtab.update({"kind": SIM_KIND, "truth": "truth/{tag}.csv", "rotate_minutes": int(opts.rotate_minutes),
                    "sets": int(counts["sets"]), "ranges": int(counts["ranges"]),

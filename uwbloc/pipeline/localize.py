@@ -35,6 +35,8 @@ import sys
 from collections import Counter, deque
 from collections.abc import Iterator
 from contextlib import nullcontext
+from dataclasses import replace
+from functools import partial
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -86,25 +88,7 @@ def _params(exp: Experiment) -> dict:
     twice = sorted({a for a in algs if algs.count(a) > 1})
     if twice:   # each would write its rows again under the same name in trajectory.parquet
         raise ConfigError(exp.config_path, "localize.algorithms", "each algorithm once", f"{', '.join(twice)} twice")
-    # only what the user writes: every default comes from core.estimators.params.FilterParams
-    common: dict[str, Any] = {}
-    for k in ("accel_sigma", "q_factor", "r_factor"):
-        if s.has(k):
-            common[k] = s.float(k, min=0.0, min_exclusive=True)
-    if s.has("motion_model"):
-        common["motion_model"] = s.str("motion_model", choices=("piecewise", "continuous"))
-    for k, kind in (("gate_prob", "float"), ("loss", "str"), ("loss_c", "float"), ("irls_iters", "int"),
-                    ("gate_reset", "int"), ("init_vel_sigma", "float"), ("init_window_s", "float"),
-                    ("init_lookahead_s", "float"), ("init_max_tries", "int"), ("reset_sigma", "float")):
-        if s.has(k):
-            if kind == "str":
-                common[k] = s.str(k, choices=tuple(losses.CODES))
-            elif kind == "int":
-                common[k] = s.int(k, min=0)
-            else:
-                common[k] = s.float(k, min=0.0)
-    if "gate_prob" in common and not common["gate_prob"] < 1.0:
-        raise ConfigError(exp.config_path, "localize.gate_prob", "a probability < 1", common["gate_prob"])
+    common = _common_params(exp, s)
     noise = s.str("noise", "auto", choices=("auto", "off"))
     app = exp.data.get("apply") if isinstance(exp.data.get("apply"), dict) else {}
     sigma_written = "sigma_m" in app and not app.get("calibration")
@@ -124,15 +108,42 @@ def _params(exp: Experiment) -> dict:
             per[a] = dict(s.sub(a).data)
     external = _external(exp, algs)
     path_max = s.int("path_max_poses", PATH_MAX_POSES, min=2)
+    self_cal = s.str("self_calibrate", "auto", choices=("auto", "off"))
     # a table of a registered algorithm that this run does not use (e.g. --set algorithms=[...]
     # narrowed the list) is kept for later runs, not an error; a misspelt name still is
     s.check_unknown(allowed_extra=tuple(per) + tuple(a for a in api.ALGORITHMS if s.has(a)) + ("external",))
     return {"algorithms": algs, "filter": common, "per_algorithm": per, "tune": tune, "tune_criterion": crit,
             "noise": noise, "identify_sigma": noise == "auto" and not sigma_written and "r_factor" not in common,
             "identify_accel": noise == "auto" and "accel_sigma" not in common,
+            "self_calibrate": self_cal == "auto",
+            "calibrated": bool(app.get("calibration")),
             "q_factors": [float(v) for v in qf], "r_factors": [float(v) for v in rf],
             "external": [{k: (str(v) if isinstance(v, Path) else v) for k, v in e.items()} for e in external],
             "path_max_poses": path_max}
+
+
+def _common_params(exp: Experiment, s) -> dict[str, Any]:
+    """The common filter parameters ``[localize]`` writes (only those: every default comes from
+    core.estimators.params.FilterParams)."""
+    common: dict[str, Any] = {}
+    for k in ("accel_sigma", "q_factor", "r_factor"):
+        if s.has(k):
+            common[k] = s.float(k, min=0.0, min_exclusive=True)
+    if s.has("motion_model"):
+        common["motion_model"] = s.str("motion_model", choices=("piecewise", "continuous"))
+    for k, kind in (("gate_prob", "float"), ("loss", "str"), ("loss_c", "float"), ("irls_iters", "int"),
+                    ("gate_reset", "int"), ("init_vel_sigma", "float"), ("init_window_s", "float"),
+                    ("init_lookahead_s", "float"), ("init_max_tries", "int"), ("reset_sigma", "float")):
+        if s.has(k):
+            if kind == "str":
+                common[k] = s.str(k, choices=tuple(losses.CODES))
+            elif kind == "int":
+                common[k] = s.int(k, min=0)
+            else:
+                common[k] = s.float(k, min=0.0)
+    if "gate_prob" in common and not common["gate_prob"] < 1.0:
+        raise ConfigError(exp.config_path, "localize.gate_prob", "a probability < 1", common["gate_prob"])
+    return common
 
 
 def _external(exp: Experiment, algs: list[str]) -> list[dict]:
@@ -429,7 +440,7 @@ def _run(ctx: StageContext) -> dict:
         ctx.warn("apply/ranges.parquet has no t_node (no stamp stage upstream): range times taken as "
                  "t_package - (n_slots - slot + 1) * slot_s (thesis 6.2)")
     summary: dict[str, Any] = {"algorithms": p["algorithms"], "tags": [], "estimates": {}, "tuning": {},
-                               "noise": {}}
+                               "noise": {}, "self_calibration": {}}
     if n_aa:
         summary["anchor_to_anchor_ranges"] = n_aa
     keys = [f"{i:06d}" for i in range(len(per_tag.tags))]
@@ -488,7 +499,7 @@ class _Units:
             return
         pre = [_setup(self.exp, self.p, inp) for inp, *_ in
                self.ctx.progress(todo, total=len(todo), description="localize: noise")]
-        self.joint = _run_joint(self.exp, self.p, [x[0][0] for x in pre], [x[0][1] for x in pre])
+        self.joint = _run_joint(self.exp, self.p, [x[0] for x in pre])
         self.pre = {it[0].tag: x for it, x in zip(todo, pre)}
 
     def has_joint(self) -> bool:
@@ -585,7 +596,7 @@ def _with_setup(job: dict, fut: Future) -> dict:
 
 
 def _setup(exp: Experiment, p: dict, inp) -> tuple:
-    part = {"estimates": {}, "noise": {}, "tuning": {}}
+    part = {"estimates": {}, "noise": {}, "tuning": {}, "self_calibration": {}}
     w, tune_rows = _Collect(), {}
     return _tag_setup(w, exp, p, inp, part, tune_rows), w, part, tune_rows
 
@@ -598,7 +609,7 @@ def _unit(job: dict, truths: dict | None = None, own: bool = False) -> dict:
     the sigma array replaces it: 80 MB for a building-day tag)."""
     exp, p, key = job["exp"], job["p"], job["key"]
     st = PartitionStore.attach(Path(job["stage_dir"]), job["store"])
-    (inp, fprm, noise), w_setup, part, tune_rows = job.get("pre") or _setup(
+    (inp0, fprm0, noise0, done), w_setup, part, tune_rows = job.get("pre") or _setup(
         exp, p, job.pop("inp") if own else job["inp"])
     joint = job.get("joint", {})
     w_result, w_bound = _Collect(), _Collect()
@@ -606,9 +617,10 @@ def _unit(job: dict, truths: dict | None = None, own: bool = False) -> dict:
     k, j, dup = job["k"], job["j"], job["dup"]
     in_set_order = bool(np.all(np.diff(k) >= 0))   # then a chunk's rows of the table are one slice
     for m, alg in enumerate(p["algorithms"]):
-        ch = None if alg in joint else _chunks(exp, p, alg, inp, fprm, noise)
+        inp, fprm, noise = _inputs_of(alg, (inp0, fprm0, noise0, done))
+        ch = None if alg in joint or alg in done else _chunks(exp, p, alg, inp, fprm, noise)
         if ch is None:   # one piece: the whole recording
-            res = joint.get(alg) or _estimate(exp, p, alg, inp, fprm, noise)
+            res = joint.get(alg) or done.pop(alg, None) or _estimate(exp, p, alg, inp, fprm, noise)
             res.validate(inp)
             _check_result(w_result, alg, inp, len(res.t), res.extras, res.smoothed, part, noise)
             out.add(alg, inp, res, (0, len(k)), k, j, dup)
@@ -625,10 +637,10 @@ def _unit(job: dict, truths: dict | None = None, own: bool = False) -> dict:
                 out.flush(m, c)
                 n_est += len(res.t)
         _check_result(w_result, alg, inp, n_est, ch.extras(), ch.smooth, part, noise)
-    bound = _pcrlb_piece(w_bound, exp, inp, p, {} if truths is None else truths, st, key)
+    bound = _pcrlb_piece(w_bound, exp, inp0, p, {} if truths is None else truths, st, key)
     st.write_table(key, "tuning", parquet.to_table({f.name: tune_rows.get(f.name, []) for f in TUNING}, TUNING))
     st.save_arrays(key, {f"anchor_est.{alg}": est for alg, est in out.anchor_est.items()})
-    doc = {"tag": inp.tag, "summary": part, "bound": bound, "counts": out.counts, "tracks": out.tracks,
+    doc = {"tag": inp0.tag, "summary": part, "bound": bound, "counts": out.counts, "tracks": out.tracks,
            "warnings": [w_setup.list, w_result.list, w_bound.list], "anchor_est": sorted(out.anchor_est)}
     st.commit(key, doc)
     return doc
@@ -645,7 +657,7 @@ def _assemble(ctx: StageContext, exp: Experiment, p: dict, store, parts: list[tu
     counts: dict[str, dict[str, int]] = {}
     for _, d in parts:
         summary["tags"].append(d["tag"])
-        for sec in ("estimates", "noise", "tuning"):
+        for sec in ("estimates", "noise", "tuning", "self_calibration"):
             summary[sec].update(d["summary"][sec])
         for alg, c in d["counts"].items():
             total = counts.setdefault(alg, {})
@@ -680,8 +692,49 @@ def _assemble(ctx: StageContext, exp: Experiment, p: dict, store, parts: list[tu
 
 
 def _tag_setup(ctx: StageContext, exp: Experiment, p: dict, inp, summary: dict, tune_rows: dict):
-    """One tag: identify its noise (unless the user fixed it), then the tuning grid when asked.
-    -> (the input with the identified sigma, the filter parameters, the NoiseEstimate or None)."""
+    """One tag: identify its noise (unless the user fixed it); self-calibrate its ranges
+    (:func:`_self_calibration`) and identify the noise again on the corrected ranges; then the
+    tuning grid when asked. -> (the input every estimator gets: ranges corrected, the
+    identified sigma; the filter parameters; the NoiseEstimate or None; results computed here
+    that an estimator of the list reuses, by algorithm)."""
+    raw = inp
+    first = _Collect()
+    inp, fprm, noise = _identified(first, exp, p, raw, summary)
+    done: dict[str, Any] = {}
+    cal = _self_calibration(ctx, exp, p, inp, fprm, noise) if p["self_calibrate"] else None
+    if cal is None:
+        for m in first.list:
+            ctx.warn(m)
+    else:
+        corrected, record, res = cal
+        summary.setdefault("self_calibration", {})[raw.tag] = record
+        if res is not None:
+            done["batch-selfcal"] = res
+        if any(api.info(a).raw_ranges for a in p["algorithms"]):
+            done[UNCORRECTED] = (inp, fprm, noise)
+        inp, fprm, noise = _identified(ctx, exp, p, corrected(raw), summary)
+    if p["tune"] != "off":
+        _tune(exp, p, inp, fprm, summary, tune_rows)
+    return inp, fprm, noise, done
+
+
+UNCORRECTED = "uncorrected"   # key of a set-up's results: the input before the self-calibration (raw_ranges)
+
+
+def _inputs_of(alg: str, setup: tuple) -> tuple:
+    """(input, filter parameters, noise) that ``alg`` runs on, of one tag's set-up (:func:`_tag_setup`):
+    the self-calibrated ones, or for an algorithm registered ``raw_ranges`` (selfloc) those before the
+    correction (the ranges as apply wrote them, their noise identified)."""
+    inp, fprm, noise, done = setup
+    if UNCORRECTED in done and api.info(alg).raw_ranges:
+        return done[UNCORRECTED]
+    return inp, fprm, noise
+
+
+def _identified(ctx, exp: Experiment, p: dict, inp, summary: dict):
+    """The noise identification of one tag's input (what the stage identifies: ``identify_sigma``,
+    ``identify_accel``) -> (the input with the identified sigma, the filter parameters, the
+    NoiseEstimate or None)."""
     from uwbloc.core.estimators.noise import identify_noise  # lazy: the numba kernels (~0.2 s): score and report import this module
 
     fprm = dict(p["filter"])
@@ -691,15 +744,78 @@ def _tag_setup(ctx: StageContext, exp: Experiment, p: dict, inp, summary: dict, 
         if noise is None:
             ctx.warn(f"{inp.tag}: noise identification impossible (the filter cannot be started): "
                      "the configured noise is used")
+            summary["noise"].pop(inp.tag, None)
         else:
             inp = noise.apply(inp)
             if p["identify_accel"]:
                 fprm["accel_sigma"] = noise.accel_sigma
             summary["noise"][inp.tag] = noise.summary()
             _noise_warnings(ctx, exp, p, inp.tag, noise)
-    if p["tune"] != "off":
-        _tune(exp, p, inp, fprm, summary, tune_rows)
     return inp, fprm, noise
+
+
+# self-calibration (``[localize] self_calibrate``): batch-selfcal on at most a tag's first this many valid
+# ranges, so that its cost per tag is bounded whatever the recording's length (a building-day tag's 5.8 M);
+# a tag within it is solved whole, and batch-selfcal's estimate is that solve (so with batch-selfcal in the
+# list, the default, it costs nothing more). A prefix's offsets and scales hold only for the distances it
+# saw: on LIAS mid (about 1/3 of each tag in the noise identification's 20 000-range prefix) they took the
+# filters from 0.048 to 0.118 m
+SELFCAL_MAX_RANGES = 200_000
+# a corrected range that the correction would take to zero or below stays a range, at this distance (the tag
+# at the anchor): the estimators and the bound see the same ranges as without the correction
+SELFCAL_MIN_RANGE_M = 1e-3
+
+
+def self_corrected(raw, bias: np.ndarray, scale: np.ndarray):
+    """``raw`` with each anchor's ranges corrected by an estimated offset and scale
+    (batch.corrected_ranges); a range that would go to zero or below stays a range, at
+    ``SELFCAL_MIN_RANGE_M``."""
+    from uwbloc.core.estimators.batch import corrected_ranges  # lazy: scipy's sparse solver (batch), only when self-calibrating
+
+    out = corrected_ranges(raw, bias, scale)
+    return replace(out, d=np.where(raw.valid(), np.maximum(out.d, SELFCAL_MIN_RANGE_M), out.d))
+
+
+def _self_calibration(ctx, exp: Experiment, p: dict, inp, fprm: dict, noise):
+    """Each anchor's range offset and scale, estimated from the tag's own ranges by batch-selfcal
+    (the whole tag when it has at most ``SELFCAL_MAX_RANGES`` valid ranges, else its first that
+    many), for every estimator of the list.
+
+    Why: without a calibration, or with one made at other distances, the ranges carry per-anchor
+    offsets and scale errors (the thesis' nodes: up to 0.7 m and 5 %), and a filter, which has no
+    state for them, turns them into metres of position error (the 150 m square: 5-8 m), and the
+    noise identification into sigmas ten times the noise. batch-selfcal estimates them jointly
+    with the trajectory, its prior chosen by the evidence (so a good calibration's residual is
+    left alone, a missing one is estimated). The filters then run on the corrected ranges: causal
+    in the trajectory, while the offsets and scales come from the recording, as a calibration
+    stage's would. -> (a function of the raw input giving the corrected one, the summary record,
+    batch-selfcal's result when it is the whole tag's solve of the list's algorithm), or None when
+    the solve failed (a warning) or nothing in the list would use it."""
+    from uwbloc.core.estimators import noise as noise_mod  # lazy: the numba kernels (~0.2 s): score and report import this module
+
+    if all(a == "batch-selfcal" or api.info(a).raw_ranges for a in p["algorithms"]) or not inp.valid().any():
+        return None
+    work = noise_mod.first_ranges(inp, SELFCAL_MAX_RANGES)
+    whole = work.n_sets == inp.n_sets
+    try:
+        res = api.get_algorithm("batch-selfcal")(work, _algorithm_params(p, "batch-selfcal", fprm, noise))
+    except np.linalg.LinAlgError as e:
+        ctx.warn(f"{inp.tag}: self-calibration (batch-selfcal) failed numerically ({e}): the ranges are used as "
+                 "they are")
+        return None
+    except ValueError as e:
+        raise ConfigError(exp.config_path, "localize.batch-selfcal", "valid parameters", str(e)) from None
+    ex, ids = res.extras, list(inp.anchor_ids)
+    if not len(res.t):   # not started (no set fixes a position): batch-selfcal's own run says so
+        return None
+    bias = np.array([ex.get("anchor_bias_m", {}).get(a, 0.0) for a in ids], float)
+    scale = np.array([ex.get("anchor_scale", {}).get(a, 0.0) for a in ids], float)
+    record = {"method": "batch-selfcal", "sets": int(work.n_sets), "whole_tag": bool(whole),
+              "converged": bool(ex.get("converged", False)),
+              "anchor_bias_m": ex.get("anchor_bias_m", {}), "anchor_bias_std_m": ex.get("anchor_bias_std_m", {}),
+              "anchor_scale": ex.get("anchor_scale", {}), "anchor_scale_std": ex.get("anchor_scale_std", {})}
+    reuse = whole and "batch-selfcal" in p["algorithms"]
+    return partial(self_corrected, bias=bias, scale=scale), record, (res if reuse else None)
 
 
 def _noise_warnings(ctx: StageContext, exp: Experiment, p: dict, tag: str, noise) -> None:
@@ -756,6 +872,8 @@ def _algorithm_params(p: dict, alg: str, fprm: dict, noise) -> dict:
         for k, part, written in (("identify_sigma", "sigma", "r_factor"), ("identify_accel", "accel", "accel_sigma")):
             if k in inf.params:
                 prm[k] = bool(noise is not None and p[k] and part in noise.identified and written not in own)
+        if "calibrated" in inf.params:   # whether [apply] applied a calibration (batch-selfcal: its common parts)
+            prm["calibrated"] = p["calibrated"]
     prm.update(own)
     return prm
 
@@ -782,15 +900,17 @@ def _chunks(exp: Experiment, p: dict, alg: str, inp, fprm: dict, noise):
         raise ConfigError(exp.config_path, f"localize.{alg}", "valid parameters", str(e)) from None
 
 
-def _run_joint(exp: Experiment, p: dict, inputs: list, fprms: list[dict]) -> dict:
+def _run_joint(exp: Experiment, p: dict, setups: list[tuple]) -> dict:
     """Multi-tag algorithms (registered ``multi_tag``, e.g. rigid-rts, selfloc): one call with
-    every tag's input (and the lever arms where declared); their per-tag results by (alg, tag)."""
+    every tag's input (its set-up, :func:`_tag_setup`; and the lever arms where declared);
+    their per-tag results by (alg, tag)."""
     joint: dict[tuple[str, str], Any] = {}
     for alg in p["algorithms"]:
         inf = api.info(alg)
         if not inf.multi_tag:
             continue
-        prm = _algorithm_params(p, alg, fprms[0], None)
+        inputs = [_inputs_of(alg, su)[0] for su in setups]
+        prm = _algorithm_params(p, alg, _inputs_of(alg, setups[0])[1], None)
         if "lever_arms" in inf.extra_params:
             prm["lever_arms"] = {t.id: list(t.lever_arm) for t in exp.tags}
         try:
@@ -1142,6 +1262,11 @@ def _table(s: dict) -> list[tuple[str, Any]]:
                                      f"{nz.get('iterations')} iterations): accel_sigma "
                                      + (f"{acc:.4f}" if acc is not None else "?") + " m/s^2"
                                      + (f", range sigma (m) {sig}" if "sigma" in nz.get("identified", []) else "")))
+    for tag, sc in s.get("self_calibration", {}).items():
+        b, s_ = sc.get("anchor_bias_m", {}), sc.get("anchor_scale", {})
+        rows.append((f"self-calibration {tag}", f"{sc.get('method')} on {sc.get('sets')} sets"
+                     + (" (the whole tag)" if sc.get("whole_tag") else " (the tag's first)") + ": offset (m), scale: "
+                     + ", ".join(f"{a} {b[a]:+.3f} {s_.get(a, 0.0):+.4f}" for a in b)))
     for key, v in s.get("pcrlb_rmse_m", {}).items():
         rows.append((f"bound {key}", f"{v:.4f} m"))
     for tag, t in s.get("tuning", {}).items():

@@ -189,6 +189,10 @@ class AlgorithmInfo:
     - ``chunks``: ``chunks(inp, params)`` -> a runner over time chunks with the state carried
       (:class:`~uwbloc.core.estimators.filtering.EkfChunks`: ``cuts(size)``, ``run(lo, hi)``,
       ``extras()``), for causal filters; None: the whole recording in one call.
+    - ``raw_ranges``: it takes each tag's ranges as apply wrote them, not the localize stage's
+      self-calibrated ones (``[localize] self_calibrate``): an estimator calibration-free by
+      design (selfloc: the anchors' positions come from the ranges, so a correction computed
+      at the configured positions does not apply to it).
     """
 
     name: str
@@ -199,6 +203,7 @@ class AlgorithmInfo:
     extra_params: tuple[str, ...] = ()
     bound: str | None = None
     chunks: Callable | None = None
+    raw_ranges: bool = False
 
 
 ALGORITHMS: dict[str, Estimator] = {}
@@ -209,7 +214,8 @@ BOUND_KINDS = ("filter-normal", "filter-separated", "smoother")
 
 def register_algorithm(name: str, help: str = "", *, multi_tag: bool = False,
                        params: str | tuple[str, ...] = (), extra_params: tuple[str, ...] = (),
-                       bound: str | None = None, chunks: Callable | None = None) -> Callable[[Estimator], Estimator]:
+                       bound: str | None = None, chunks: Callable | None = None,
+                       raw_ranges: bool = False) -> Callable[[Estimator], Estimator]:
     """Decorator: ``@register_algorithm("ekf-normal", "one update per set", params="filter",
     bound="filter-normal")`` (see :class:`AlgorithmInfo`)."""
     if bound is not None and bound not in BOUND_KINDS:
@@ -219,7 +225,7 @@ def register_algorithm(name: str, help: str = "", *, multi_tag: bool = False,
         h = help or (fn.__doc__ or "").strip().split("\n")[0]
         ALGORITHMS[name] = fn
         ALGORITHM_HELP[name] = h
-        INFO[name] = AlgorithmInfo(name, fn, h, multi_tag, params, tuple(extra_params), bound, chunks)
+        INFO[name] = AlgorithmInfo(name, fn, h, multi_tag, params, tuple(extra_params), bound, chunks, raw_ranges)
         return fn
 
     return deco

@@ -146,7 +146,7 @@ class NoiseEstimate:
                             for j, a in enumerate(self.anchor_ids) if self.n_ranges[j] > 0}}
 
 
-def _first_ranges(inp: EstimatorInput, max_ranges: int) -> EstimatorInput:
+def first_ranges(inp: EstimatorInput, max_ranges: int) -> EstimatorInput:
     """The input cut to the sets holding its first ``max_ranges`` valid ranges."""
     valid = inp.valid()
     cum = np.cumsum(valid.sum(axis=1))
@@ -340,7 +340,7 @@ def identify_noise(inp: EstimatorInput, params: dict[str, Any] | FilterParams | 
                                          "q_factor": base.q_factor, "init_vel_sigma": base.init_vel_sigma,
                                          "init_window_s": base.init_window_s,
                                          "init_lookahead_s": base.init_lookahead_s})
-    work = _first_ranges(inp, int(max_ranges))
+    work = first_ranges(inp, int(max_ranges))
     prob = _Problem(work, p)
     N = work.n_anchors
     base_sig = work.median_sigma()

@@ -967,7 +967,7 @@ def estimate_multi(inps: list, params: dict) -> list:
 
 @_api.register_algorithm("selfloc", "calibration-free self-localization: anchors and tag points jointly "
                                     "(LM / sparse trust region), then into the global frame from >= 3 known anchors",
-                             multi_tag=True, params=(), bound=None)
+                             multi_tag=True, params=(), bound=None, raw_ranges=True)
 def estimate(inp, params: dict):
     """One tag's input -> its result; a list of inputs (all tags, shared anchors) -> list of results."""
     if isinstance(inp, (list, tuple)):
