@@ -265,3 +265,20 @@ def test_loading_only_a_stages_modules_gives_the_same_fingerprint(sims):
         assert out["some"][0] == out["all"][0], (stage, out)
         if stage == "ingest":
             assert out["some"][1] == ["ingest"]  # nothing else imported for a fresh ingest
+
+
+def test_a_stage_summary_prints_brackets_as_text_not_markup(capsys):
+    """rich reads "[...]" as markup: a warning's "([apply] calibration)" printed as "( calibration)",
+    and a summary cell (or a tag named "[b]x") could lose text or change style. Both are escaped."""
+    from types import SimpleNamespace
+
+    from uwbloc.cli import app
+    from uwbloc.pipeline.base import load_stages
+
+    load_stages()
+    res = SimpleNamespace(summary={"algorithms": ["[bold]tag[/bold]", "[apply]"]}, skipped=False,
+                          warnings=["T1: a calibration ([apply] calibration) or checked anchors remove the cause"])
+    app.print_summary("localize", "exp", res)
+    cap = capsys.readouterr()
+    assert "([apply] calibration)" in cap.err
+    assert "[bold]tag[/bold], [apply]" in cap.out

@@ -87,10 +87,12 @@ def print_summary(stage: str, exp: Path, result) -> None:
     t.add_column(style="bold")
     t.add_column()
     for k, v in rows:
-        t.add_row(str(k), v if isinstance(v, str) else json.dumps(v, default=str))
+        # escaped: rich reads "[...]" as markup, and a warning's "[apply] calibration" (or an input's
+        # tag name) would lose its brackets
+        t.add_row(escape(str(k)), escape(v if isinstance(v, str) else json.dumps(v, default=str)))
     out.print(t)
     for w in result.warnings:
-        console.print(f"[yellow]warning[/yellow] {w}")
+        console.print(f"[yellow]warning[/yellow] {escape(w)}", highlight=False)
 
 
 def load_stage_modules(name: str) -> None:
