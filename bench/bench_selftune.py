@@ -139,4 +139,7 @@ def run() -> list[dict]:
                     "unit": "x", "target": "(reported)", "met": None})
     out.append({"name": "Table 5.3 bias, no calibration: batch-selfcal / smoothing bound",
                 "value": _pool(uncal, "batch-selfcal/T1"), "unit": "x", "target": "(reported)", "met": None})
+    for key in ("rts/T1", "ekf-separated/T1"):   # on the stage's self-calibrated ranges ([localize] self_calibrate)
+        out.append({"name": f"Table 5.3 bias, no calibration: {key[:-3]} / its bound", "value": _pool(uncal, key),
+                    "unit": "x", "target": "(reported)", "met": None})
     return out
