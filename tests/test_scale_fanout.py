@@ -35,6 +35,28 @@ def test_local_cluster_writes_the_serial_bytes(tmp_path):
     assert r.stdout.index("calibrate: ") < r.stdout.index("apply: ")
 
 
+@pytest.mark.slow  # end to end: real processes and a real cluster
+def test_self_calibrated_runs_write_the_serial_bytes_on_a_cluster(tmp_path):
+    """Uncalibrated simulations with 5 and 6 anchors, every default estimator: the stage
+    self-calibrates each tag with batch-selfcal, whose dense offset/scale algebra (OpenBLAS) gave
+    other last bits with the machine's 2 BLAS threads than with the cluster workers' one, and so
+    did every track of the run. The command now runs with one BLAS thread as the workers do
+    (uwbloc.cli.app.one_blas_thread)."""
+    pkg = frozen_package(tmp_path)
+    a, b = tmp_path / "serial", tmp_path / "cluster"
+    for i, anchors in enumerate((5, 6)):
+        run(pkg, "simulate", a / f"e{anchors}", "--seed", str(13002 + i), "--points", "400", "--anchors", str(anchors),
+            cwd=tmp_path)
+    shutil.copytree(a, b)
+    run(pkg, "run", a, "--until", "score", "-q", cwd=tmp_path)
+    run(pkg, "run", b, "--until", "score", "-q", "--engine", "local", "--workers", "2", cwd=tmp_path)
+    want, got = artifact_bytes(a), artifact_bytes(b)
+    assert sorted(got) == sorted(want) and any("self_calibration" in k or k.endswith("localize/summary.json")
+                                               for k in want)
+    diff = [k for k in want if want[k] != got[k]]
+    assert not diff, diff[:10]
+
+
 def test_dependencies_follow_the_calibration_reference(tmp_path):
     folders = make_recordings(tmp_path / "d", 3, minutes=0.1)
     steps = plan_run(folders, until="score")

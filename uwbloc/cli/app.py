@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import importlib
 import json
+import os
 import pkgutil
 import sys
 import tomllib
@@ -190,7 +191,27 @@ def entry() -> None:
     interpreter as it is."""
     if "pandas" not in sys.modules:
         sys.meta_path.insert(0, _NoPandas)
+    one_blas_thread()
     main()
+
+
+# what the local cluster's workers set too (uwbloc.scale.fanout.LOCAL_WORKER_CONFIG)
+BLAS_THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def one_blas_thread() -> None:
+    """One BLAS thread in the command's process (unless the environment sets another number),
+    as in the cluster's workers, so that a run gives the same bytes serially and on a cluster.
+    OpenBLAS sums a product's blocks in an order that depends on its thread count: batch-selfcal
+    with 5 or 6 anchors (its offset/scale block, ``B.T @ A^-1 B``) gave other last bits with the
+    machine's 2 threads than with one, and since the stage self-calibrates every estimator's
+    ranges with that estimate, every track of such a run differed between ``uwbloc run`` and
+    ``uwbloc run --engine local`` (tests/test_scale_fanout.py). The variables are read when
+    numpy loads OpenBLAS, so this must run before anything imports numpy (the command imports it
+    lazily). The estimators' own loops are numba kernels, not BLAS, and localize runs its set-ups
+    in threads of its own (SETUP_THREADS)."""
+    for k in BLAS_THREAD_VARIABLES:
+        os.environ.setdefault(k, "1")
 
 
 class _NoPandas:
