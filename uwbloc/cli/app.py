@@ -25,6 +25,7 @@ from rich.markup import escape
 from uwbloc.cli import commands
 from uwbloc.cli.stages import STAGE_COMMANDS
 from uwbloc.errors import UwblocError
+from uwbloc.scale import BLAS_THREAD_VARIABLES
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
                   help="UWB ranging logs -> calibrated, scored indoor trajectories.")
@@ -193,10 +194,6 @@ def entry() -> None:
         sys.meta_path.insert(0, _NoPandas)
     one_blas_thread()
     main()
-
-
-# what the local cluster's workers set too (uwbloc.scale.fanout.LOCAL_WORKER_CONFIG)
-BLAS_THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 def one_blas_thread() -> None:

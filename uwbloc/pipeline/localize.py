@@ -707,7 +707,7 @@ def _tag_setup(ctx: StageContext, exp: Experiment, p: dict, inp, summary: dict, 
             ctx.warn(m)
     else:
         corrected, record, res = cal
-        summary.setdefault("self_calibration", {})[raw.tag] = record
+        summary["self_calibration"][raw.tag] = record
         if res is not None:
             done["batch-selfcal"] = res
         if any(api.info(a).raw_ranges for a in p["algorithms"]):

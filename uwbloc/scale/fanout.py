@@ -40,6 +40,7 @@ from pathlib import Path
 from uwbloc.errors import UwblocError
 from uwbloc.pipeline.base import REGISTRY, StageResult, code_hash, input_files, load_stages, run_stage, unit_map
 from uwbloc.pipeline.plan import Step, load_for_run
+from uwbloc.scale import BLAS_THREAD_VARIABLES
 
 ENGINES = ("serial", "local", "dask")
 
@@ -164,7 +165,7 @@ def check_engine(engine: str, address: str | None) -> None:
 LOCAL_WORKER_CONFIG = {
     "distributed.worker.profile.enabled": False,
     "distributed.worker.preload": ["uwbloc.scale.warm"],
-    "distributed.nanny.pre-spawn-environ": {"OMP_NUM_THREADS": 1, "MKL_NUM_THREADS": 1, "OPENBLAS_NUM_THREADS": 1},
+    "distributed.nanny.pre-spawn-environ": {k: 1 for k in BLAS_THREAD_VARIABLES},
 }
 
 
