@@ -535,3 +535,78 @@ def test_a_relaxed_start_carries_the_scatter_its_residuals_show():
     assert np.allclose(Q[:2, :2], 25 * P[:2, :2]) and np.allclose(Q[2:, 2:], P[2:, 2:])
     assert np.allclose(Q[:2, 2:], 5 * P[:2, 2:]) and np.all(np.linalg.eigvalsh(Q) > 0)
     assert np.array_equal(_relaxed_cov(P, 0.3, 2), P)    # a residual below its sigmas: as fitted
+
+
+# ----------------------------------------------------------------- manoeuvres and the set-time model
+def _one_set(prior_offset, outliers=(), m=8):
+    """``m`` of 8 anchors around a 30 m room, one set of ranges 30 ms apart from a tag at rest
+    at (10, 12), the prior a converged filter's (5 mm, 1 cm/s) moved by ``prior_offset`` (m, x),
+    the ranges of ``outliers`` 1.0 m long."""
+    from uwbloc.core.estimators import kernels
+
+    A = np.array([[0, 0], [15, 0], [30, 0], [30, 15], [30, 30], [15, 30], [0, 30], [0, 15]], float)[:m]
+    truth = np.array([10.0, 12.0])
+    rng = np.random.default_rng(3)
+    m = len(A)
+    t_ep = 0.03 * np.arange(1, m + 1)
+    d = np.linalg.norm(A - truth, axis=1) + 0.025 * rng.normal(size=m)
+    for j in outliers:
+        d[j] += 1.0
+    x = np.r_[truth + [prior_offset, 0.0], 0.0, 0.0]
+    P = np.diag([0.005 ** 2, 0.005 ** 2, 0.01 ** 2, 0.01 ** 2])
+    w = np.ones(m)
+    lam = kernels.set_weights_nb(x, P, 0.0, t_ep, np.arange(m + 1, dtype=np.int64), 0, m, np.arange(m),
+                                 d, np.full(m, 0.025 ** 2), np.c_[A, np.zeros(m)], np.zeros(m), 2, 0.07, 1,
+                                 losses.code("hampel"), losses.constant("hampel", None), 5, w)
+    return lam, w
+
+
+def test_a_set_that_agrees_with_itself_overrules_a_wrong_prior_and_outliers_do_not():
+    """kernels.set_weights_nb: a prior 0.3 m off (a turn the motion model did not predict: 60
+    prior sigmas) with 8 consistent ranges -> the prior is widened (lam < 1) and most ranges
+    keep their weight, where the tight prior alone rejects most; with the prior right and 2 of
+    the 8 ranges 1 m long (NLOS) -> the prior stays (lam = 1) and just those two are
+    down-weighted; and a set of no more ranges than the state has dimensions (4 in 2D) never
+    overrules its prior."""
+    lam, w = _one_set(0.3)
+    assert lam < 0.1 and np.sum(w >= 0.5) > 4, (lam, w)
+    lam, w = _one_set(0.0, outliers=(1, 4))
+    assert lam == 1.0 and np.all(w[[1, 4]] < 0.5) and np.all(np.delete(w, [1, 4]) >= 0.5), (lam, w)
+    lam, w = _one_set(0.3, m=4)
+    assert lam == 1.0 and np.sum(w >= 0.5) < 2, (lam, w)
+
+
+def test_the_normal_form_identifies_its_own_range_noise_level():
+    """noise.set_time_r_factor: the normal form's misfit (a set's ranges taken at the set's
+    time) is its own R; about 1 when the ranges of a set are simultaneous, several times that
+    for a fast tag (about 2.5 m/s) whose ranges are 60 ms apart (at 30 ms, 3 m/s: 1.16, the
+    misfit mostly left to the outlier part of the likelihood)."""
+    from uwbloc.core.estimators.noise import set_time_r_factor
+
+    rf = {}
+    for name, kw in (("simultaneous", dict(slot_s=0.0)), ("fast", dict(accel_sigma_mps2=0.3, boundary="reflect", area_m=40.0, n_points=400, slot_s=0.06))):
+        inp, *_ = _sim(81, **kw)
+        ne, inp2 = _default_path(inp, converge=False)
+        rf[name] = set_time_r_factor(inp2, variant("ekf-robust", {"accel_sigma": ne.accel_sigma}))
+    print(rf)
+    assert 1.0 <= rf["simultaneous"] < 1.3 and rf["fast"] > 3.0, rf
+
+
+def test_cli_robust_variants_keep_up_with_the_plain_ones_at_walls(cli, tmp_path):
+    """The default path through the CLI on a fast tag reflected at a room's walls (an
+    instantaneous turn no constant-velocity model predicts), 6 anchors at heights: ekf-robust,
+    run with the normal form's own R (set_time_r_factor), within 1.3x ekf-normal. Before it,
+    ekf-robust diverged on such runs (seed 12020, 40 m room: 84.8 m RMSE against 0.66 m; this
+    seed: 1.67 against 0.61 m). Not asserted, as it still fails here: ekf-separated-robust on
+    this seed, 25.8 m against 0.59 m for ekf-separated (the same before this change)."""
+    exp = tmp_path / "walls"
+    cli("simulate", exp, "--seed", "12081", "--no-bias", "--anchors", "6", "--tag-height", "1.2", "--area", "40",
+        "--boundary", "reflect", "--points", "400")
+    cli("run", exp, "--until", "score", "--set",
+        'localize.algorithms=["ekf-normal","ekf-robust","ekf-separated","ekf-separated-robust"]')
+    sc = json.loads((exp / "artifacts/score/scores.json").read_text())
+    loc = json.loads((exp / "artifacts/localize/summary.json").read_text())
+    r = {k.split("/")[0]: v["rmse_m"] for k, v in sc.items() if isinstance(v, dict) and "rmse_m" in v}
+    print(r, loc["noise"]["T1"]["set_time_r_factor"])
+    assert loc["noise"]["T1"]["set_time_r_factor"] > 1.0
+    assert r["ekf-robust"] <= 1.3 * r["ekf-normal"], r

@@ -274,8 +274,10 @@ class OnlineFilter:
         r_d = np.array([dist[i] for i in order], float)
         r_var = np.array([var_j[cols[i]] for i in order], float)
         w = np.ones(n)
-        self.k.set_weights_nb(st.x, st.P, float(st.t), t_ep, ep_ptr, 0, n, r_anchor, r_d, r_var, self.anchors,
-                              self.dz, self.D, sigma_a, model, loss, loss_c, irls, w)
+        lam = self.k.set_weights_nb(st.x, st.P, float(st.t), t_ep, ep_ptr, 0, n, r_anchor, r_d, r_var, self.anchors,
+                                    self.dz, self.D, sigma_a, model, loss, loss_c, irls, w)
+        if lam < 1.0:   # a manoeuvre (kernels.set_weights_nb): the prior widened, as filter_epochs does
+            st.P /= lam
         out = np.ones(len(cols))
         for pos_, i in enumerate(order):
             out[i] = w[pos_]

@@ -50,6 +50,7 @@ from uwbloc.core.estimators.api import STATUS as _STATUS_NAMES
 from uwbloc.core.estimators.api import EstimatorInput
 from uwbloc.core.estimators.params import DEFAULT_ALGORITHMS as _DEFAULT_ALGORITHMS
 from uwbloc.core.estimators.params import DEFAULTS
+from uwbloc.core.estimators.params import VARIANTS as _VARIANTS
 from uwbloc.errors import ConfigError, StageInputError, UwblocError
 from uwbloc.io import parquet
 from uwbloc.io.parquet import codes_in, dictionary_codes
@@ -740,7 +741,8 @@ def _identified(ctx, exp: Experiment, p: dict, inp, summary: dict):
     fprm = dict(p["filter"])
     noise = None
     if p["identify_sigma"] or p["identify_accel"]:
-        noise = identify_noise(inp, fprm, sigma=p["identify_sigma"], accel=p["identify_accel"])
+        set_time = p["identify_sigma"] and any(_VARIANTS.get(a, ("",))[0] == "normal" for a in p["algorithms"])
+        noise = identify_noise(inp, fprm, sigma=p["identify_sigma"], accel=p["identify_accel"], set_time=set_time)
         if noise is None:
             ctx.warn(f"{inp.tag}: noise identification impossible (the filter cannot be started): "
                      "the configured noise is used")
@@ -863,6 +865,10 @@ def _algorithm_params(p: dict, alg: str, fprm: dict, noise) -> dict:
     own = p["per_algorithm"].get(alg, {})
     if inf.params == "filter":
         prm = dict(fprm)
+        # the normal form's own R level (noise.set_time_r_factor), unless its table writes r_factor
+        if noise is not None and noise.set_time_r_factor is not None and "r_factor" not in own \
+                and _VARIANTS.get(alg, ("",))[0] == "normal":
+            prm["r_factor"] = prm.get("r_factor", 1.0) * noise.set_time_r_factor
     else:
         prm = {k: fprm[k] for k in inf.params if k in fprm}
         if noise is not None and p["identify_accel"] and "accel_sigma" in inf.params:

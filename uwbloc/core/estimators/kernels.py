@@ -275,7 +275,10 @@ def set_weights_nb(x, P, t_now, t_ep, ep_ptr, e_lo, e_hi, r_anchor, r_d, r_var, 
     neglected), and the weights are the loss's on the posterior residuals standardised by
     ``sqrt(var_k + H_k Q_k H_k^T)``, their noise without the state's uncertainty (the normal
     form's IRLS, whose ranges have no Q_k, uses ``sqrt(var_k)``). A range is judged by the other ranges of its
-    set, which a lone prior-standardised innovation cannot do. Writes w_out[a:b]."""
+    set, which a lone prior-standardised innovation cannot do. Writes w_out[a:b]; returns the
+    factor ``lam`` (<= 1) on the prior's information that the set supports: below 1 when most of
+    the set disagrees with the prior but agrees with itself once the prior is widened (a
+    manoeuvre, e.g. a turn at a wall), and the caller then divides P by it."""
     S_ = 2 * dim
     a0 = ep_ptr[e_lo]
     m = ep_ptr[e_hi] - a0
@@ -321,14 +324,75 @@ def set_weights_nb(x, P, t_now, t_ep, ep_ptr, e_lo, e_hi, r_anchor, r_d, r_var, 
                 Pinv[i, j] = col[i]
     else:
         Pinv = np.linalg.inv(P)
+    dx = np.empty(S_)
+    m2 = _set_irls(Pinv, 1.0, Ht, y, V, m, S_, loss, loss_c, n_iter, w, C, dx)
+    lam = 1.0
+    if m > S_ and 2 * _n_full(w, m) < m and m2 > S_:
+        # Most of the set disagrees with the prior: a manoeuvre the motion model did not predict
+        # (the prior is wrong), or outliers among the ranges? A set with more ranges than the
+        # state has dimensions can tell (fewer can fit any outlier). Its weights again, with the
+        # prior's information scaled by lam so that the unweighted fit's shift, under that
+        # widened prior, is as far from the prior as the state's dimension (covariance matching,
+        # a few fixed-point steps). If then most ranges agree and the set's likelihood prefers
+        # the wide prior (_set_loglik: a few outliers lose more under it than they gain), the
+        # prior was wrong, and the caller widens P by 1 / lam before the set's updates.
+        w2 = np.ones(m)
+        lam2 = S_ / m2
+        for _ in range(4):   # the fixed point: the shift under the widened prior itself at that distance
+            for kk in range(m):
+                w2[kk] = 1.0
+            lam2 = min(1.0, S_ / max(_set_irls(Pinv, lam2, Ht, y, V, m, S_, loss, loss_c, 1, w2, C, dx), 1e-300))
+        for kk in range(m):
+            w2[kk] = 1.0
+        _set_irls(Pinv, lam2, Ht, y, V, m, S_, loss, loss_c, n_iter, w2, C, dx)
+        if 2 * _n_full(w2, m) > m and _set_loglik(P, lam2, Ht, y, V, m, S_) > _set_loglik(P, 1.0, Ht, y, V, m, S_):
+            lam = lam2
+            for kk in range(m):
+                w[kk] = w2[kk]
+    for kk in range(m):
+        w_out[a0 + kk] = w[kk]
+    return lam
+
+
+@nb.njit(cache=True, nogil=True)
+def _set_loglik(P, lam, Ht, y, V, m, S_):
+    """The set's contaminated-Gaussian log-likelihood (as the noise identification's, per range:
+    log[N(y; 0, s) + N(3 sqrt(V); 0, V)], s = H (P / lam) H^T + V) under the prior P / lam."""
+    ll = 0.0
+    for kk in range(m):
+        q = 0.0
+        for i in range(S_):
+            for j in range(S_):
+                q += Ht[kk, i] * P[i, j] * Ht[kk, j]
+        s = q / lam + V[kk]
+        a = -0.5 * y[kk] * y[kk] / s - 0.5 * np.log(s)
+        b = -4.5 - 0.5 * np.log(V[kk])
+        ll += max(a, b) + np.log1p(np.exp(-abs(a - b)))
+    return ll
+
+
+@nb.njit(cache=True, nogil=True)
+def _n_full(w, m):
+    n = 0
+    for k in range(m):
+        if w[k] >= FULL_WEIGHT:
+            n += 1
+    return n
+
+
+@nb.njit(cache=True, nogil=True)
+def _set_irls(Pinv, lam, Ht, y, V, m, S_, loss, loss_c, n_iter, w, C, dx):
+    """The joint IRLS of :func:`set_weights_nb` with the prior information ``lam * Pinv``:
+    weights into ``w`` (from ones); returns the prior Mahalanobis distance squared of the
+    first, unweighted solution (dx^T Pinv dx)."""
     L = np.empty((S_, S_))
     g = np.empty(S_)
-    dx = np.empty(S_)
+    m2 = 0.0
     for it in range(n_iter):
         for i in range(S_):
             g[i] = 0.0
             for j in range(S_):
-                L[i, j] = Pinv[i, j]
+                L[i, j] = lam * Pinv[i, j]
         for kk in range(m):
             c = w[kk] / V[kk]
             for i in range(S_):
@@ -338,15 +402,18 @@ def set_weights_nb(x, P, t_now, t_ep, ep_ptr, e_lo, e_hi, r_anchor, r_d, r_var, 
         if _cholesky(L, C):
             _cholesky_solve(C, g, dx)
         else:
-            dx = np.linalg.solve(L, g)
+            dx[:] = np.linalg.solve(L, g)
+        if it == 0:
+            for i in range(S_):
+                for j in range(S_):
+                    m2 += dx[i] * Pinv[i, j] * dx[j]
         for kk in range(m):
             e = y[kk]
             for i in range(S_):
                 e -= Ht[kk, i] * dx[i]
             wa = weight_nb(e / np.sqrt(V[kk]), loss, loss_c)
             w[kk] = wa if wa > 1e-12 else 1e-12
-    for kk in range(m):
-        w_out[a0 + kk] = w[kk]
+    return m2
 
 
 @nb.njit(cache=True, nogil=True)
@@ -439,8 +506,12 @@ def filter_epochs(t_ep, ep_ptr, r_anchor, r_d, r_var, anchors, dz, dim, x0, P0, 
                 set_end += 1
             set_multi = ep_ptr[set_end] - ep_ptr[e] > 1
             if set_multi:
-                set_weights_nb(x, P, t_prev, t_ep, ep_ptr, e, set_end, r_anchor, r_d, r_var, anchors, dz, dim,
-                               sigma_a, model, loss, loss_c, n_iter, wset)
+                lam = set_weights_nb(x, P, t_prev, t_ep, ep_ptr, e, set_end, r_anchor, r_d, r_var, anchors, dz,
+                                     dim, sigma_a, model, loss, loss_c, n_iter, wset)
+                if lam < 1.0:   # the set says the prior was wrong (a manoeuvre): widen it
+                    for i in range(S_):
+                        for j in range(S_):
+                            P[i, j] /= lam
         dt = t_ep[e] - t_prev
         if dt > 0.0:
             predict_nb(x, P, dt, dim, sigma_a, model)

@@ -120,6 +120,7 @@ class NoiseEstimate:
     rho: np.ndarray | None = None        # (N,) lag-one autocorrelation of the innovations at the white fit
     inflation: np.ndarray | None = None  # (N,) the variance inflation applied for colored errors (1 = none)
     capped: np.ndarray | None = None     # (N,) the EM's sigma was held at SIGMA_RATIO_MAX x the least noisy's
+    set_time_r_factor: float | None = None  # the normal form's own R level (:func:`set_time_r_factor`), if asked
 
     def apply(self, inp: EstimatorInput) -> EstimatorInput:
         """A copy of ``inp`` with each anchor's sigma scaled by its identified ``s_j``."""
@@ -137,6 +138,7 @@ class NoiseEstimate:
                 "converged": self.converged, "motion_model": self.motion_model,
                 "accel_sigma": f(self.accel_sigma), "accel_sigma_se": f(self.accel_se),
                 "accel_sigma_continuous": f(self.accel_sigma_continuous), "log_likelihood": f(self.loglik),
+                "set_time_r_factor": None if self.set_time_r_factor is None else f(self.set_time_r_factor),
                 "anchors": {a: {"sigma_m": f(self.sigma_m[j]), "sigma_se_m": f(self.sigma_se_m[j]),
                                 "scale": f(self.scale[j]), "n_ranges": int(self.n_ranges[j]),
                                 "outlier_fraction": f(self.outlier_fraction[j]),
@@ -326,13 +328,66 @@ def _parabola(f, x: float, h: float = 0.1, step: bool = True) -> tuple[float, fl
     return x_best, f_best, curv
 
 
+# the set-time R factor is searched over [1, SET_TIME_R_MAX] (in log): the normal form only adds a misfit
+# to the range noise the separated form identified, so its factor is at least 1
+SET_TIME_R_MAX = 1e4
+
+
+def set_time_r_factor(inp: EstimatorInput, p: FilterParams) -> float | None:
+    """The normal form's own measurement-noise level: the factor on R that maximises the
+    contaminated-Gaussian likelihood of the normal-form robust EKF's innovations (the model of
+    ``ekf-normal`` and ``ekf-robust``), R and Q otherwise as identified; None when that filter
+    cannot be started.
+
+    Why: the normal form takes every range of a set at the set's time, while the ranges of a
+    set are measured one slot apart (thesis 6.2). For a moving tag each range then misses by
+    about its anchor's direction times the velocity times its age, a misfit that the
+    separated form (which identified R) does not have: 1.5 m/s and 8 anchors 30 ms apart give
+    up to 36 cm against a 2.5 cm range noise. With the separated form's R the plain normal
+    form is overconfident (NIS several times its dof), and the robust one down-weights every
+    range of a fast set as an outlier and loses the track (on a 40 m room at 3.5 m/s, 84.8 m
+    RMSE against 0.66 m for the plain one). This factor is the R that the normal form's own
+    innovations support, as the identification does for the separated form; a static tag or
+    a set of simultaneous ranges gives about 1.
+
+    Likelihood: per range, ``log[N(y; 0, s) + N(3 sqrt(R0); 0, R0)]`` with ``s`` the prior
+    innovation variance under the scaled R and ``R0`` the identified (unscaled) one, so an
+    outlier's density does not move with the factor (a composite likelihood: the ranges of
+    a set share the prior, whose correlation is neglected); Brent's bounded search over
+    log factor in [0, log SET_TIME_R_MAX]."""
+    D = inp.dimension
+    dz = vertical_offsets(inp.anchors, D, inp.tag_height)
+    epochs = build_epochs(inp, "normal")
+    init = initial_state(inp, p, dz)
+    if init is None:
+        init = initial_state(inp, p.replace(init_gate_prob=0.0), dz)
+    if init is None:
+        return None
+
+    def loglik(rf: float) -> float:
+        fp = filter_pass(inp, p.replace(r_factor=p.r_factor * rf), "normal", init=init, epochs=epochs,
+                         store_filt=False)
+        o = fp.out
+        ok = np.isfinite(o.s) & (o.s > 0) & np.isfinite(o.innovation)
+        if fp.in_init is not None:
+            ok &= ~fp.in_init
+        u = o.innovation[ok] / np.sqrt(o.s[ok])
+        inlier = -0.5 * u * u - 0.5 * np.log(o.s[ok])
+        outlier = -0.5 * OUTLIER_K ** 2 - 0.5 * np.log(fp.r_var[ok] / rf)   # at the identified R
+        return float(np.sum(np.logaddexp(inlier, outlier)))
+
+    half = 0.5 * math.log(SET_TIME_R_MAX)
+    return _brent(loglik, math.exp(half), half, 0.02)[0]
+
+
 def identify_noise(inp: EstimatorInput, params: dict[str, Any] | FilterParams | None = None, *,
                    sigma: bool = True, accel: bool = True, max_iters: int = 100, tol: float = 0.003,
-                   max_ranges: int = 20_000, colored: bool = True) -> NoiseEstimate | None:
+                   max_ranges: int = 20_000, colored: bool = True, set_time: bool = False) -> NoiseEstimate | None:
     """Identify the per-anchor range sigma (``sigma``) and/or the acceleration std
     (``accel``) of one tag's input; None when the filter cannot be started. ``params``: the
     filter parameters (their ``accel_sigma`` is the start, or the fixed value with
-    ``accel=False``; ``motion_model`` the model it is identified in)."""
+    ``accel=False``; ``motion_model`` the model it is identified in). ``set_time``: also the
+    normal form's R factor (:func:`set_time_r_factor`) under the identified noise."""
     base = params if isinstance(params, FilterParams) else FilterParams.from_dict(
         dict(params or {}), ignore=("smooth", "base"))
     p = variant("ekf-separated-robust", {"robust_set": False,   # per-range weights, as measured
@@ -401,6 +456,12 @@ def identify_noise(inp: EstimatorInput, params: dict[str, Any] | FilterParams | 
     else:
         ll = prob.loglik(s, a)
         a_se, a_cont = float("nan"), a
+    rf_set = None
+    if set_time:
+        rf_set = set_time_r_factor(prob.scaled(s), variant("ekf-robust", {
+            "accel_sigma": a, "motion_model": base.motion_model, "q_factor": base.q_factor,
+            "init_vel_sigma": base.init_vel_sigma, "init_window_s": base.init_window_s,
+            "init_lookahead_s": base.init_lookahead_s}))
     sig_med = base_sig * s
     scale = np.where(n > 0, s, np.nan)
     se = sig_med / np.sqrt(2.0 * np.maximum(n, 1))
@@ -409,4 +470,5 @@ def identify_noise(inp: EstimatorInput, params: dict[str, Any] | FilterParams | 
                          accel_sigma=a, accel_se=a_se, accel_sigma_continuous=a_cont, motion_model=base.motion_model,
                          iterations=it, converged=converged, loglik=ll,
                          identified=tuple(k for k, on in (("sigma", sigma), ("accel", accel)) if on), history=hist,
-                         method=METHOD, rho=rho, inflation=vif, capped=capped.copy() if sigma else None)
+                         method=METHOD, rho=rho, inflation=vif, capped=capped.copy() if sigma else None,
+                         set_time_r_factor=rf_set)

@@ -37,6 +37,23 @@ biased, the gate then rejects the *good* ranges until the re-acquisition rule fi
 the redescending loss down-weights smoothly and recovers by itself (those figures were
 measured with Geman-McClure). ``ekf-separated-robust`` is the same in separated form, with
 the weights of a set's ranges from a joint IRLS over the set (``robust_set``).
+
+Manoeuvres. A redescending loss cannot tell an outlier from a turn the motion model did not
+predict (a tag turning at a wall): after the turn every range disagrees with the prior, and a
+filter that trusts its prior rejects them all and loses the track, where the plain filter,
+which takes every range, follows. Two rules keep the robust variants with the plain ones there:
+
+- ``ekf-robust`` (normal form) runs with the normal form's own R level, which the localize
+  stage identifies (:func:`uwbloc.core.estimators.noise.set_time_r_factor`): with the
+  separated form's R, the normal form's own misfit (a set's ranges taken at the set's time)
+  made every range of a fast set an outlier (a 40 m room at 3.5 m/s: 84.8 m RMSE against
+  0.66 m for ekf-normal; with the factor, 0.69 m).
+- ``ekf-separated-robust``: when most of a set of more ranges than the state has dimensions
+  disagrees with the prior, and the set agrees with itself under a widened prior that its
+  likelihood prefers, the prior is widened instead (:func:`~uwbloc.core.estimators.kernels.set_weights_nb`).
+  On 30 m rooms with 8 anchors (seed 12013, simulated without bias): 0.160 -> 0.049 m
+  (ekf-separated 0.047 m); NLOS sets with 8 anchors kept their figures (30 % NLOS, seeds
+  12061-12065: 0.0533 -> 0.0517 m; 15 % Lomax(1): 0.0320 m both).
 """
 
 from __future__ import annotations
