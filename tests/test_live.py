@@ -329,3 +329,38 @@ def test_live_on_a_port_that_goes_away(tmp_path):
     pub.close()
     assert box["lines_accepted"] == 39 and box["lines_rejected"] == 1 and box["disconnects"] == 1
     assert box["lines_total"] == 40
+
+
+def test_online_equals_the_offline_robust_filter_through_turns_and_reacquisitions():
+    """A fast tag reflected at a 30 m room's walls, 8 anchors (simulate, seed 12041): the
+    robust separated filter widens its prior at turns and re-acquires (kernels.set_start_nb,
+    reacquire_nb, at a set's start and within one); online, set by set, it gives the offline
+    estimator's positions (4 re-acquisitions here; 49 before the re-acquisition re-fitted and came
+    before a set's weights)."""
+    from uwbloc.core import simulate as sim
+    from uwbloc.core.estimators.api import get_algorithm
+
+    nodes = sim.node_ids(8)
+    p = sim.SimParams(seed=12041, bias=False, nodes=nodes, area_m=30.0, boundary="reflect", n_points=600,
+                      sigma_m={**sim.TABLE_5_4_SIGMA_M, **sim.default_sigmas(nodes)},
+                      calib={**sim.TABLE_5_3, **sim.default_calib(nodes)})
+    s = sim.simulate_localization(p)
+    A = np.array([list(s.anchors[n]) for n in nodes], float)
+    alg = "ekf-separated-robust"
+    prm = {"accel_sigma": 0.07}
+    f = OnlineFilter(A, list(nodes), 0.028, 2, None, p.slot_s, (alg,), params=prm)
+    buf = SetBuffer(list(nodes))
+    on = {}
+    k0 = 9   # from a set where both start the same way (the offline start looks ahead; the online cannot)
+    for i, t in enumerate(s.t_package[k0:]):
+        mm = [int(round(v * 1000.0)) if np.isfinite(v) else -1 for v in s.d_meas[k0 + i]]
+        buf.add(float(t), list(nodes), mm)
+        for e in f.process("T1", float(t), list(nodes), mm):
+            on[i] = e.pos[:2].copy()
+    res = get_algorithm(alg)(buf.estimator_input("T1", A, 0.028, 2, None, p.slot_s), dict(prm))
+    print("re-acquisitions", res.extras["gate_resets"])
+    assert res.extras["gate_resets"] > 0
+    off = {int(k): res.pos[i, :2] for i, k in enumerate(res.set_row)}
+    assert len(on) > 550 and set(on) == set(off)
+    err = max(float(np.abs(on[k] - off[k]).max()) for k in on)
+    assert err < 1e-9, err

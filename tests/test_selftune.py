@@ -598,7 +598,8 @@ def test_cli_robust_variants_keep_up_with_the_plain_ones_at_walls(cli, tmp_path)
     run with the normal form's own R (set_time_r_factor), within 1.3x ekf-normal. Before it,
     ekf-robust diverged on such runs (seed 12020, 40 m room: 84.8 m RMSE against 0.66 m; this
     seed: 1.67 against 0.61 m). Not asserted, as it still fails here: ekf-separated-robust on
-    this seed, 25.8 m against 0.59 m for ekf-separated (the same before this change)."""
+    this seed, 12.7 m against 0.59 m for ekf-separated (25.8 m before the re-acquisition's
+    changes: kernels.set_start_nb, reacquire_nb)."""
     exp = tmp_path / "walls"
     cli("simulate", exp, "--seed", "12081", "--no-bias", "--anchors", "6", "--tag-height", "1.2", "--area", "40",
         "--boundary", "reflect", "--points", "400")
@@ -610,3 +611,33 @@ def test_cli_robust_variants_keep_up_with_the_plain_ones_at_walls(cli, tmp_path)
     print(r, loc["noise"]["T1"]["set_time_r_factor"])
     assert loc["noise"]["T1"]["set_time_r_factor"] > 1.0
     assert r["ekf-robust"] <= 1.3 * r["ekf-normal"], r
+
+
+def test_a_lost_filter_reacquires_at_the_sets_own_robust_fit_and_an_outlier_does_not_move_it():
+    """kernels.reacquire_nb on one set of 8 ranges from (10, 12) in a 30 m room: a state 60 m
+    off (beyond the 10 m widening) moves to within centimetres of the truth; a state 0.3 m off
+    with one range 50 m long (a heavy NLOS excess, which drags a least-squares fit metres away)
+    stays where it was, its prior only widened; and a set of 4 ranges never moves it."""
+    from uwbloc.core.estimators import kernels
+
+    A = np.array([[0, 0], [15, 0], [30, 0], [30, 15], [30, 30], [15, 30], [0, 30], [0, 15]], float)
+    truth = np.array([10.0, 12.0])
+    rng = np.random.default_rng(4)
+    d0 = np.linalg.norm(A - truth, axis=1) + 0.025 * rng.normal(size=8)
+
+    def run(start, d, m=8):
+        x = np.r_[start, 0.0, 0.0]
+        P = np.diag([0.05 ** 2, 0.05 ** 2, 0.1 ** 2, 0.1 ** 2])
+        kernels.reacquire_nb(x, P, 0.03 * np.arange(m), np.arange(m + 1, dtype=np.int64), 0, m, np.arange(m),
+                             d[:m].copy(), np.full(m, 0.025 ** 2), np.c_[A, np.zeros(8)], np.zeros(8), 2, 100.0, 1.0,
+                             losses.code("hampel"), losses.constant("hampel", None))
+        return x, P
+
+    x, P = run(truth + [60.0, -20.0], d0)
+    assert np.linalg.norm(x[:2] - truth) < 0.05 and P[0, 0] > 100.0, x
+    bad = d0.copy()
+    bad[3] += 50.0
+    x, P = run(truth + [0.3, 0.0], bad)
+    assert np.allclose(x[:2], truth + [0.3, 0.0]) and P[0, 0] > 100.0, x
+    x, _ = run(truth + [60.0, -20.0], d0, m=4)
+    assert np.allclose(x[:2], truth + [60.0, -20.0])

@@ -97,6 +97,7 @@ class _State:
     t: float = 0.0
     run: int = 0
     resets: int = 0
+    ungated: bool = False                      # re-acquired at a set's start: its first update ungated
     args: tuple | None = None                  # (x, kernel arguments with the gate, without)
     args_set: tuple | None = None              # the same with no loss (the set's weights given)
     pool: dict = field(default_factory=dict)   # anchor column -> (t_node, d, sigma) before init
@@ -264,9 +265,11 @@ class OnlineFilter:
             self._update, self._predict = k.update_nb, k.predict_nb
 
     def _set_weights(self, alg, st: _State, t_set, cols, dist, off, order) -> np.ndarray:
-        """Robust weights of this set's ranges (indexed as ``cols``) from the joint IRLS of
-        :func:`~uwbloc.core.estimators.kernels.set_weights_nb`, at the state before the set."""
-        sigma_a, model, _, loss, loss_c, irls, *_, var_j = self._consts(alg)
+        """Robust weights of this set's ranges ``order`` (indices into ``cols``; the others 1) from
+        the joint IRLS of :func:`~uwbloc.core.estimators.kernels.set_weights_nb` at the current
+        state, after a re-acquisition that is due and with the widening they ask for
+        (:func:`~uwbloc.core.estimators.kernels.set_start_nb`, as the offline filter)."""
+        sigma_a, model, _, loss, loss_c, irls, gate_reset, reset_var, reset_vvar, var_j = self._consts(alg)
         n = len(order)
         t_ep = np.array([t_set - off[i] for i in order], float)
         ep_ptr = np.arange(n + 1, dtype=np.int64)
@@ -274,14 +277,26 @@ class OnlineFilter:
         r_d = np.array([dist[i] for i in order], float)
         r_var = np.array([var_j[cols[i]] for i in order], float)
         w = np.ones(n)
-        lam = self.k.set_weights_nb(st.x, st.P, float(st.t), t_ep, ep_ptr, 0, n, r_anchor, r_d, r_var, self.anchors,
-                                    self.dz, self.D, sigma_a, model, loss, loss_c, irls, w)
-        if lam < 1.0:   # a manoeuvre (kernels.set_weights_nb): the prior widened, as filter_epochs does
-            st.P /= lam
+        st.run, reacq = self.k.set_start_nb(st.x, st.P, float(st.t), t_ep, ep_ptr, 0, n, r_anchor, r_d, r_var,
+                                            self.anchors, self.dz, self.D, sigma_a, model, loss, loss_c, irls,
+                                            int(st.run), gate_reset, reset_var, reset_vvar, w)
+        st.resets += reacq
+        st.ungated = bool(reacq)
         out = np.ones(len(cols))
         for pos_, i in enumerate(order):
             out[i] = w[pos_]
         return out
+
+    def _reacquire(self, alg, st: _State, t_set, cols, dist, off, order) -> None:
+        """A re-acquisition within a set, before its ranges ``order``
+        (:func:`~uwbloc.core.estimators.kernels.reacquire_nb`, as the offline filter)."""
+        _, _, _, loss, loss_c, _, _, reset_var, reset_vvar, var_j = self._consts(alg)
+        n = len(order)
+        self.k.reacquire_nb(st.x, st.P, np.array([t_set - off[i] for i in order], float),
+                            np.arange(n + 1, dtype=np.int64), 0, n, np.array([cols[i] for i in order], np.int64),
+                            np.array([dist[i] for i in order], float),
+                            np.array([var_j[cols[i]] for i in order], float), self.anchors, self.dz, self.D,
+                            reset_var, reset_vvar, loss, loss_c)
 
     def _step(self, alg, st: _State, tag, t_set, cols, dist, off, nodes) -> Estimate | None:
         D = self.D
@@ -323,6 +338,7 @@ class OnlineFilter:
                     base0 = (x, P, idx, dd, var, self.anchors, self.dz, D, gate, 0, loss_c, 1)
                     st.args_set = (x, base0 + (True, *outs), base0 + (False, *outs))
                 args = st.args_set
+            order = list(order)
             for i in order:
                 j = cols[i]
                 tn = t_set - off[i]
@@ -331,13 +347,19 @@ class OnlineFilter:
                     pred(x, P, dt, D, sigma_a, model)
                     st.t = tn
                 a_up = args[1]
+                if st.ungated:   # re-acquired at the set's start (kernels.set_start_nb)
+                    a_up = args[2]
+                    st.ungated = False
                 if gate_reset > 0 and st.run >= gate_reset:
                     a_up = args[2]
                     st.resets += 1
                     st.run = 0
-                    for a in range(D):
-                        P[a, a] += reset_var
-                        P[D + a, D + a] += reset_vvar
+                    if wset is not None:   # within a set: the set's ranges may re-fit (as filter_epochs)
+                        self._reacquire(alg, st, t_set, cols, dist, off, order)
+                    else:
+                        for a in range(D):
+                            P[a, a] += reset_var
+                            P[D + a, D + a] += reset_vvar
                 idx[0] = j
                 dd[0] = dist[i]
                 var[0] = var_j[j] if wset is None else var_j[j] / wset[i]

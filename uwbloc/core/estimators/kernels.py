@@ -265,6 +265,113 @@ def update_span_nb(x, P, a0, b0, r_anchor, r_d, var, v0, anchors, dz, dim, gate,
 
 
 @nb.njit(cache=True, nogil=True)
+def set_start_nb(x, P, t_now, t_ep, ep_ptr, e_lo, e_hi, r_anchor, r_d, r_var, anchors, dz, dim, sigma_a, model,
+                 loss, loss_c, n_iter, run, gate_reset, reset_var, reset_vvar, w_out):
+    """The robust separated-form filter (``robust_set``) before the ranges of epochs
+    e_lo..e_hi-1 of a set update (x, P) at ``t_now``, ``run`` updates lost in a row: a
+    re-acquisition that is due (``gate_reset``, robust.py) happens first
+    (:func:`reacquire_nb`), so that the ranges are judged against the widened prior, not the
+    stale one that rejected them; then their weights into ``w_out`` (:func:`set_weights_nb`)
+    and the widening they ask for (a manoeuvre: P / lam). Called at a set's start by the
+    offline filter and the live one. (A filter lost within a set re-acquires there with
+    :func:`reacquire_nb` alone, on the whole set's ranges: the rest of the set keeps its
+    weights, since judging a few ranges again under the wide prior let NLOS ones take over: 30 %
+    NLOS, 8 anchors, seeds 12061-12065, 0.052 -> 0.114 m.) -> (run, 1 if it re-acquired: the
+    caller suspends the gate once)."""
+    reacq = 0
+    if gate_reset > 0 and run >= gate_reset:
+        reacq = 1
+        run = 0
+        reacquire_nb(x, P, t_ep, ep_ptr, e_lo, e_hi, r_anchor, r_d, r_var, anchors, dz, dim, reset_var, reset_vvar,
+                     loss, loss_c)
+    lam = set_weights_nb(x, P, t_now, t_ep, ep_ptr, e_lo, e_hi, r_anchor, r_d, r_var, anchors, dz, dim, sigma_a,
+                         model, loss, loss_c, n_iter, w_out)
+    if lam < 1.0:   # the set says the prior was wrong (a manoeuvre): widen it
+        for i in range(2 * dim):
+            for j in range(2 * dim):
+                P[i, j] /= lam
+    return run, reacq
+
+
+@nb.njit(cache=True, nogil=True)
+def reacquire_nb(x, P, t_ep, ep_ptr, e_lo, e_hi, r_anchor, r_d, r_var, anchors, dz, dim, reset_var, reset_vvar,
+                 loss, loss_c):
+    """Re-acquisition before the ranges of epochs e_lo..e_hi-1: the position prior widened by
+    ``reset_var`` and the velocity's by ``reset_vvar`` (robust.py), and, when there are more
+    of those ranges than the state has dimensions, the position moved to their own robust
+    fit if that lies beyond the widening's reach (more than ``reset_sigma`` from x) and more
+    of the ranges agree with it than with x, more than half of them. The fit: Gauss-Newton
+    least squares from x (the ranges taken at once), then IRLS with the filter's loss; a
+    range agrees with a position when its loss weight there is at least FULL_WEIGHT. Why: a
+    filter lost by more than the widening sees every range as an outlier even under the
+    widened prior and stays lost (seen: 100-150 m off, 41 re-acquisitions in a row, on a fast
+    tag reflected at the walls of a 30 m room); nearer, the widened prior lets the ranges
+    decide. The least-squares fit alone was not enough of a test: it explains the ranges
+    better than x always, and one heavy NLOS excess drags it metres away (8 anchors, 15 %
+    Lomax(1) NLOS, seed 12104: 0.030 -> 0.279 m with it)."""
+    a0 = ep_ptr[e_lo]
+    m = ep_ptr[e_hi] - a0
+    for i in range(dim):
+        P[i, i] += reset_var
+        P[dim + i, dim + i] += reset_vvar
+    if m <= 2 * dim:   # as many ranges as the state has dimensions fit a wrong point as well (set_weights_nb)
+        return
+    p = x.copy()
+    hrow = np.zeros(2 * dim)
+    A = np.empty((dim, dim))
+    g = np.empty(dim)
+    C = np.empty((dim, dim))
+    dp = np.empty(dim)
+    robust = False   # least-squares steps until converged (20 at most), then 10 reweighted ones
+    n_rob = 0
+    for it in range(30):
+        if it >= 20:
+            robust = True
+        if robust:
+            n_rob += 1
+            if n_rob > 10:
+                break
+        for i in range(dim):
+            g[i] = 0.0
+            for j in range(dim):
+                A[i, j] = 0.0
+        for k in range(a0, a0 + m):
+            r = r_d[k] - range_and_jacobian_nb(p, anchors, dz, r_anchor[k], dim, hrow)
+            c = 1.0 / r_var[k]
+            if robust:
+                c *= max(weight_nb(r / np.sqrt(r_var[k]), loss, loss_c), 1e-12)
+            for i in range(dim):
+                g[i] += c * hrow[i] * r
+                for j in range(dim):
+                    A[i, j] += c * hrow[i] * hrow[j]
+        if not _cholesky(A, C):
+            return
+        _cholesky_solve(C, g, dp)
+        step = 0.0
+        for i in range(dim):
+            p[i] += dp[i]
+            step += dp[i] * dp[i]
+        if step < 1e-8:
+            robust = True
+    agree_p = 0
+    agree_x = 0
+    for k in range(a0, a0 + m):
+        sd = np.sqrt(r_var[k])
+        if weight_nb((r_d[k] - range_and_jacobian_nb(p, anchors, dz, r_anchor[k], dim, hrow)) / sd, loss,
+                     loss_c) >= FULL_WEIGHT:
+            agree_p += 1
+        if weight_nb((r_d[k] - range_and_jacobian_nb(x, anchors, dz, r_anchor[k], dim, hrow)) / sd, loss,
+                     loss_c) >= FULL_WEIGHT:
+            agree_x += 1
+    moved = 0.0
+    for i in range(dim):
+        moved += (p[i] - x[i]) ** 2
+    if moved > reset_var and agree_p > agree_x and 2 * agree_p > m:
+        for i in range(dim):
+            x[i] = p[i]
+
+
+@nb.njit(cache=True, nogil=True)
 def set_weights_nb(x, P, t_now, t_ep, ep_ptr, e_lo, e_hi, r_anchor, r_d, r_var, anchors, dz, dim, sigma_a, model,
                    loss, loss_c, n_iter, w_out):
     """Robust weights of one set's ranges (epochs e_lo..e_hi-1, each at its own time) from a
@@ -493,25 +600,28 @@ def filter_epochs(t_ep, ep_ptr, r_anchor, r_d, r_var, anchors, dz, dim, x0, P0, 
     P = P0.copy()
     t_prev = t0
     run = run0
+    ungated = False
     resets = 0
     wset = np.ones(M)
     H, y, w, keep, hrow, xo, Po, PHt = epoch_scratch(ep_ptr, e0, S_)
     vw = np.empty(H.shape[0])
     set_end = e0          # by_set: epochs e < set_end belong to the set whose weights are in wset
     set_multi = False     # ... and that set has more than one range (else: per-range weights)
+    set_lo = e0           # its first epoch
     for e in range(e0, E):
         if by_set and loss > 0 and e >= set_end:
+            set_lo = e
             set_end = e + 1
             while set_end < E and ep_set[set_end] == ep_set[e]:
                 set_end += 1
             set_multi = ep_ptr[set_end] - ep_ptr[e] > 1
             if set_multi:
-                lam = set_weights_nb(x, P, t_prev, t_ep, ep_ptr, e, set_end, r_anchor, r_d, r_var, anchors, dz,
-                                     dim, sigma_a, model, loss, loss_c, n_iter, wset)
-                if lam < 1.0:   # the set says the prior was wrong (a manoeuvre): widen it
-                    for i in range(S_):
-                        for j in range(S_):
-                            P[i, j] /= lam
+                run, reacq = set_start_nb(x, P, t_prev, t_ep, ep_ptr, e, set_end, r_anchor, r_d, r_var, anchors, dz,
+                                          dim, sigma_a, model, loss, loss_c, n_iter, run, gate_reset, reset_var,
+                                          reset_vvar, wset)
+                if reacq:
+                    resets += 1
+                    ungated = True
         dt = t_ep[e] - t_prev
         if dt > 0.0:
             predict_nb(x, P, dt, dim, sigma_a, model)
@@ -522,7 +632,8 @@ def filter_epochs(t_ep, ep_ptr, r_anchor, r_d, r_var, anchors, dz, dim, x0, P0, 
         a = ep_ptr[e]
         b = ep_ptr[e + 1]
         if b > a:
-            use_gate = True
+            use_gate = not ungated
+            ungated = False
             if gate_reset > 0 and run >= gate_reset:
                 # lost: every range of the last gate_reset updates was gated or down-weighted.
                 # Re-acquire: suspend the gate once and widen the position prior so the
@@ -530,9 +641,13 @@ def filter_epochs(t_ep, ep_ptr, r_anchor, r_d, r_var, anchors, dz, dim, x0, P0, 
                 use_gate = False
                 resets += 1
                 run = 0
-                for i in range(dim):
-                    P[i, i] += reset_var
-                    P[dim + i, dim + i] += reset_vvar
+                if set_multi:   # within a set: the set's ranges may re-fit the position (the weights stay)
+                    reacquire_nb(x, P, t_ep, ep_ptr, set_lo, set_end, r_anchor, r_d, r_var, anchors, dz, dim,
+                                 reset_var, reset_vvar, loss, loss_c)
+                else:
+                    for i in range(dim):
+                        P[i, i] += reset_var
+                        P[dim + i, dim + i] += reset_vvar
             if set_multi:
                 # weights from the set (set_weights_nb): the update takes R / w, no per-range loss
                 for k in range(a, b):

@@ -54,6 +54,17 @@ which takes every range, follows. Two rules keep the robust variants with the pl
   On 30 m rooms with 8 anchors (seed 12013, simulated without bias): 0.160 -> 0.049 m
   (ekf-separated 0.047 m); NLOS sets with 8 anchors kept their figures (30 % NLOS, seeds
   12061-12065: 0.0533 -> 0.0517 m; 15 % Lomax(1): 0.0320 m both).
+- Re-acquisition (``gate_reset``) of the set-weighted filter: due at a set's start, it comes
+  before the set's weights, which are then judged against the widened prior (before, the
+  stale prior rejected the whole set again); and a filter lost beyond the widening's reach
+  (``reset_sigma``) moves to the set's own robust fit when more of the set agrees with it
+  (:func:`~uwbloc.core.estimators.kernels.reacquire_nb`). Seed 12041 (8 anchors, 30 m
+  reflecting room): 14.6 m RMSE, 147 m at worst -> 0.62 m (ekf-separated 0.10 m); 6 anchors,
+  40 m, seeds 12081-12083: 318 / 0.277 / 0.149 m -> 0.103 / 0.115 / 0.092 m (ekf-separated
+  0.070 / 0.049 / 0.056 m); the NLOS figures above unchanged.
+
+What is still weaker: at walls the robust separated filter stays behind the plain one (the
+figures above), and the normal form is far from its bound on fast tags whatever its R.
 """
 
 from __future__ import annotations
