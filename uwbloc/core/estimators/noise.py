@@ -188,14 +188,8 @@ class _Problem:
         p = self.p.replace(accel_sigma=float(accel), **({"motion_model": model} if model else {}))
         fp = filter_pass(self.inp, p, "separated", smooth=False, init=self.init, epochs=self._epochs(s),
                          store_filt=False)   # the ranges' innovations only
-        o = fp.out
-        ok = np.isfinite(o.s) & (o.s > 0) & np.isfinite(o.innovation)
-        if fp.in_init is not None:
-            ok &= ~fp.in_init
-        u = o.innovation[ok] / np.sqrt(o.s[ok])
-        inlier = -0.5 * u * u - 0.5 * np.log(o.s[ok])
-        outlier = -0.5 * OUTLIER_K ** 2 - 0.5 * np.log(fp.r_var[ok])   # does not depend on Q
-        return float(np.sum(np.logaddexp(inlier, outlier)) - 0.5 * len(u) * losses.LOG2PI)
+        ll, n = _contaminated(fp)   # the outlier density does not depend on Q
+        return ll - 0.5 * n * losses.LOG2PI
 
     def _scales(self, s, j, z, inlier):
         N = self.inp.n_anchors
@@ -328,6 +322,20 @@ def _parabola(f, x: float, h: float = 0.1, step: bool = True) -> tuple[float, fl
     return x_best, f_best, curv
 
 
+def _contaminated(fp, r_scale: float = 1.0) -> tuple[float, int]:
+    """The contaminated-Gaussian log-likelihood of a filter pass's range innovations (after its
+    initialisation): sum log[N(y; 0, s) + N(OUTLIER_K sqrt(R0); 0, R0)] without the 2 pi terms,
+    R0 = the pass's R / ``r_scale``; -> (it, the number of ranges)."""
+    o = fp.out
+    ok = np.isfinite(o.s) & (o.s > 0) & np.isfinite(o.innovation)
+    if fp.in_init is not None:
+        ok &= ~fp.in_init
+    u = o.innovation[ok] / np.sqrt(o.s[ok])
+    inlier = -0.5 * u * u - 0.5 * np.log(o.s[ok])
+    outlier = -0.5 * OUTLIER_K ** 2 - 0.5 * np.log(fp.r_var[ok] / r_scale)
+    return float(np.sum(np.logaddexp(inlier, outlier))), int(len(u))
+
+
 # the set-time R factor is searched over [1, SET_TIME_R_MAX] (in log): the normal form only adds a misfit
 # to the range noise the separated form identified, so its factor is at least 1
 SET_TIME_R_MAX = 1e4
@@ -367,14 +375,7 @@ def set_time_r_factor(inp: EstimatorInput, p: FilterParams) -> float | None:
     def loglik(rf: float) -> float:
         fp = filter_pass(inp, p.replace(r_factor=p.r_factor * rf), "normal", init=init, epochs=epochs,
                          store_filt=False)
-        o = fp.out
-        ok = np.isfinite(o.s) & (o.s > 0) & np.isfinite(o.innovation)
-        if fp.in_init is not None:
-            ok &= ~fp.in_init
-        u = o.innovation[ok] / np.sqrt(o.s[ok])
-        inlier = -0.5 * u * u - 0.5 * np.log(o.s[ok])
-        outlier = -0.5 * OUTLIER_K ** 2 - 0.5 * np.log(fp.r_var[ok] / rf)   # at the identified R
-        return float(np.sum(np.logaddexp(inlier, outlier)))
+        return _contaminated(fp, rf)[0]   # the outlier density at the identified R
 
     half = 0.5 * math.log(SET_TIME_R_MAX)
     return _brent(loglik, math.exp(half), half, 0.02)[0]
