@@ -628,7 +628,7 @@ def test_a_lost_filter_reacquires_at_the_sets_own_robust_fit_and_an_outlier_does
     def run(start, d, m=8):
         x = np.r_[start, 0.0, 0.0]
         P = np.diag([0.05 ** 2, 0.05 ** 2, 0.1 ** 2, 0.1 ** 2])
-        kernels.reacquire_nb(x, P, 0.03 * np.arange(m), np.arange(m + 1, dtype=np.int64), 0, m, np.arange(m),
+        kernels.reacquire_nb(x, P, np.arange(m + 1, dtype=np.int64), 0, m, np.arange(m),
                              d[:m].copy(), np.full(m, 0.025 ** 2), np.c_[A, np.zeros(8)], np.zeros(8), 2, 100.0, 1.0,
                              losses.code("hampel"), losses.constant("hampel", None))
         return x, P

@@ -264,22 +264,26 @@ class OnlineFilter:
         except Exception:  # noqa: BLE001 - any numba API difference: the dispatchers themselves
             self._update, self._predict = k.update_nb, k.predict_nb
 
-    def _set_weights(self, alg, st: _State, t_set, cols, dist, off, order) -> np.ndarray:
-        """Robust weights of this set's ranges ``order`` (indices into ``cols``; the others 1) from
-        the joint IRLS of :func:`~uwbloc.core.estimators.kernels.set_weights_nb` at the current
-        state, after a re-acquisition that is due and with the widening they ask for
+    def _set_arrays(self, alg, t_set, cols, dist, off, order) -> tuple:
+        """A set's ranges ``order`` (indices into ``cols``, earliest first) as the offline filter's
+        epochs of one range each: (t_ep, ep_ptr, r_anchor, r_d, r_var)."""
+        var_j = self._consts(alg)[-1]
+        return (np.array([t_set - off[i] for i in order], float), np.arange(len(order) + 1, dtype=np.int64),
+                np.array([cols[i] for i in order], np.int64), np.array([dist[i] for i in order], float),
+                np.array([var_j[cols[i]] for i in order], float))
+
+    def _set_weights(self, alg, st: _State, cols, order, arrays: tuple) -> np.ndarray:
+        """Robust weights of this set's ranges ``order`` (indices into ``cols``; ``arrays`` from
+        :meth:`_set_arrays`) from the joint IRLS of
+        :func:`~uwbloc.core.estimators.kernels.set_weights_nb` at the current state, after a
+        re-acquisition that is due and with the widening they ask for
         (:func:`~uwbloc.core.estimators.kernels.set_start_nb`, as the offline filter)."""
-        sigma_a, model, _, loss, loss_c, irls, gate_reset, reset_var, reset_vvar, var_j = self._consts(alg)
+        sigma_a, model, _, loss, loss_c, irls, gate_reset, reset_var, reset_vvar, _ = self._consts(alg)
         n = len(order)
-        t_ep = np.array([t_set - off[i] for i in order], float)
-        ep_ptr = np.arange(n + 1, dtype=np.int64)
-        r_anchor = np.array([cols[i] for i in order], np.int64)
-        r_d = np.array([dist[i] for i in order], float)
-        r_var = np.array([var_j[cols[i]] for i in order], float)
         w = np.ones(n)
-        st.run, reacq = self.k.set_start_nb(st.x, st.P, float(st.t), t_ep, ep_ptr, 0, n, r_anchor, r_d, r_var,
-                                            self.anchors, self.dz, self.D, sigma_a, model, loss, loss_c, irls,
-                                            int(st.run), gate_reset, reset_var, reset_vvar, w)
+        st.run, reacq = self.k.set_start_nb(st.x, st.P, float(st.t), *arrays[:2], 0, n, *arrays[2:], self.anchors,
+                                            self.dz, self.D, sigma_a, model, loss, loss_c, irls, int(st.run),
+                                            gate_reset, reset_var, reset_vvar, w)
         st.resets += reacq
         st.ungated = bool(reacq)
         out = np.ones(len(cols))
@@ -287,15 +291,12 @@ class OnlineFilter:
             out[i] = w[pos_]
         return out
 
-    def _reacquire(self, alg, st: _State, t_set, cols, dist, off, order) -> None:
-        """A re-acquisition within a set, before its ranges ``order``
-        (:func:`~uwbloc.core.estimators.kernels.reacquire_nb`, as the offline filter)."""
-        _, _, _, loss, loss_c, _, _, reset_var, reset_vvar, var_j = self._consts(alg)
-        n = len(order)
-        self.k.reacquire_nb(st.x, st.P, np.array([t_set - off[i] for i in order], float),
-                            np.arange(n + 1, dtype=np.int64), 0, n, np.array([cols[i] for i in order], np.int64),
-                            np.array([dist[i] for i in order], float),
-                            np.array([var_j[cols[i]] for i in order], float), self.anchors, self.dz, self.D,
+    def _reacquire(self, alg, st: _State, arrays: tuple) -> None:
+        """A re-acquisition within a set (``arrays`` from :meth:`_set_arrays`;
+        :func:`~uwbloc.core.estimators.kernels.reacquire_nb`, as the offline filter)."""
+        _, _, _, loss, loss_c, _, _, reset_var, reset_vvar, _ = self._consts(alg)
+        _, ep_ptr, r_anchor, r_d, r_var = arrays
+        self.k.reacquire_nb(st.x, st.P, ep_ptr, 0, len(r_d), r_anchor, r_d, r_var, self.anchors, self.dz, self.D,
                             reset_var, reset_vvar, loss, loss_c)
 
     def _step(self, alg, st: _State, tag, t_set, cols, dist, off, nodes) -> Estimate | None:
@@ -333,12 +334,12 @@ class OnlineFilter:
             if loss > 0 and len(cols) > 1 and self.params[alg].get("robust_set"):
                 # the set's weights before any of its ranges updates (as the offline filter:
                 # kernels.set_weights_nb), then R / w and no per-range loss
-                wset = self._set_weights(alg, st, t_set, cols, dist, off, list(order))
+                set_arrays = self._set_arrays(alg, t_set, cols, dist, off, order)
+                wset = self._set_weights(alg, st, cols, order, set_arrays)
                 if st.args_set is None or st.args_set[0] is not x:
                     base0 = (x, P, idx, dd, var, self.anchors, self.dz, D, gate, 0, loss_c, 1)
                     st.args_set = (x, base0 + (True, *outs), base0 + (False, *outs))
                 args = st.args_set
-            order = list(order)
             for i in order:
                 j = cols[i]
                 tn = t_set - off[i]
@@ -355,7 +356,7 @@ class OnlineFilter:
                     st.resets += 1
                     st.run = 0
                     if wset is not None:   # within a set: the set's ranges may re-fit (as filter_epochs)
-                        self._reacquire(alg, st, t_set, cols, dist, off, order)
+                        self._reacquire(alg, st, set_arrays)
                     else:
                         for a in range(D):
                             P[a, a] += reset_var

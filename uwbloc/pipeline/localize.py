@@ -714,12 +714,22 @@ def _tag_setup(ctx: StageContext, exp: Experiment, p: dict, inp, summary: dict, 
         if any(api.info(a).raw_ranges for a in p["algorithms"]):
             done[UNCORRECTED] = (inp, fprm, noise)
         inp, fprm, noise = _identified(ctx, exp, p, corrected(raw), summary)
+    if noise is not None and p["identify_sigma"] and any(_normal_form(a) for a in p["algorithms"]):
+        from uwbloc.core.estimators.noise import with_set_time_r_factor  # lazy: the numba kernels, as identify_noise
+
+        noise = with_set_time_r_factor(noise, inp, p["filter"])   # the normal form's own R, on the noise used
+        summary["noise"][inp.tag] = noise.summary()
     if p["tune"] != "off":
         _tune(exp, p, inp, fprm, summary, tune_rows)
     return inp, fprm, noise, done
 
 
 UNCORRECTED = "uncorrected"   # key of a set-up's results: the input before the self-calibration (raw_ranges)
+
+
+def _normal_form(alg: str) -> bool:
+    """Whether ``alg`` is a normal-form EKF variant (its ranges of a set taken at the set's time)."""
+    return _VARIANTS.get(alg, ("",))[0] == "normal"
 
 
 def _inputs_of(alg: str, setup: tuple) -> tuple:
@@ -741,8 +751,7 @@ def _identified(ctx, exp: Experiment, p: dict, inp, summary: dict):
     fprm = dict(p["filter"])
     noise = None
     if p["identify_sigma"] or p["identify_accel"]:
-        set_time = p["identify_sigma"] and any(_VARIANTS.get(a, ("",))[0] == "normal" for a in p["algorithms"])
-        noise = identify_noise(inp, fprm, sigma=p["identify_sigma"], accel=p["identify_accel"], set_time=set_time)
+        noise = identify_noise(inp, fprm, sigma=p["identify_sigma"], accel=p["identify_accel"])
         if noise is None:
             ctx.warn(f"{inp.tag}: noise identification impossible (the filter cannot be started): "
                      "the configured noise is used")
@@ -866,8 +875,7 @@ def _algorithm_params(p: dict, alg: str, fprm: dict, noise) -> dict:
     if inf.params == "filter":
         prm = dict(fprm)
         # the normal form's own R level (noise.set_time_r_factor), unless its table writes r_factor
-        if noise is not None and noise.set_time_r_factor is not None and "r_factor" not in own \
-                and _VARIANTS.get(alg, ("",))[0] == "normal":
+        if noise is not None and noise.set_time_r_factor is not None and "r_factor" not in own and _normal_form(alg):
             prm["r_factor"] = prm.get("r_factor", 1.0) * noise.set_time_r_factor
     else:
         prm = {k: fprm[k] for k in inf.params if k in fprm}

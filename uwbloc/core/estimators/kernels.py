@@ -282,8 +282,8 @@ def set_start_nb(x, P, t_now, t_ep, ep_ptr, e_lo, e_hi, r_anchor, r_d, r_var, an
     if gate_reset > 0 and run >= gate_reset:
         reacq = 1
         run = 0
-        reacquire_nb(x, P, t_ep, ep_ptr, e_lo, e_hi, r_anchor, r_d, r_var, anchors, dz, dim, reset_var, reset_vvar,
-                     loss, loss_c)
+        reacquire_nb(x, P, ep_ptr, e_lo, e_hi, r_anchor, r_d, r_var, anchors, dz, dim, reset_var, reset_vvar, loss,
+                     loss_c)
     lam = set_weights_nb(x, P, t_now, t_ep, ep_ptr, e_lo, e_hi, r_anchor, r_d, r_var, anchors, dz, dim, sigma_a,
                          model, loss, loss_c, n_iter, w_out)
     if lam < 1.0:   # the set says the prior was wrong (a manoeuvre): widen it
@@ -294,8 +294,8 @@ def set_start_nb(x, P, t_now, t_ep, ep_ptr, e_lo, e_hi, r_anchor, r_d, r_var, an
 
 
 @nb.njit(cache=True, nogil=True)
-def reacquire_nb(x, P, t_ep, ep_ptr, e_lo, e_hi, r_anchor, r_d, r_var, anchors, dz, dim, reset_var, reset_vvar,
-                 loss, loss_c):
+def reacquire_nb(x, P, ep_ptr, e_lo, e_hi, r_anchor, r_d, r_var, anchors, dz, dim, reset_var, reset_vvar, loss,
+                 loss_c):
     """Re-acquisition before the ranges of epochs e_lo..e_hi-1: the position prior widened by
     ``reset_var`` and the velocity's by ``reset_vvar`` (robust.py), and, when there are more
     of those ranges than the state has dimensions, the position moved to their own robust
@@ -443,14 +443,10 @@ def set_weights_nb(x, P, t_now, t_ep, ep_ptr, e_lo, e_hi, r_anchor, r_d, r_var, 
         # a few fixed-point steps). If then most ranges agree and the set's likelihood prefers
         # the wide prior (_set_loglik: a few outliers lose more under it than they gain), the
         # prior was wrong, and the caller widens P by 1 / lam before the set's updates.
-        w2 = np.ones(m)
+        w2 = np.empty(m)
         lam2 = S_ / m2
         for _ in range(4):   # the fixed point: the shift under the widened prior itself at that distance
-            for kk in range(m):
-                w2[kk] = 1.0
             lam2 = min(1.0, S_ / max(_set_irls(Pinv, lam2, Ht, y, V, m, S_, loss, loss_c, 1, w2, C, dx), 1e-300))
-        for kk in range(m):
-            w2[kk] = 1.0
         _set_irls(Pinv, lam2, Ht, y, V, m, S_, loss, loss_c, n_iter, w2, C, dx)
         if 2 * _n_full(w2, m) > m and _set_loglik(P, lam2, Ht, y, V, m, S_) > _set_loglik(P, 1.0, Ht, y, V, m, S_):
             lam = lam2
@@ -490,8 +486,10 @@ def _n_full(w, m):
 @nb.njit(cache=True, nogil=True)
 def _set_irls(Pinv, lam, Ht, y, V, m, S_, loss, loss_c, n_iter, w, C, dx):
     """The joint IRLS of :func:`set_weights_nb` with the prior information ``lam * Pinv``:
-    weights into ``w`` (from ones); returns the prior Mahalanobis distance squared of the
-    first, unweighted solution (dx^T Pinv dx)."""
+    weights into ``w`` (starting from ones); returns the prior Mahalanobis distance squared of
+    the first, unweighted solution (dx^T Pinv dx)."""
+    for kk in range(m):
+        w[kk] = 1.0
     L = np.empty((S_, S_))
     g = np.empty(S_)
     m2 = 0.0
@@ -642,8 +640,8 @@ def filter_epochs(t_ep, ep_ptr, r_anchor, r_d, r_var, anchors, dz, dim, x0, P0, 
                 resets += 1
                 run = 0
                 if set_multi:   # within a set: the set's ranges may re-fit the position (the weights stay)
-                    reacquire_nb(x, P, t_ep, ep_ptr, set_lo, set_end, r_anchor, r_d, r_var, anchors, dz, dim,
-                                 reset_var, reset_vvar, loss, loss_c)
+                    reacquire_nb(x, P, ep_ptr, set_lo, set_end, r_anchor, r_d, r_var, anchors, dz, dim, reset_var,
+                                 reset_vvar, loss, loss_c)
                 else:
                     for i in range(dim):
                         P[i, i] += reset_var

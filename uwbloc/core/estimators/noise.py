@@ -120,7 +120,7 @@ class NoiseEstimate:
     rho: np.ndarray | None = None        # (N,) lag-one autocorrelation of the innovations at the white fit
     inflation: np.ndarray | None = None  # (N,) the variance inflation applied for colored errors (1 = none)
     capped: np.ndarray | None = None     # (N,) the EM's sigma was held at SIGMA_RATIO_MAX x the least noisy's
-    set_time_r_factor: float | None = None  # the normal form's own R level (:func:`set_time_r_factor`), if asked
+    set_time_r_factor: float | None = None  # the normal form's own R level (with_set_time_r_factor), if asked
 
     def apply(self, inp: EstimatorInput) -> EstimatorInput:
         """A copy of ``inp`` with each anchor's sigma scaled by its identified ``s_j``."""
@@ -381,16 +381,34 @@ def set_time_r_factor(inp: EstimatorInput, p: FilterParams) -> float | None:
     return _brent(loglik, math.exp(half), half, 0.02)[0]
 
 
+def _base(params: dict[str, Any] | FilterParams | None) -> FilterParams:
+    return params if isinstance(params, FilterParams) else FilterParams.from_dict(
+        dict(params or {}), ignore=("smooth", "base"))
+
+
+def with_set_time_r_factor(noise: NoiseEstimate, inp: EstimatorInput,
+                           params: dict[str, Any] | FilterParams | None = None,
+                           max_ranges: int = 20_000) -> NoiseEstimate:
+    """``noise`` with the normal form's R factor (:func:`set_time_r_factor`) under it: ``inp``
+    the input with the identified sigma (``noise.apply``), ``params`` and ``max_ranges`` what
+    :func:`identify_noise` was given. Separate from the identification because the localize
+    stage identifies a tag's noise twice when it self-calibrates, and only the last one is used."""
+    base = _base(params)
+    rf = set_time_r_factor(first_ranges(inp, int(max_ranges)), variant("ekf-robust", {
+        "accel_sigma": noise.accel_sigma, "motion_model": base.motion_model, "q_factor": base.q_factor,
+        "init_vel_sigma": base.init_vel_sigma, "init_window_s": base.init_window_s,
+        "init_lookahead_s": base.init_lookahead_s}))
+    return replace(noise, set_time_r_factor=rf)
+
+
 def identify_noise(inp: EstimatorInput, params: dict[str, Any] | FilterParams | None = None, *,
                    sigma: bool = True, accel: bool = True, max_iters: int = 100, tol: float = 0.003,
-                   max_ranges: int = 20_000, colored: bool = True, set_time: bool = False) -> NoiseEstimate | None:
+                   max_ranges: int = 20_000, colored: bool = True) -> NoiseEstimate | None:
     """Identify the per-anchor range sigma (``sigma``) and/or the acceleration std
     (``accel``) of one tag's input; None when the filter cannot be started. ``params``: the
     filter parameters (their ``accel_sigma`` is the start, or the fixed value with
-    ``accel=False``; ``motion_model`` the model it is identified in). ``set_time``: also the
-    normal form's R factor (:func:`set_time_r_factor`) under the identified noise."""
-    base = params if isinstance(params, FilterParams) else FilterParams.from_dict(
-        dict(params or {}), ignore=("smooth", "base"))
+    ``accel=False``; ``motion_model`` the model it is identified in)."""
+    base = _base(params)
     p = variant("ekf-separated-robust", {"robust_set": False,   # per-range weights, as measured
                                          "accel_sigma": base.accel_sigma, "motion_model": base.motion_model,
                                          "q_factor": base.q_factor, "init_vel_sigma": base.init_vel_sigma,
@@ -457,12 +475,6 @@ def identify_noise(inp: EstimatorInput, params: dict[str, Any] | FilterParams | 
     else:
         ll = prob.loglik(s, a)
         a_se, a_cont = float("nan"), a
-    rf_set = None
-    if set_time:
-        rf_set = set_time_r_factor(prob.scaled(s), variant("ekf-robust", {
-            "accel_sigma": a, "motion_model": base.motion_model, "q_factor": base.q_factor,
-            "init_vel_sigma": base.init_vel_sigma, "init_window_s": base.init_window_s,
-            "init_lookahead_s": base.init_lookahead_s}))
     sig_med = base_sig * s
     scale = np.where(n > 0, s, np.nan)
     se = sig_med / np.sqrt(2.0 * np.maximum(n, 1))
@@ -471,5 +483,4 @@ def identify_noise(inp: EstimatorInput, params: dict[str, Any] | FilterParams | 
                          accel_sigma=a, accel_se=a_se, accel_sigma_continuous=a_cont, motion_model=base.motion_model,
                          iterations=it, converged=converged, loglik=ll,
                          identified=tuple(k for k, on in (("sigma", sigma), ("accel", accel)) if on), history=hist,
-                         method=METHOD, rho=rho, inflation=vif, capped=capped.copy() if sigma else None,
-                         set_time_r_factor=rf_set)
+                         method=METHOD, rho=rho, inflation=vif, capped=capped.copy() if sigma else None)
