@@ -41,7 +41,7 @@ import uwbloc.pipeline
 from uwbloc import __version__
 from uwbloc.config import Experiment, load_experiment
 from uwbloc.errors import StageInputError
-from uwbloc.io import atomic, parquet
+from uwbloc.io import atomic, heap, parquet
 from uwbloc.io.partitions import PartitionStore
 from uwbloc.io.partitions import remove_all as remove_partitions
 from uwbloc.io.safe_names import check_inside
@@ -448,8 +448,11 @@ def _run_stage(exp: Experiment, name: str, force: bool, quiet: bool) -> StageRes
             "experiment": exp.name, "params": params, "inputs": inputs, "fingerprint": fp}
     ctx = StageContext(exp, stage, params, prov, quiet=quiet, force=force)
     t0 = time.perf_counter()
-    body = stage.run(ctx) or {}
-    elapsed = time.perf_counter() - t0
+    try:
+        body = stage.run(ctx) or {}
+        elapsed = time.perf_counter() - t0
+    finally:   # the next stage of a run starts from its own working set, not this one's free pages
+        heap.release()
     missing = [o.name for o in stage.outputs if o.checked and o.name not in ctx.outputs]
     if missing:   # before the summary: the stage is not recorded as done
         raise UndeclaredOutput(f"stage '{name}' did not write its declared output(s) {', '.join(missing)}")

@@ -29,7 +29,6 @@ experiments: the bound per set along the true path), ``localize.mcap``:
 
 from __future__ import annotations
 
-import ctypes
 import os
 import sys
 from collections import Counter, deque
@@ -52,7 +51,7 @@ from uwbloc.core.estimators.params import DEFAULT_ALGORITHMS as _DEFAULT_ALGORIT
 from uwbloc.core.estimators.params import DEFAULTS
 from uwbloc.core.estimators.params import VARIANTS as _VARIANTS
 from uwbloc.errors import ConfigError, StageInputError, UwblocError
-from uwbloc.io import parquet
+from uwbloc.io import heap, parquet
 from uwbloc.io.parquet import codes_in, dictionary_codes
 from uwbloc.io.partitions import PartitionStore
 from uwbloc.io.spill import ArrayShelf, GroupArrays, Spill
@@ -467,7 +466,7 @@ def _run(ctx: StageContext) -> dict:
             docs[key] = doc
             TagRows.remove(spill.folder / "rows", per_tag.groups[i])   # its scratch rows: the partition has its results
     if ahead:
-        _release_free_heap()
+        heap.trim()   # the set-up threads' malloc arenas keep what they freed (~45 MB at 10^6 sets)
     del units
     spill.remove()
     _assemble(ctx, exp, p, store, [(key, docs[key]) for key in keys], per_tag, summary)
@@ -577,17 +576,6 @@ def _set_up_ahead(exp: Experiment, p: dict, jobs: Iterator[dict], pool: ThreadPo
             yield _with_setup(j, fut)
     while waiting:
         yield _with_setup(*waiting.popleft()[:2])
-
-
-def _release_free_heap() -> None:
-    """Give the C heap's free pages back to the system (glibc's ``malloc_trim``) once the set-up
-    threads are done: their malloc arenas keep what they freed, which added ~45 MB to the 10^6-set
-    slice's peak in the assembly that follows (816 560 -> 771 368 kB). Nothing where the C
-    library has no such call."""
-    try:
-        ctypes.CDLL(None).malloc_trim(0)
-    except (OSError, AttributeError):   # not glibc
-        pass
 
 
 def _with_setup(job: dict, fut: Future) -> dict:

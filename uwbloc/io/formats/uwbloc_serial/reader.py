@@ -11,11 +11,11 @@ segment by segment (:func:`_parse_stream`), with the same result.
 
 from __future__ import annotations
 
-import ctypes
 from pathlib import Path
 
 import numpy as np
 
+from uwbloc.io import heap
 from uwbloc.io.formats import ParsedLog
 from uwbloc.io.formats import _rangelog as R
 from uwbloc.io.formats.uwbloc_serial.chunker import Chunker
@@ -102,28 +102,12 @@ def _feed(ch: Chunker, fh, chunk_bytes: int):
     yield 0, lineno
 
 
-def _trim_heap() -> None:
-    """Give freed heap memory back to the OS (glibc): the chunk temporaries of the fast
-    path leave the heap fragmented, which would count in the peak RSS of what follows."""
-    global _MALLOC_TRIM
-    if _MALLOC_TRIM is None:
-        try:
-            _MALLOC_TRIM = ctypes.CDLL("libc.so.6").malloc_trim
-        except (OSError, AttributeError):
-            _MALLOC_TRIM = False
-    if _MALLOC_TRIM:
-        _MALLOC_TRIM(0)
-
-
-_MALLOC_TRIM = None
-
-
 def _finish(ch: Chunker, lines_total: int, anchors, tags, max_distance_m, twr, read_line,
             segment_lines: int | None = None) -> ParsedLog:
-    _trim_heap()
+    heap.trim()
     b = R.merge_sorted(ch.batches, ch.exact_batches)
     ch.batches = ch.exact_batches = []
-    _trim_heap()
+    heap.trim()
     opts = R.CheckOptions(list(anchors), list(tags) if tags is not None else None, float(max_distance_m))
     code, _ = R.contextual_checks(b, opts, ch.nodes.values, ch.tags.values, read_line)
     accepted = code < 0
@@ -237,7 +221,7 @@ def _parse_stream(path: Path, anchors, tags, max_distance_m, twr, fast, chunk_by
                     si += set_base
                     set_base = set_base_next
                 cols["set_index"] = si
-                _trim_heap()
+                heap.trim()
                 return cols
 
             pending_lines = 0
