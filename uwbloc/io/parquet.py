@@ -113,7 +113,9 @@ class TableWriter:
     ...         w.add(piece)
     """
 
-    ROW_GROUP = 1 << 20
+    # rows per row group (polars' default size): the buffer, its concatenation and its cast are
+    # held while a group is written; 2^20 rows of localize's ranges_used were ~0.3 GB at 10^6 sets
+    ROW_GROUP = 1 << 18
 
     def __init__(self, path: str | Path, schema: pa.Schema, schema_name: str,
                  provenance: dict[str, Any] | None = None, row_group: int | None = None):
@@ -164,9 +166,14 @@ def iter_tables(path: str | Path, rows: int = 1 << 17, columns: list[str] | None
     never in memory at once); a file without rows gives one empty piece with its schema."""
     with pq.ParquetFile(path) as f:
         n = 0
-        for b in f.iter_batches(batch_size=rows, columns=columns):
-            n += 1
-            yield pa.Table.from_batches([b])
+        # one batch reader per row group: a single reader over the whole file kept ~4 bytes per
+        # row it had read outside Arrow's pool (pyarrow 26: 80 M rows of a 10^7-set building
+        # slice, +370 MB; cf. apache/arrow#39808, the same growth in Dataset.to_batches), so a
+        # stage's memory grew with the recording
+        for i in range(f.num_row_groups):
+            for b in f.iter_batches(batch_size=rows, columns=columns, row_groups=[i]):
+                n += 1
+                yield pa.Table.from_batches([b])
         if n == 0:
             yield f.schema_arrow.empty_table() if columns is None else f.schema_arrow.empty_table().select(columns)
 
