@@ -54,6 +54,13 @@ def test_row_groups_and_pieces_round_trip(tmp_path):
     assert got.column("i").to_pylist() == list(range(1000))
     assert np.array_equal(got.column("x").to_numpy(), _piece(0, 1000).column("x").to_numpy(), equal_nan=True)
     assert parquet.read_metadata(p)["uwbloc.schema"]["name"] == "test"
+    # one batch reader per row group (stop 34: a reader over the whole file grew with it), so
+    # a piece never crosses a row group: each group's rows are whole pieces, in order
+    # (a whole-file reader also stops at a group's end, but then starts the next group with the
+    # rest of its batch quota: 64, 56, 8, 64, 48, ... for these 120-row groups)
+    sizes = [f.metadata.row_group(g).num_rows for g in range(f.metadata.num_row_groups)]
+    want = [min(64, n - a) for n in sizes for a in range(0, n, 64)]
+    assert [t.num_rows for t in pieces] == want
 
 
 def test_a_failed_write_leaves_nothing(tmp_path):

@@ -491,7 +491,7 @@ class _Units:
         self.ctx, self.exp, self.p, self.store = ctx, exp, p, store
         self.joint: dict = {}
         self.pre: dict[str, tuple] = {}
-        self.truths: dict[Path, Any] = {}   # one read per truth file in this process (one may serve every tag)
+        self.truths: dict[Path, Any] = {}   # the last truth file read (one may serve every tag: read once)
 
     def prepare_joint(self, todo: list) -> None:
         """Multi-tag algorithms need every tag's set-up input at once (then all are set up here)."""
@@ -1146,7 +1146,8 @@ def _pcrlb_piece(w, exp: Experiment, inp, p: dict, truths: dict, st, key: str) -
     if not isinstance(sim, dict) or exp.ground_truth is None:
         return {}
     f = exp.ground_truth.file_for(inp.tag)
-    if f not in truths:
+    if f not in truths:   # one file at a time: a file of every tag stays, a tag's own goes with it (all
+        truths.clear()    # kept, a 10^7-set slice's 100 truths held 1 GB by the last tag, growing with the log)
         truths[f] = _sim_truth(w, exp, sim, inp.tag)
     truth_at = truths[f]
     if truth_at is None:
